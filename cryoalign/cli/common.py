@@ -1,0 +1,41 @@
+"""Argument groups and loaders shared by several sub-commands."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign.density.atomic import density_from_model
+from cryoalign.io.mrc import read_map
+
+
+def add_density_args(parser: argparse.ArgumentParser) -> None:
+    """``--map`` or ``--model`` (with ``--box`` and ``--angpix``)."""
+    g = parser.add_argument_group("density (one of)")
+    src = g.add_mutually_exclusive_group(required=True)
+    src.add_argument("--map", type=Path, help="3D map (MRC, cubic, even box)")
+    src.add_argument("--model", type=Path, help="atomic model (PDB or mmCIF), made into a map")
+    g.add_argument("--box", type=int, default=64, help="box size in px for --model (default 64)")
+    g.add_argument("--angpix", type=float, default=None,
+                   help="pixel size in Å (required for --model; overrides a --map header)")
+
+
+def load_density(args: argparse.Namespace) -> tuple[np.ndarray, float, str]:
+    """The map, its pixel size (Å) and a description of its source."""
+    if args.model is not None:
+        if args.angpix is None:
+            raise ValueError("--model needs --angpix (pixel size in Å)")
+        volume = density_from_model(args.model, args.box, args.angpix)
+        return volume, args.angpix, f"model {args.model} ({args.box} px, {args.angpix} Å/px)"
+    volume, voxel = read_map(args.map)
+    pixel = args.angpix if args.angpix is not None else voxel
+    if not pixel > 0:
+        raise ValueError(f"{args.map}: header voxel size is 0; give the pixel size with --angpix")
+    return volume, pixel, f"map {args.map}"
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write a matplotlib figure as PNG (150 dpi)."""
+    fig.savefig(path, dpi=150)

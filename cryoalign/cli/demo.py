@@ -1,0 +1,56 @@
+"""Simulate a small dataset from the shipped CFTR phantom and show it.
+
+Example usage:
+  cryoalign demo                      # writes ./cryoalign-demo/
+  cryoalign demo --out /tmp/demo --n 500 --snr 0.05
+
+Writes particles.mrcs, particles.star (true poses, RELION 3.1), simulation.json, the
+phantom map (truth.mrc) and gallery.png (noise-free projections above their noisy
+particles). Until refinement lands, this is the package's main job.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign.cli.common import save_figure
+from cryoalign.density.phantom import load_phantom
+from cryoalign.io.mrc import write_map
+from cryoalign.io.relion import read_particles, load_particle_images
+from cryoalign.plotting.gallery import image_gallery
+from cryoalign.simulate.dataset import write_spa_dataset
+from cryoalign.simulate.particles2d import SPAConfig, clean_images
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("cryoalign-demo"),
+                        help="output folder (./cryoalign-demo)")
+    parser.add_argument("--n", type=int, default=200, help="number of particles (200)")
+    parser.add_argument("--snr", type=float, default=0.1, help="signal-to-noise ratio (0.1)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
+
+
+def main(args: argparse.Namespace) -> int:
+    volume, pixel = load_phantom()
+    config = SPAConfig(n_particles=args.n, snr=args.snr, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_map(args.out / "truth.mrc", volume, pixel)
+    record = write_spa_dataset(args.out, volume, pixel, config,
+                               map_source="shipped phantom: CFTR, PDB 6MSM (64 px, 3 Å/px)")
+    particles = read_particles(args.out / "particles.star")
+    shown = np.arange(min(8, len(particles)))
+    noisy = load_particle_images(particles, shown)
+    clean = clean_images(volume, particles.take(shown))
+    titles = [f"#{i + 1} rot {e[0]:.0f} tilt {e[1]:.0f} psi {e[2]:.0f}"
+              for i, e in zip(shown, particles.euler_deg[shown])]
+    fig = image_gallery(np.concatenate([clean, noisy]), titles + [f"#{i + 1} noisy" for i in shown],
+                        suptitle=f"CFTR (6MSM): noise-free (top) and SNR {args.snr} (bottom)")
+    save_figure(fig, args.out / "gallery.png")
+    print(f"cryoalign demo: {record['n_particles']} particles, {record['box_size']} px, "
+          f"{pixel:g} Å/px, SNR {args.snr}, seed {args.seed}")
+    for name in ("particles.star", "particles.mrcs", "simulation.json", "truth.mrc", "gallery.png"):
+        print(f"  {args.out / name}")
+    return 0

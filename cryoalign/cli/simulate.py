@@ -1,0 +1,102 @@
+"""Simulate particles (spa) or subtomograms (subtomo) with known poses.
+
+Example usage:
+  cryoalign simulate spa --map map.mrc --out sim/ --n 5000 --snr 0.05 --seed 1
+  cryoalign simulate spa --map map.mrc --out sim/ --poses given.star      # exactly these poses/CTFs
+  cryoalign simulate spa --model synthetic/6msm.pdb --box 64 --angpix 3 --out sim/
+  cryoalign simulate subtomo --map map32.mrc --out tomo/ --n 300 --snr 0.1 \\
+      --tilt-range -60,60 --tilt-range -45,65
+
+Outputs: an MRC stack (or one MRC per subtomogram with its Fourier weight), a RELION 3.1
+particles.star with the true poses, origins and CTFs, and simulation.json (seed, SNR,
+noise sigma). Without --snr, no noise is added.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from cryoalign.cli.common import add_density_args, load_density
+from cryoalign.io.relion import read_particles
+from cryoalign.simulate.dataset import write_spa_dataset, write_subtomo_dataset
+from cryoalign.simulate.particles2d import SPAConfig
+from cryoalign.simulate.subtomograms import SubtomoConfig
+from cryoalign.types import TiltGeometry
+
+
+def _common(p: argparse.ArgumentParser, n_default: int, shift_default: float) -> None:
+    add_density_args(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--n", type=int, default=n_default, help=f"number of particles ({n_default})")
+    p.add_argument("--snr", type=float, default=None,
+                   help="signal-to-noise ratio (signal variance over the box / noise variance); "
+                        "omit for noise-free particles")
+    p.add_argument("--max-shift-px", type=float, default=shift_default,
+                   help=f"origins uniform in ±this many pixels per axis ({shift_default})")
+    p.add_argument("--voltage-kv", type=float, default=300.0)
+    p.add_argument("--cs-mm", type=float, default=2.7)
+    p.add_argument("--amplitude-contrast", type=float, default=0.1)
+    p.add_argument("--seed", type=int, default=0, help="random seed, recorded (0)")
+
+
+def _tilt_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected MIN,MAX in degrees") from err
+    return lo, hi
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="kind", required=True, metavar="KIND")
+    spa = sub.add_parser("spa", help="single-particle images",
+                         description="Single-particle images: projection, CTF, shift, noise.")
+    _common(spa, 1000, 3.0)
+    spa.add_argument("--poses", type=Path, default=None,
+                     help="RELION particles STAR: use its poses, origins and CTFs (--n ignored)")
+    spa.add_argument("--defocus-range", type=_tilt_range, default=(10000.0, 30000.0),
+                     metavar="MIN,MAX", help="mean defocus range in Å (10000,30000)")
+    spa.add_argument("--astigmatism", type=float, default=500.0,
+                     help="maximum defocus U - V in Å (500)")
+    spa.add_argument("--bfactor", type=float, default=0.0, help="CTF B-factor in Å² (0)")
+    spa.add_argument("--no-ctf", action="store_true", help="do not apply the CTF")
+    tomo = sub.add_parser("subtomo", help="subtomograms with a missing wedge",
+                          description="Subtomograms: rotated, shifted maps with a missing wedge.")
+    _common(tomo, 300, 2.0)
+    tomo.add_argument("--tilt-range", type=_tilt_range, action="append", metavar="MIN,MAX",
+                      help="tilt range of one tomogram in degrees; repeat for several "
+                           "tomograms (default -60,60 and -45,65)")
+    tomo.add_argument("--tilt-axis-deg", type=float, default=0.0,
+                      help="tilt axis angle from y in the x-y plane, degrees (0: about y)")
+    tomo.add_argument("--tilt-step", type=float, default=3.0,
+                      help="tilt increment in degrees for the 3D CTF (3)")
+    tomo.add_argument("--ctf3d", action="store_true",
+                      help="apply a tilt-sampled 3D CTF instead of a binary wedge")
+    tomo.add_argument("--defocus-range", type=_tilt_range, default=(20000.0, 40000.0),
+                      metavar="MIN,MAX", help="defocus range in Å for --ctf3d (20000,40000)")
+
+
+def main(args: argparse.Namespace) -> int:
+    volume, pixel, source = load_density(args)
+    optics = dict(voltage_kv=args.voltage_kv, cs_mm=args.cs_mm,
+                  amplitude_contrast=args.amplitude_contrast)
+    if args.kind == "spa":
+        given = read_particles(args.poses) if args.poses is not None else None
+        config = SPAConfig(n_particles=len(given) if given is not None else args.n,
+                           snr=args.snr, max_shift_px=args.max_shift_px,
+                           defocus_range_angstrom=args.defocus_range,
+                           astigmatism_angstrom=args.astigmatism, bfactor_angstrom2=args.bfactor,
+                           apply_ctf=not args.no_ctf, seed=args.seed, **optics)
+        record = write_spa_dataset(args.out, volume, pixel, config, given, source)
+    else:
+        ranges = args.tilt_range or [(-60.0, 60.0), (-45.0, 65.0)]
+        tilts = tuple(TiltGeometry(lo, hi, args.tilt_axis_deg, args.tilt_step if args.ctf3d else 0.0)
+                      for lo, hi in ranges)
+        config = SubtomoConfig(n_particles=args.n, snr=args.snr, max_shift_px=args.max_shift_px,
+                               tomograms=tilts, ctf_3d=args.ctf3d,
+                               defocus_range_angstrom=args.defocus_range, seed=args.seed, **optics)
+        record = write_subtomo_dataset(args.out, volume, pixel, config, source)
+    print(f"wrote {record['n_particles']} {args.kind} particles ({record['box_size']} px, "
+          f"{pixel:g} Å/px, SNR {record['snr']}, seed {record['seed']}) to {args.out}/")
+    return 0

@@ -1,0 +1,175 @@
+"""Fourier-slice extraction: central sections (and rotated 3D spectra) of a padded map.
+
+The map ``V`` (``(D, D, D)``, ``[z, y, x]``, centre ``D//2``) is divided by the trilinear
+gridding kernel, zero-padded ``pad`` times, and transformed once
+(:func:`prepare_transform`). A pose ``A`` (map to particle, ``r_p = A r_m``) turns the
+particle-frame frequency ``k`` into the map-frame frequency ``A^T k`` (RELION's
+``Projector::project`` samples at ``A^-1 (kx, ky, 0)``), where the padded spectrum is
+read by trilinear interpolation (:func:`sample_rotated`). A central section
+(``k_z = 0``) is the 2D spectrum of the projection along the particle's z axis; a full
+3D set of ``k`` gives the rotated map (subtomograms).
+
+Frequencies beyond ``r_max`` (cycles per pixel, default Nyquist 0.5) are set to zero, as
+RELION's projector does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from cryoalign.fourier.frequencies import rfft_frequencies
+from cryoalign.fourier.transforms import irfft_centered
+
+
+@dataclass(frozen=True)
+class PaddedTransform:
+    """The centred spectrum of a gridding-corrected, zero-padded map.
+
+    ``data`` is complex64 ``(Dp, Dp, Dp)`` ``[z, y, x]`` with zero frequency at index
+    ``Dp//2`` on every axis (``fftshift`` order), ``Dp = pad * box_size``.
+    """
+
+    data: np.ndarray
+    box_size: int
+    pad: int
+
+
+def gridding_correction(box_size: int, pad: int) -> np.ndarray:
+    """The trilinear-interpolation apodisation ``prod_i sinc^2(x_i / (pad D))``, ``(D, D, D)``.
+
+    Trilinear interpolation of a spectrum sampled ``pad D`` times per axis multiplies the
+    real-space map by this separable function; dividing by it first makes slices unbiased.
+    """
+    x = np.arange(box_size) - box_size // 2
+    s = np.sinc(x / (pad * box_size)) ** 2
+    return s[:, None, None] * s[None, :, None] * s[None, None, :]
+
+
+def prepare_transform(volume: np.ndarray, pad: int = 2) -> PaddedTransform:
+    """Gridding-correct, zero-pad and Fourier-transform a map for slice extraction.
+
+    Parameters
+    ----------
+    volume : ``(D, D, D)`` real map, ``[z, y, x]``, rotation centre at ``D//2``.
+    pad : padding factor of the transform (RELION's ``--pad``, default 2).
+    """
+    volume = np.asarray(volume, dtype=np.float64)
+    d = volume.shape[0]
+    if volume.shape != (d, d, d):
+        raise ValueError(f"volume shape {volume.shape}: expected a cube (D, D, D)")
+    dp = pad * d
+    padded = np.zeros((dp, dp, dp))
+    lo = dp // 2 - d // 2
+    padded[lo:lo + d, lo:lo + d, lo:lo + d] = volume / gridding_correction(d, pad)
+    spectrum = np.fft.fftshift(np.fft.fftn(np.fft.ifftshift(padded)))
+    return PaddedTransform(data=spectrum.astype(np.complex64), box_size=d, pad=pad)
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _sample_trilinear(grid, rot, points, r2_max, out):
+    """out[m, p] = trilinear sample of ``grid`` at ``rot[m].T @ points[p]`` (grid units)."""
+    n = grid.shape[0]
+    c = n // 2
+    for m in numba.prange(rot.shape[0]):
+        a = rot[m]
+        for p in range(points.shape[0]):
+            px, py, pz = points[p, 0], points[p, 1], points[p, 2]
+            if px * px + py * py + pz * pz > r2_max:
+                out[m, p] = 0.0
+                continue
+            # A^T k: column j of A dotted with k
+            x = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz + c
+            y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz + c
+            z = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz + c
+            x0 = int(np.floor(x))
+            y0 = int(np.floor(y))
+            z0 = int(np.floor(z))
+            if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= n - 1 or y0 >= n - 1 or z0 >= n - 1:
+                out[m, p] = 0.0
+                continue
+            fx = x - x0
+            fy = y - y0
+            fz = z - z0
+            v00 = grid[z0, y0, x0] * (1 - fx) + grid[z0, y0, x0 + 1] * fx
+            v01 = grid[z0, y0 + 1, x0] * (1 - fx) + grid[z0, y0 + 1, x0 + 1] * fx
+            v10 = grid[z0 + 1, y0, x0] * (1 - fx) + grid[z0 + 1, y0, x0 + 1] * fx
+            v11 = grid[z0 + 1, y0 + 1, x0] * (1 - fx) + grid[z0 + 1, y0 + 1, x0 + 1] * fx
+            v0 = v00 * (1 - fy) + v01 * fy
+            v1 = v10 * (1 - fy) + v11 * fy
+            out[m, p] = v0 * (1 - fz) + v1 * fz
+
+
+def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,
+                   frequencies_xyz: np.ndarray, r_max: float = 0.5) -> np.ndarray:
+    """Sample the map's spectrum at particle-frame frequencies for many poses.
+
+    Parameters
+    ----------
+    transform : from :func:`prepare_transform`.
+    rotations : ``(M, 3, 3)`` poses ``A`` (map to particle coordinates).
+    frequencies_xyz : ``(P, 3)`` particle-frame frequencies ``(kx, ky, kz)`` in cycles
+        per pixel of the unpadded box.
+    r_max : coefficients with ``|k| > r_max`` (cycles per pixel) are returned as zero.
+
+    Returns
+    -------
+    ``(M, P)`` complex64: the DFT coefficients (unnormalised, centre ``D//2`` at index 0)
+    of the map rotated into each particle frame.
+    """
+    rot = np.ascontiguousarray(np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3))
+    scale = transform.pad * transform.box_size          # cycles/pixel -> padded grid index
+    points = np.ascontiguousarray(np.asarray(frequencies_xyz, dtype=np.float64) * scale)
+    out = np.empty((rot.shape[0], points.shape[0]), dtype=np.complex64)
+    _sample_trilinear(transform.data, rot, points, float((r_max * scale) ** 2), out)
+    return out
+
+
+def central_section_points(box_size: int) -> np.ndarray:
+    """The ``(D * (D//2 + 1), 3)`` frequencies ``(kx, ky, 0)`` of a ``D x D`` rfft grid."""
+    ky, kx = rfft_frequencies((box_size, box_size))
+    return np.stack([kx.ravel(), ky.ravel(), np.zeros(kx.size)], axis=1)
+
+
+def volume_points(box_size: int) -> np.ndarray:
+    """The ``(D * D * (D//2 + 1), 3)`` frequencies ``(kx, ky, kz)`` of a ``D^3`` rfftn grid."""
+    kz, ky, kx = rfft_frequencies((box_size,) * 3)
+    return np.stack([kx.ravel(), ky.ravel(), kz.ravel()], axis=1)
+
+
+def extract_slices(transform: PaddedTransform, rotations: np.ndarray,
+                   r_max: float = 0.5) -> np.ndarray:
+    """Central sections for ``M`` poses as rfft spectra ``(M, D, D//2 + 1)`` complex64."""
+    d = transform.box_size
+    out = sample_rotated(transform, rotations, central_section_points(d), r_max)
+    return out.reshape(-1, d, d // 2 + 1)
+
+
+def rotated_spectra(transform: PaddedTransform, rotations: np.ndarray,
+                    r_max: float = 0.5) -> np.ndarray:
+    """rfftn spectra ``(M, D, D, D//2 + 1)`` of the map rotated into each particle frame."""
+    d = transform.box_size
+    out = sample_rotated(transform, rotations, volume_points(d), r_max)
+    return out.reshape(-1, d, d, d // 2 + 1)
+
+
+def project(volume: np.ndarray, rotations: np.ndarray, pad: int = 2,
+            r_max: float = 0.5) -> np.ndarray:
+    """Projections ``(M, D, D)`` of a map along each particle's z axis.
+
+    ``image(x, y) = sum_z V(A^T (x, y, z))``, computed by Fourier slicing; the real-space
+    convenience wrapper of :func:`extract_slices`.
+    """
+    transform = prepare_transform(volume, pad)
+    d = transform.box_size
+    return irfft_centered(extract_slices(transform, rotations, r_max), (d, d))
+
+
+def rotate_volume(volume: np.ndarray, rotation: np.ndarray, pad: int = 2,
+                  r_max: float = 0.5) -> np.ndarray:
+    """The map seen in a particle frame, ``V_p(r) = V(A^T r)``, ``(D, D, D)`` (Fourier method)."""
+    transform = prepare_transform(volume, pad)
+    d = transform.box_size
+    return irfft_centered(rotated_spectra(transform, rotation, r_max)[0], (d, d, d))

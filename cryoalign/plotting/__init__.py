@@ -1,0 +1,1 @@
+"""Matplotlib figures (returned, never shown). Import submodules directly."""

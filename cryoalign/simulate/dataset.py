@@ -1,0 +1,99 @@
+"""Write simulated datasets to disk: MRC stacks, a RELION 3.1 STAR file and a record.
+
+The record ``simulation.json`` holds everything needed to reproduce the dataset (seed,
+SNR and the noise sigma it gave, configuration, map source) and the SNR definition.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign import __version__
+from cryoalign.fourier.frequencies import centered_frequencies
+from cryoalign.io.mrc import atomic_target, write_map, write_stack
+from cryoalign.io.relion import write_particles
+from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
+from cryoalign.simulate.subtomograms import (SubtomoConfig, fourier_weights,
+                                             random_subtomo_set, simulate_subtomograms)
+from cryoalign.types import ParticleSet
+
+SNR_DEFINITION = ("variance of the noise-free particle (CTF/wedge applied) over the whole box, "
+                  "averaged over particles, divided by the noise variance")
+
+
+def _write_record(out_dir: Path, record: dict) -> None:
+    with atomic_target(out_dir / "simulation.json") as tmp:
+        Path(tmp).write_text(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size_angstrom: float,
+                      config: SPAConfig, particles: ParticleSet | None = None,
+                      map_source: str = "") -> dict:
+    """Simulate single-particle images and write ``particles.mrcs``, ``particles.star``
+    (true poses, origins and CTFs) and ``simulation.json`` into ``out_dir``.
+
+    ``particles`` fixes the poses, origins and CTFs (as ``relion_project --ang`` does);
+    without it they are drawn from ``config`` with ``config.seed``. Returns the record.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(config.seed)
+    d = volume.shape[0]
+    if particles is None:
+        particles = random_particle_set(config, d, pixel_size_angstrom, rng)
+    else:
+        names = tuple(f"{i + 1:06d}@particles.mrcs" for i in range(len(particles)))
+        particles = particles.replace(image_names=names, root=str(out),
+                                      pixel_size_angstrom=pixel_size_angstrom, box_size=d)
+    images, sigma = simulate_images(volume, particles, config.snr, rng, config.apply_ctf)
+    write_stack(out / "particles.mrcs", images, pixel_size_angstrom)
+    write_particles(out / "particles.star", particles.replace(root=str(out)))
+    record = {"kind": "spa", "cryoalign_version": __version__, "seed": config.seed,
+              "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
+              "n_particles": len(particles), "box_size": d,
+              "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
+              "config": asdict(config)}
+    _write_record(out, record)
+    return record
+
+
+def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
+                          pixel_size_angstrom: float, config: SubtomoConfig,
+                          map_source: str = "") -> dict:
+    """Simulate subtomograms and write one MRC per particle (``subtomograms/``), its
+    Fourier weight as a full-box, ``fftshift``-ed MRC (``weights/``, zero frequency at
+    ``D//2``, referenced by ``rlnCtfImage``), ``particles.star`` and ``simulation.json``."""
+    out = Path(out_dir)
+    (out / "subtomograms").mkdir(parents=True, exist_ok=True)
+    (out / "weights").mkdir(exist_ok=True)
+    rng = np.random.default_rng(config.seed)
+    d = volume.shape[0]
+    particles, tomogram = random_subtomo_set(config, d, pixel_size_angstrom, rng)
+    tilts = [config.tomograms[t] for t in tomogram]
+    subtomos, _, sigma = simulate_subtomograms(volume, particles, tilts, config.snr, rng,
+                                               with_ctf=config.ctf_3d)
+    full = fourier_weights(centered_frequencies((d, d, d)), particles, tilts, config.ctf_3d)
+    ctf_names = []
+    for i, name in enumerate(particles.image_names):
+        write_map(out / name, subtomos[i], pixel_size_angstrom)
+        # a wedge is shared by a tomogram's particles; a 3D CTF is the particle's own
+        weight_name = (f"weights/particle_{i + 1:06d}_ctf3d.mrc" if config.ctf_3d
+                       else f"weights/tomo{tomogram[i] + 1}_wedge.mrc")
+        if config.ctf_3d or weight_name not in ctf_names:
+            write_map(out / weight_name, full[i], pixel_size_angstrom)
+        ctf_names.append(weight_name)
+    particles = particles.replace(ctf_image_names=tuple(ctf_names), root=str(out))
+    write_particles(out / "particles.star", particles)
+    record = {"kind": "subtomo", "cryoalign_version": __version__, "seed": config.seed,
+              "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
+              "n_particles": len(particles), "box_size": d,
+              "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
+              "tomograms": {f"tomo{t + 1}": asdict(g) for t, g in enumerate(config.tomograms)},
+              "config": asdict(config)}
+    _write_record(out, record)
+    return record
