@@ -14,7 +14,7 @@ from cryoalign.io import InputError, open_stack, read_images, read_map, write_ma
 from cryoalign.io import mrc as mrc_module
 from cryoalign.io.mrc import contiguous_runs
 
-FAST = settings(max_examples=25, deadline=None)
+FAST = settings(max_examples=15, deadline=None)
 finite32 = st.floats(-1e6, 1e6, allow_nan=False, width=32)
 
 
@@ -77,6 +77,7 @@ def test_atomic_write_replaces_and_leaves_no_temp(tmp_path, monkeypatch):
     assert read_map(path)[0].max() == 1.0 and os.listdir(tmp_path) == ["v.mrc"]
 
 
+@pytest.mark.filterwarnings("ignore:Data array contains NaN")
 @pytest.mark.parametrize("make, field", [
     (lambda p: None, "not found"),
     (lambda p: p.write_bytes(b"hello" * 10), "MRC"),

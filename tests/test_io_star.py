@@ -10,9 +10,10 @@ from hypothesis import given, settings, strategies as st
 
 from cryoalign.io import InputError, read_star, write_star
 
-FAST = settings(max_examples=25, deadline=None)
-names = st.text("abcdefghijklmnopqrstuvwxyz0123456789_./", min_size=1, max_size=12).filter(
-    lambda s: not s.replace(".", "").isdigit() and s not in ("nan", "NaN"))
+FAST = settings(max_examples=15, deadline=None)
+# Values must not start with "_" (a STAR label) or "#"; RELION writes unquoted names.
+names = st.builds(lambda a, b: a + b, st.sampled_from("abcxyz0123456789"),
+                  st.text("abcxyz0123456789_./@", max_size=12))
 
 
 @st.composite

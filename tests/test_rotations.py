@@ -91,7 +91,6 @@ def test_euler_round_trip(rot, tilt, psi):
 
 
 def test_matrix_to_euler_matches_scipy_and_ranges():
-    rng = np.random.default_rng(2)
     A = Rotation.random(2000, random_state=3).as_matrix()
     e = matrix_to_euler(A)
     assert e.shape == (2000, 3)
@@ -103,7 +102,6 @@ def test_matrix_to_euler_matches_scipy_and_ranges():
     # batched leading shape
     assert matrix_to_euler(A.reshape(20, 100, 3, 3)).shape == (20, 100, 3)
     np.testing.assert_allclose(matrix_to_euler(A.reshape(20, 100, 3, 3)).reshape(-1, 3), e)
-    del rng
 
 
 @pytest.mark.parametrize("rot,psi", [(180.0, 180.0), (-180.0, -180.0), (180.0, -180.0)])

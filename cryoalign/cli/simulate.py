@@ -5,7 +5,7 @@ Example usage:
   cryoalign simulate spa --map map.mrc --out sim/ --poses given.star      # exactly these poses/CTFs
   cryoalign simulate spa --model synthetic/6msm.pdb --box 64 --angpix 3 --out sim/
   cryoalign simulate subtomo --map map32.mrc --out tomo/ --n 300 --snr 0.1 \\
-      --tilt-range -60,60 --tilt-range -45,65
+      --tilt-range=-60,60 --tilt-range=-45,65   # "=" because the value starts with "-"
 
 Outputs: an MRC stack (or one MRC per subtomogram with its Fourier weight), a RELION 3.1
 particles.star with the true poses, origins and CTFs, and simulation.json (seed, SNR,

@@ -149,7 +149,17 @@ def hopf_children(order: int, indices) -> np.ndarray:
     -------
     children : ndarray of int64, shape (n, 8)
         Indices at ``order + 1``: NESTED HEALPix children ``4 s2 + a`` (a = 0..3) times
-        psi halves ``2 j + b`` (b = 0, 1), ordered ``a``-major.
+        psi halves ``2 j + b`` (b = 0, 1), ordered ``a``-major. Together they are the
+        whole grid at ``order + 1``, each index once.
+
+    Notes
+    -----
+    Children lie inside the parent's coordinate cell (HEALPix pixel x psi interval).
+    In SO(3) they are within ~0.7 step of the parent in the northern hemisphere,
+    but the Hopf section twists towards ``theta = pi`` (the rotation depends on
+    ``phi + psi/2`` there), so southern cells are elongated and a child can be up to
+    ~55 degrees from its parent at any order (as in cryoDRGN). Hierarchical searches
+    should keep several candidates per level.
     """
     order = _check_order(order)
     n_psi = 6 * 2 ** order
@@ -167,7 +177,7 @@ def hopf_children(order: int, indices) -> np.ndarray:
 
 
 def covering_radius_deg(grid_rotations, n_probe: int, rng: np.random.Generator,
-                        chunk_elements: int = 2 ** 22) -> tuple[float, float, float]:
+                        chunk_elements: int = 2 ** 18) -> tuple[float, float, float]:
     """Measured covering radius of a rotation grid.
 
     For ``n_probe`` uniform random rotations, the geodesic distance to the nearest grid
@@ -191,10 +201,12 @@ def covering_radius_deg(grid_rotations, n_probe: int, rng: np.random.Generator,
     Qg = matrix_to_quaternion(np.asarray(grid_rotations, dtype=np.float64))
     Qg = Qg.reshape(-1, 4)
     Qp = matrix_to_quaternion(random_rotations(n_probe, rng))
+    QgT = np.ascontiguousarray(Qg.T)
     chunk = max(1, int(chunk_elements) // max(1, len(Qg)))
     best = np.empty(len(Qp))
     for start in range(0, len(Qp), chunk):
-        best[start:start + chunk] = np.max(np.abs(Qp[start:start + chunk] @ Qg.T), axis=1)
+        dots = Qp[start:start + chunk] @ QgT
+        best[start:start + chunk] = np.maximum(dots.max(axis=1), -dots.min(axis=1))
     dist = np.rad2deg(2.0 * np.arccos(np.clip(best, 0.0, 1.0)))
     return float(dist.max()), float(dist.mean()), float(np.percentile(dist, 99))
 

@@ -412,7 +412,7 @@ def _check_header(f: str, particles: ParticleSet, shape: tuple, voxel: float) ->
     ps = particles.pixel_size_angstrom
     if voxel > 0 and abs(voxel - ps) > 0.01 * ps:
         raise InputError.at(f, "header voxel size", f"{ps:g} Å within 1% (pixel size of the "
-                            f"particles in {particles.root})", got=voxel)
+                            f"particles in {particles.root})", got=round(voxel, 6))
 
 
 def load_particle_images(particles: ParticleSet, indices) -> np.ndarray:

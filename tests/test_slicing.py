@@ -1,0 +1,84 @@
+"""Fourier-slice projector against real-space rotation and line integrals (scipy.ndimage)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter, map_coordinates
+from scipy.spatial.transform import Rotation
+
+from cryoalign.fourier.slicing import project, rotate_volume
+
+
+def relion_matrix(euler_deg):
+    """RELION's A from scipy (independent of cryoalign.geometry)."""
+    return Rotation.from_euler("ZYZ", euler_deg, degrees=True).as_matrix().T
+
+
+def real_space_rotate(volume, a):
+    """V_p(r) = V(A^T r) by cubic-spline interpolation, r = (x, y, z) about D//2."""
+    d = volume.shape[0]
+    g = np.arange(d) - d // 2
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    m = a.T @ np.stack([x, y, z]).reshape(3, -1)
+    coords = np.stack([m[2], m[1], m[0]]) + d // 2
+    return map_coordinates(volume, coords, order=3).reshape(volume.shape)
+
+
+def ncc(a, b):
+    return float(np.corrcoef(np.ravel(a), np.ravel(b))[0, 1])
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_projection_matches_real_space_line_integral(phantom_48, seed):
+    rng = np.random.default_rng(seed)
+    euler = rng.uniform([-180, 0, -180], [180, 180, 180])
+    a = relion_matrix(euler)
+    ours = project(phantom_48, a[None])[0]
+    reference = real_space_rotate(phantom_48, a).sum(axis=0)      # sum along z
+    assert ncc(gaussian_filter(ours, 1.0), gaussian_filter(reference, 1.0)) >= 0.99
+
+
+def test_identity_projection_is_sum_along_z(phantom_48):
+    ours = project(phantom_48, np.eye(3)[None])[0]
+    assert ncc(ours, phantom_48.sum(axis=0)) > 0.9999
+
+
+def test_point_at_plus_x_lands_at_plus_x_and_rotates_with_rot():
+    d = 32
+    v = np.zeros((d, d, d))
+    v[d // 2, d // 2, d // 2 + 6] = 1.0           # a point at (x, y, z) = (6, 0, 0)
+    v = gaussian_filter(v, 1.0)
+    img = project(v, np.eye(3)[None])[0]
+    y, x = np.unravel_index(np.argmax(img), img.shape)
+    assert (x - d // 2, y - d // 2) == (6, 0)
+    # rot = 90: A maps map x onto particle (cos 90, -sin 90)... computed independently by scipy
+    a = relion_matrix([90.0, 0.0, 0.0])
+    expected = a @ np.array([6.0, 0.0, 0.0])
+    img = project(v, a[None])[0]
+    y, x = np.unravel_index(np.argmax(img), img.shape)
+    assert (x - d // 2, y - d // 2) == tuple(np.rint(expected[:2]).astype(int))
+
+
+def test_centre_is_fixed_under_rotation(rng):
+    d = 32
+    v = np.zeros((d, d, d))
+    v[d // 2, d // 2, d // 2] = 1.0
+    v = gaussian_filter(v, 1.5)
+    imgs = project(v, Rotation.random(5, random_state=1).as_matrix())
+    for img in imgs:
+        assert np.unravel_index(np.argmax(img), img.shape) == (d // 2, d // 2)
+
+
+def test_rotated_volume_matches_scipy_and_projects_consistently(phantom_48):
+    a = relion_matrix([30.0, 70.0, -110.0])
+    ours = rotate_volume(phantom_48, a[None])
+    assert ncc(ours, real_space_rotate(phantom_48, a)) >= 0.999
+    assert ncc(ours.sum(axis=0), project(phantom_48, a[None])[0]) > 0.9999
+
+
+def test_batched_equals_one_by_one(phantom_48):
+    rots = Rotation.random(4, random_state=7).as_matrix()
+    batch = project(phantom_48, rots)
+    single = np.stack([project(phantom_48, r[None])[0] for r in rots])
+    np.testing.assert_allclose(batch, single, rtol=1e-5, atol=1e-5 * np.abs(single).max())
