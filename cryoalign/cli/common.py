@@ -5,10 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
-from cryoalign.density.atomic import density_from_model
-from cryoalign.io.mrc import read_map
 
 
 def add_density_args(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +18,11 @@ def add_density_args(parser: argparse.ArgumentParser) -> None:
                    help="pixel size in Å (required for --model; overrides a --map header)")
 
 
-def load_density(args: argparse.Namespace) -> tuple[np.ndarray, float, str]:
-    """The map, its pixel size (Å) and a description of its source."""
+def load_density(args: argparse.Namespace):
+    """The map ``(D, D, D)`` float32, its pixel size (Å) and a description of its source."""
+    from cryoalign.density.atomic import density_from_model
+    from cryoalign.io.mrc import read_map
+
     if args.model is not None:
         if args.angpix is None:
             raise ValueError("--model needs --angpix (pixel size in Å)")

@@ -1,5 +1,4 @@
 """Simulate a small dataset from the shipped CFTR phantom and show it.
-
 Example usage:
   cryoalign demo                      # writes ./cryoalign-demo/
   cryoalign demo --out /tmp/demo --n 500 --snr 0.05
@@ -14,15 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 
-from cryoalign.cli.common import save_figure
-from cryoalign.density.phantom import load_phantom
-from cryoalign.io.mrc import write_map
-from cryoalign.io.relion import read_particles, load_particle_images
-from cryoalign.plotting.gallery import image_gallery
-from cryoalign.simulate.dataset import write_spa_dataset
-from cryoalign.simulate.particles2d import SPAConfig, clean_images
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +25,15 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    import numpy as np
+    
+    from cryoalign.cli.common import save_figure
+    from cryoalign.density.phantom import load_phantom
+    from cryoalign.io.mrc import write_map
+    from cryoalign.io.relion import read_particles, load_particle_images
+    from cryoalign.plotting.gallery import image_gallery
+    from cryoalign.simulate.dataset import write_spa_dataset
+    from cryoalign.simulate.particles2d import SPAConfig, clean_images
     volume, pixel = load_phantom()
     config = SPAConfig(n_particles=args.n, snr=args.snr, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -17,12 +17,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cryoalign.cli.common import add_density_args, load_density
-from cryoalign.io.relion import read_particles
-from cryoalign.simulate.dataset import write_spa_dataset, write_subtomo_dataset
-from cryoalign.simulate.particles2d import SPAConfig
-from cryoalign.simulate.subtomograms import SubtomoConfig
-from cryoalign.types import TiltGeometry
+from cryoalign.cli.common import add_density_args
+
 
 
 def _common(p: argparse.ArgumentParser, n_default: int, shift_default: float) -> None:
@@ -78,6 +74,12 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from cryoalign.cli.common import load_density
+    from cryoalign.io.relion import read_particles
+    from cryoalign.simulate.dataset import write_spa_dataset, write_subtomo_dataset
+    from cryoalign.simulate.particles2d import SPAConfig
+    from cryoalign.simulate.subtomograms import SubtomoConfig
+    from cryoalign.types import TiltGeometry
     volume, pixel, source = load_density(args)
     optics = dict(voltage_kv=args.voltage_kv, cs_mm=args.cs_mm,
                   amplitude_contrast=args.amplitude_contrast)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from scipy import fft as sfft
 
 from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.transforms import irfft_centered
@@ -64,7 +65,7 @@ def prepare_transform(volume: np.ndarray, pad: int = 2) -> PaddedTransform:
     padded = np.zeros((dp, dp, dp))
     lo = dp // 2 - d // 2
     padded[lo:lo + d, lo:lo + d, lo:lo + d] = volume / gridding_correction(d, pad)
-    spectrum = np.fft.fftshift(np.fft.fftn(np.fft.ifftshift(padded)))
+    spectrum = np.fft.fftshift(sfft.fftn(np.fft.ifftshift(padded).astype(np.float32), workers=-1))
     return PaddedTransform(data=spectrum.astype(np.complex64), box_size=d, pad=pad)
 
 

@@ -28,22 +28,26 @@ def irfft_centered(spectrum: np.ndarray, shape: tuple[int, ...], workers: int = 
     return np.fft.fftshift(x, axes=axes)
 
 
-def phase_shift(spectrum: np.ndarray, frequencies: tuple[np.ndarray, ...],
-                shift_px: np.ndarray) -> np.ndarray:
-    """Translate the content of centred spectra by ``shift_px`` (pixels) in real space.
+def phase_shift(spectrum: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
+    """Translate the content of centred rfft spectra by ``shift_px`` (pixels) in real space.
 
     Parameters
     ----------
-    spectrum : ``(N, *grid)`` complex spectra.
-    frequencies : coordinate arrays in array-axis order, each broadcastable to ``grid``
-        (from :func:`cryoalign.fourier.frequencies.rfft_frequencies`), cycles per pixel.
+    spectrum : ``(N, D, D//2 + 1)`` or ``(N, D, D, D//2 + 1)`` complex spectra of cubic
+        boxes of even size ``D``.
     shift_px : ``(N, ndim)`` translations as coordinate vectors ``(x, y[, z])`` in pixels;
-        ``out(r) = in(r - shift)``, i.e. multiplication by ``exp(-2 pi i k . shift)``.
+        ``out(r) = in(r - shift)``, i.e. multiplication by ``exp(-2 pi i k . shift)``,
+        built as a product of one phase vector per axis.
     """
     shift_px = np.asarray(shift_px, dtype=np.float64)
-    ndim = len(frequencies)
-    phase = np.zeros((shift_px.shape[0],) + np.broadcast_shapes(*[f.shape for f in frequencies]))
-    for axis, k in enumerate(frequencies):          # array axis order: (z,) y, x
-        coord = ndim - 1 - axis                      # matching coordinate: x=0, y=1, z=2
-        phase = phase + shift_px[:, coord].reshape((-1,) + (1,) * k.ndim) * k
-    return spectrum * np.exp(-2j * np.pi * phase).astype(np.result_type(spectrum, np.complex64))
+    n, ndim = shift_px.shape
+    d = spectrum.shape[-2]
+    dtype = np.result_type(spectrum, np.complex64)
+    phase = np.ones((n,) + (1,) * ndim, dtype=dtype)
+    for axis in range(ndim):                       # array axes (z,) y, x
+        k = np.fft.rfftfreq(d) if axis == ndim - 1 else np.fft.fftfreq(d)
+        coord = ndim - 1 - axis                    # coordinate index: x = 0, y = 1, z = 2
+        shape = [n] + [1] * ndim
+        shape[1 + axis] = k.size
+        phase = phase * np.exp(-2j * np.pi * shift_px[:, coord, None] * k).astype(dtype).reshape(shape)
+    return spectrum * phase

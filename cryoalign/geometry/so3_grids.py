@@ -16,7 +16,6 @@ RELION ZYZ Euler angles in degrees, scalar-first quaternions with ``w >= 0``).
 
 from __future__ import annotations
 
-import healpy as hp
 import numpy as np
 
 from .rotations import (compose, euler_to_matrix, matrix_to_quaternion,
@@ -60,6 +59,7 @@ def healpix_grid(order: int) -> tuple[np.ndarray, float]:
     """
     order = _check_order(order)
     nside = 2 ** order
+    import healpy as hp                      # imported on use: ~1 s to import
     theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside), nest=True)
     n_psi = 6 * nside
     step = 360.0 / n_psi
@@ -91,6 +91,7 @@ def _hopf_coordinates(order: int, indices) -> tuple[np.ndarray, np.ndarray, np.n
     if idx.size and (idx.min() < 0 or idx.max() >= n_total):
         raise ValueError(f"Hopf indices out of range [0, {n_total}) for order {order}")
     s2, s1 = np.divmod(idx, n_psi)
+    import healpy as hp
     theta, phi = hp.pix2ang(nside, s2, nest=True)
     psi = (s1 + 0.5) * (2.0 * np.pi / n_psi)
     return np.asarray(theta, float), np.asarray(phi, float), psi

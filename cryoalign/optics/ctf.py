@@ -9,6 +9,7 @@ cryoDRGN use the opposite overall sign.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from cryoalign.fourier.frequencies import rfft_frequencies
@@ -19,6 +20,17 @@ def electron_wavelength_angstrom(voltage_kv: np.ndarray | float) -> np.ndarray:
     """Relativistic electron wavelength in Å for an accelerating voltage in kV."""
     v = np.asarray(voltage_kv, dtype=np.float64) * 1e3
     return 12.2643247 / np.sqrt(v * (1.0 + v * 0.978466e-6))
+
+
+@numba.njit(parallel=True, fastmath=False, cache=True)
+def _ctf_kernel(k2, cos2, sin2, mean_df, dev_cos, dev_sin, k1, k2_cs, offset, scale, b_quarter, out):
+    """out[n, g] = -scale_n exp(-B_n k2_g / 4) sin(gamma_ng) (see the module docstring)."""
+    for n in numba.prange(out.shape[0]):
+        for g in range(out.shape[1]):
+            q = k2[g]
+            defocus = mean_df[n] + dev_cos[n] * cos2[g] + dev_sin[n] * sin2[g]
+            gamma = -k1[n] * defocus * q + k2_cs[n] * q * q - offset[n]
+            out[n, g] = -scale[n] * np.exp(-b_quarter[n] * q) * np.sin(gamma)
 
 
 def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
@@ -34,22 +46,27 @@ def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
     -------
     ``(N, *G)`` float64 CTF values.
     """
-    def per_particle(a: np.ndarray) -> np.ndarray:
-        return np.asarray(a, dtype=np.float64).reshape((-1,) + (1,) * np.ndim(kx_per_angstrom))
+    kx, ky = np.broadcast_arrays(np.asarray(kx_per_angstrom, dtype=np.float64),
+                                 np.asarray(ky_per_angstrom, dtype=np.float64))
+    grid_shape = kx.shape
+    kx, ky = kx.ravel(), ky.ravel()
+    theta = np.arctan2(ky, kx)             # cos 2(theta - az) = cos2t cos2az + sin2t sin2az
 
-    lam = per_particle(electron_wavelength_angstrom(ctf.voltage_kv))
-    cs = per_particle(ctf.cs_mm) * 1e7
-    q0 = per_particle(ctf.amplitude_contrast)
-    u, v = per_particle(ctf.defocus_u_angstrom), per_particle(ctf.defocus_v_angstrom)
-    azimuth = np.deg2rad(per_particle(ctf.defocus_angle_deg))
-    k2 = kx_per_angstrom ** 2 + ky_per_angstrom ** 2
-    theta = np.arctan2(ky_per_angstrom, kx_per_angstrom)
-    defocus = 0.5 * (u + v) + 0.5 * (u - v) * np.cos(2.0 * (theta - azimuth))
-    gamma = (-np.pi * lam * defocus * k2 + 0.5 * np.pi * cs * lam ** 3 * k2 ** 2
-             - np.deg2rad(per_particle(ctf.phase_shift_deg))
-             - np.arctan(q0 / np.sqrt(1.0 - q0 ** 2)))
-    envelope = per_particle(ctf.scale) * np.exp(-per_particle(ctf.bfactor_angstrom2) * k2 / 4.0)
-    return -envelope * np.sin(gamma)
+    def f64(a) -> np.ndarray:
+        return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1))
+
+    lam = electron_wavelength_angstrom(f64(ctf.voltage_kv))
+    q0 = f64(ctf.amplitude_contrast)
+    u, v = f64(ctf.defocus_u_angstrom), f64(ctf.defocus_v_angstrom)
+    azimuth = np.deg2rad(f64(ctf.defocus_angle_deg))
+    deviation = 0.5 * (u - v)
+    out = np.empty((len(u), kx.size))
+    _ctf_kernel(kx * kx + ky * ky, np.cos(2.0 * theta), np.sin(2.0 * theta), 0.5 * (u + v),
+                deviation * np.cos(2.0 * azimuth), deviation * np.sin(2.0 * azimuth),
+                np.pi * lam, 0.5 * np.pi * f64(ctf.cs_mm) * 1e7 * lam ** 3,
+                np.deg2rad(f64(ctf.phase_shift_deg)) + np.arctan(q0 / np.sqrt(1.0 - q0 ** 2)),
+                f64(ctf.scale), f64(ctf.bfactor_angstrom2) / 4.0, out)
+    return out.reshape((len(u),) + grid_shape)
 
 
 def ctf_2d(ctf: CTFParams, box_size: int, pixel_size_angstrom: float) -> np.ndarray:

@@ -74,7 +74,7 @@ def clean_images(volume: np.ndarray, particles: ParticleSet, apply_ctf: bool = T
         if apply_ctf:
             spectra = spectra * ctf_2d(particles.ctf.take(sl), d, particles.pixel_size_angstrom)
         shift_px = -particles.origins_angstrom[sl, :2] / particles.pixel_size_angstrom
-        out[sl] = irfft_centered(phase_shift(spectra, freqs, shift_px), (d, d))
+        out[sl] = irfft_centered(phase_shift(spectra, shift_px), (d, d))
     return out
 
 

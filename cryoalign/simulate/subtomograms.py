@@ -93,7 +93,7 @@ def simulate_subtomograms(volume: np.ndarray, particles: ParticleSet, tilts: lis
     for i in range(len(particles)):
         spectrum = rotated_spectra(transform, rotations[i:i + 1])
         shift_px = -particles.origins_angstrom[i:i + 1] / particles.pixel_size_angstrom
-        spectrum = phase_shift(spectrum, freqs, shift_px)[0] * weights[i]
+        spectrum = phase_shift(spectrum, shift_px)[0] * weights[i]
         clean[i] = irfft_centered(spectrum, shape)
     if snr is None:
         return clean, weights, 0.0

@@ -1,0 +1,134 @@
+"""Projections per second: cryoalign vs ``relion_project`` on the same map, poses and CTFs.
+
+Run from the repository root (RELION 3.1 on PATH):
+
+    python benchmarks/bench_projection.py [--n 2000] [--box 64] [--repeats 3]
+
+Both tools make CTF-modulated, shifted projections of the same map from the same STAR
+file. Each run is a separate process (wall time and peak RSS from ``os.wait4``):
+``relion_project --ang --ctf`` and ``cryoalign simulate spa --poses`` (end to end,
+including start-up and I/O), plus cryoalign's in-process projection kernel alone. The
+machine's float32 GEMM rate is measured in the same run; the projector is a gather, not a
+GEMM, so its share of that peak is printed only as context.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cryoalign.density.atomic import density_from_model  # noqa: E402
+from cryoalign.io.mrc import write_map  # noqa: E402
+from cryoalign.io.relion import write_particles  # noqa: E402
+from cryoalign.simulate.particles2d import SPAConfig, random_particle_set  # noqa: E402
+
+
+def run_measured(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, float]:
+    """Run ``cmd``; return (wall seconds, peak RSS in MiB) of that child process."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.read().decode()[-2000:]}")
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5) -> float:
+    """Best-of-``repeats`` float32 GEMM rate of numpy's BLAS on this machine, GFLOP/s."""
+    a = np.random.default_rng(0).standard_normal((n, k), dtype=np.float32)
+    b = np.random.default_rng(1).standard_normal((k, m), dtype=np.float32)
+    a @ b
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * n * k * m / best / 1e9
+
+
+KERNEL_SCRIPT = """
+import sys, time, numpy as np
+sys.path.insert(0, {root!r})
+from cryoalign.io.mrc import read_map
+from cryoalign.io.relion import read_particles
+from cryoalign.simulate.particles2d import clean_images
+vol, _ = read_map("map.mrc"); p = read_particles("poses.star")
+clean_images(vol, p.take(slice(0, 8)))             # compile the numba kernel first
+t = time.perf_counter(); clean_images(vol, p); print(time.perf_counter() - t)
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=2000, help="number of projections (2000)")
+    ap.add_argument("--box", type=int, default=64, help="box size in px (64)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per tool; best is kept (3)")
+    args = ap.parse_args()
+
+    pixel = 3.0 * 64 / args.box
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        volume = density_from_model(ROOT / "synthetic" / "6msm.pdb", args.box, pixel)
+        write_map(work / "map.mrc", volume, pixel)
+        config = SPAConfig(n_particles=args.n)
+        particles = random_particle_set(config, args.box, pixel, np.random.default_rng(0),
+                                        stack_name="unused.mrcs")
+        write_particles(work / "poses.star", particles.replace(root=str(work)))
+
+        env = dict(os.environ)
+        cryo = [sys.executable, "-m", "cryoalign.cli.main", "simulate", "spa", "--map",
+                "map.mrc", "--poses", "poses.star", "--out", "ours"]
+        env["PYTHONPATH"] = str(ROOT)
+        relion = ["relion_project", "--i", "map.mrc", "--o", "relion", "--ang",
+                  "poses.star", "--ctf"]
+        rows = {}
+        for name, cmd, e in [("relion_project --ctf (1 thread)", relion, None),
+                             ("cryoalign simulate spa --poses", cryo, env)]:
+            runs = [run_measured(cmd, work, e) for _ in range(args.repeats)]
+            rows[name] = (min(r[0] for r in runs), max(r[1] for r in runs))
+        kernel = {}
+        for threads in (1, os.cpu_count() or 1):
+            e = dict(env, NUMBA_NUM_THREADS=str(threads))
+            times = [float(subprocess.run([sys.executable, "-c", KERNEL_SCRIPT.format(root=str(ROOT))],
+                                          cwd=work, env=e, capture_output=True, text=True,
+                                          check=True).stdout.split()[-1])
+                     for _ in range(args.repeats)]
+            kernel[threads] = min(times)
+    peak = gemm_gflops()
+
+    print(f"# projection benchmark: {args.n} projections, {args.box} px, pad 2, trilinear, CTF + shifts")
+    print(f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+          f"numpy sgemm peak {peak:.1f} GFLOP/s (measured in this run)")
+    print(f"{'run':<44}{'wall s':>9}{'proj/s':>11}{'peak RSS MiB':>14}")
+    base = None
+    for name, (wall, rss) in rows.items():
+        rate = args.n / wall
+        base = base or rate
+        print(f"{name:<44}{wall:>9.2f}{rate:>11.0f}{rss:>14.0f}")
+    d = args.box
+    samples = args.n * d * (d // 2 + 1)
+    for threads, t in kernel.items():
+        flop = samples * (8 * 8 + 20)                      # 8 complex taps + coordinates
+        print(f"{f'cryoalign kernel only ({threads} thread(s))':<44}{t:>9.2f}{args.n / t:>11.0f}"
+              f"{'':>14}  ~{flop / t / 1e9:.2f} GFLOP/s = {100 * flop / t / 1e9 / peak:.1f}% of sgemm peak")
+    (r_wall, _), (c_wall, _) = rows.values()
+    print(f"ratio cryoalign/relion (end to end, proj/s): {r_wall / c_wall:.2f}x")
+    print(f"ratio cryoalign kernel ({max(kernel)} threads)/relion end to end: "
+          f"{r_wall / kernel[max(kernel)]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
