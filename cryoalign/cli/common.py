@@ -38,3 +38,8 @@ def load_density(args: argparse.Namespace):
 def save_figure(fig, path: Path) -> None:
     """Write a matplotlib figure as PNG (150 dpi)."""
     fig.savefig(path, dpi=150)
+
+
+def sibling(path: Path, suffix: str) -> Path:
+    """``map.mrc`` + ``_half1.mrc`` -> ``map_half1.mrc`` (same folder, stem kept)."""
+    return path.with_name(path.stem + suffix)

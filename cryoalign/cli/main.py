@@ -6,9 +6,9 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, simulate
+from cryoalign.cli import demo, fsc, reconstruct, simulate
 
-COMMANDS = {"simulate": simulate, "demo": demo}
+COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "fsc": fsc, "demo": demo}
 
 
 def build_parser() -> argparse.ArgumentParser:

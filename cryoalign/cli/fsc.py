@@ -1,0 +1,55 @@
+"""Fourier shell correlation between two maps, with resolutions and a plot.
+
+Example usage:
+  cryoalign fsc half1.mrc half2.mrc                       # prints 0.5 and 0.143 resolutions
+  cryoalign fsc map.mrc truth.mrc --mask-diameter 150 --png fsc.png --csv fsc.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("map1", type=Path)
+    parser.add_argument("map2", type=Path)
+    parser.add_argument("--mask-diameter", type=float, default=None, metavar="ANGSTROM",
+                        help="soft spherical mask applied to both maps (none)")
+    parser.add_argument("--angpix", type=float, default=None,
+                        help="pixel size in Å (default: map1's header)")
+    parser.add_argument("--png", type=Path, default=None, help="write the FSC plot here")
+    parser.add_argument("--csv", type=Path, default=None, help="write the FSC table here")
+
+
+def main(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from cryoalign.cli.common import save_figure
+    from cryoalign.fourier.filters import soft_sphere_mask
+    from cryoalign.io.mrc import atomic_target, read_map
+    from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.validate.fsc import fsc
+
+    a, pa = read_map(args.map1)
+    b, pb = read_map(args.map2)
+    if a.shape != b.shape:
+        raise ValueError(f"{args.map2}: box {b.shape} differs from {args.map1}'s {a.shape}")
+    pixel = args.angpix or pa
+    if not pixel > 0:
+        raise ValueError(f"{args.map1}: header voxel size is 0; give --angpix")
+    if args.angpix is None and pb > 0 and abs(pa - pb) > 0.01 * pa:
+        raise ValueError(f"{args.map2}: pixel size {pb} Å differs from {args.map1}'s {pa} Å")
+    mask = soft_sphere_mask(a.shape[0], 0.5 * args.mask_diameter / pixel) if args.mask_diameter else None
+    curve = fsc(a, b, pixel, mask)
+    print(f"FSC 0.5: {curve.resolution_angstrom(0.5):.2f} Å   "
+          f"FSC 0.143: {curve.resolution_angstrom(0.143):.2f} Å")
+    if args.csv:
+        with atomic_target(args.csv) as tmp:
+            np.savetxt(tmp, np.column_stack([np.arange(len(curve.values)),
+                                             curve.frequency_per_angstrom, curve.values]),
+                       delimiter=",", header="shell,frequency_per_angstrom,fsc", comments="",
+                       fmt=["%d", "%.6g", "%.6g"])
+    if args.png:
+        save_figure(fsc_figure({f"{args.map1.name} vs {args.map2.name}": curve}), args.png)
+    return 0

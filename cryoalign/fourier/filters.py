@@ -1,0 +1,48 @@
+"""Real-space masks, Fourier low-pass filters and per-shell averages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cryoalign.fourier.frequencies import radial_frequency, shell_index
+from cryoalign.fourier.transforms import irfft_centered, rfft_centered
+
+
+def soft_sphere_mask(box_size: int, radius_px: float, edge_px: float = 3.0,
+                     ndim: int = 3) -> np.ndarray:
+    """A sphere (or disc, ``ndim=2``) of ``radius_px`` about ``D//2`` with a raised-cosine
+    edge of ``edge_px`` pixels outside it; 1 inside, 0 beyond ``radius + edge``."""
+    g = np.arange(box_size) - box_size // 2
+    r = np.sqrt(sum(a ** 2 for a in np.meshgrid(*([g] * ndim), indexing="ij")))
+    if edge_px <= 0:
+        return (r <= radius_px).astype(np.float32)
+    t = np.clip((r - radius_px) / edge_px, 0.0, 1.0)
+    return (0.5 * (1.0 + np.cos(np.pi * t))).astype(np.float32)
+
+
+def lowpass(volume: np.ndarray, resolution_angstrom: float, pixel_size_angstrom: float,
+            edge_shells: float = 2.0) -> np.ndarray:
+    """``volume`` (2D or 3D, cubic) low-passed at ``resolution_angstrom`` with a raised-cosine
+    edge ``edge_shells`` Fourier shells wide (centred on the cut-off)."""
+    shape = volume.shape
+    k_cut = pixel_size_angstrom / resolution_angstrom              # cycles per pixel
+    r = radial_frequency(shape) * shape[0]                         # in shells
+    t = np.clip((r - k_cut * shape[0]) / edge_shells + 0.5, 0.0, 1.0)
+    filt = 0.5 * (1.0 + np.cos(np.pi * t))
+    return irfft_centered(rfft_centered(volume, len(shape)) * filt, shape).astype(np.float32)
+
+
+def shell_average(values: np.ndarray, shape: tuple[int, ...], weights: np.ndarray | None = None,
+                  n_shells: int | None = None) -> np.ndarray:
+    """Average of rfft-grid ``values`` over each integer Fourier shell ``0 .. D//2``.
+
+    ``weights`` (e.g. :func:`~cryoalign.fourier.frequencies.hermitian_weights`) weight
+    each coefficient; shells beyond ``n_shells - 1`` are ignored.
+    """
+    shells = shell_index(shape)
+    n = shape[0] // 2 + 1 if n_shells is None else n_shells
+    w = np.ones(shells.shape) if weights is None else weights
+    keep = shells < n
+    total = np.bincount(shells[keep], (values * w)[keep], minlength=n)
+    count = np.bincount(shells[keep], w[keep], minlength=n)
+    return total / np.maximum(count, 1e-30)

@@ -1,0 +1,1 @@
+"""Fourier insertion (backprojection), Wiener reconstruction and gold-standard half sets."""

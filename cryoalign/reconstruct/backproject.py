@@ -1,0 +1,210 @@
+"""Fourier insertion (backprojection) into a padded, Hermitian half-grid accumulator.
+
+Each particle spectrum ``X`` (re-centred by its origin) is inserted at the map-frame
+frequencies ``A^T k`` with the transpose of trilinear interpolation, as CTF-weighted data
+``c X`` and weight ``c^2`` (RELION's ``BackProjector``). The accumulator keeps only
+``k_x >= 0`` of a ``pad``-times oversampled grid: a point with ``k_x < 0`` is inserted as
+its conjugate at ``-k``. The map is ``data / (weight + regulariser)`` per voxel, where the
+regulariser is a per-shell Wiener term from a spectral SNR (``mean shell weight / SSNR``)
+or, without one, a floor of ``1e-3`` of the shell's mean weight (RELION's ``skip_gridding``
+path), followed by the inverse FFT, cropping, the ``sinc^2`` gridding correction and a
+soft mask at radius ``D/2`` (the unmeasured corners are zeroed, as RELION does).
+
+Shapes: accumulators ``(T, Dp, Dp, Dp//2 + 1)`` with ``T`` per-thread copies (summed at
+the end); axis order ``[z, y, x]``; ``z``, ``y`` in ``fftshift`` order (zero at ``Dp//2``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy import fft as sfft
+
+from cryoalign.fourier.filters import soft_sphere_mask
+from cryoalign.fourier.frequencies import hermitian_weights
+from cryoalign.fourier.slicing import central_section_points, gridding_correction, volume_points
+
+
+@dataclass
+class Accumulator:
+    """Running sums of one reconstruction (one half set): CTF-weighted data and weights."""
+
+    data: np.ndarray
+    weight: np.ndarray
+    box_size: int
+    pad: int
+
+    @staticmethod
+    def empty(box_size: int, pad: int = 2, threads: int = 1) -> "Accumulator":
+        """Zeroed accumulators for a ``box_size`` map, one copy per insertion thread."""
+        dp = pad * box_size
+        shape = (max(1, threads), dp, dp, dp // 2 + 1)
+        return Accumulator(np.zeros(shape, np.complex128), np.zeros(shape, np.float64),
+                           box_size, pad)
+
+    def summed(self) -> tuple[np.ndarray, np.ndarray]:
+        """Data and weight summed over threads, with the ``k_x = 0`` plane made Hermitian."""
+        data = self.data.sum(axis=0)
+        weight = self.weight.sum(axis=0)
+        mirror = (slice(None, None, -1), slice(None, None, -1))
+        # index Dp//2 is zero; reversing an even-length fftshift axis maps i -> Dp-1-i, so roll by 1
+        plane_d = np.roll(data[..., 0][mirror], 1, axis=(0, 1))
+        plane_w = np.roll(weight[..., 0][mirror], 1, axis=(0, 1))
+        data[..., 0] = data[..., 0] + np.conj(plane_d)
+        weight[..., 0] = weight[..., 0] + plane_w
+        return data, weight
+
+
+@numba.njit(parallel=True, cache=True)
+def _insert(data, weight, rot, points, values, weights, r2_max):
+    """Scatter ``values[n, p]`` (and ``weights[n, p]``) at ``rot[n].T @ points[p]``."""
+    n_threads, n, _, nh = data.shape
+    c = n // 2
+    n_particles = rot.shape[0]
+    for t in numba.prange(n_threads):
+        for m in range(t, n_particles, n_threads):
+            a = rot[m]
+            for p in range(points.shape[0]):
+                px, py, pz = points[p, 0], points[p, 1], points[p, 2]
+                if px * px + py * py + pz * pz > r2_max:
+                    continue
+                x = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz
+                y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz
+                z = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz
+                v = values[m, p]
+                w = weights[m, p]
+                if x < 0:
+                    x, y, z = -x, -y, -z
+                    v = np.conj(v)
+                y += c
+                z += c
+                x0 = int(np.floor(x))
+                y0 = int(np.floor(y))
+                z0 = int(np.floor(z))
+                fx = x - x0
+                fy = y - y0
+                fz = z - z0
+                for dz in range(2):
+                    zi = z0 + dz
+                    if zi < 0 or zi >= n:
+                        continue
+                    wz = fz if dz else 1.0 - fz
+                    for dy in range(2):
+                        yi = y0 + dy
+                        if yi < 0 or yi >= n:
+                            continue
+                        wy = fy if dy else 1.0 - fy
+                        for dx in range(2):
+                            xi = x0 + dx
+                            if xi >= nh:
+                                continue
+                            f = wz * wy * (fx if dx else 1.0 - fx)
+                            data[t, zi, yi, xi] += v * f
+                            weight[t, zi, yi, xi] += w * f
+
+
+def insert_spectra(acc: Accumulator, rotations: np.ndarray, frequencies_xyz: np.ndarray,
+                   data: np.ndarray, weights: np.ndarray, r_max: float = 0.5) -> None:
+    """Insert particle-frame coefficients into ``acc`` (in place).
+
+    Parameters
+    ----------
+    rotations : ``(N, 3, 3)`` poses ``A`` (map to particle).
+    frequencies_xyz : ``(P, 3)`` particle-frame frequencies in cycles per pixel of the
+        unpadded box (half-spectrum points only; see :func:`slice_insertion_weights`).
+    data : ``(N, P)`` complex, already CTF-weighted (``c X``) and re-centred.
+    weights : ``(N, P)`` real (``c^2``, times any Hermitian multiplicity factor).
+    r_max : coefficients beyond this radius (cycles per pixel) are skipped.
+    """
+    scale = acc.pad * acc.box_size
+    _insert(acc.data, acc.weight, np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3),
+            np.ascontiguousarray(frequencies_xyz * scale, dtype=np.float64),
+            np.ascontiguousarray(data, dtype=np.complex64),
+            np.ascontiguousarray(weights, dtype=np.float32), float((r_max * scale) ** 2))
+
+
+def slice_multiplicity(box_size: int) -> np.ndarray:
+    """``(D * (D//2 + 1),)`` factors for inserting a 2D rfft half-plane: 1/2 on the ``k_x = 0``
+    and Nyquist columns (whose mirror points are in the half-plane too), 1 elsewhere."""
+    return (hermitian_weights((box_size, box_size)) / 2.0).ravel()
+
+
+def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
+                  ctf: np.ndarray | None, r_max: float = 0.5) -> None:
+    """Insert re-centred 2D rfft spectra ``(N, D, D//2 + 1)`` with CTFs ``(N, D, D//2 + 1)``
+    (``None``: no CTF) as central sections."""
+    d = acc.box_size
+    mult = slice_multiplicity(d)[None]
+    flat = spectra.reshape(len(spectra), -1)
+    if ctf is None:
+        data, weights = flat, np.broadcast_to(mult, flat.shape)
+    else:
+        c = ctf.reshape(len(ctf), -1)
+        data, weights = flat * c, c * c * mult
+    insert_spectra(acc, rotations, central_section_points(d), data * mult, weights, r_max)
+
+
+def shell_of_padded_grid(box_size: int, pad: int) -> np.ndarray:
+    """Unpadded Fourier shell ``round(|k| D)`` of every half-grid voxel, ``(Dp, Dp, Dp//2+1)``."""
+    dp = pad * box_size
+    k = np.arange(dp) - dp // 2
+    kx = np.arange(dp // 2 + 1)
+    r = np.sqrt(k[:, None, None] ** 2 + k[None, :, None] ** 2 + kx[None, None, :] ** 2) / pad
+    return np.rint(r).astype(np.int64)
+
+
+def reconstruct_map(acc: Accumulator, ssnr: np.ndarray | None = None,
+                    weight_floor: float = 1e-3, r_max: float = 0.5) -> np.ndarray:
+    """The real-space map ``(D, D, D)`` float32 from an accumulator.
+
+    ``ssnr`` : per-shell spectral SNR ``(D//2 + 1,)`` for a Wiener filter (e.g.
+    ``FSC / (1 - FSC)`` from half maps); ``None`` divides by the weights with only the
+    ``weight_floor`` (fraction of each shell's mean weight) as regulariser.
+    """
+    d, pad = acc.box_size, acc.pad
+    dp = pad * d
+    data, weight = acc.summed()
+    shells = shell_of_padded_grid(d, pad)
+    n_shells = d // 2 + 1
+    inside = shells < n_shells
+    mean_w = np.bincount(shells[inside], weight[inside], minlength=n_shells) / np.maximum(
+        np.bincount(shells[inside], minlength=n_shells), 1)
+    reg_shell = weight_floor * mean_w
+    if ssnr is not None:
+        ssnr = np.clip(np.asarray(ssnr, dtype=np.float64)[:n_shells], 1e-6, None)
+        reg_shell = np.maximum(reg_shell, mean_w / ssnr)
+    reg = reg_shell[np.minimum(shells, n_shells - 1)]
+    keep = inside & (shells <= r_max * d) & (weight > 0)
+    spectrum = np.where(keep, data / np.where(keep, weight + reg, 1.0), 0.0)
+    spectrum = np.fft.ifftshift(spectrum, axes=(0, 1))
+    padded = np.fft.fftshift(sfft.irfftn(spectrum, s=(dp, dp, dp), workers=-1))
+    lo = dp // 2 - d // 2
+    volume = padded[lo:lo + d, lo:lo + d, lo:lo + d] / gridding_correction(d, pad)
+    # outside radius D/2 nothing was measured (the corners of the particle boxes): zero it
+    # with a 3-px cosine edge, as RELION does to its reconstructions
+    return (volume * soft_sphere_mask(d, d / 2, 3.0)).astype(np.float32)
+
+
+def insert_volumes(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
+                   weights: np.ndarray, r_max: float = 0.5) -> None:
+    """Insert 3D particles (subtomograms) with their Fourier weights.
+
+    ``spectra`` are ``(N, Dp, Dp, Dp//2 + 1)`` rfft spectra of the particles zero-padded to
+    the accumulator's ``Dp = pad * D`` box (centre kept at the box centre), already
+    multiplied by their weight ``W`` (wedge or 3D CTF) and re-centred; ``weights`` are
+    ``W^2`` on the same grid. Data are inserted rotated back into the map frame.
+    """
+    dp = acc.pad * acc.box_size
+    points = volume_points(dp)                 # cycles per pixel on the padded grid
+    mult = (hermitian_weights((dp, dp, dp)) / 2.0).ravel()[None]
+    n = len(spectra)
+    insert_spectra(acc, rotations, points, spectra.reshape(n, -1) * mult,
+                   weights.reshape(n, -1) * mult, r_max)
+
+
+def combine(a: Accumulator, b: Accumulator) -> Accumulator:
+    """The accumulator of both sets (e.g. the two half sets for the final map)."""
+    return Accumulator(np.concatenate([a.data, b.data]), np.concatenate([a.weight, b.weight]),
+                       a.box_size, a.pad)

@@ -1,0 +1,126 @@
+"""Reconstruction from known poses: gold-standard half maps, their FSC, a Wiener-filtered map.
+
+Particles are streamed in chunks through a loader (``indices -> images``), so peak memory
+is the accumulators plus one chunk, whatever the number of particles. The half sets come
+from ``rlnRandomSubset`` when the STAR file has it, otherwise from a seeded random split
+by micrograph / tomogram (``rlnMicrographName``) or, without one, by particle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from cryoalign.fourier.filters import soft_sphere_mask
+from cryoalign.fourier.transforms import phase_shift, rfft_centered
+from cryoalign.geometry.rotations import euler_to_matrix
+from cryoalign.optics.ctf import ctf_2d
+from cryoalign.reconstruct.backproject import (Accumulator, combine, insert_images,
+                                               reconstruct_map)
+from cryoalign.types import ParticleSet
+from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
+
+ImageLoader = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Options of a reconstruction from known poses.
+
+    ``wiener``: filter with the SSNR from the half-map FSC (RELION's auto-refine rule);
+    otherwise divide by the weights with a 1e-3 floor (``relion_reconstruct``'s default).
+    ``mask_diameter_angstrom``: soft spherical mask for the FSC and the output maps.
+    """
+
+    apply_ctf: bool = True
+    pad: int = 2
+    threads: int = 1
+    chunk_size: int = 256
+    wiener: bool = True
+    mask_diameter_angstrom: float | None = None
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """Result: the combined map, both half maps, their FSC and the half assignment (1/2)."""
+
+    full: np.ndarray
+    half1: np.ndarray
+    half2: np.ndarray
+    half_fsc: FSCCurve
+    subsets: np.ndarray
+    pixel_size_angstrom: float
+
+
+def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
+    """``(N,)`` half-set labels 1/2: ``rlnRandomSubset`` if set, else a seeded split that
+    keeps each micrograph (or tomogram) in one half."""
+    if particles.random_subset is not None:
+        subsets = np.asarray(particles.random_subset, dtype=np.int64)
+        bad = ~np.isin(subsets, (1, 2))
+        if bad.any():
+            raise ValueError(f"rlnRandomSubset: expected 1 or 2, got {subsets[bad][0]} "
+                             f"(particle {np.nonzero(bad)[0][0] + 1})")
+        return subsets
+    rng = np.random.default_rng(seed)
+    groups = particles.extra.get("rlnMicrographName")
+    if groups is None:
+        return rng.permutation(np.arange(len(particles)) % 2) + 1
+    names, inverse = np.unique(np.asarray(groups), return_inverse=True)
+    if len(names) < 2:
+        return rng.permutation(np.arange(len(particles)) % 2) + 1
+    return (rng.permutation(np.arange(len(names)) % 2) + 1)[inverse]
+
+
+def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices: np.ndarray,
+                      config: ReconstructConfig, progress: Callable[[int], None] | None = None
+                      ) -> Accumulator:
+    """Insert the 2D particles ``indices`` with their poses, origins and CTFs."""
+    d = particles.box_size
+    acc = Accumulator.empty(d, config.pad, config.threads)
+    for start in range(0, len(indices), config.chunk_size):
+        chunk = indices[start:start + config.chunk_size]
+        images = load_images(chunk)
+        spectra = rfft_centered(images.astype(np.float32), 2)
+        # the particle is the projection translated by -origin: translate back by +origin
+        origin_px = particles.origins_angstrom[chunk, :2] / particles.pixel_size_angstrom
+        spectra = phase_shift(spectra, origin_px)
+        ctf = (ctf_2d(particles.ctf.take(chunk), d, particles.pixel_size_angstrom)
+               if config.apply_ctf else None)
+        insert_images(acc, euler_to_matrix(particles.euler_deg[chunk]), spectra, ctf)
+        if progress is not None:
+            progress(len(chunk))
+    return acc
+
+
+def reconstruct_particles(particles: ParticleSet, load_images: ImageLoader,
+                          config: ReconstructConfig = ReconstructConfig(),
+                          progress: Callable[[int], None] | None = None) -> Reconstruction:
+    """Half maps, their FSC and the combined map of 2D particles with known poses."""
+    if particles.dimensionality != 2:
+        raise ValueError("reconstruct_particles: 2D particles expected; subtomogram averaging "
+                         "from known poses is `cryoalign sta` (not available yet)")
+    if config.apply_ctf and np.all(particles.ctf.defocus_u_angstrom == 0):
+        raise ValueError("the particles carry no CTF (rlnDefocusU missing or 0): use --no-ctf")
+    subsets = half_subsets(particles, config.seed)
+    halves = [accumulate_images(particles, load_images, np.nonzero(subsets == h)[0], config,
+                                progress) for h in (1, 2)]
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    mask = None
+    if config.mask_diameter_angstrom:
+        mask = soft_sphere_mask(d, 0.5 * config.mask_diameter_angstrom / pixel)
+    raw = [reconstruct_map(a) for a in halves]
+    half_fsc = fsc(raw[0], raw[1], pixel, mask)
+    if config.wiener:
+        half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
+        maps = [reconstruct_map(a, half_ssnr) for a in halves]
+        full = reconstruct_map(combine(*halves), ssnr_from_half_fsc(half_fsc.values))
+    else:
+        maps, full = raw, reconstruct_map(combine(*halves))
+    if mask is not None:
+        maps, full = [m * mask for m in maps], full * mask
+    return Reconstruction(full=full, half1=maps[0], half2=maps[1], half_fsc=half_fsc,
+                          subsets=subsets, pixel_size_angstrom=pixel)

@@ -1,0 +1,1 @@
+"""Validation metrics: Fourier shell correlation and resolution."""

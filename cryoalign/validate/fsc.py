@@ -1,0 +1,74 @@
+"""Fourier shell correlation between two maps, and resolution at a threshold.
+
+Shells are integer ``round(|k| D)``, ``0 .. D//2`` (the one shell helper of
+:mod:`cryoalign.fourier.frequencies`); frequencies are reported in 1/Å and resolution in
+Å. Thresholds: 0.143 between independent half maps, 0.5 against a known truth
+(``FSC_truth = sqrt(2 FSC_half / (1 + FSC_half))``, which maps 0.143 to 0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cryoalign.fourier.frequencies import hermitian_weights, shell_index
+from cryoalign.fourier.transforms import rfft_centered
+
+
+@dataclass(frozen=True)
+class FSCCurve:
+    """FSC per shell: ``values[i]`` at ``frequency_per_angstrom[i]`` (shell ``i``)."""
+
+    values: np.ndarray
+    frequency_per_angstrom: np.ndarray
+    pixel_size_angstrom: float
+
+    def resolution_angstrom(self, threshold: float) -> float:
+        """Resolution (Å) where the FSC first drops below ``threshold`` (linear interpolation
+        between shells; Nyquist if it never does; ``inf`` if already below at shell 1)."""
+        v, f = self.values, self.frequency_per_angstrom
+        below = np.nonzero(v[1:] < threshold)[0]
+        if below.size == 0:
+            return 1.0 / f[-1]
+        i = below[0] + 1                          # first shell below, i >= 1
+        if i == 1:
+            return float("inf")
+        t = (v[i - 1] - threshold) / (v[i - 1] - v[i])
+        return float(1.0 / (f[i - 1] + t * (f[i] - f[i - 1])))
+
+
+def fsc(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: float,
+        mask: np.ndarray | None = None) -> FSCCurve:
+    """FSC of two ``(D, D, D)`` maps (optionally both multiplied by ``mask``), shells 0..D//2."""
+    if map1.shape != map2.shape or map1.ndim != 3:
+        raise ValueError(f"FSC needs two maps of the same 3D shape, got {map1.shape} and {map2.shape}")
+    if mask is not None:
+        map1, map2 = map1 * mask, map2 * mask
+    a = rfft_centered(np.asarray(map1, dtype=np.float64), 3)
+    b = rfft_centered(np.asarray(map2, dtype=np.float64), 3)
+    shape = map1.shape
+    shells = shell_index(shape)
+    n = shape[0] // 2 + 1
+    keep = shells < n
+    w = hermitian_weights(shape)[keep]
+    s = shells[keep]
+
+    def per_shell(x: np.ndarray) -> np.ndarray:
+        return np.bincount(s, x[keep] * w, minlength=n)
+
+    num = per_shell((a * np.conj(b)).real)
+    den = np.sqrt(per_shell(np.abs(a) ** 2) * per_shell(np.abs(b) ** 2))
+    values = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    freqs = np.arange(n) / (shape[0] * pixel_size_angstrom)
+    return FSCCurve(values=values, frequency_per_angstrom=freqs,
+                    pixel_size_angstrom=pixel_size_angstrom)
+
+
+def ssnr_from_half_fsc(half_fsc: np.ndarray, full_map: bool = True) -> np.ndarray:
+    """Spectral SNR per shell from a half-map FSC (clamped to [0.001, 0.999], RELION's rule):
+    ``FSC/(1-FSC)`` of the combined map, using ``FSC' = 2 FSC / (1 + FSC)`` when ``full_map``."""
+    f = np.clip(half_fsc, 0.001, 0.999)
+    if full_map:
+        f = 2.0 * f / (1.0 + f)
+    return f / (1.0 - f)

@@ -1,0 +1,79 @@
+"""Fourier insertion: projections (with shifts and CTFs) reconstruct the map they came from."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cryoalign.fourier.slicing import prepare_transform, extract_slices, rotated_spectra
+from cryoalign.fourier.transforms import rfft_centered
+from cryoalign.reconstruct.backproject import (Accumulator, insert_images, insert_volumes,
+                                               reconstruct_map)
+from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets, reconstruct_particles
+from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set
+from cryoalign.validate.fsc import fsc
+
+D = 48
+
+
+def inside_sphere(d):
+    g = np.arange(d) - d // 2
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    return x ** 2 + y ** 2 + z ** 2 < (0.45 * d) ** 2
+
+
+def test_projections_reconstruct_the_map(phantom_48):
+    rots = Rotation.random(1500, random_state=1).as_matrix()
+    spectra = extract_slices(prepare_transform(phantom_48), rots)
+    for threads in (1, 2):
+        acc = Accumulator.empty(D, 2, threads)
+        insert_images(acc, rots, spectra, None)
+        rec = reconstruct_map(acc)
+        curve = fsc(rec, phantom_48, 1.0)
+        assert curve.values[: int(0.9 * D / 2)].min() > 0.97
+        m = inside_sphere(D)
+        assert np.corrcoef(rec[m], phantom_48[m])[0, 1] > 0.995
+        assert abs(rec[m].std() / phantom_48[m].std() - 1) < 0.03      # absolute scale kept
+
+
+def test_shifted_ctf_particles_reconstruct_through_the_pipeline(phantom_48):
+    config = SPAConfig(n_particles=1200, max_shift_px=4.0, snr=None)
+    particles = random_particle_set(config, D, 2.0, np.random.default_rng(4))
+    images = clean_images(phantom_48, particles)
+    result = reconstruct_particles(particles, lambda i: images[i],
+                                   ReconstructConfig(chunk_size=100, threads=2))
+    c = fsc(result.full, phantom_48, 2.0)
+    assert c.values[: int(2 / 3 * D / 2)].min() > 0.95
+    assert result.half_fsc.values[: int(2 / 3 * D / 2)].min() > 0.9
+    assert set(np.unique(result.subsets)) == {1, 2}
+
+
+def test_full_coverage_subtomograms_reconstruct_the_map(phantom_48):
+    d = 32
+    vol = phantom_48[8:40, 8:40, 8:40]
+    rots = Rotation.random(40, random_state=2).as_matrix()
+    t = prepare_transform(vol)
+    acc = Accumulator.empty(d, 2)
+    from cryoalign.fourier.transforms import irfft_centered
+    for r in rots:
+        sub = irfft_centered(rotated_spectra(t, r[None])[0], (d, d, d))
+        padded = np.zeros((2 * d,) * 3)
+        padded[d // 2:d // 2 + d, d // 2:d // 2 + d, d // 2:d // 2 + d] = sub
+        spec = rfft_centered(padded, 3)[None]
+        insert_volumes(acc, r[None], spec, np.ones(spec.shape))
+    rec = reconstruct_map(acc)
+    m = inside_sphere(d)
+    assert np.corrcoef(rec[m], vol[m])[0, 1] > 0.99
+
+
+def test_half_subsets_follow_star_then_micrographs():
+    config = SPAConfig(n_particles=40)
+    p = random_particle_set(config, 16, 1.0, np.random.default_rng(0))
+    given = p.replace(random_subset=np.arange(40) % 2 + 1)
+    np.testing.assert_array_equal(half_subsets(given, 0), np.arange(40) % 2 + 1)
+    mics = np.array([f"mic{i // 5}" for i in range(40)])
+    grouped = half_subsets(p.replace(extra={"rlnMicrographName": mics}), 3)
+    for m in np.unique(mics):
+        assert len(set(grouped[mics == m])) == 1            # no micrograph straddles halves
+    assert set(grouped) == {1, 2}
+    np.testing.assert_array_equal(grouped, half_subsets(p.replace(extra={"rlnMicrographName": mics}), 3))
