@@ -33,8 +33,23 @@ MODULES = (
     "cryoalign.io.mrc",
     "cryoalign.io.star",
     "cryoalign.io.relion",
+    "cryoalign.io.errors",
     "cryoalign.density.atomic",
+    "cryoalign.reconstruct.backproject",
+    "cryoalign.reconstruct.pipeline",
+    "cryoalign.fourier.filters",
+    "cryoalign.validate.fsc",
     "cryoalign.types",
+)
+
+#: Modules deliberately left out of the API reference (internal, or reached through the CLI).
+#: ``tests/test_docs.py`` fails when a module of the package is in neither tuple.
+EXCLUDED = (
+    "cryoalign.cli",
+    "cryoalign.plotting",
+    "cryoalign.data",
+    "cryoalign.density.phantom",
+    "cryoalign.simulate.poses",
 )
 
 

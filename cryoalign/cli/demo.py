@@ -1,11 +1,13 @@
-"""Simulate a small dataset from the shipped CFTR phantom and show it.
+"""Simulate a small dataset from the shipped CFTR phantom, reconstruct it from its true poses.
 Example usage:
   cryoalign demo                      # writes ./cryoalign-demo/
   cryoalign demo --out /tmp/demo --n 500 --snr 0.05
 
 Writes particles.mrcs, particles.star (true poses, RELION 3.1), simulation.json, the
-phantom map (truth.mrc) and gallery.png (noise-free projections above their noisy
-particles). Until refinement lands, this is the package's main job.
+phantom map (truth.mrc), gallery.png (noise-free projections above their noisy
+particles), the reconstruction from the true poses (reconstruction.mrc and its half
+maps: the oracle any pose estimate is measured against) and fsc.csv / fsc.png (half-map
+FSC and FSC against the truth). Until refinement lands, this is the package's main job.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("cryoalign-demo"),
                         help="output folder (./cryoalign-demo)")
-    parser.add_argument("--n", type=int, default=200, help="number of particles (200)")
+    parser.add_argument("--n", type=int, default=1000, help="number of particles (1000)")
     parser.add_argument("--snr", type=float, default=0.1, help="signal-to-noise ratio (0.1)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
 
@@ -34,6 +36,10 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.plotting.gallery import image_gallery
     from cryoalign.simulate.dataset import write_spa_dataset
     from cryoalign.simulate.particles2d import SPAConfig, clean_images
+    from cryoalign.io.fsc_table import write_fsc_csv
+    from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.reconstruct.pipeline import reconstruct_particles
+    from cryoalign.validate.fsc import fsc
     volume, pixel = load_phantom()
     config = SPAConfig(n_particles=args.n, snr=args.snr, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -49,8 +55,20 @@ def main(args: argparse.Namespace) -> int:
     fig = image_gallery(np.concatenate([clean, noisy]), titles + [f"#{i + 1} noisy" for i in shown],
                         suptitle=f"CFTR (6MSM): noise-free (top) and SNR {args.snr} (bottom)")
     save_figure(fig, args.out / "gallery.png")
+    result = reconstruct_particles(particles, lambda i: load_particle_images(particles, i))
+    write_map(args.out / "reconstruction.mrc", result.full, pixel)
+    write_map(args.out / "reconstruction_half1.mrc", result.half1, pixel)
+    write_map(args.out / "reconstruction_half2.mrc", result.half2, pixel)
+    curves = {"map vs truth": fsc(result.full, volume, pixel), "half maps": result.half_fsc}
+    write_fsc_csv(args.out / "fsc.csv", curves)
+    save_figure(fsc_figure(curves, title="reconstruction from the true poses"),
+                args.out / "fsc.png")
     print(f"cryoalign demo: {record['n_particles']} particles, {record['box_size']} px, "
           f"{pixel:g} Å/px, SNR {args.snr}, seed {args.seed}")
-    for name in ("particles.star", "particles.mrcs", "simulation.json", "truth.mrc", "gallery.png"):
+    print(f"  true-pose reconstruction: FSC vs truth 0.5 at "
+          f"{curves['map vs truth'].resolution_angstrom(0.5):.1f} Å, half maps 0.143 at "
+          f"{result.half_fsc.resolution_angstrom(0.143):.1f} Å")
+    for name in ("particles.star", "particles.mrcs", "simulation.json", "truth.mrc", "gallery.png",
+                 "reconstruction.mrc", "fsc.csv", "fsc.png"):
         print(f"  {args.out / name}")
     return 0

@@ -23,11 +23,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from cryoalign.cli.common import save_figure
     from cryoalign.fourier.filters import soft_sphere_mask
-    from cryoalign.io.mrc import atomic_target, read_map
+    from cryoalign.io.fsc_table import write_fsc_csv
+    from cryoalign.io.mrc import read_map
     from cryoalign.plotting.fsc import fsc_figure
     from cryoalign.validate.fsc import fsc
 
@@ -44,12 +43,9 @@ def main(args: argparse.Namespace) -> int:
     curve = fsc(a, b, pixel, mask)
     print(f"FSC 0.5: {curve.resolution_angstrom(0.5):.2f} Å   "
           f"FSC 0.143: {curve.resolution_angstrom(0.143):.2f} Å")
+    label = f"{args.map1.name} vs {args.map2.name}"
     if args.csv:
-        with atomic_target(args.csv) as tmp:
-            np.savetxt(tmp, np.column_stack([np.arange(len(curve.values)),
-                                             curve.frequency_per_angstrom, curve.values]),
-                       delimiter=",", header="shell,frequency_per_angstrom,fsc", comments="",
-                       fmt=["%d", "%.6g", "%.6g"])
+        write_fsc_csv(args.csv, {label: curve})
     if args.png:
-        save_figure(fsc_figure({f"{args.map1.name} vs {args.map2.name}": curve}), args.png)
+        save_figure(fsc_figure({label: curve}), args.png)
     return 0

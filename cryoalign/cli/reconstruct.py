@@ -38,10 +38,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
     from tqdm import tqdm
 
     from cryoalign.cli.common import save_figure, sibling
+    from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.io.mrc import atomic_target, read_map, write_map
     from cryoalign.io.relion import load_particle_images, read_particles
     from cryoalign.plotting.fsc import fsc_figure
@@ -69,13 +69,7 @@ def main(args: argparse.Namespace) -> int:
     curves = {"half maps": result.half_fsc}
     if truth is not None:
         curves["map vs truth"] = fsc(result.full, truth, pixel)
-    columns = ["shell", "frequency_per_angstrom"] + [k.replace(" ", "_") for k in curves]
-    rows = np.column_stack([np.arange(len(result.half_fsc.values)),
-                            result.half_fsc.frequency_per_angstrom]
-                           + [c.values for c in curves.values()])
-    with atomic_target(sibling(args.out, "_fsc.csv")) as tmp:
-        np.savetxt(tmp, rows, delimiter=",", header=",".join(columns), comments="",
-                   fmt=["%d"] + ["%.6g"] * (rows.shape[1] - 1))
+    write_fsc_csv(sibling(args.out, "_fsc.csv"), curves)
     save_figure(fsc_figure(curves, title=str(args.out.name)), sibling(args.out, "_fsc.png"))
     summary = {"particles": str(args.particles), "n_particles": len(particles),
                "pixel_size_angstrom": pixel, "config": config.__dict__,
