@@ -20,43 +20,19 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cryoalign.density.atomic import density_from_model  # noqa: E402
 from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.io.relion import write_particles  # noqa: E402
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set  # noqa: E402
-
-
-def run_measured(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, float]:
-    """Run ``cmd``; return (wall seconds, peak RSS in MiB) of that child process."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.read().decode()[-2000:]}")
-    return wall, usage.ru_maxrss / 1024.0
-
-
-def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5) -> float:
-    """Best-of-``repeats`` float32 GEMM rate of numpy's BLAS on this machine, GFLOP/s."""
-    a = np.random.default_rng(0).standard_normal((n, k), dtype=np.float32)
-    b = np.random.default_rng(1).standard_normal((k, m), dtype=np.float32)
-    a @ b
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2.0 * n * k * m / best / 1e9
+from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 
 KERNEL_SCRIPT = """
@@ -88,10 +64,9 @@ def main() -> None:
                                         stack_name="unused.mrcs")
         write_particles(work / "poses.star", particles.replace(root=str(work)))
 
-        env = dict(os.environ)
+        env = cryoalign_env(ROOT)
         cryo = [sys.executable, "-m", "cryoalign.cli.main", "simulate", "spa", "--map",
                 "map.mrc", "--poses", "poses.star", "--out", "ours"]
-        env["PYTHONPATH"] = str(ROOT)
         relion = ["relion_project", "--i", "map.mrc", "--o", "relion", "--ang",
                   "poses.star", "--ctf"]
         rows = {}
@@ -101,7 +76,7 @@ def main() -> None:
             rows[name] = (min(r[0] for r in runs), max(r[1] for r in runs))
         kernel = {}
         for threads in (1, os.cpu_count() or 1):
-            e = dict(env, NUMBA_NUM_THREADS=str(threads))
+            e = cryoalign_env(ROOT, threads)
             times = [float(subprocess.run([sys.executable, "-c", KERNEL_SCRIPT.format(root=str(ROOT))],
                                           cwd=work, env=e, capture_output=True, text=True,
                                           check=True).stdout.split()[-1])

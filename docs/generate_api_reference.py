@@ -34,11 +34,14 @@ MODULES = (
     "cryoalign.io.star",
     "cryoalign.io.relion",
     "cryoalign.io.errors",
+    "cryoalign.io.fsc_table",
     "cryoalign.density.atomic",
     "cryoalign.reconstruct.backproject",
     "cryoalign.reconstruct.pipeline",
     "cryoalign.fourier.filters",
     "cryoalign.validate.fsc",
+    "cryoalign.align.scoring",
+    "cryoalign.align.search",
     "cryoalign.types",
 )
 

@@ -171,9 +171,9 @@ def test_documents_contain_the_commands_they_should():
     found = documented_commands()
     by_file = {name: [argv for n, argv in found if n == name] for name, _ in found}
     assert ["demo"] in by_file.get("README.md", [])
-    kinds = {tuple(argv[:2]) for argv in by_file.get("install.md", [])}
-    assert {("demo",), ("simulate", "spa"), ("simulate", "subtomo")} <= \
-        {k[:1] if k[0] == "demo" else k for k in kinds}
+    heads = {" ".join(argv[:2]) if argv[0] == "simulate" else argv[0]
+             for argv in by_file.get("install.md", [])}
+    assert {"demo", "simulate spa", "simulate subtomo"} <= heads, heads
 
 
 @pytest.mark.parametrize("source,argv", documented_commands(),

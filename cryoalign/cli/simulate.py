@@ -30,9 +30,10 @@ def _common(p: argparse.ArgumentParser, n_default: int, shift_default: float) ->
                         "omit for noise-free particles")
     p.add_argument("--max-shift-px", type=float, default=shift_default,
                    help=f"origins uniform in ±this many pixels per axis ({shift_default})")
-    p.add_argument("--voltage-kv", type=float, default=300.0)
-    p.add_argument("--cs-mm", type=float, default=2.7)
-    p.add_argument("--amplitude-contrast", type=float, default=0.1)
+    p.add_argument("--voltage-kv", type=float, default=300.0, help="voltage in kV (300)")
+    p.add_argument("--cs-mm", type=float, default=2.7, help="spherical aberration in mm (2.7)")
+    p.add_argument("--amplitude-contrast", type=float, default=0.1,
+                   help="amplitude contrast fraction (0.1)")
     p.add_argument("--seed", type=int, default=0, help="random seed, recorded (0)")
 
 

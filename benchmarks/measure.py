@@ -1,0 +1,44 @@
+"""Shared measuring helpers for the benchmark scripts: child-process wall time and peak
+RSS, and the machine's float32 GEMM rate measured in the same run."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_measured(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, float]:
+    """Run ``cmd``; return (wall seconds, peak RSS in MiB) of that child process."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.read().decode()[-2000:]}")
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5) -> float:
+    """Best-of-``repeats`` float32 GEMM rate of numpy's BLAS on this machine, GFLOP/s."""
+    a = np.random.default_rng(0).standard_normal((n, k), dtype=np.float32)
+    b = np.random.default_rng(1).standard_normal((k, m), dtype=np.float32)
+    a @ b
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * n * k * m / best / 1e9
+
+
+def cryoalign_env(root: Path, threads: int | None = None) -> dict:
+    """The environment for running the package from ``root`` in a child process."""
+    env = dict(os.environ, PYTHONPATH=str(root))
+    if threads is not None:
+        env["NUMBA_NUM_THREADS"] = str(threads)
+    return env

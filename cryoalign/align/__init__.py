@@ -1,0 +1,1 @@
+"""Pose search: CTF-weighted, noise-whitened Fourier cross-correlation as batched GEMMs."""

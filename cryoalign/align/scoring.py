@@ -1,0 +1,117 @@
+"""The E-step score: noise-whitened, CTF-weighted normalised cross-correlation in Fourier space.
+
+For particle ``n`` (spectrum ``X``, CTF ``c``), trial origin ``o_s`` and reference
+projection ``Y_m``, with per-shell noise power ``sigma^2(k)``::
+
+    score[n, s, m] = Re sum_k c X e^{-2 pi i k.o_s} conj(Y_m) / sigma^2
+                     / sqrt( sum_k c^2 |Y_m|^2 / sigma^2 )
+
+the maximum-likelihood choice of pose under white-per-shell Gaussian noise when the
+reference amplitude scale is unknown: the numerator is the data term of the Gaussian
+log-likelihood and dividing by the predicted image's norm makes the score invariant to the
+reference's scale (an initial map from another program need not match the particles'
+units). Both sums are shift-invariant, so every (particle x shift) row and every
+orientation column meet in one real GEMM over stacked ``[Re | Im]`` coefficients, plus a
+second, ``1/S`` smaller GEMM for the norms (``cryoalign`` ALGORITHMS §2.1).
+
+Only the half-plane coefficients with ``0 < |k| D <= r`` are used, each of which stands
+for itself and its Hermitian mirror (the DC term is dropped: mean subtraction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cryoalign.fourier.frequencies import rfft_frequencies
+
+
+@dataclass(frozen=True)
+class FrequencySet:
+    """The Fourier coefficients scored: ``P`` half-plane points within a radius.
+
+    ``flat_index`` indexes the flattened ``(D, D//2+1)`` rfft grid; ``points`` are their
+    ``(kx, ky, 0)`` in cycles per pixel; ``shell`` their integer shell.
+    """
+
+    flat_index: np.ndarray
+    points: np.ndarray
+    shell: np.ndarray
+    box_size: int
+    radius_shells: float
+
+
+def frequency_set(box_size: int, radius_shells: float) -> FrequencySet:
+    """Half-plane coefficients with ``0 < |k| D <= radius_shells``, without Hermitian
+    duplicates (on the ``k_x = 0`` column only ``k_y > 0`` is kept)."""
+    ky, kx = rfft_frequencies((box_size, box_size))
+    r = np.sqrt(kx ** 2 + ky ** 2) * box_size
+    keep = ((r > 0) & (r <= radius_shells) & ((kx > 0) | (ky > 0))
+            & (np.abs(ky) < 0.5) & (kx < 0.5))
+    flat = np.flatnonzero(keep)
+    pts = np.stack([kx.ravel()[flat], ky.ravel()[flat], np.zeros(flat.size)], axis=1)
+    return FrequencySet(flat, pts, np.rint(r.ravel()[flat]).astype(np.int64), box_size,
+                        float(radius_shells))
+
+
+def shift_phases(freqs: FrequencySet, origins_px: np.ndarray) -> np.ndarray:
+    """``(S, P)`` complex64 factors ``exp(-2 pi i k . o_s)`` that re-centre a particle whose
+    RELION origin is ``o_s`` (pixels, ``(S, 2)`` as ``(x, y)``)."""
+    o = np.asarray(origins_px, dtype=np.float64)
+    phase = o[:, :1] * freqs.points[None, :, 0] + o[:, 1:2] * freqs.points[None, :, 1]
+    return np.exp(-2j * np.pi * phase).astype(np.complex64)
+
+
+def stack_real(z: np.ndarray) -> np.ndarray:
+    """``[..., 2P]`` float32 ``[Re | Im]`` of complex ``[..., P]``."""
+    return np.concatenate([z.real, z.imag], axis=-1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ParticleTerms:
+    """Per-particle factors of the score for a chunk of ``B`` particles.
+
+    ``data`` ``(B, P)`` complex64 = ``c X / sigma^2``; ``ctf2`` ``(B, P)`` float32 =
+    ``c^2 / sigma^2``.
+    """
+
+    data: np.ndarray
+    ctf2: np.ndarray
+
+
+def particle_terms(spectra: np.ndarray, ctf: np.ndarray | None, inv_sigma2: np.ndarray,
+                   freqs: FrequencySet) -> ParticleTerms:
+    """Score factors from rfft spectra ``(B, D, D//2+1)``, CTFs on the same grid (or None)
+    and ``1/sigma^2`` per shell (indexed by shell number)."""
+    b = len(spectra)
+    x = spectra.reshape(b, -1)[:, freqs.flat_index]
+    w = inv_sigma2[freqs.shell][None].astype(np.float32)
+    if ctf is None:
+        return ParticleTerms((x * w).astype(np.complex64), np.broadcast_to(w, x.shape).astype(np.float32))
+    c = ctf.reshape(b, -1)[:, freqs.flat_index]
+    return ParticleTerms((c * x * w).astype(np.complex64), (c * c * w).astype(np.float32))
+
+
+def score_against_set(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray
+                      ) -> np.ndarray:
+    """Scores ``(B, S, M)`` of ``B`` particles x ``S`` origins against ``M`` shared
+    reference projections ``(M, P)`` (complex): two GEMMs."""
+    b, p = terms.data.shape
+    s = len(phases)
+    shifted = stack_real((terms.data[:, None, :] * phases[None]).reshape(b * s, p))
+    cross = shifted @ stack_real(references).T                        # (B*S, M)
+    norms = terms.ctf2 @ (np.abs(references) ** 2).astype(np.float32).T  # (B, M)
+    return cross.reshape(b, s, -1) / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
+
+
+def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray
+                       ) -> np.ndarray:
+    """Scores ``(B, S, K)`` against each particle's own ``K`` projections ``(B, K, P)``;
+    ``phases`` may be shared ``(S, P)`` or per particle ``(B, S, P)``."""
+    if phases.ndim == 2:
+        phases = np.broadcast_to(phases[None], (len(terms.data),) + phases.shape)
+    shifted = stack_real(terms.data[:, None, :] * phases)              # (B, S, 2P)
+    cross = np.matmul(shifted, np.swapaxes(stack_real(references), 1, 2))  # (B, S, K)
+    norms = np.einsum("bp,bkp->bk", terms.ctf2, (np.abs(references) ** 2).astype(np.float32))
+    return cross / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
