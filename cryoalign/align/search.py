@@ -45,25 +45,31 @@ def project_set(transform: PaddedTransform, rotations: np.ndarray, freqs: Freque
 
 
 def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_projections: np.ndarray,
-                  origins_px: np.ndarray, freqs: FrequencySet, block: int = 2048) -> PoseEstimate:
-    """Exhaustive search over ``M`` shared orientations x ``S`` origins.
+                  origins_px: np.ndarray, freqs: FrequencySet, top_k: int = 1,
+                  block: int = 1024) -> PoseEstimate:
+    """Exhaustive search over ``M`` shared orientations x ``S`` origins, keeping the
+    ``top_k`` best orientations per particle (each with its best origin).
 
     ``grid_projections`` ``(M, P)`` come from :func:`project_set` (once per iteration for
-    all particles); ``origins_px`` ``(S, 2)`` are the trial origins.
+    all particles); ``origins_px`` ``(S, 2)`` are the trial origins. Returns rotations
+    ``(B, K, 3, 3)``, origins ``(B, K, 2)`` and scores ``(B, K)``, best first.
     """
     phases = shift_phases(freqs, origins_px)
     b = len(terms.data)
-    best = np.full(b, -np.inf)
-    best_m = np.zeros(b, dtype=np.int64)
-    best_s = np.zeros(b, dtype=np.int64)
+    best = np.full((b, top_k), -np.inf)
+    best_m = np.zeros((b, top_k), dtype=np.int64)
+    best_s = np.zeros((b, top_k), dtype=np.int64)
     for start in range(0, len(grid_projections), block):
         scores = score_against_set(terms, phases, grid_projections[start:start + block])
-        flat = scores.reshape(b, -1)
-        arg = np.argmax(flat, axis=1)
-        value = flat[np.arange(b), arg]
-        better = value > best
-        s, m = np.divmod(arg, scores.shape[2])
-        best[better], best_s[better], best_m[better] = value[better], s[better], m[better] + start
+        s_arg = np.argmax(scores, axis=1)                               # (B, Mb)
+        value = np.take_along_axis(scores, s_arg[:, None], axis=1)[:, 0]
+        cand = np.concatenate([best, value], axis=1)
+        cand_m = np.concatenate([best_m, start + np.arange(value.shape[1])[None].repeat(b, 0)], axis=1)
+        cand_s = np.concatenate([best_s, s_arg], axis=1)
+        keep = np.argsort(-cand, axis=1, kind="stable")[:, :top_k]
+        best = np.take_along_axis(cand, keep, 1)
+        best_m = np.take_along_axis(cand_m, keep, 1)
+        best_s = np.take_along_axis(cand_s, keep, 1)
     return PoseEstimate(grid_rotations[best_m], origins_px[best_s], best)
 
 
@@ -71,17 +77,19 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                  centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
                  origin_offsets_px: np.ndarray) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
-    ``center_origins[b] + origin_offsets[s]`` around each particle's current pose."""
+    ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
+
+    The particle is re-centred on its current origin first, so the ``S`` offset phases
+    are shared by the chunk. Returns ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``.
+    """
     b = len(centers)
     k = len(rotation_offsets)
     rotations = np.einsum("bij,kjl->bkil", centers, rotation_offsets)
     refs = project_set(transform, rotations.reshape(-1, 3, 3), freqs).reshape(b, k, -1)
-    origins = center_origins_px[:, None, :] + origin_offsets_px[None]          # (B, S, 2)
-    phase = (origins[..., :1] * freqs.points[None, None, :, 0]
-             + origins[..., 1:] * freqs.points[None, None, :, 1])
-    phases = np.exp(-2j * np.pi * phase).astype(np.complex64)                  # (B, S, P)
-    scores = score_per_particle(terms, phases, refs).reshape(b, -1)
-    arg = np.argmax(scores, axis=1)
+    centred = ParticleTerms(terms.data * shift_phases(freqs, center_origins_px), terms.ctf2)
+    scores = score_per_particle(centred, shift_phases(freqs, origin_offsets_px), refs)
+    flat = scores.reshape(b, -1)
+    arg = np.argmax(flat, axis=1)
     s, m = np.divmod(arg, k)
     idx = np.arange(b)
-    return PoseEstimate(rotations[idx, m], origins[idx, s], scores[idx, arg])
+    return PoseEstimate(rotations[idx, m], center_origins_px + origin_offsets_px[s], flat[idx, arg])

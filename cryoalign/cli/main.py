@@ -6,9 +6,10 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, fsc, reconstruct, simulate
+from cryoalign.cli import demo, fsc, reconstruct, refine, simulate
 
-COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "fsc": fsc, "demo": demo}
+COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "fsc": fsc,
+            "demo": demo}
 
 
 def build_parser() -> argparse.ArgumentParser:

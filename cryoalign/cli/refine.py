@@ -1,0 +1,81 @@
+"""Refine particle poses and the map by projection matching (gold-standard half sets).
+
+Example usage:
+  cryoalign refine --particles particles.star --reference start.mrc --out run1 --diameter 160
+  cryoalign refine --particles particles.star --reference start.mrc --out run1 --continue
+
+Reads any RELION 3.0/3.1 particles STAR (relion_project output included). Each iteration
+searches every particle's orientation and origin against its half's reference
+(noise-whitened, CTF-weighted Fourier cross-correlation: exhaustive on a HEALPix grid in
+the first iterations, then local), rebuilds both half maps, and sets the next resolution
+limit from their FSC at 0.143. Writes into DIR: particles.star (final poses, origins,
+scores, rlnRandomSubset), map.mrc, half1.mrc, half2.mrc, fsc.csv, metrics.json, fsc.png,
+angular_distribution.png, pose_change.png, run.log and iterations/it_NNN/ checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    from cryoalign.refine.config import RefineConfig
+    d = RefineConfig()
+    parser.add_argument("--particles", type=Path, required=True, help="RELION particles STAR")
+    parser.add_argument("--reference", type=Path, required=True, help="starting map (MRC)")
+    parser.add_argument("--out", type=Path, required=True, help="run folder")
+    parser.add_argument("--diameter", type=float, default=d.diameter_angstrom, metavar="ANGSTROM",
+                        help=f"particle diameter for the soft masks ({d.diameter_angstrom:g})")
+    parser.add_argument("--max-iter", type=int, default=d.max_iter, help=f"iterations at most ({d.max_iter})")
+    parser.add_argument("--seed", type=int, default=d.seed, help=f"random seed, recorded ({d.seed})")
+    parser.add_argument("--continue", dest="resume", action="store_true",
+                        help="resume the run in --out from its last finished iteration")
+    parser.add_argument("--ini-lowpass", type=float, default=d.initial_lowpass_angstrom,
+                        metavar="ANGSTROM", help=f"low-pass of the reference at the start ({d.initial_lowpass_angstrom:g})")
+    parser.add_argument("--angular-step", type=float, default=d.global_step_deg, metavar="DEG",
+                        help=f"step of the global HEALPix search ({d.global_step_deg:g}: 4608 orientations)")
+    parser.add_argument("--finest-step", type=float, default=d.finest_step_deg, metavar="DEG",
+                        help=f"finest local step ({d.finest_step_deg:g})")
+    parser.add_argument("--shift-range", type=float, default=d.max_shift_px, metavar="PX",
+                        help=f"global origin search radius in pixels ({d.max_shift_px:g})")
+    parser.add_argument("--shift-step", type=float, default=d.shift_step_px, metavar="PX",
+                        help=f"global origin search step in pixels ({d.shift_step_px:g})")
+    parser.add_argument("--global-iterations", type=int, default=d.global_iterations,
+                        help=f"iterations that start with the global search ({d.global_iterations})")
+    parser.add_argument("--top-k", type=int, default=d.top_k,
+                        help=f"global candidates refined locally ({d.top_k})")
+    parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
+                        help="use the CTF (default: --ctf)")
+    parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
+    parser.add_argument("--chunk-size", type=int, default=d.chunk_size,
+                        help=f"particles per E-step chunk ({d.chunk_size})")
+
+
+def main(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from cryoalign.refine.config import RefineConfig
+    from cryoalign.refine.driver import run_refinement
+
+    config = RefineConfig(diameter_angstrom=args.diameter, max_iter=args.max_iter, seed=args.seed,
+                          initial_lowpass_angstrom=args.ini_lowpass, global_step_deg=args.angular_step,
+                          finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
+                          shift_step_px=args.shift_step, global_iterations=args.global_iterations,
+                          top_k=args.top_k, apply_ctf=args.ctf, threads=args.threads,
+                          chunk_size=args.chunk_size)
+    bars = []
+
+    def progress(label: str, total: int):
+        if bars:
+            bars.pop().close()
+        bar = tqdm(total=total, desc=label, unit="particle", disable=None, leave=False)
+        bars.append(bar)
+        return bar.update
+
+    state = run_refinement(args.particles, args.reference, args.out, config, args.resume, progress)
+    for bar in bars:
+        bar.close()
+    print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
+          f"{state.resolution_angstrom:.2f} Å; map in {args.out / 'map.mrc'}")
+    return 0

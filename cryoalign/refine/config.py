@@ -1,0 +1,64 @@
+"""Options of a refinement run, with defaults that work on ordinary data."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Projection-matching refinement options (units in the names).
+
+    ``diameter_angstrom``: particle diameter for the soft spherical reference mask, the
+    soft particle disc and the angular-step rule. ``initial_lowpass_angstrom``: the
+    reference is low-passed here before the first iteration and it is the first
+    resolution estimate. ``global_step_deg``: step of the exhaustive orientation grid
+    (RELION HEALPix, 60°/2^k). ``finest_step_deg``: local searches halve the step down to
+    this. ``max_shift_px`` / ``shift_step_px``: the global translation search.
+    ``global_iterations``: iterations that start with the exhaustive search; later ones
+    search locally around the previous pose. ``top_k``: candidates kept from the global
+    search for local refinement. Convergence: stop when the half-map resolution improved
+    by less than ``converge_resolution_fraction`` and the median pose change is below
+    ``converge_change_deg``, after at least ``global_iterations + 1`` iterations.
+    """
+
+    diameter_angstrom: float = 160.0
+    max_iter: int = 10
+    seed: int = 0
+    initial_lowpass_angstrom: float = 40.0
+    global_step_deg: float = 15.0
+    finest_step_deg: float = 0.94
+    max_shift_px: float = 4.0
+    shift_step_px: float = 1.0
+    global_iterations: int = 2
+    top_k: int = 3
+    resolution_margin_shells: int = 4
+    converge_resolution_fraction: float = 0.01
+    converge_change_deg: float = 0.5
+    apply_ctf: bool = True
+    chunk_size: int = 128
+    threads: int = 1
+    pad: int = 2
+
+    def __post_init__(self) -> None:
+        checks = {
+            "diameter_angstrom": self.diameter_angstrom > 0,
+            "max_iter": self.max_iter >= 1,
+            "initial_lowpass_angstrom": self.initial_lowpass_angstrom > 0,
+            "global_step_deg": 0 < self.global_step_deg <= 60,
+            "finest_step_deg": 0 < self.finest_step_deg <= self.global_step_deg,
+            "max_shift_px": self.max_shift_px >= 0,
+            "shift_step_px": self.shift_step_px > 0,
+            "top_k": self.top_k >= 1,
+            "chunk_size": self.chunk_size >= 1,
+            "threads": self.threads >= 1,
+        }
+        bad = [k for k, ok in checks.items() if not (ok and np.isfinite(getattr(self, k)))]
+        if bad:
+            raise ValueError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range")
+
+    def to_dict(self) -> dict:
+        """Plain dict (JSON-serialisable)."""
+        return asdict(self)

@@ -1,0 +1,97 @@
+"""Run a refinement into a run folder: inputs checked, every iteration checkpointed.
+
+The file-facing driver shared by ``cryoalign refine`` and batch workflows: it validates
+the inputs before any heavy work, claims the run folder (:mod:`cryoalign.io.rundir`),
+resumes from the last finished iteration with ``resume=True``, and after every iteration
+writes the maps, the particles STAR (poses, origins, scores, ``rlnRandomSubset``), the
+FSC, ``metrics.json`` and the plots.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign import __version__
+from cryoalign.io.errors import InputError
+from cryoalign.io.fsc_table import write_fsc_csv
+from cryoalign.io.mrc import read_map, write_map
+from cryoalign.io.relion import load_particle_images, read_particles, write_particles
+from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_json
+from cryoalign.refine.config import RefineConfig
+from cryoalign.refine.loop import RefineState, converged, initial_state, iterate, with_poses
+
+
+def _check_inputs(particles_star: Path, reference_path: Path):
+    particles = read_particles(particles_star)
+    if particles.dimensionality != 2:
+        raise InputError(f"{particles_star}: rlnImageDimensionality {particles.dimensionality}: "
+                         "expected 2 (subtomograms are for `cryoalign sta`)")
+    reference, voxel = read_map(reference_path)
+    if reference.shape[0] != particles.box_size:
+        raise InputError(f"{reference_path}: box {reference.shape[0]} px: expected the particles' "
+                         f"{particles.box_size} px ({particles_star})")
+    if voxel > 0 and abs(voxel - particles.pixel_size_angstrom) > 0.01 * particles.pixel_size_angstrom:
+        raise InputError(f"{reference_path}: pixel size {voxel} Å: expected the particles' "
+                         f"{particles.pixel_size_angstrom} Å ({particles_star})")
+    load_particle_images(particles, np.array([0, len(particles) - 1]))    # stacks readable
+    return particles, reference
+
+
+def _write_iteration(folder: Path, state: RefineState, maps, particles, pixel: float) -> None:
+    save_state(folder / "state.npz", state)
+    write_map(folder / "map.mrc", maps.full, pixel)
+    write_map(folder / "half1.mrc", maps.half1, pixel)
+    write_map(folder / "half2.mrc", maps.half2, pixel)
+    write_fsc_csv(folder / "fsc.csv", {"half maps": maps.half_fsc})
+    posed = with_poses(particles, state)
+    extra = dict(posed.extra, rlnCryoalignScore=state.scores)
+    write_particles(folder / "particles.star", posed.replace(extra=extra, root=str(folder)))
+
+
+def _plots(run: RunDirectory, state: RefineState, maps) -> None:
+    from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.plotting.refine import angular_distribution_figure, progress_figure
+    fsc_figure({"half maps": maps.half_fsc}, title=f"iteration {state.iteration}").savefig(
+        run.path / "fsc.png", dpi=150)
+    angular_distribution_figure(state.rotations).savefig(run.path / "angular_distribution.png", dpi=150)
+    progress_figure(state.history).savefig(run.path / "pose_change.png", dpi=150)
+
+
+def run_refinement(particles_star: str | Path, reference_path: str | Path, out_dir: str | Path,
+                   config: RefineConfig, resume: bool = False, progress=None) -> RefineState:
+    """Refine until converged (or ``config.max_iter``); return the final state."""
+    particles_star, reference_path = Path(particles_star), Path(reference_path)
+    particles, reference = _check_inputs(particles_star, reference_path)
+    run = RunDirectory(out_dir)
+    identity = {"inputs": {"particles": file_identity(particles_star),
+                           "reference": file_identity(reference_path)},
+                "config": config.to_dict(), "seed": config.seed,
+                "cryoalign_version": __version__, "command": sys.argv}
+    done = run.start(identity, resume)
+    load = lambda idx: load_particle_images(particles, idx)          # noqa: E731
+    pixel = particles.pixel_size_angstrom
+    if done:
+        state = load_state(run.iteration_dir(done) / "state.npz")
+        run.log(f"continuing after iteration {done}")
+    else:
+        state = initial_state(particles, reference, load, config)
+        run.log(f"cryoalign {__version__}: {len(particles)} particles, box {particles.box_size}, "
+                f"{pixel} Å/px, seed {config.seed}")
+    while not converged(state, config):
+        t = time.perf_counter()
+        state, maps = iterate(state, particles, load, config, progress)
+        run.commit_iteration(state.iteration,
+                             lambda folder: _write_iteration(folder, state, maps, particles, pixel))
+        write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
+                                               "iterations": state.history})
+        _plots(run, state, maps)
+        h = state.history[-1]
+        run.log(f"iteration {state.iteration}: {h['search']}; resolution "
+                f"{h['resolution_angstrom']:.2f} Å; median pose change "
+                f"{h['median_angular_change_deg']}; {time.perf_counter() - t:.1f} s")
+    run.log(f"finished after iteration {state.iteration}: {state.resolution_angstrom:.2f} Å")
+    return state

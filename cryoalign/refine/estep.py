@@ -1,0 +1,152 @@
+"""The E-step of one half set: coarse-to-fine pose search for every particle, chunk by chunk.
+
+A :class:`SearchPlan` says what one iteration does: an optional exhaustive pass over the
+HEALPix grid at a capped radius (keeping ``top_k`` candidates), then local passes whose
+angular step halves down to the finest step, each with a ball of half-width 1.8 steps
+(27 rotations: the previous pass's covering radius) and a 3 x 3 origin grid whose step
+halves with it. Every pass uses the Fourier coefficients inside the current resolution
+radius (frequency marching).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from cryoalign.align.scoring import frequency_set, particle_terms, ParticleTerms
+from cryoalign.align.search import global_search, local_search, project_set, shift_grid
+from cryoalign.fourier.filters import soft_sphere_mask
+from cryoalign.fourier.slicing import PaddedTransform
+from cryoalign.fourier.transforms import rfft_centered
+from cryoalign.geometry.rotations import euler_to_matrix
+from cryoalign.geometry.so3_grids import healpix_grid, local_grid
+from cryoalign.optics.ctf import ctf_2d
+from cryoalign.types import ParticleSet
+
+
+@dataclass(frozen=True)
+class LocalPass:
+    """One local pass: angular step (deg), ball half-width (deg), origin step (px) and
+    origin search radius (px)."""
+
+    step_deg: float
+    half_width_deg: float
+    shift_step_px: float
+    shift_radius_px: float
+
+
+@dataclass(frozen=True)
+class SearchPlan:
+    """What one iteration's E-step does (see the module docstring)."""
+
+    radius_shells: float
+    global_order: int | None
+    global_radius_shells: float
+    global_max_shift_px: float
+    global_shift_step_px: float
+    top_k: int
+    local_passes: tuple[LocalPass, ...]
+
+    def describe(self) -> str:
+        """One line for the log."""
+        g = (f"global HEALPix order {self.global_order} (r {self.global_radius_shells:.0f}, "
+             f"top {self.top_k}) + " if self.global_order is not None else "")
+        steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
+        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells"
+
+
+def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size: int,
+                   pixel_size_angstrom: float, global_step_deg: float, finest_step_deg: float,
+                   max_shift_px: float, shift_step_px: float, top_k: int,
+                   margin_shells: int, diameter_angstrom: float) -> SearchPlan:
+    """The search of an iteration from the current resolution (frequency marching).
+
+    The scoring radius is the resolution's shell plus ``margin_shells`` (at most
+    Nyquist - 1). The global pass runs on RELION's HEALPix grid for ``global_step_deg`` at
+    the radius that step can use (RELION's coarse-size rule, resolution =
+    ``step/360 * pi * diameter / 1.2``), at least 8 shells.
+    """
+    nyquist = box_size // 2 - 1
+    radius = float(min(nyquist, box_size * pixel_size_angstrom / resolution_angstrom + margin_shells))
+    order = int(np.clip(np.ceil(np.log2(60.0 / global_step_deg) - 1e-9), 0, 6))
+    step = 60.0 / 2 ** order
+    coarse_res = step / 360.0 * np.pi * diameter_angstrom / 1.2
+    global_radius = float(np.clip(box_size * pixel_size_angstrom / coarse_res, 8, radius))
+    passes = []
+    s = step / 2 if global_search_now else min(step / 2, 4 * finest_step_deg)
+    shift = shift_step_px / 2
+    if not global_search_now:                 # local-only iterations re-open the origin search
+        passes.append(LocalPass(s, 1.8 * s, shift, 3 * shift))
+        s, shift = s / 2, shift / 2
+    while s >= finest_step_deg * 0.99:
+        passes.append(LocalPass(s, 1.8 * s, shift, 1.5 * shift))
+        s, shift = s / 2, max(shift / 2, 0.05)
+    return SearchPlan(radius, order if global_search_now else None, global_radius, max_shift_px,
+                      shift_step_px, top_k, tuple(passes))
+
+
+@dataclass
+class HalfResult:
+    """Poses found for the particles of one half (arrays over those particles)."""
+
+    rotations: np.ndarray
+    origins_px: np.ndarray
+    scores: np.ndarray
+
+
+def particle_spectra(images: np.ndarray, disc: np.ndarray) -> np.ndarray:
+    """rfft spectra of images multiplied by the soft particle disc."""
+    return rfft_centered((images * disc).astype(np.float32), 2)
+
+
+def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable[[np.ndarray], np.ndarray],
+              transform: PaddedTransform, plan: SearchPlan, previous: HalfResult | None,
+              inv_sigma2: np.ndarray, diameter_angstrom: float, apply_ctf: bool,
+              chunk_size: int, progress: Callable[[int], None] | None = None) -> HalfResult:
+    """Search poses for ``particles[indices]`` against one half's reference ``transform``."""
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    disc = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=2)
+    freqs = frequency_set(d, plan.radius_shells)
+    grid = None
+    if plan.global_order is not None:
+        gfreqs = frequency_set(d, plan.global_radius_shells)
+        grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
+        grid = (gfreqs, grid_rot, project_set(transform, grid_rot, gfreqs),
+                shift_grid(plan.global_max_shift_px, plan.global_shift_step_px))
+    elif previous is None:
+        raise ValueError("a local-only search needs previous poses")
+    offsets = [(local_grid(np.eye(3), p.half_width_deg, p.step_deg),
+                shift_grid(p.shift_radius_px, p.shift_step_px)) for p in plan.local_passes]
+    out = HalfResult(np.empty((len(indices), 3, 3)), np.empty((len(indices), 2)),
+                     np.empty(len(indices)))
+    for start in range(0, len(indices), chunk_size):
+        sl = slice(start, start + chunk_size)
+        chunk = indices[sl]
+        spectra = particle_spectra(load_images(chunk), disc)
+        ctf = ctf_2d(particles.ctf.take(chunk), d, pixel) if apply_ctf else None
+        terms = particle_terms(spectra, ctf, inv_sigma2, freqs)
+        if grid is not None:
+            gfreqs, grid_rot, grid_proj, origins = grid
+            cand = global_search(particle_terms(spectra, ctf, inv_sigma2, gfreqs), grid_rot,
+                                 grid_proj, origins, gfreqs, plan.top_k)
+            k = plan.top_k
+            rep = ParticleTerms(np.repeat(terms.data, k, 0), np.repeat(terms.ctf2, k, 0))
+            rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, 2)))
+            est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
+                               cand.origins_px.reshape(-1, 2), rot_off, shift_off)
+            pick = np.argmax(est.scores.reshape(-1, k), axis=1)
+            flat = np.arange(len(chunk)) * k + pick
+            rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]
+            remaining = offsets[1:]
+        else:
+            rot, org, score = previous.rotations[sl], previous.origins_px[sl], previous.scores[sl]
+            remaining = offsets
+        for rot_off, shift_off in remaining:
+            est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off)
+            rot, org, score = est.rotations, est.origins_px, est.scores
+        out.rotations[sl], out.origins_px[sl], out.scores[sl] = rot, org, score
+        if progress is not None:
+            progress(len(chunk))
+    return out

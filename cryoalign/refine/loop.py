@@ -1,0 +1,163 @@
+"""Gold-standard projection-matching refinement: the iteration state and one iteration.
+
+Each iteration: E-step (pose search of each half against its own reference,
+:mod:`cryoalign.refine.estep`), M-step (Fourier insertion of each half with its new poses
+and CTFs), control (masked half-map FSC at 0.143 sets the next resolution and so the next
+search radius; the halves, Wiener-filtered by their FSC and masked, are the next
+references). The halves are split once (``rlnRandomSubset`` if present, else seeded) and
+never see each other's particles; only the FSC between them is shared. The run stops at
+``max_iter`` or when :func:`converged` says so.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from cryoalign.fourier.filters import lowpass, shell_average, soft_sphere_mask
+from cryoalign.fourier.slicing import prepare_transform
+from cryoalign.geometry.rotations import geodesic_distance_deg, matrix_to_euler
+from cryoalign.reconstruct.backproject import combine, reconstruct_map
+from cryoalign.reconstruct.pipeline import ReconstructConfig, accumulate_images, half_subsets
+from cryoalign.refine.config import RefineConfig
+from cryoalign.refine.estep import HalfResult, particle_spectra, plan_iteration, run_estep
+from cryoalign.types import ParticleSet
+from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
+
+ImageLoader = Callable[[np.ndarray], np.ndarray]
+ProgressFactory = Callable[[str, int], Callable[[int], None]]
+
+
+@dataclass
+class RefineState:
+    """Everything needed to continue a run after ``iteration`` finished iterations."""
+
+    iteration: int
+    rotations: np.ndarray          # (N, 3, 3) poses A (map -> particle)
+    origins_px: np.ndarray         # (N, 2) RELION origins in pixels
+    scores: np.ndarray             # (N,)
+    subsets: np.ndarray            # (N,) 1 or 2
+    references: np.ndarray         # (2, D, D, D) the next iteration's half references
+    resolution_angstrom: float     # half-map FSC 0.143 (the initial low-pass before iter 1)
+    inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell
+    history: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class IterationMaps:
+    """Maps and FSC of a finished iteration."""
+
+    full: np.ndarray
+    half1: np.ndarray
+    half2: np.ndarray
+    half_fsc: FSCCurve
+
+
+def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarray:
+    """The soft spherical mask of ``config.diameter_angstrom`` (3-px cosine edge)."""
+    return soft_sphere_mask(box_size, 0.5 * config.diameter_angstrom / pixel, 3.0)
+
+
+def noise_whitening(particles: ParticleSet, load_images: ImageLoader, config: RefineConfig,
+                    n_sample: int = 1000) -> np.ndarray:
+    """``1/sigma^2`` per shell from the power spectrum of (up to ``n_sample``) masked
+    particles: at cryo-EM SNRs the particles' power is the noise power."""
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    disc = soft_sphere_mask(d, 0.5 * config.diameter_angstrom / pixel, 3.0, ndim=2)
+    idx = np.arange(min(n_sample, len(particles)))
+    power = np.zeros((d, d // 2 + 1))
+    for start in range(0, len(idx), config.chunk_size):
+        power += (np.abs(particle_spectra(load_images(idx[start:start + config.chunk_size]), disc)) ** 2).sum(0)
+    sigma2 = shell_average(power / len(idx), (d, d))
+    return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
+
+
+def initial_state(particles: ParticleSet, reference: np.ndarray, load_images: ImageLoader,
+                  config: RefineConfig) -> RefineState:
+    """Iteration 0: the low-passed, masked reference for both halves, the half split, the
+    noise model."""
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    if reference.shape != (d, d, d):
+        raise ValueError(f"reference box {reference.shape} differs from the particles' {d}")
+    start = lowpass(reference, config.initial_lowpass_angstrom, pixel) * particle_mask(d, pixel, config)
+    n = len(particles)
+    return RefineState(iteration=0, rotations=np.tile(np.eye(3), (n, 1, 1)),
+                       origins_px=np.zeros((n, 2)), scores=np.zeros(n),
+                       subsets=half_subsets(particles, config.seed),
+                       references=np.stack([start, start]).astype(np.float32),
+                       resolution_angstrom=config.initial_lowpass_angstrom,
+                       inv_sigma2=noise_whitening(particles, load_images, config))
+
+
+def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
+    """The particle set carrying the state's poses, origins and half assignment."""
+    return particles.replace(euler_deg=matrix_to_euler(state.rotations),
+                             origins_angstrom=state.origins_px * particles.pixel_size_angstrom,
+                             random_subset=state.subsets)
+
+
+def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader,
+            config: RefineConfig, progress: ProgressFactory | None = None
+            ) -> tuple[RefineState, IterationMaps]:
+    """Run iteration ``state.iteration + 1``; return the new state and its maps."""
+    it = state.iteration + 1
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    plan = plan_iteration(it <= config.global_iterations, state.resolution_angstrom, d, pixel,
+                          config.global_step_deg, config.finest_step_deg, config.max_shift_px,
+                          config.shift_step_px, config.top_k, config.resolution_margin_shells,
+                          config.diameter_angstrom)
+    t0 = time.perf_counter()
+    rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
+    for h in (1, 2):
+        idx = np.nonzero(state.subsets == h)[0]
+        previous = None if it == 1 else HalfResult(rotations[idx], origins[idx], scores[idx])
+        bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress else None
+        found = run_estep(particles, idx, load_images, prepare_transform(state.references[h - 1], config.pad),
+                          plan, previous, state.inv_sigma2, config.diameter_angstrom,
+                          config.apply_ctf, config.chunk_size, bar)
+        rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
+    t1 = time.perf_counter()
+    posed = with_poses(particles, replace(state, rotations=rotations, origins_px=origins))
+    rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
+                              chunk_size=config.chunk_size)
+    halves = [accumulate_images(posed, load_images, np.nonzero(state.subsets == h)[0], rconf)
+              for h in (1, 2)]
+    mask = particle_mask(d, pixel, config)
+    raw = [reconstruct_map(a) for a in halves]
+    half_fsc = fsc(raw[0], raw[1], pixel, mask)
+    resolution = half_fsc.resolution_angstrom(0.143)
+    half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
+    refs = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
+    full = reconstruct_map(combine(*halves), ssnr_from_half_fsc(half_fsc.values)) * mask
+    t2 = time.perf_counter()
+    change = (geodesic_distance_deg(rotations, state.rotations) if it > 1
+              else np.full(len(rotations), np.nan))
+    record = {"iteration": it, "resolution_angstrom": resolution,
+              "search": plan.describe(), "radius_shells": plan.radius_shells,
+              "median_angular_change_deg": float(np.nanmedian(change)) if it > 1 else None,
+              "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if it > 1 else None,
+              "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
+              if it > 1 else None,
+              "mean_score": float(np.mean(scores)),
+              "estep_seconds": t1 - t0, "mstep_seconds": t2 - t1}
+    new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
+                      subsets=state.subsets, references=refs, resolution_angstrom=resolution,
+                      inv_sigma2=state.inv_sigma2, history=state.history + [record])
+    return new, IterationMaps(full, refs[0], refs[1], half_fsc)
+
+
+def converged(state: RefineState, config: RefineConfig) -> bool:
+    """Stop rule: past the global iterations, the resolution improved by less than
+    ``converge_resolution_fraction`` and the median pose change is below
+    ``converge_change_deg`` (or ``max_iter`` reached)."""
+    if state.iteration >= config.max_iter:
+        return True
+    if state.iteration <= config.global_iterations or len(state.history) < 2:
+        return False
+    last, before = state.history[-1], state.history[-2]
+    gain = (before["resolution_angstrom"] - last["resolution_angstrom"]) / before["resolution_angstrom"]
+    change = last["median_angular_change_deg"]
+    return gain < config.converge_resolution_fraction and change is not None and change < config.converge_change_deg
