@@ -6,9 +6,10 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, fsc, reconstruct, refine, simulate
+from cryoalign.cli import demo, evaluate, fsc, reconstruct, refine, simulate
 
-COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "fsc": fsc,
+COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine,
+            "evaluate": evaluate, "fsc": fsc,
             "demo": demo}
 
 

@@ -46,3 +46,16 @@ def shell_average(values: np.ndarray, shape: tuple[int, ...], weights: np.ndarra
     total = np.bincount(shells[keep], (values * w)[keep], minlength=n)
     count = np.bincount(shells[keep], w[keep], minlength=n)
     return total / np.maximum(count, 1e-30)
+
+
+def fourier_crop(volume: np.ndarray, new_box: int) -> np.ndarray:
+    """Downsample a cubic map to ``new_box`` (even) by cropping its spectrum (binning without
+    aliasing); the pixel size grows by ``D / new_box`` and the mean density is kept."""
+    d = volume.shape[0]
+    if new_box % 2 or not 0 < new_box <= d:
+        raise ValueError(f"new box {new_box}: expected an even size <= {d}")
+    spectrum = np.fft.fftshift(np.fft.fftn(np.fft.ifftshift(volume)))
+    lo = d // 2 - new_box // 2
+    cropped = spectrum[lo:lo + new_box, lo:lo + new_box, lo:lo + new_box]
+    out = np.fft.fftshift(np.fft.ifftn(np.fft.ifftshift(cropped))).real
+    return (out * (new_box / d) ** 3).astype(np.float32)

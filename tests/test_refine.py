@@ -1,0 +1,73 @@
+"""Refinement end to end on a small simulated dataset: poses recovered, outputs, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cryoalign.cli.main import main as cli
+from cryoalign.fourier.filters import fourier_crop, lowpass
+from cryoalign.io.mrc import write_map
+from cryoalign.io.relion import read_particles
+from cryoalign.io.rundir import load_state
+from cryoalign.validate.poses import evaluate_poses
+
+ARGS = ["--diameter", "170", "--shift-range", "2", "--threads", "2", "--chunk-size", "200"]
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory, cftr_map):
+    """400 particles of CFTR at 32 px (6 Å/px), SNR 0.5, and a 40 Å start."""
+    volume, pixel = cftr_map
+    small = fourier_crop(volume, 32)
+    folder = tmp_path_factory.mktemp("refine")
+    write_map(folder / "truth.mrc", small, 2 * pixel)
+    write_map(folder / "start.mrc", lowpass(small, 40.0, 2 * pixel), 2 * pixel)
+    assert cli(["simulate", "spa", "--map", str(folder / "truth.mrc"), "--out", str(folder / "sim"),
+                "--n", "400", "--snr", "0.5", "--max-shift-px", "1.5", "--seed", "8"]) == 0
+    return folder
+
+
+def refine(folder, out, *extra):
+    return cli(["refine", "--particles", str(folder / "sim" / "particles.star"), "--reference",
+                str(folder / "start.mrc"), "--out", str(out)] + ARGS + list(extra))
+
+
+def test_refinement_recovers_the_true_poses(small_dataset, tmp_path):
+    out = tmp_path / "run"
+    assert refine(small_dataset, out, "--max-iter", "4") == 0
+    truth = read_particles(small_dataset / "sim" / "particles.star")
+    result = evaluate_poses(read_particles(out / "particles.star"), truth).summary()
+    assert result["median_angular_error_deg"] < 5.0     # Nyquist is 12 Å here
+    assert result["median_shift_error_angstrom"] < 0.5 * 6.0
+    for name in ("map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "metrics.json", "fsc.png",
+                 "angular_distribution.png", "pose_change.png", "run.log", "run.json"):
+        assert (out / name).stat().st_size > 0, name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["seed"] == 0 and len(metrics["iterations"]) == 4
+    resolutions = [h["resolution_angstrom"] for h in metrics["iterations"]]
+    assert resolutions[-1] < 40.0                      # better than the starting low-pass
+    subsets = read_particles(out / "particles.star").random_subset
+    assert set(np.unique(subsets)) == {1, 2}
+
+
+def test_continue_gives_the_same_result_as_an_uninterrupted_run(small_dataset, tmp_path):
+    straight, resumed = tmp_path / "a", tmp_path / "b"
+    assert refine(small_dataset, straight, "--max-iter", "3") == 0
+    assert refine(small_dataset, resumed, "--max-iter", "2") == 0
+    assert refine(small_dataset, resumed, "--max-iter", "3", "--continue") == 0
+    a = load_state(straight / "iterations" / "it_003" / "state.npz")
+    b = load_state(resumed / "iterations" / "it_003" / "state.npz")
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+    np.testing.assert_array_equal(a.references, b.references)
+
+
+def test_a_new_run_refuses_a_folder_holding_another_run(small_dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert refine(small_dataset, out, "--max-iter", "1") == 0
+    assert refine(small_dataset, out, "--max-iter", "1") == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert refine(small_dataset, out, "--max-iter", "2", "--continue", "--diameter", "120") == 2
+    assert "different run" in capsys.readouterr().err

@@ -1,0 +1,90 @@
+"""E-step score and searches: GEMM formulation against a direct sum; recovery of known poses."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cryoalign.align.scoring import frequency_set, particle_terms, score_against_set, shift_phases
+from cryoalign.align.search import global_search, local_search, project_set, shift_grid
+from cryoalign.fourier.slicing import prepare_transform
+from cryoalign.fourier.transforms import rfft_centered
+from cryoalign.geometry.rotations import geodesic_distance_deg, euler_to_matrix
+from cryoalign.geometry.so3_grids import healpix_grid, local_grid
+from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set
+
+
+def test_gemm_score_equals_direct_sum(rng):
+    d = 16
+    f = frequency_set(d, 6)
+    spectra = rng.standard_normal((3, d, d // 2 + 1)) + 1j * rng.standard_normal((3, d, d // 2 + 1))
+    ctf = rng.uniform(-1, 1, (3, d, d // 2 + 1))
+    inv = rng.uniform(0.5, 2, d // 2 + 1)
+    refs = rng.standard_normal((5, f.points.shape[0])) + 1j * rng.standard_normal((5, f.points.shape[0]))
+    origins = rng.uniform(-2, 2, (4, 2))
+    got = score_against_set(particle_terms(spectra, ctf, inv, f), shift_phases(f, origins), refs)
+    for b in range(3):
+        x = spectra[b].ravel()[f.flat_index]
+        c = ctf[b].ravel()[f.flat_index]
+        w = inv[f.shell]
+        for s in range(4):
+            ph = np.exp(-2j * np.pi * (f.points[:, 0] * origins[s, 0] + f.points[:, 1] * origins[s, 1]))
+            for m in range(5):
+                num = np.real(np.sum(c * x * ph * np.conj(refs[m]) * w))
+                den = np.sqrt(np.sum(c * c * np.abs(refs[m]) ** 2 * w))
+                assert abs(got[b, s, m] - num / den) < 1e-3 * abs(num / den) + 1e-4
+
+
+def test_frequency_set_has_no_hermitian_duplicates():
+    f = frequency_set(32, 15)
+    k = f.points[:, :2]
+    mirrored = {tuple(np.round(-p * 32).astype(int)) for p in k}
+    assert not mirrored & {tuple(np.round(p * 32).astype(int)) for p in k}
+    assert np.all(np.linalg.norm(k, axis=1) * 32 <= 15 + 1e-9)
+
+
+def _particles(phantom, euler, origins_angstrom, pixel=2.0):
+    p = random_particle_set(SPAConfig(n_particles=len(euler)), phantom.shape[0], pixel,
+                            np.random.default_rng(0))
+    p = p.replace(euler_deg=np.asarray(euler, float), origins_angstrom=np.asarray(origins_angstrom, float))
+    return p, clean_images(phantom, p)
+
+
+def test_global_search_recovers_on_grid_poses_and_origins(phantom_48):
+    grid_euler, _ = healpix_grid(1)
+    grid = euler_to_matrix(grid_euler)
+    pick = np.array([3, 100, 400])
+    origins_px = np.array([[1.0, -2.0], [0.0, 0.0], [-3.0, 1.0]])
+    p, imgs = _particles(phantom_48, grid_euler[pick], origins_px * 2.0)
+    f = frequency_set(48, 12)
+    from cryoalign.optics.ctf import ctf_2d
+    terms = particle_terms(rfft_centered(imgs, 2), ctf_2d(p.ctf, 48, 2.0), np.ones(25), f)
+    t = prepare_transform(phantom_48)
+    est = global_search(terms, grid, project_set(t, grid, f), shift_grid(3.2, 1.0), f, top_k=3)
+    assert np.all(geodesic_distance_deg(est.rotations[:, 0], grid[pick]) < 1e-6)
+    np.testing.assert_allclose(est.origins_px[:, 0], origins_px)
+    assert np.all(np.diff(est.scores, axis=1) <= 0)                  # best first
+
+
+def test_local_search_refines_a_perturbed_pose(phantom_48):
+    true = Rotation.random(4, random_state=3).as_matrix()
+    from cryoalign.geometry.rotations import matrix_to_euler
+    p, imgs = _particles(phantom_48, matrix_to_euler(true), np.zeros((4, 2)))
+    f = frequency_set(48, 20)
+    from cryoalign.optics.ctf import ctf_2d
+    terms = particle_terms(rfft_centered(imgs, 2), ctf_2d(p.ctf, 48, 2.0), np.ones(25), f)
+    start = true @ Rotation.from_rotvec(np.radians(3.0) * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]]) / np.sqrt([[1], [1], [1], [2]])).as_matrix()
+    t = prepare_transform(phantom_48)
+    rot, org = start, np.full((4, 2), 0.4)
+    for step in (2.0, 1.0, 0.5, 0.25):
+        est = local_search(terms, t, f, rot, org, local_grid(np.eye(3), 1.8 * step, step),
+                           shift_grid(0.3, 0.1))
+        rot, org = est.rotations, est.origins_px
+    assert np.all(geodesic_distance_deg(rot, true) < 0.5)
+    assert np.all(np.linalg.norm(org, axis=1) < 0.15)
+
+
+def test_shift_grid_is_a_disc_centre_first():
+    g = shift_grid(2.0, 1.0)
+    assert tuple(g[0]) == (0.0, 0.0) and len(g) == 13
+    assert np.all(np.hypot(g[:, 0], g[:, 1]) <= 2.0)
