@@ -42,6 +42,12 @@ MODULES = (
     "cryoalign.validate.fsc",
     "cryoalign.align.scoring",
     "cryoalign.align.search",
+    "cryoalign.refine.config",
+    "cryoalign.refine.estep",
+    "cryoalign.refine.loop",
+    "cryoalign.refine.driver",
+    "cryoalign.validate.poses",
+    "cryoalign.io.rundir",
     "cryoalign.types",
 )
 

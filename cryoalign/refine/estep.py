@@ -20,7 +20,7 @@ from cryoalign.align.search import global_search, local_search, project_set, shi
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.fourier.transforms import rfft_centered
-from cryoalign.geometry.rotations import euler_to_matrix
+from cryoalign.geometry.rotations import euler_to_matrix, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.types import ParticleSet
@@ -89,11 +89,29 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
 
 @dataclass
 class HalfResult:
-    """Poses found for the particles of one half (arrays over those particles)."""
+    """Poses found for the particles of one half (arrays over those particles), and how
+    many (particle x orientation x origin) scores and GEMM FLOPs the search took."""
 
     rotations: np.ndarray
     origins_px: np.ndarray
     scores: np.ndarray
+    scores_evaluated: float = 0.0
+    gemm_flop: float = 0.0
+
+
+def score_cost(n_particles: int, n_origins: int, n_orientations: int, n_coefficients: int
+               ) -> tuple[float, float]:
+    """(scores, GEMM FLOPs) of scoring: ``2 (N S)(2P) M`` for the cross terms plus
+    ``2 N P M`` for the norms."""
+    scores = float(n_particles) * n_origins * n_orientations
+    return scores, 2.0 * scores * 2 * n_coefficients + 2.0 * n_particles * n_coefficients * n_orientations
+
+
+def perturbation(rng: np.random.Generator, max_angle_deg: float) -> np.ndarray:
+    """A random rotation about a uniform axis by an angle uniform in ``[0, max_angle_deg]``."""
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    return rotvec_to_matrix(axis * np.radians(rng.uniform(0.0, max_angle_deg)))
 
 
 def particle_spectra(images: np.ndarray, disc: np.ndarray) -> np.ndarray:
@@ -104,8 +122,13 @@ def particle_spectra(images: np.ndarray, disc: np.ndarray) -> np.ndarray:
 def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable[[np.ndarray], np.ndarray],
               transform: PaddedTransform, plan: SearchPlan, previous: HalfResult | None,
               inv_sigma2: np.ndarray, diameter_angstrom: float, apply_ctf: bool,
-              chunk_size: int, progress: Callable[[int], None] | None = None) -> HalfResult:
-    """Search poses for ``particles[indices]`` against one half's reference ``transform``."""
+              chunk_size: int, rng: np.random.Generator,
+              progress: Callable[[int], None] | None = None) -> HalfResult:
+    """Search poses for ``particles[indices]`` against one half's reference ``transform``.
+
+    Each local lattice is turned by a random rotation of up to half its step (drawn from
+    ``rng``, one per pass, as RELION perturbs its sampling every iteration), so poses are
+    not locked to the lattice of the previous iteration."""
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     disc = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=2)
     freqs = frequency_set(d, plan.radius_shells)
@@ -117,7 +140,7 @@ def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable
                 shift_grid(plan.global_max_shift_px, plan.global_shift_step_px))
     elif previous is None:
         raise ValueError("a local-only search needs previous poses")
-    offsets = [(local_grid(np.eye(3), p.half_width_deg, p.step_deg),
+    offsets = [(perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
                 shift_grid(p.shift_radius_px, p.shift_step_px)) for p in plan.local_passes]
     out = HalfResult(np.empty((len(indices), 3, 3)), np.empty((len(indices), 2)),
                      np.empty(len(indices)))
@@ -147,6 +170,13 @@ def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable
             est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off)
             rot, org, score = est.rotations, est.origins_px, est.scores
         out.rotations[sl], out.origins_px[sl], out.scores[sl] = rot, org, score
+        p = len(freqs.flat_index)
+        costs = [score_cost(len(chunk), len(sh), len(ro), p) for ro, sh in offsets]
+        if grid is not None:
+            costs[0] = score_cost(len(chunk) * plan.top_k, len(offsets[0][1]), len(offsets[0][0]), p)
+            costs.append(score_cost(len(chunk), len(grid[3]), len(grid[1]), len(grid[0].flat_index)))
+        out.scores_evaluated += sum(c[0] for c in costs)
+        out.gemm_flop += sum(c[1] for c in costs)
         if progress is not None:
             progress(len(chunk))
     return out

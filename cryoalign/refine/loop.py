@@ -111,14 +111,17 @@ def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader
                           config.diameter_angstrom)
     t0 = time.perf_counter()
     rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
+    evaluated = flop = 0.0
     for h in (1, 2):
         idx = np.nonzero(state.subsets == h)[0]
         previous = None if it == 1 else HalfResult(rotations[idx], origins[idx], scores[idx])
         bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress else None
         found = run_estep(particles, idx, load_images, prepare_transform(state.references[h - 1], config.pad),
                           plan, previous, state.inv_sigma2, config.diameter_angstrom,
-                          config.apply_ctf, config.chunk_size, bar)
+                          config.apply_ctf, config.chunk_size,
+                          np.random.default_rng([config.seed, it, h]), bar)
         rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
+        evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
     t1 = time.perf_counter()
     posed = with_poses(particles, replace(state, rotations=rotations, origins_px=origins))
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
@@ -142,7 +145,8 @@ def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader
               "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
               if it > 1 else None,
               "mean_score": float(np.mean(scores)),
-              "estep_seconds": t1 - t0, "mstep_seconds": t2 - t1}
+              "estep_seconds": t1 - t0, "mstep_seconds": t2 - t1,
+              "scores_evaluated": evaluated, "estep_flop": flop}
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
                       inv_sigma2=state.inv_sigma2, history=state.history + [record])

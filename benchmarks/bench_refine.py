@@ -1,0 +1,146 @@
+"""Refinement accuracy and speed: cryoalign refine vs RELION 3.1 auto-refine, same data.
+
+Run from the repository root (RELION 3.1 and mpirun on PATH):
+
+    python benchmarks/bench_refine.py [--n 5000] [--snr 0.05] [--work DIR] [--skip-relion]
+
+It simulates the issue's dataset from the shipped CFTR map (64 px, 3 Å/px, defocus
+1-3 µm, origins up to ±3 px, SNR 0.05), writes the truth low-passed to 40 Å as the start,
+and runs, each in its own process (wall time and peak RSS from ``os.wait4``; RELION's
+MPI ranks are summed):
+
+- the oracle: ``cryoalign reconstruct`` from the true poses;
+- ``cryoalign refine``;
+- ``relion_refine_mpi --auto_refine --split_random_halves`` (3 ranks: leader + 2 halves,
+  1 thread each, ``--ini_high 40``, HEALPix order 2 start, local searches from order 4).
+
+Then it prints one table: wall time, peak memory, median / 90th-percentile angular error
+(geodesic, after the best global rotation), FSC-vs-truth resolution at 0.5 and the
+half-map FSC at 0.143. The E-step throughput of cryoalign (scores per second) and the
+machine's sgemm rate measured in the same run are printed below it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import mrcfile
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from cryoalign.density.phantom import load_phantom  # noqa: E402
+from cryoalign.fourier.filters import lowpass  # noqa: E402
+from cryoalign.io.mrc import write_map  # noqa: E402
+from cryoalign.io.relion import read_particles  # noqa: E402
+from cryoalign.validate.fsc import fsc  # noqa: E402
+from cryoalign.validate.poses import evaluate_poses  # noqa: E402
+from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+
+
+def relion_command(diameter: float) -> list[str]:
+    """RELION 3.1 auto-refine with gold-standard halves, as a user would run it."""
+    return ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", "3", "relion_refine_mpi",
+            "--o", "relion/run", "--auto_refine", "--split_random_halves",
+            "--i", "sim/particles.star", "--ref", "start40.mrc", "--ini_high", "40",
+            "--firstiter_cc", "--dont_combine_weights_via_disc", "--pool", "30", "--pad", "2",
+            "--ctf", "--particle_diameter", str(diameter), "--flatten_solvent", "--zero_mask",
+            "--oversampling", "1", "--healpix_order", "2", "--auto_local_healpix_order", "4",
+            "--offset_range", "5", "--offset_step", "2", "--sym", "C1",
+            "--low_resol_join_halves", "40", "--norm", "--scale", "--j", "1"]
+
+
+def summarise(label, wall, rss, star, mapfile, truth, volume, pixel, half_res=None):
+    row = {"run": label, "wall_s": wall, "peak_rss_mib": rss}
+    if star is not None:
+        row.update(evaluate_poses(read_particles(star), truth).summary())
+    row["fsc_truth_0.5_angstrom"] = fsc(mrcfile.read(mapfile), volume, pixel).resolution_angstrom(0.5)
+    row["half_map_fsc_0.143_angstrom"] = half_res
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=5000)
+    ap.add_argument("--snr", type=float, default=0.05)
+    ap.add_argument("--diameter", type=float, default=160.0)
+    ap.add_argument("--work", type=Path, default=None, help="keep the runs here (default: temp)")
+    ap.add_argument("--skip-relion", action="store_true")
+    ap.add_argument("--refine-args", default="--threads 2", help="extra cryoalign refine options")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_refine_"))
+    work.mkdir(parents=True, exist_ok=True)
+    volume, pixel = load_phantom()
+    write_map(work / "truth.mrc", volume, pixel)
+    write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
+    cli = [sys.executable, "-m", "cryoalign.cli.main"]
+    env = cryoalign_env(ROOT)
+    if not (work / "sim" / "particles.star").exists():
+        run_measured(cli + ["simulate", "spa", "--map", "truth.mrc", "--out", "sim", "--n",
+                            str(args.n), "--snr", str(args.snr), "--max-shift-px", "3",
+                            "--defocus-range", "10000,30000", "--seed", "42"], work, env)
+    truth = read_particles(work / "sim" / "particles.star")
+    rows = []
+    wall, rss = run_measured(cli + ["reconstruct", "--particles", "sim/particles.star", "--out",
+                                    "oracle/map.mrc", "--mask-diameter", str(args.diameter),
+                                    "--threads", "2"], work, env)
+    oracle = json.loads((work / "oracle" / "map.json").read_text())
+    rows.append(summarise("oracle (true poses)", wall, rss, None, work / "oracle" / "map.mrc",
+                          truth, volume, pixel, oracle["half_map_resolution_0.143_angstrom"]))
+    shutil.rmtree(work / "ours", ignore_errors=True)
+    wall, rss = run_measured(cli + ["refine", "--particles", "sim/particles.star", "--reference",
+                                    "start40.mrc", "--out", "ours", "--diameter", str(args.diameter)]
+                             + args.refine_args.split(), work, env)
+    metrics = json.loads((work / "ours" / "metrics.json").read_text())["iterations"]
+    rows.append(summarise("cryoalign refine", wall, rss, work / "ours" / "particles.star",
+                          work / "ours" / "map.mrc", truth, volume, pixel,
+                          metrics[-1]["resolution_angstrom"]))
+    if not args.skip_relion:
+        shutil.rmtree(work / "relion", ignore_errors=True)
+        (work / "relion").mkdir()
+        wall, rss = run_measured(relion_command(args.diameter), work)
+        rows.append(summarise("RELION 3.1 auto-refine", wall, rss, work / "relion" / "run_data.star",
+                              work / "relion" / "run_class001.mrc", truth, volume, pixel,
+                              relion_resolution(work / "relion" / "run_model.star")))
+    print(f"# refinement benchmark: {args.n} particles, 64 px, 3 Å/px, SNR {args.snr}, "
+          f"CTF 1-3 µm, origins ±3 px, start = truth low-passed to 40 Å; {os.cpu_count()} cores")
+    cols = ["wall_s", "peak_rss_mib", "median_angular_error_deg", "p90_angular_error_deg",
+            "fsc_truth_0.5_angstrom", "half_map_fsc_0.143_angstrom"]
+    print(f"{'run':<26}" + "".join(f"{c:>16}" for c in ["wall s", "peak MiB", "median err°",
+                                                         "p90 err°", "FSC0.5 truth Å", "half 0.143 Å"]))
+    for r in rows:
+        print(f"{r['run']:<26}" + "".join(f"{r.get(c) if r.get(c) is not None else float('nan'):>16.2f}"
+                                         for c in cols))
+    ours = rows[1]
+    if len(rows) > 2:
+        print(f"speed-up cryoalign vs RELION (wall): {rows[2]['wall_s'] / ours['wall_s']:.2f}x")
+    scores = sum(h.get("scores_evaluated", 0) for h in metrics)
+    estep = sum(h["estep_seconds"] for h in metrics)
+    peak = gemm_gflops()
+    print(f"cryoalign E-step: {scores:.3g} particle x orientation x shift scores in {estep:.1f} s = "
+          f"{scores / estep:.3g} scores/s; {sum(h.get('estep_flop', 0) for h in metrics) / estep / 1e9:.2f} "
+          f"GFLOP/s in GEMMs = {100 * sum(h.get('estep_flop', 0) for h in metrics) / estep / 1e9 / peak:.0f}% "
+          f"of this machine's sgemm {peak:.1f} GFLOP/s")
+    (work / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
+    print(f"runs kept in {work}")
+
+
+def relion_resolution(model_star: Path) -> float | None:
+    """``_rlnCurrentResolution`` of RELION's final model STAR."""
+    from cryoalign.io.star import read_star
+    if not model_star.exists():
+        return None
+    general = read_star(model_star).get("model_general")
+    return float(np.asarray(general["rlnCurrentResolution"])[0]) if general is not None else None
+
+
+if __name__ == "__main__":
+    main()
