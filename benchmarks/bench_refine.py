@@ -47,10 +47,11 @@ from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 
 def relion_command(diameter: float) -> list[str]:
-    """RELION 3.1 auto-refine with gold-standard halves, as a user would run it."""
+    """RELION 3.1 auto-refine with gold-standard halves, as a user would run it; run in the
+    dataset's folder (RELION resolves image names against the working directory)."""
     return ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", "3", "relion_refine_mpi",
-            "--o", "relion/run", "--auto_refine", "--split_random_halves",
-            "--i", "sim/particles.star", "--ref", "start40.mrc", "--ini_high", "40",
+            "--o", "../relion/run", "--auto_refine", "--split_random_halves",
+            "--i", "particles.star", "--ref", "../start40.mrc", "--ini_high", "40",
             "--firstiter_cc", "--dont_combine_weights_via_disc", "--pool", "30", "--pad", "2",
             "--ctf", "--particle_diameter", str(diameter), "--flatten_solvent", "--zero_mask",
             "--oversampling", "1", "--healpix_order", "2", "--auto_local_healpix_order", "4",
@@ -106,7 +107,7 @@ def main() -> None:
     if not args.skip_relion:
         shutil.rmtree(work / "relion", ignore_errors=True)
         (work / "relion").mkdir()
-        wall, rss = run_measured(relion_command(args.diameter), work)
+        wall, rss = run_measured(relion_command(args.diameter), work / "sim")
         rows.append(summarise("RELION 3.1 auto-refine", wall, rss, work / "relion" / "run_data.star",
                               work / "relion" / "run_class001.mrc", truth, volume, pixel,
                               relion_resolution(work / "relion" / "run_model.star")))

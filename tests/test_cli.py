@@ -32,7 +32,8 @@ def test_console_script_entry_point_runs():
 
 def test_demo_writes_dataset_and_gallery(tmp_path, cftr_map):
     out = tmp_path / "demo"
-    assert cli(["demo", "--out", str(out), "--n", "20", "--snr", "0.1", "--seed", "5"]) == 0
+    assert cli(["demo", "--out", str(out), "--n", "20", "--snr", "0.1", "--seed", "5",
+                "--no-refine"]) == 0
     particles = read_particles(out / "particles.star")
     assert len(particles) == 20
     stack = mrcfile.read(out / "particles.mrcs")
@@ -105,3 +106,14 @@ def test_tilt_range_outside_90_is_refused(tmp_path, phantom_48, capsys):
     assert cli(["simulate", "subtomo", "--map", str(tmp_path / "m.mrc"), "--out",
                 str(tmp_path / "o"), "--tilt-range=-100,60"]) == 2
     assert "tilt range" in capsys.readouterr().err
+
+
+def test_demo_refines_and_evaluates(tmp_path, capsys):
+    out = tmp_path / "demo"
+    argv = ["demo", "--out", str(out), "--n", "300", "--snr", "0.2", "--max-iter", "2"]
+    assert cli(argv) == 0
+    evaluation = json.loads((out / "refine" / "evaluation.json").read_text())
+    assert evaluation["n_particles"] == 300
+    assert evaluation["median_angular_error_deg"] < 20           # far better than random (~126°)
+    assert "median angular error" in capsys.readouterr().out
+    assert cli(argv) == 0                                        # the demo can be run again

@@ -401,3 +401,22 @@ def test_relion_reads_written_particles(relion31, tmp_path):
                              "rlnImagePixelSize", "rlnVoltage"], capture_output=True,
                             text=True, check=True, timeout=60).stdout.split()
     assert [float(x) for x in optics] == [1.77, 300.0, 1.77, 200.0]
+
+
+def test_names_relative_to_the_working_directory_are_found(tmp_path, monkeypatch):
+    """RELION writes run_data.star in a job folder with names relative to the project."""
+    from cryoalign.io.mrc import write_stack
+    from cryoalign.io.relion import load_particle_images, read_particles
+    stack = np.arange(2 * 16 * 16, dtype=np.float32).reshape(2, 16, 16)
+    (tmp_path / "Extract").mkdir()
+    (tmp_path / "Refine3D").mkdir()
+    write_stack(tmp_path / "Extract" / "parts.mrcs", stack, 2.0)
+    (tmp_path / "Refine3D" / "run_data.star").write_text(
+        "# version 30001\n\ndata_optics\n\nloop_\n_rlnOpticsGroup #1\n_rlnImagePixelSize #2\n"
+        "_rlnImageSize #3\n_rlnImageDimensionality #4\n_rlnVoltage #5\n"
+        "_rlnSphericalAberration #6\n_rlnAmplitudeContrast #7\n1 2.0 16 2 300 2.7 0.1\n\n"
+        "# version 30001\n\ndata_particles\n\nloop_\n_rlnImageName #1\n_rlnOpticsGroup #2\n"
+        "000002@Extract/parts.mrcs 1\n000001@Extract/parts.mrcs 1\n")
+    monkeypatch.chdir(tmp_path)
+    p = read_particles(tmp_path / "Refine3D" / "run_data.star")
+    np.testing.assert_array_equal(load_particle_images(p, np.array([0, 1])), stack[::-1])

@@ -43,3 +43,22 @@ def save_figure(fig, path: Path) -> None:
 def sibling(path: Path, suffix: str) -> Path:
     """``map.mrc`` + ``_half1.mrc`` -> ``map_half1.mrc`` (same folder, stem kept)."""
     return path.with_name(path.stem + suffix)
+
+
+class ProgressBars:
+    """A ``(label, total) -> update`` factory for the refinement loop: one tqdm bar at a
+    time on stderr (hidden when stderr is not a terminal)."""
+
+    def __init__(self) -> None:
+        self._bar = None
+
+    def __call__(self, label: str, total: int):
+        from tqdm import tqdm
+        self.close()
+        self._bar = tqdm(total=total, desc=label, unit="particle", disable=None, leave=False)
+        return self._bar.update
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

@@ -1,4 +1,4 @@
-"""Simulate a small dataset from the shipped CFTR phantom, reconstruct it from its true poses.
+"""Simulate a small dataset from the shipped CFTR phantom, refine it, compare with the truth.
 Example usage:
   cryoalign demo                      # writes ./cryoalign-demo/
   cryoalign demo --out /tmp/demo --n 500 --snr 0.05
@@ -7,7 +7,10 @@ Writes particles.mrcs, particles.star (true poses, RELION 3.1), simulation.json,
 phantom map (truth.mrc), gallery.png (noise-free projections above their noisy
 particles), the reconstruction from the true poses (reconstruction.mrc and its half
 maps: the oracle any pose estimate is measured against) and fsc.csv / fsc.png (half-map
-FSC and FSC against the truth). Until refinement lands, this is the package's main job.
+FSC and FSC against the truth), then refines the particles from the truth low-passed
+to 40 Å (start40.mrc; run folder refine/, as `cryoalign refine` writes it) and evaluates
+the refined poses and map against the truth (refine/evaluation.json). --no-refine stops
+after the true-pose reconstruction.
 """
 
 from __future__ import annotations
@@ -24,6 +27,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=int, default=1000, help="number of particles (1000)")
     parser.add_argument("--snr", type=float, default=0.1, help="signal-to-noise ratio (0.1)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    parser.add_argument("--max-iter", type=int, default=6, help="refinement iterations at most (6)")
+    parser.add_argument("--threads", type=int, default=2, help="insertion threads (2)")
+    parser.add_argument("--no-refine", action="store_true",
+                        help="stop after the reconstruction from the true poses")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -68,7 +75,47 @@ def main(args: argparse.Namespace) -> int:
     print(f"  true-pose reconstruction: FSC vs truth 0.5 at "
           f"{curves['map vs truth'].resolution_angstrom(0.5):.1f} Å, half maps 0.143 at "
           f"{result.half_fsc.resolution_angstrom(0.143):.1f} Å")
-    for name in ("particles.star", "particles.mrcs", "simulation.json", "truth.mrc", "gallery.png",
-                 "reconstruction.mrc", "fsc.csv", "fsc.png"):
+    names = ["particles.star", "particles.mrcs", "simulation.json", "truth.mrc", "gallery.png",
+             "reconstruction.mrc", "fsc.csv", "fsc.png"]
+    if not args.no_refine:
+        names += refine_and_evaluate(args, volume, pixel, particles)
+    for name in names:
         print(f"  {args.out / name}")
     return 0
+
+
+def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -> list[str]:
+    """Refine the demo particles from the 40-Å-filtered truth; print and save the errors."""
+    from cryoalign.cli.common import ProgressBars
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.io.mrc import read_map, write_map
+    from cryoalign.io.relion import read_particles
+    from cryoalign.io.rundir import write_json
+    from cryoalign.refine.config import RefineConfig
+    from cryoalign.refine.driver import run_refinement
+    from cryoalign.validate.fsc import fsc
+    from cryoalign.validate.poses import evaluate_poses
+
+    import shutil
+
+    write_map(args.out / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
+    run = args.out / "refine"
+    if (run / "run.json").exists():
+        print(f"  replacing the previous demo refinement in {run}")
+        shutil.rmtree(run)
+    bars = ProgressBars()
+    state = run_refinement(args.out / "particles.star", args.out / "start40.mrc", run,
+                           RefineConfig(max_iter=args.max_iter, seed=args.seed, threads=args.threads),
+                           progress=bars)
+    bars.close()
+    summary = evaluate_poses(read_particles(run / "particles.star"), truth).summary()
+    summary["fsc_truth_0.5_angstrom"] = fsc(read_map(run / "map.mrc")[0], volume, pixel).resolution_angstrom(0.5)
+    summary["half_map_fsc_0.143_angstrom"] = state.resolution_angstrom
+    write_json(run / "evaluation.json", summary)
+    print(f"  refinement ({state.iteration} iterations): median angular error "
+          f"{summary['median_angular_error_deg']:.2f}° (90th percentile "
+          f"{summary['p90_angular_error_deg']:.2f}°), median origin error "
+          f"{summary['median_shift_error_angstrom']:.2f} Å, FSC vs truth 0.5 at "
+          f"{summary['fsc_truth_0.5_angstrom']:.1f} Å, half maps 0.143 at "
+          f"{state.resolution_angstrom:.1f} Å")
+    return ["start40.mrc", "refine/map.mrc", "refine/particles.star", "refine/evaluation.json"]

@@ -53,8 +53,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    from cryoalign.cli.common import ProgressBars
     from cryoalign.refine.config import RefineConfig
     from cryoalign.refine.driver import run_refinement
 
@@ -64,18 +63,9 @@ def main(args: argparse.Namespace) -> int:
                           shift_step_px=args.shift_step, global_iterations=args.global_iterations,
                           top_k=args.top_k, apply_ctf=args.ctf, threads=args.threads,
                           chunk_size=args.chunk_size)
-    bars = []
-
-    def progress(label: str, total: int):
-        if bars:
-            bars.pop().close()
-        bar = tqdm(total=total, desc=label, unit="particle", disable=None, leave=False)
-        bars.append(bar)
-        return bar.update
-
-    state = run_refinement(args.particles, args.reference, args.out, config, args.resume, progress)
-    for bar in bars:
-        bar.close()
+    bars = ProgressBars()
+    state = run_refinement(args.particles, args.reference, args.out, config, args.resume, bars)
+    bars.close()
     print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
           f"{state.resolution_angstrom:.2f} Å; map in {args.out / 'map.mrc'}")
     return 0

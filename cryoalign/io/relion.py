@@ -398,9 +398,15 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
 
 def resolve_image_path(particles: ParticleSet, i: int) -> tuple[str, int | None]:
     """``(absolute file, zero-based image index)`` of particle ``i``; index None for a
-    whole-file particle (a 3D subtomogram or a single-image file)."""
+    whole-file particle (a 3D subtomogram or a single-image file).
+
+    Names are resolved against the STAR file's folder; a name found only against the
+    working directory (RELION's convention: paths relative to the project folder, as in
+    ``Refine3D/job010/run_data.star``) is taken from there."""
     index, rel = split_image_name(particles.image_names[i])
     full = os.path.normpath(os.path.join(os.path.abspath(particles.root), _file_part(rel)))
+    if not os.path.exists(full) and os.path.exists(_file_part(rel)):
+        full = os.path.abspath(_file_part(rel))
     return full, None if index is None else index - 1
 
 

@@ -36,7 +36,7 @@ class RefineConfig:
     top_k: int = 3
     resolution_margin_shells: int = 4
     converge_resolution_fraction: float = 0.01
-    converge_change_deg: float = 0.5
+    converge_change_deg: float = 1.0
     apply_ctf: bool = True
     chunk_size: int = 128
     threads: int = 1
