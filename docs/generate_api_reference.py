@@ -167,11 +167,10 @@ def render() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    out = Path(argv[0]) if argv else DEFAULT_OUTPUT
-    out.write_text(render(), encoding="utf-8")
-    print(out)
-    return 0
+    """Write the page (to ``argv[0]`` if given)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from generated import write_generated
+    return write_generated(render, DEFAULT_OUTPUT, argv)
 
 
 if __name__ == "__main__":

@@ -116,11 +116,17 @@ def write_map(path: PathLike, volume: np.ndarray, voxel_size_angstrom: float) ->
     vol = np.asarray(volume)
     if vol.ndim != 3:
         raise InputError.at(path, "volume", "a 3D array", got=tuple(vol.shape))
+    _write_float32(path, vol, voxel_size_angstrom, stack=False)
+
+
+def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float,
+                   stack: bool) -> None:
+    """Atomically write ``array`` as float32 (mode 2), as an image stack or a volume."""
     v = _check_voxel(path, voxel_size_angstrom)
     with atomic_target(path) as tmp:
         with mrcfile.new(tmp, overwrite=True) as m:
-            m.set_data(np.ascontiguousarray(vol, dtype=np.float32))
-            m.set_volume()
+            m.set_data(np.ascontiguousarray(array, dtype=np.float32))
+            m.set_image_stack() if stack else m.set_volume()
             m.voxel_size = v
             m.update_header_stats()
 
@@ -137,13 +143,7 @@ def write_stack(path: PathLike, stack: np.ndarray, voxel_size_angstrom: float) -
     if arr.ndim != 3:
         raise InputError.at(path, "stack", "an (N, D, D) array (use write_map for 3D)",
                             got=tuple(arr.shape))
-    v = _check_voxel(path, voxel_size_angstrom)
-    with atomic_target(path) as tmp:
-        with mrcfile.new(tmp, overwrite=True) as m:
-            m.set_data(np.ascontiguousarray(arr, dtype=np.float32))
-            m.set_image_stack()
-            m.voxel_size = v
-            m.update_header_stats()
+    _write_float32(path, arr, voxel_size_angstrom, stack=True)
 
 
 class MrcStack:

@@ -17,7 +17,8 @@ from cryoalign.fourier.transforms import irfft_centered, phase_shift
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.optics.noise import add_noise_at_snr, noise_sigma_for_snr
-from cryoalign.simulate.poses import random_ctf, random_euler_deg, random_origins_angstrom
+from cryoalign.simulate.poses import (check_dataset_size_and_snr, random_ctf, random_euler_deg,
+                                      random_origins_angstrom)
 from cryoalign.types import ParticleSet
 
 
@@ -38,10 +39,7 @@ class SPAConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.n_particles < 1:
-            raise ValueError(f"n_particles {self.n_particles}: expected >= 1")
-        if self.snr is not None and not (np.isfinite(self.snr) and self.snr > 0):
-            raise ValueError(f"snr {self.snr}: expected a positive number (or None for no noise)")
+        check_dataset_size_and_snr(self.n_particles, self.snr)
         if self.max_shift_px < 0:
             raise ValueError(f"max_shift_px {self.max_shift_px}: expected >= 0")
 

@@ -35,3 +35,11 @@ def random_ctf(n: int, rng: np.random.Generator, defocus_range_angstrom: tuple[f
     return CTFParams(**{**base.__dict__, "defocus_u_angstrom": mean + delta / 2,
                         "defocus_v_angstrom": mean - delta / 2,
                         "defocus_angle_deg": rng.uniform(0.0, 180.0, n)})
+
+
+def check_dataset_size_and_snr(n_particles: int, snr: float | None) -> None:
+    """Refuse a dataset of no particles or a non-positive SNR (``None``: no noise)."""
+    if n_particles < 1:
+        raise ValueError(f"n_particles {n_particles}: expected >= 1")
+    if snr is not None and not (np.isfinite(snr) and snr > 0):
+        raise ValueError(f"snr {snr}: expected a positive number (or None for no noise)")

@@ -19,7 +19,8 @@ from cryoalign.fourier.transforms import irfft_centered, phase_shift, rfft_cente
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.noise import noise_sigma_for_snr
 from cryoalign.optics.wedge import ctf_3d, wedge_mask
-from cryoalign.simulate.poses import random_ctf, random_euler_deg, random_origins_angstrom
+from cryoalign.simulate.poses import (check_dataset_size_and_snr, random_ctf, random_euler_deg,
+                                      random_origins_angstrom)
 from cryoalign.types import ParticleSet, TiltGeometry
 
 
@@ -41,10 +42,7 @@ class SubtomoConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.n_particles < 1:
-            raise ValueError(f"n_particles {self.n_particles}: expected >= 1")
-        if self.snr is not None and not (np.isfinite(self.snr) and self.snr > 0):
-            raise ValueError(f"snr {self.snr}: expected a positive number (or None for no noise)")
+        check_dataset_size_and_snr(self.n_particles, self.snr)
         if not self.tomograms:
             raise ValueError("tomograms: expected at least one tilt geometry")
 
