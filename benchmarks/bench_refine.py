@@ -43,7 +43,7 @@ from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
-from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 
 def relion_command(diameter: float) -> list[str]:
@@ -60,7 +60,7 @@ def relion_command(diameter: float) -> list[str]:
 
 
 def summarise(label, wall, rss, star, mapfile, truth, volume, pixel, half_res=None):
-    row = {"run": label, "wall_s": wall, "peak_rss_mib": rss}
+    row = {"run": label, "wall_s": wall, "cpu_s": LAST_CPU_SECONDS[0], "peak_rss_mib": rss}
     if star is not None:
         row.update(evaluate_poses(read_particles(star), truth).summary())
     row["fsc_truth_0.5_angstrom"] = fsc(mrcfile.read(mapfile), volume, pixel).resolution_angstrom(0.5)
@@ -76,6 +76,9 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="keep the runs here (default: temp)")
     ap.add_argument("--skip-relion", action="store_true")
     ap.add_argument("--refine-args", default="--threads 2", help="extra cryoalign refine options")
+    ap.add_argument("--relion-simulated", action="store_true",
+                    help="also refine particles made by relion_project (same poses, CTFs and "
+                         "noise sigma) with cryoalign")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_refine_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -104,6 +107,8 @@ def main() -> None:
     rows.append(summarise("cryoalign refine", wall, rss, work / "ours" / "particles.star",
                           work / "ours" / "map.mrc", truth, volume, pixel,
                           metrics[-1]["resolution_angstrom"]))
+    if args.relion_simulated:
+        rows.append(refine_relion_project_particles(work, cli, env, args, truth, volume, pixel))
     if not args.skip_relion:
         shutil.rmtree(work / "relion", ignore_errors=True)
         (work / "relion").mkdir()
@@ -113,16 +118,17 @@ def main() -> None:
                               relion_resolution(work / "relion" / "run_model.star")))
     print(f"# refinement benchmark: {args.n} particles, 64 px, 3 Å/px, SNR {args.snr}, "
           f"CTF 1-3 µm, origins ±3 px, start = truth low-passed to 40 Å; {os.cpu_count()} cores")
-    cols = ["wall_s", "peak_rss_mib", "median_angular_error_deg", "p90_angular_error_deg",
+    cols = ["wall_s", "cpu_s", "peak_rss_mib", "median_angular_error_deg", "p90_angular_error_deg",
             "fsc_truth_0.5_angstrom", "half_map_fsc_0.143_angstrom"]
-    print(f"{'run':<26}" + "".join(f"{c:>16}" for c in ["wall s", "peak MiB", "median err°",
+    print(f"{'run':<26}" + "".join(f"{c:>16}" for c in ["wall s", "CPU s", "peak MiB", "median err°",
                                                          "p90 err°", "FSC0.5 truth Å", "half 0.143 Å"]))
     for r in rows:
         print(f"{r['run']:<26}" + "".join(f"{r.get(c) if r.get(c) is not None else float('nan'):>16.2f}"
                                          for c in cols))
     ours = rows[1]
-    if len(rows) > 2:
-        print(f"speed-up cryoalign vs RELION (wall): {rows[2]['wall_s'] / ours['wall_s']:.2f}x")
+    relion = [r for r in rows if r["run"].startswith("RELION")]
+    if relion:
+        print(f"speed-up cryoalign vs RELION (wall): {relion[0]['wall_s'] / ours['wall_s']:.2f}x")
     scores = sum(h.get("scores_evaluated", 0) for h in metrics)
     estep = sum(h["estep_seconds"] for h in metrics)
     peak = gemm_gflops()
@@ -132,6 +138,26 @@ def main() -> None:
           f"of this machine's sgemm {peak:.1f} GFLOP/s")
     (work / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
     print(f"runs kept in {work}")
+
+
+def refine_relion_project_particles(work: Path, cli, env, args, truth, volume, pixel) -> dict:
+    """``relion_project --ang --ctf --add_noise`` on the same poses, CTFs and noise sigma,
+    then ``cryoalign refine`` straight from RELION's STAR file."""
+    sigma = json.loads((work / "sim" / "simulation.json").read_text())["noise_sigma"]
+    folder = work / "relion_sim"
+    folder.mkdir(exist_ok=True)
+    run_measured(["relion_project", "--i", "../truth.mrc", "--o", "proj", "--ang",
+                  "../sim/particles.star", "--ctf", "--add_noise", "--white_noise", f"{sigma:.6g}"],
+                 folder)
+    shutil.rmtree(work / "ours_relion_data", ignore_errors=True)
+    wall, rss = run_measured(cli + ["refine", "--particles", "relion_sim/proj.star", "--reference",
+                                    "start40.mrc", "--out", "ours_relion_data", "--diameter",
+                                    str(args.diameter)] + args.refine_args.split(), work, env)
+    metrics = json.loads((work / "ours_relion_data" / "metrics.json").read_text())["iterations"]
+    return summarise("cryoalign on relion_project", wall, rss,
+                     work / "ours_relion_data" / "particles.star",
+                     work / "ours_relion_data" / "map.mrc", truth, volume, pixel,
+                     metrics[-1]["resolution_angstrom"])
 
 
 def relion_resolution(model_star: Path) -> float | None:

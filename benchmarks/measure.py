@@ -12,15 +12,20 @@ import numpy as np
 
 
 def run_measured(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, float]:
-    """Run ``cmd``; return (wall seconds, peak RSS in MiB) of that child process."""
+    """Run ``cmd``; return (wall seconds, peak RSS in MiB) of that child process. Its CPU
+    seconds (user + system, children included) are kept in ``LAST_CPU_SECONDS``."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
+    LAST_CPU_SECONDS[0] = usage.ru_utime + usage.ru_stime
     if os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.read().decode()[-2000:]}")
     return wall, usage.ru_maxrss / 1024.0
+
+
+LAST_CPU_SECONDS = [0.0]
 
 
 def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5) -> float:

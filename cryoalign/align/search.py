@@ -75,12 +75,14 @@ def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_project
 
 def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
                  centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
-                 origin_offsets_px: np.ndarray) -> PoseEstimate:
+                 origin_offsets_px: np.ndarray, keep: int = 1) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
     The particle is re-centred on its current origin first, so the ``S`` offset phases
-    are shared by the chunk. Returns ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``.
+    are shared by the chunk. Returns the best pose, ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``;
+    with ``keep > 1`` the ``keep`` best (rotation, origin) pairs, best first, with a
+    candidate axis: ``(B, keep, 3, 3)``, ``(B, keep, 2)``, ``(B, keep)``.
     """
     b = len(centers)
     k = len(rotation_offsets)
@@ -89,7 +91,11 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     centred = ParticleTerms(terms.data * shift_phases(freqs, center_origins_px), terms.ctf2)
     scores = score_per_particle(centred, shift_phases(freqs, origin_offsets_px), refs)
     flat = scores.reshape(b, -1)
-    arg = np.argmax(flat, axis=1)
-    s, m = np.divmod(arg, k)
-    idx = np.arange(b)
-    return PoseEstimate(rotations[idx, m], center_origins_px + origin_offsets_px[s], flat[idx, arg])
+    order = np.argsort(-flat, axis=1, kind="stable")[:, :keep]
+    s, m = np.divmod(order, k)
+    idx = np.arange(b)[:, None]
+    est = PoseEstimate(rotations[idx, m], center_origins_px[:, None, :] + origin_offsets_px[s],
+                       np.take_along_axis(flat, order, 1))
+    if keep == 1:
+        return PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
+    return est

@@ -45,6 +45,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help=f"iterations that start with the global search ({d.global_iterations})")
     parser.add_argument("--top-k", type=int, default=d.top_k,
                         help=f"global candidates refined locally ({d.top_k})")
+    parser.add_argument("--marginal-poses", type=int, default=d.marginal_poses,
+                        help="poses per particle in the M-step, posterior-weighted "
+                             f"({d.marginal_poses}: best pose only)")
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
                         help="use the CTF (default: --ctf)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
@@ -61,7 +64,7 @@ def main(args: argparse.Namespace) -> int:
                           initial_lowpass_angstrom=args.ini_lowpass, global_step_deg=args.angular_step,
                           finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                           shift_step_px=args.shift_step, global_iterations=args.global_iterations,
-                          top_k=args.top_k, apply_ctf=args.ctf, threads=args.threads,
+                          top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf, threads=args.threads,
                           chunk_size=args.chunk_size)
     bars = ProgressBars()
     state = run_refinement(args.particles, args.reference, args.out, config, args.resume, bars)

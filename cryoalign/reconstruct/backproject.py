@@ -132,11 +132,15 @@ def slice_multiplicity(box_size: int) -> np.ndarray:
 
 
 def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
-                  ctf: np.ndarray | None, r_max: float = 0.5) -> None:
+                  ctf: np.ndarray | None, r_max: float = 0.5,
+                  particle_weights: np.ndarray | None = None) -> None:
     """Insert re-centred 2D rfft spectra ``(N, D, D//2 + 1)`` with CTFs ``(N, D, D//2 + 1)``
-    (``None``: no CTF) as central sections."""
+    (``None``: no CTF) as central sections; ``particle_weights`` ``(N,)`` scale each
+    particle's data and weight (posterior weights of a pose; default 1)."""
     d = acc.box_size
     mult = slice_multiplicity(d)[None]
+    if particle_weights is not None:
+        mult = mult * np.asarray(particle_weights, dtype=np.float64)[:, None]
     flat = spectra.reshape(len(spectra), -1)
     if ctf is None:
         data, weights = flat, np.broadcast_to(mult, flat.shape)

@@ -75,22 +75,36 @@ def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
     return (rng.permutation(np.arange(len(names)) % 2) + 1)[inverse]
 
 
+@dataclass(frozen=True)
+class WeightedPoses:
+    """``M`` candidate poses per particle with weights summing to 1: rotations
+    ``(N, M, 3, 3)``, RELION origins ``(N, M, 2)`` in pixels, weights ``(N, M)``."""
+
+    rotations: np.ndarray
+    origins_px: np.ndarray
+    weights: np.ndarray
+
+
 def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices: np.ndarray,
-                      config: ReconstructConfig, progress: Callable[[int], None] | None = None
-                      ) -> Accumulator:
-    """Insert the 2D particles ``indices`` with their poses, origins and CTFs."""
-    d = particles.box_size
+                      config: ReconstructConfig, progress: Callable[[int], None] | None = None,
+                      poses: WeightedPoses | None = None) -> Accumulator:
+    """Insert the 2D particles ``indices`` with their CTFs, at their STAR poses and origins
+    or, with ``poses`` (indexed like ``indices``), at each weighted candidate pose."""
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    if poses is None:
+        poses = WeightedPoses(euler_to_matrix(particles.euler_deg[indices])[:, None],
+                              particles.origins_angstrom[indices, None, :2] / pixel,
+                              np.ones((len(indices), 1)))
     acc = Accumulator.empty(d, config.pad, config.threads)
     for start in range(0, len(indices), config.chunk_size):
-        chunk = indices[start:start + config.chunk_size]
-        images = load_images(chunk)
-        spectra = rfft_centered(images.astype(np.float32), 2)
-        # the particle is the projection translated by -origin: translate back by +origin
-        origin_px = particles.origins_angstrom[chunk, :2] / particles.pixel_size_angstrom
-        spectra = phase_shift(spectra, origin_px)
-        ctf = (ctf_2d(particles.ctf.take(chunk), d, particles.pixel_size_angstrom)
-               if config.apply_ctf else None)
-        insert_images(acc, euler_to_matrix(particles.euler_deg[chunk]), spectra, ctf)
+        sl = slice(start, start + config.chunk_size)
+        chunk = indices[sl]
+        spectra = rfft_centered(load_images(chunk).astype(np.float32), 2)
+        ctf = ctf_2d(particles.ctf.take(chunk), d, pixel) if config.apply_ctf else None
+        for m in range(poses.weights.shape[1]):
+            # the particle is the projection translated by -origin: translate back by +origin
+            insert_images(acc, poses.rotations[sl, m], phase_shift(spectra, poses.origins_px[sl, m]),
+                          ctf, particle_weights=poses.weights[sl, m])
         if progress is not None:
             progress(len(chunk))
     return acc

@@ -37,6 +37,7 @@ class RefineConfig:
     resolution_margin_shells: int = 4
     converge_resolution_fraction: float = 0.01
     converge_change_deg: float = 1.0
+    marginal_poses: int = 1
     apply_ctf: bool = True
     chunk_size: int = 128
     threads: int = 1
@@ -52,6 +53,7 @@ class RefineConfig:
             "max_shift_px": self.max_shift_px >= 0,
             "shift_step_px": self.shift_step_px > 0,
             "top_k": self.top_k >= 1,
+            "marginal_poses": self.marginal_poses >= 1,
             "chunk_size": self.chunk_size >= 1,
             "threads": self.threads >= 1,
         }

@@ -16,13 +16,15 @@ from typing import Callable
 import numpy as np
 
 from cryoalign.align.scoring import frequency_set, particle_terms, ParticleTerms
-from cryoalign.align.search import global_search, local_search, project_set, shift_grid
+from cryoalign.align.search import (PoseEstimate, global_search, local_search, project_set,
+                                    shift_grid)
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.fourier.transforms import rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
 from cryoalign.optics.ctf import ctf_2d
+from cryoalign.reconstruct.pipeline import WeightedPoses
 from cryoalign.types import ParticleSet
 
 
@@ -97,6 +99,15 @@ class HalfResult:
     scores: np.ndarray
     scores_evaluated: float = 0.0
     gemm_flop: float = 0.0
+    candidates: WeightedPoses | None = None
+
+
+def posterior_weights(scores: np.ndarray) -> np.ndarray:
+    """Normalised weights ``exp(s^2/2)`` of candidate scores ``(B, M)`` (``s`` clipped at 0):
+    ``s^2/2`` is the Gaussian log-likelihood maximised over the unknown amplitude."""
+    ll = 0.5 * np.maximum(scores, 0.0) ** 2
+    w = np.exp(ll - ll.max(axis=1, keepdims=True))
+    return w / w.sum(axis=1, keepdims=True)
 
 
 def score_cost(n_particles: int, n_origins: int, n_orientations: int, n_coefficients: int
@@ -123,12 +134,14 @@ def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable
               transform: PaddedTransform, plan: SearchPlan, previous: HalfResult | None,
               inv_sigma2: np.ndarray, diameter_angstrom: float, apply_ctf: bool,
               chunk_size: int, rng: np.random.Generator,
-              progress: Callable[[int], None] | None = None) -> HalfResult:
+              progress: Callable[[int], None] | None = None, marginal_poses: int = 1) -> HalfResult:
     """Search poses for ``particles[indices]`` against one half's reference ``transform``.
 
     Each local lattice is turned by a random rotation of up to half its step (drawn from
     ``rng``, one per pass, as RELION perturbs its sampling every iteration), so poses are
-    not locked to the lattice of the previous iteration."""
+    not locked to the lattice of the previous iteration. With ``marginal_poses > 1`` the
+    last pass also keeps that many best poses with their posterior weights, for a
+    weighted M-step."""
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     disc = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=2)
     freqs = frequency_set(d, plan.radius_shells)
@@ -142,8 +155,11 @@ def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable
         raise ValueError("a local-only search needs previous poses")
     offsets = [(perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
                 shift_grid(p.shift_radius_px, p.shift_step_px)) for p in plan.local_passes]
-    out = HalfResult(np.empty((len(indices), 3, 3)), np.empty((len(indices), 2)),
-                     np.empty(len(indices)))
+    n = len(indices)
+    out = HalfResult(np.empty((n, 3, 3)), np.empty((n, 2)), np.empty(n))
+    if marginal_poses > 1:
+        out.candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
+                                       np.empty((n, marginal_poses, 2)), np.empty((n, marginal_poses)))
     for start in range(0, len(indices), chunk_size):
         sl = slice(start, start + chunk_size)
         chunk = indices[sl]
@@ -166,9 +182,19 @@ def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable
         else:
             rot, org, score = previous.rotations[sl], previous.origins_px[sl], previous.scores[sl]
             remaining = offsets
-        for rot_off, shift_off in remaining:
-            est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off)
+        for i, (rot_off, shift_off) in enumerate(remaining):
+            keep = marginal_poses if i == len(remaining) - 1 else 1
+            est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep)
+            if keep > 1:
+                out.candidates.rotations[sl] = est.rotations
+                out.candidates.origins_px[sl] = est.origins_px
+                out.candidates.weights[sl] = posterior_weights(est.scores)
+                est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
             rot, org, score = est.rotations, est.origins_px, est.scores
+        if marginal_poses > 1 and not remaining:       # no local pass left: the best pose only
+            out.candidates.rotations[sl] = rot[:, None]
+            out.candidates.origins_px[sl] = org[:, None]
+            out.candidates.weights[sl] = np.eye(marginal_poses)[0]
         out.rotations[sl], out.origins_px[sl], out.scores[sl] = rot, org, score
         p = len(freqs.flat_index)
         costs = [score_cost(len(chunk), len(sh), len(ro), p) for ro, sh in offsets]

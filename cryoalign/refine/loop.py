@@ -112,6 +112,7 @@ def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader
     t0 = time.perf_counter()
     rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
     evaluated = flop = 0.0
+    candidates = {}
     for h in (1, 2):
         idx = np.nonzero(state.subsets == h)[0]
         previous = None if it == 1 else HalfResult(rotations[idx], origins[idx], scores[idx])
@@ -119,15 +120,17 @@ def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader
         found = run_estep(particles, idx, load_images, prepare_transform(state.references[h - 1], config.pad),
                           plan, previous, state.inv_sigma2, config.diameter_angstrom,
                           config.apply_ctf, config.chunk_size,
-                          np.random.default_rng([config.seed, it, h]), bar)
+                          np.random.default_rng([config.seed, it, h]), bar,
+                          config.marginal_poses)
         rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
         evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
+        candidates[h] = found.candidates
     t1 = time.perf_counter()
     posed = with_poses(particles, replace(state, rotations=rotations, origins_px=origins))
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size)
-    halves = [accumulate_images(posed, load_images, np.nonzero(state.subsets == h)[0], rconf)
-              for h in (1, 2)]
+    halves = [accumulate_images(posed, load_images, np.nonzero(state.subsets == h)[0], rconf,
+                                poses=candidates[h]) for h in (1, 2)]
     mask = particle_mask(d, pixel, config)
     raw = [reconstruct_map(a) for a in halves]
     half_fsc = fsc(raw[0], raw[1], pixel, mask)
