@@ -59,3 +59,19 @@ def test_relion_reconstructs_cryoalign_particles(tmp_path, cftr_map):
     ours = mrcfile.read(tmp_path / "ours.mrc")
     assert two_thirds_nyquist_min(fsc(theirs, volume, pixel)) >= 0.9
     assert two_thirds_nyquist_min(fsc(theirs, ours, pixel)) >= 0.9
+
+
+@pytest.mark.slow
+def test_noisy_true_pose_resolution_within_10_percent_of_relion(tmp_path, cftr_map):
+    """5,000 particles, 64 px, SNR 0.05, CTF: FSC-vs-truth 0.5 of both reconstructions."""
+    volume, pixel = cftr_map
+    write_map(tmp_path / "map.mrc", volume, pixel)
+    assert cli(["simulate", "spa", "--map", str(tmp_path / "map.mrc"), "--out", str(tmp_path / "sim"),
+                "--n", "5000", "--snr", "0.05", "--seed", "2"]) == 0
+    run_relion(["relion_reconstruct", "--i", "particles.star", "--o", "relion.mrc", "--ctf"],
+               tmp_path / "sim")
+    assert cli(["reconstruct", "--particles", str(tmp_path / "sim" / "particles.star"),
+                "--out", str(tmp_path / "ours.mrc"), "--threads", "2"]) == 0
+    theirs = fsc(mrcfile.read(tmp_path / "sim" / "relion.mrc"), volume, pixel).resolution_angstrom(0.5)
+    ours = fsc(mrcfile.read(tmp_path / "ours.mrc"), volume, pixel).resolution_angstrom(0.5)
+    assert ours <= 1.1 * theirs, (ours, theirs)
