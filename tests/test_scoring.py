@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cryoalign.align.scoring import frequency_set, particle_terms, score_against_set, shift_phases
+from cryoalign.align.scoring import (frequency_set, particle_terms, reference_block,
+                                     score_against_set, shift_phases, shifted_particles)
 from cryoalign.align.search import global_search, local_search, project_set, shift_grid
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.fourier.transforms import rfft_centered
@@ -22,7 +23,9 @@ def test_gemm_score_equals_direct_sum(rng):
     inv = rng.uniform(0.5, 2, d // 2 + 1)
     refs = rng.standard_normal((5, f.points.shape[0])) + 1j * rng.standard_normal((5, f.points.shape[0]))
     origins = rng.uniform(-2, 2, (4, 2))
-    got = score_against_set(particle_terms(spectra, ctf, inv, f), shift_phases(f, origins), refs)
+    terms = particle_terms(spectra, ctf, inv, f)
+    got = score_against_set(terms, shifted_particles(terms, shift_phases(f, origins)),
+                            reference_block(refs)).transpose(1, 2, 0)            # (B, S, M)
     for b in range(3):
         x = spectra[b].ravel()[f.flat_index]
         c = ctf[b].ravel()[f.flat_index]
@@ -60,7 +63,7 @@ def test_global_search_recovers_on_grid_poses_and_origins(phantom_48):
     from cryoalign.optics.ctf import ctf_2d
     terms = particle_terms(rfft_centered(imgs, 2), ctf_2d(p.ctf, 48, 2.0), np.ones(25), f)
     t = prepare_transform(phantom_48)
-    est = global_search(terms, grid, project_set(t, grid, f), shift_grid(3.2, 1.0), f, top_k=3)
+    est = global_search(terms, grid, reference_block(project_set(t, grid, f)), shift_grid(3.2, 1.0), f, top_k=3)
     assert np.all(geodesic_distance_deg(est.rotations[:, 0], grid[pick]) < 1e-6)
     np.testing.assert_allclose(est.origins_px[:, 0], origins_px)
     assert np.all(np.diff(est.scores, axis=1) <= 0)                  # best first

@@ -11,7 +11,7 @@ reference amplitude scale is unknown: the numerator is the data term of the Gaus
 log-likelihood and dividing by the predicted image's norm makes the score invariant to the
 reference's scale (an initial map from another program need not match the particles'
 units). Both sums are shift-invariant, so every (particle x shift) row and every
-orientation column meet in one real GEMM over stacked ``[Re | Im]`` coefficients, plus a
+orientation column meet in one real GEMM over stacked ``(Re, Im)`` coefficients, plus a
 second, ``1/S`` smaller GEMM for the norms (``cryoalign`` ALGORITHMS §2.1).
 
 Only the half-plane coefficients with ``0 < |k| D <= r`` are used, each of which stands
@@ -64,8 +64,9 @@ def shift_phases(freqs: FrequencySet, origins_px: np.ndarray) -> np.ndarray:
 
 
 def stack_real(z: np.ndarray) -> np.ndarray:
-    """``[..., 2P]`` float32 ``[Re | Im]`` of complex ``[..., P]``."""
-    return np.concatenate([z.real, z.imag], axis=-1).astype(np.float32)
+    """``[..., 2P]`` float32 real view of complex ``[..., P]`` (``Re, Im`` interleaved, no
+    copy for contiguous complex64): ``stack_real(a) . stack_real(b) = Re(a . conj(b))``."""
+    return np.ascontiguousarray(z, dtype=np.complex64).view(np.float32)
 
 
 @dataclass(frozen=True)
@@ -93,16 +94,41 @@ def particle_terms(spectra: np.ndarray, ctf: np.ndarray | None, inv_sigma2: np.n
     return ParticleTerms((c * x * w).astype(np.complex64), (c * c * w).astype(np.float32))
 
 
-def score_against_set(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray
-                      ) -> np.ndarray:
-    """Scores ``(B, S, M)`` of ``B`` particles x ``S`` origins against ``M`` shared
-    reference projections ``(M, P)`` (complex): two GEMMs."""
+@dataclass(frozen=True)
+class ReferenceBlock:
+    """Shared reference projections in GEMM form: ``stacked`` ``(M, 2P)`` float32
+    ``[Re | Im]`` and ``power`` ``(M, P)`` float32 ``|Y|^2`` (built once per iteration)."""
+
+    stacked: np.ndarray
+    power: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.stacked)
+
+    def slice(self, sl: slice) -> "ReferenceBlock":
+        return ReferenceBlock(self.stacked[sl], self.power[sl])
+
+
+def reference_block(projections: np.ndarray) -> ReferenceBlock:
+    """GEMM-ready form of ``(M, P)`` complex reference projections."""
+    return ReferenceBlock(stack_real(projections), (np.abs(projections) ** 2).astype(np.float32))
+
+
+def shifted_particles(terms: ParticleTerms, phases: np.ndarray) -> np.ndarray:
+    """``(B * S, 2P)`` float32 rows of every particle re-centred at every trial origin."""
     b, p = terms.data.shape
-    s = len(phases)
-    shifted = stack_real((terms.data[:, None, :] * phases[None]).reshape(b * s, p))
-    cross = shifted @ stack_real(references).T                        # (B*S, M)
-    norms = terms.ctf2 @ (np.abs(references) ** 2).astype(np.float32).T  # (B, M)
-    return cross.reshape(b, s, -1) / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
+    return stack_real((terms.data[:, None, :] * phases[None]).reshape(b * len(phases), p))
+
+
+def score_against_set(terms: ParticleTerms, shifted: np.ndarray, references: ReferenceBlock
+                      ) -> np.ndarray:
+    """Scores of ``B`` particles x ``S`` origins (``shifted`` from
+    :func:`shifted_particles`) against ``M`` shared references: two GEMMs. The result is
+    orientation-major, ``(M, B, S)``, so reductions over origins run on contiguous memory."""
+    b = len(terms.data)
+    cross = references.stacked @ shifted.T                             # (M, B*S)
+    norms = references.power @ terms.ctf2.T                            # (M, B)
+    return cross.reshape(len(references), b, -1) / np.sqrt(np.maximum(norms, 1e-30))[:, :, None]
 
 
 def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray

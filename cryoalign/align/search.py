@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cryoalign.align.scoring import (FrequencySet, ParticleTerms, score_against_set,
-                                     score_per_particle, shift_phases)
+from cryoalign.align.scoring import (FrequencySet, ParticleTerms, ReferenceBlock,
+                                     score_against_set, score_per_particle, shift_phases,
+                                     shifted_particles)
 from cryoalign.fourier.slicing import PaddedTransform, sample_rotated
 
 
@@ -44,25 +45,27 @@ def project_set(transform: PaddedTransform, rotations: np.ndarray, freqs: Freque
     return sample_rotated(transform, rotations, freqs.points)
 
 
-def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_projections: np.ndarray,
+def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_projections: ReferenceBlock,
                   origins_px: np.ndarray, freqs: FrequencySet, top_k: int = 1,
                   block: int = 1024) -> PoseEstimate:
     """Exhaustive search over ``M`` shared orientations x ``S`` origins, keeping the
     ``top_k`` best orientations per particle (each with its best origin).
 
-    ``grid_projections`` ``(M, P)`` come from :func:`project_set` (once per iteration for
-    all particles); ``origins_px`` ``(S, 2)`` are the trial origins. Returns rotations
+    ``grid_projections`` are the grid's projections (:func:`project_set`) in GEMM form
+    (:func:`~cryoalign.align.scoring.reference_block`), made once per iteration for all
+    particles; ``origins_px`` ``(S, 2)`` are the trial origins. Returns rotations
     ``(B, K, 3, 3)``, origins ``(B, K, 2)`` and scores ``(B, K)``, best first.
     """
-    phases = shift_phases(freqs, origins_px)
+    shifted = shifted_particles(terms, shift_phases(freqs, origins_px))
     b = len(terms.data)
     best = np.full((b, top_k), -np.inf)
     best_m = np.zeros((b, top_k), dtype=np.int64)
     best_s = np.zeros((b, top_k), dtype=np.int64)
     for start in range(0, len(grid_projections), block):
-        scores = score_against_set(terms, phases, grid_projections[start:start + block])
-        s_arg = np.argmax(scores, axis=1)                               # (B, Mb)
-        value = np.take_along_axis(scores, s_arg[:, None], axis=1)[:, 0]
+        scores = score_against_set(terms, shifted, grid_projections.slice(slice(start, start + block)))
+        arg = np.argmax(scores, axis=2)                                 # (Mb, B)
+        value = np.take_along_axis(scores, arg[..., None], axis=2)[..., 0].T
+        s_arg = arg.T                                                   # (B, Mb)
         cand = np.concatenate([best, value], axis=1)
         cand_m = np.concatenate([best_m, start + np.arange(value.shape[1])[None].repeat(b, 0)], axis=1)
         cand_s = np.concatenate([best_s, s_arg], axis=1)

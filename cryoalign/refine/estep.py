@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from cryoalign.align.scoring import frequency_set, particle_terms, ParticleTerms
+from cryoalign.align.scoring import ParticleTerms, frequency_set, particle_terms, reference_block
 from cryoalign.align.search import (PoseEstimate, global_search, local_search, project_set,
                                     shift_grid)
 from cryoalign.fourier.filters import soft_sphere_mask
@@ -149,7 +149,7 @@ def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable
     if plan.global_order is not None:
         gfreqs = frequency_set(d, plan.global_radius_shells)
         grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
-        grid = (gfreqs, grid_rot, project_set(transform, grid_rot, gfreqs),
+        grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs)),
                 shift_grid(plan.global_max_shift_px, plan.global_shift_step_px))
     elif previous is None:
         raise ValueError("a local-only search needs previous poses")
