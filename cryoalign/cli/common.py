@@ -20,14 +20,14 @@ def add_density_args(parser: argparse.ArgumentParser) -> None:
 
 def load_density(args: argparse.Namespace):
     """The map ``(D, D, D)`` float32, its pixel size (Å) and a description of its source."""
-    from cryoalign.density.atomic import density_from_model
-    from cryoalign.io.mrc import read_map
-
     if args.model is not None:
+        from cryoalign.density.atomic import density_from_model
+
         if args.angpix is None:
             raise ValueError("--model needs --angpix (pixel size in Å)")
         volume = density_from_model(args.model, args.box, args.angpix)
         return volume, args.angpix, f"model {args.model} ({args.box} px, {args.angpix} Å/px)"
+    from cryoalign.io.mrc import read_map
     volume, voxel = read_map(args.map)
     pixel = args.angpix if args.angpix is not None else voxel
     if not pixel > 0:
