@@ -42,24 +42,33 @@ class FrequencySet:
     radius_shells: float
 
 
-def frequency_set(box_size: int, radius_shells: float) -> FrequencySet:
-    """Half-plane coefficients with ``0 < |k| D <= radius_shells``, without Hermitian
-    duplicates (on the ``k_x = 0`` column only ``k_y > 0`` is kept)."""
-    ky, kx = rfft_frequencies((box_size, box_size))
-    r = np.sqrt(kx ** 2 + ky ** 2) * box_size
-    keep = ((r > 0) & (r <= radius_shells) & ((kx > 0) | (ky > 0))
-            & (np.abs(ky) < 0.5) & (kx < 0.5))
+def frequency_set(box_size: int, radius_shells: float, ndim: int = 2) -> FrequencySet:
+    """Half-space rfft coefficients of a ``D^ndim`` box with ``0 < |k| D <= radius_shells``,
+    without Hermitian duplicates (on the ``k_x = 0`` plane only the half with the first
+    non-zero of ``k_y`` (, ``k_z``) positive is kept) and without Nyquist planes.
+    ``points`` are ``(kx, ky, kz)`` (``kz = 0`` for images: the central section)."""
+    grids = rfft_frequencies((box_size,) * ndim)[::-1]           # (kx, ky[, kz])
+    kx = grids[0]
+    r = np.sqrt(sum(g ** 2 for g in grids)) * box_size
+    mirror_free = kx > 0
+    rest = np.ones(kx.shape, dtype=bool)
+    for g in grids[1:]:                                           # kx = 0: first non-zero of ky, kz > 0
+        mirror_free |= (kx == 0) & rest & (g > 0)
+        rest &= g == 0
+    keep = (r > 0) & (r <= radius_shells) & mirror_free & np.all([np.abs(g) < 0.5 for g in grids], axis=0)
     flat = np.flatnonzero(keep)
-    pts = np.stack([kx.ravel()[flat], ky.ravel()[flat], np.zeros(flat.size)], axis=1)
+    pts = np.zeros((flat.size, 3))
+    for axis, g in enumerate(grids):
+        pts[:, axis] = g.ravel()[flat]
     return FrequencySet(flat, pts, np.rint(r.ravel()[flat]).astype(np.int64), box_size,
                         float(radius_shells))
 
 
 def shift_phases(freqs: FrequencySet, origins_px: np.ndarray) -> np.ndarray:
     """``(S, P)`` complex64 factors ``exp(-2 pi i k . o_s)`` that re-centre a particle whose
-    RELION origin is ``o_s`` (pixels, ``(S, 2)`` as ``(x, y)``)."""
+    RELION origin is ``o_s`` (pixels, ``(S, 2)`` as ``(x, y)`` or ``(S, 3)`` with ``z``)."""
     o = np.asarray(origins_px, dtype=np.float64)
-    phase = o[:, :1] * freqs.points[None, :, 0] + o[:, 1:2] * freqs.points[None, :, 1]
+    phase = o @ freqs.points[:, :o.shape[1]].T
     return np.exp(-2j * np.pi * phase).astype(np.complex64)
 
 
@@ -82,16 +91,20 @@ class ParticleTerms:
 
 
 def particle_terms(spectra: np.ndarray, ctf: np.ndarray | None, inv_sigma2: np.ndarray,
-                   freqs: FrequencySet) -> ParticleTerms:
-    """Score factors from rfft spectra ``(B, D, D//2+1)``, CTFs on the same grid (or None)
-    and ``1/sigma^2`` per shell (indexed by shell number)."""
+                   freqs: FrequencySet, norm_weights: np.ndarray | None = None) -> ParticleTerms:
+    """Score factors from rfft spectra ``(B, *grid)``, data weights on the same grid (CTF,
+    wedge or 3D CTF; None: 1) and ``1/sigma^2`` per shell (indexed by shell number).
+
+    The norm term uses the squared data weights (the predicted particle's energy over
+    the measured region: wedge-aware for subtomograms) unless ``norm_weights`` are given
+    (e.g. ones, for a plain, unconstrained cross-correlation)."""
     b = len(spectra)
     x = spectra.reshape(b, -1)[:, freqs.flat_index]
     w = inv_sigma2[freqs.shell][None].astype(np.float32)
-    if ctf is None:
-        return ParticleTerms((x * w).astype(np.complex64), np.broadcast_to(w, x.shape).astype(np.float32))
-    c = ctf.reshape(b, -1)[:, freqs.flat_index]
-    return ParticleTerms((c * x * w).astype(np.complex64), (c * c * w).astype(np.float32))
+    c = np.ones((1, x.shape[1]), np.float32) if ctf is None else ctf.reshape(b, -1)[:, freqs.flat_index]
+    c2 = c * c if norm_weights is None else norm_weights.reshape(len(norm_weights), -1)[:, freqs.flat_index]
+    return ParticleTerms((c * x * w).astype(np.complex64),
+                         np.broadcast_to(c2 * w, x.shape).astype(np.float32))
 
 
 @dataclass(frozen=True)

@@ -28,15 +28,15 @@ class PoseEstimate:
     scores: np.ndarray
 
 
-def shift_grid(max_shift_px: float, step_px: float) -> np.ndarray:
-    """``(S, 2)`` origins on a square lattice of ``step_px`` inside a disc of ``max_shift_px``
-    (the centre first)."""
+def shift_grid(max_shift_px: float, step_px: float, ndim: int = 2) -> np.ndarray:
+    """``(S, ndim)`` origins ``(x, y[, z])`` on a lattice of ``step_px`` inside a disc (ball)
+    of ``max_shift_px`` (the centre first)."""
     n = int(np.floor(max_shift_px / step_px + 1e-9))
     g = np.arange(-n, n + 1) * step_px
-    x, y = np.meshgrid(g, g, indexing="xy")
-    pts = np.stack([x.ravel(), y.ravel()], axis=1)
-    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= max_shift_px + 1e-9]
-    return pts[np.argsort(np.hypot(pts[:, 0], pts[:, 1]), kind="stable")]
+    pts = np.stack([a.ravel() for a in np.meshgrid(*([g] * ndim), indexing="ij")], axis=1)[:, ::-1]
+    radius = np.linalg.norm(pts, axis=1)
+    pts = pts[radius <= max_shift_px + 1e-9]
+    return pts[np.argsort(np.linalg.norm(pts, axis=1), kind="stable")]
 
 
 def project_set(transform: PaddedTransform, rotations: np.ndarray, freqs: FrequencySet

@@ -51,3 +51,12 @@ def phase_shift(spectrum: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
         shape[1 + axis] = k.size
         phase = phase * np.exp(-2j * np.pi * shift_px[:, coord, None] * k).astype(dtype).reshape(shape)
     return spectrum * phase
+
+
+def centered_full_to_rfft(weights: np.ndarray, ndim: int = 3) -> np.ndarray:
+    """A real, centrosymmetric Fourier weight stored as a full, ``fftshift``-ed box (zero
+    frequency at ``D//2``: RELION's ``rlnCtfImage`` layout) on the rfft grid
+    ``(..., D, D, D//2 + 1)`` in FFT order."""
+    axes = tuple(range(-ndim, 0))
+    d = weights.shape[-1]
+    return np.fft.ifftshift(weights, axes=axes)[..., : d // 2 + 1]

@@ -404,10 +404,15 @@ def resolve_image_path(particles: ParticleSet, i: int) -> tuple[str, int | None]
     working directory (RELION's convention: paths relative to the project folder, as in
     ``Refine3D/job010/run_data.star``) is taken from there."""
     index, rel = split_image_name(particles.image_names[i])
-    full = os.path.normpath(os.path.join(os.path.abspath(particles.root), _file_part(rel)))
-    if not os.path.exists(full) and os.path.exists(_file_part(rel)):
-        full = os.path.abspath(_file_part(rel))
-    return full, None if index is None else index - 1
+    return _resolve(particles.root, rel), None if index is None else index - 1
+
+
+def _resolve(root: str, name: str) -> str:
+    """A file name from a STAR file: against its folder, else (RELION) the working folder."""
+    full = os.path.normpath(os.path.join(os.path.abspath(root), _file_part(name)))
+    if not os.path.exists(full) and os.path.exists(_file_part(name)):
+        full = os.path.abspath(_file_part(name))
+    return full
 
 
 def _check_header(f: str, particles: ParticleSet, shape: tuple, voxel: float) -> None:
@@ -457,3 +462,24 @@ def load_particle_images(particles: ParticleSet, indices) -> np.ndarray:
                                     where=f"particle {j}")
             out[[pos for pos, _, _ in items]] = read_from_stack(s, ks)
     return out
+
+
+def load_fourier_weights(particles: ParticleSet, indices) -> np.ndarray:
+    """The ``rlnCtfImage`` Fourier weights (wedge or 3D CTF, full box with zero frequency at
+    ``D//2``) of 3D particles ``indices`` on the rfft grid: float32 ``(n, D, D, D//2 + 1)``.
+    A file shared by many particles (one wedge per tomogram) is read once."""
+    from cryoalign.fourier.transforms import centered_full_to_rfft
+    if particles.ctf_image_names is None:
+        raise InputError(f"{particles.root}: column rlnCtfImage: expected a Fourier weight "
+                         "volume per subtomogram")
+    cache: dict[str, np.ndarray] = {}
+    out = []
+    for i in np.asarray(indices):
+        name = particles.ctf_image_names[i]
+        if name not in cache:
+            path = _resolve(particles.root, name)
+            volume, voxel = read_map(path)
+            _check_header(path, particles, volume.shape, voxel)
+            cache[name] = centered_full_to_rfft(volume).astype(np.float32)
+        out.append(cache[name])
+    return np.stack(out)

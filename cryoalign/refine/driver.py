@@ -19,17 +19,20 @@ from cryoalign import __version__
 from cryoalign.io.errors import InputError
 from cryoalign.io.fsc_table import write_fsc_csv
 from cryoalign.io.mrc import read_map, write_map
-from cryoalign.io.relion import load_particle_images, read_particles, write_particles
+from cryoalign.io.relion import (load_fourier_weights, load_particle_images, read_particles,
+                                 write_particles)
 from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_json
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.loop import RefineState, converged, initial_state, iterate, with_poses
+from cryoalign.refine.models import SingleParticleModel, SubtomogramModel
 
 
-def _check_inputs(particles_star: Path, reference_path: Path):
+def _check_inputs(particles_star: Path, reference_path: Path, dimensionality: int):
     particles = read_particles(particles_star)
-    if particles.dimensionality != 2:
+    if particles.dimensionality != dimensionality:
+        other = "`cryoalign sta`" if particles.dimensionality == 3 else "`cryoalign refine`"
         raise InputError(f"{particles_star}: rlnImageDimensionality {particles.dimensionality}: "
-                         "expected 2 (subtomograms are for `cryoalign sta`)")
+                         f"expected {dimensionality} (these particles are for {other})")
     reference, voxel = read_map(reference_path)
     if reference.shape[0] != particles.box_size:
         raise InputError(f"{reference_path}: box {reference.shape[0]} px: expected the particles' "
@@ -61,29 +64,46 @@ def _plots(run: RunDirectory, state: RefineState, maps) -> None:
     progress_figure(state.history).savefig(run.path / "pose_change.png", dpi=150)
 
 
+def data_model(particles, config: RefineConfig, wedge_aware: bool = True):
+    """The data model of the particles: 2D images with CTFs, or subtomograms with their
+    ``rlnCtfImage`` Fourier weights (:mod:`cryoalign.refine.models`)."""
+    load = lambda idx: load_particle_images(particles, idx)          # noqa: E731
+    if particles.dimensionality == 3:
+        if particles.ctf_image_names is None:
+            raise InputError(f"{particles.root}: column rlnCtfImage: expected each subtomogram's "
+                             "Fourier weight (missing wedge) volume")
+        return SubtomogramModel(particles, load, lambda idx: load_fourier_weights(particles, idx),
+                                config.diameter_angstrom, wedge_aware)
+    return SingleParticleModel(particles, load, config.diameter_angstrom, config.apply_ctf)
+
+
 def run_refinement(particles_star: str | Path, reference_path: str | Path, out_dir: str | Path,
-                   config: RefineConfig, resume: bool = False, progress=None) -> RefineState:
-    """Refine until converged (or ``config.max_iter``); return the final state."""
+                   config: RefineConfig, resume: bool = False, progress=None,
+                   dimensionality: int = 2, wedge_aware: bool = True) -> RefineState:
+    """Refine until converged (or ``config.max_iter``); return the final state.
+
+    ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
+    switches to the plain correlation, for comparison)."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
-    particles, reference = _check_inputs(particles_star, reference_path)
+    particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
     run = RunDirectory(out_dir)
     identity = {"inputs": {"particles": file_identity(particles_star),
                            "reference": file_identity(reference_path)},
-                "config": config.to_dict(), "seed": config.seed,
+                "config": dict(config.to_dict(), wedge_aware=wedge_aware), "seed": config.seed,
                 "cryoalign_version": __version__, "command": sys.argv}
     done = run.start(identity, resume)
-    load = lambda idx: load_particle_images(particles, idx)          # noqa: E731
+    model = data_model(particles, config, wedge_aware)
     pixel = particles.pixel_size_angstrom
     if done:
         state = load_state(run.iteration_dir(done) / "state.npz")
         run.log(f"continuing after iteration {done}")
     else:
-        state = initial_state(particles, reference, load, config)
+        state = initial_state(model, reference, config)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {particles.box_size}, "
                 f"{pixel} Å/px, seed {config.seed}")
     while not converged(state, config):
         t = time.perf_counter()
-        state, maps = iterate(state, particles, load, config, progress)
+        state, maps = iterate(state, model, config, progress)
         run.commit_iteration(state.iteration,
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel))
         write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),

@@ -15,17 +15,14 @@ from typing import Callable
 
 import numpy as np
 
-from cryoalign.align.scoring import ParticleTerms, frequency_set, particle_terms, reference_block
+from cryoalign.align.scoring import (FrequencySet, ParticleTerms, frequency_set, particle_terms,
+                                     reference_block)
 from cryoalign.align.search import (PoseEstimate, global_search, local_search, project_set,
                                     shift_grid)
-from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.slicing import PaddedTransform
-from cryoalign.fourier.transforms import rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
-from cryoalign.optics.ctf import ctf_2d
 from cryoalign.reconstruct.pipeline import WeightedPoses
-from cryoalign.types import ParticleSet
 
 
 @dataclass(frozen=True)
@@ -125,56 +122,64 @@ def perturbation(rng: np.random.Generator, max_angle_deg: float) -> np.ndarray:
     return rotvec_to_matrix(axis * np.radians(rng.uniform(0.0, max_angle_deg)))
 
 
-def particle_spectra(images: np.ndarray, disc: np.ndarray) -> np.ndarray:
-    """rfft spectra of images multiplied by the soft particle disc."""
-    return rfft_centered((images * disc).astype(np.float32), 2)
+@dataclass(frozen=True)
+class PreparedChunk:
+    """Particles of a chunk ready for scoring: rfft spectra ``(B, *grid)``, the weights
+    that multiply the data (CTF, wedge or 3D CTF; ``None``: none) and, if different, the
+    weights of the reference-norm term (``None``: the squared data weights)."""
+
+    spectra: np.ndarray
+    weights: np.ndarray | None
+    norm_weights: np.ndarray | None = None
 
 
-def run_estep(particles: ParticleSet, indices: np.ndarray, load_images: Callable[[np.ndarray], np.ndarray],
-              transform: PaddedTransform, plan: SearchPlan, previous: HalfResult | None,
-              inv_sigma2: np.ndarray, diameter_angstrom: float, apply_ctf: bool,
-              chunk_size: int, rng: np.random.Generator,
-              progress: Callable[[int], None] | None = None, marginal_poses: int = 1) -> HalfResult:
-    """Search poses for ``particles[indices]`` against one half's reference ``transform``.
+def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_size: int,
+              indices: np.ndarray, transform: PaddedTransform, plan: SearchPlan,
+              previous: HalfResult | None, inv_sigma2: np.ndarray, chunk_size: int,
+              rng: np.random.Generator, progress: Callable[[int], None] | None = None,
+              marginal_poses: int = 1) -> HalfResult:
+    """Search poses for ``indices`` (images, ``ndim = 2``, or subtomograms, ``ndim = 3``)
+    against one half's reference ``transform``; ``prepare`` turns a chunk of indices into
+    spectra and weights.
 
     Each local lattice is turned by a random rotation of up to half its step (drawn from
     ``rng``, one per pass, as RELION perturbs its sampling every iteration), so poses are
     not locked to the lattice of the previous iteration. With ``marginal_poses > 1`` the
     last pass also keeps that many best poses with their posterior weights, for a
     weighted M-step."""
-    d, pixel = particles.box_size, particles.pixel_size_angstrom
-    disc = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=2)
-    freqs = frequency_set(d, plan.radius_shells)
+    freqs = frequency_set(box_size, plan.radius_shells, ndim)
     grid = None
     if plan.global_order is not None:
-        gfreqs = frequency_set(d, plan.global_radius_shells)
+        gfreqs = frequency_set(box_size, plan.global_radius_shells, ndim)
         grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
         grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs)),
-                shift_grid(plan.global_max_shift_px, plan.global_shift_step_px))
+                shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
     elif previous is None:
         raise ValueError("a local-only search needs previous poses")
     offsets = [(perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
-                shift_grid(p.shift_radius_px, p.shift_step_px)) for p in plan.local_passes]
+                shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes]
     n = len(indices)
-    out = HalfResult(np.empty((n, 3, 3)), np.empty((n, 2)), np.empty(n))
+    out = HalfResult(np.empty((n, 3, 3)), np.empty((n, ndim)), np.empty(n))
     if marginal_poses > 1:
         out.candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
-                                       np.empty((n, marginal_poses, 2)), np.empty((n, marginal_poses)))
+                                       np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
     for start in range(0, len(indices), chunk_size):
         sl = slice(start, start + chunk_size)
         chunk = indices[sl]
-        spectra = particle_spectra(load_images(chunk), disc)
-        ctf = ctf_2d(particles.ctf.take(chunk), d, pixel) if apply_ctf else None
-        terms = particle_terms(spectra, ctf, inv_sigma2, freqs)
+        data = prepare(chunk)
+
+        def terms_at(f: FrequencySet) -> ParticleTerms:
+            return particle_terms(data.spectra, data.weights, inv_sigma2, f, data.norm_weights)
+
+        terms = terms_at(freqs)
         if grid is not None:
             gfreqs, grid_rot, grid_proj, origins = grid
-            cand = global_search(particle_terms(spectra, ctf, inv_sigma2, gfreqs), grid_rot,
-                                 grid_proj, origins, gfreqs, plan.top_k)
+            cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k)
             k = plan.top_k
             rep = ParticleTerms(np.repeat(terms.data, k, 0), np.repeat(terms.ctf2, k, 0))
-            rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, 2)))
+            rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
             est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
-                               cand.origins_px.reshape(-1, 2), rot_off, shift_off)
+                               cand.origins_px.reshape(-1, ndim), rot_off, shift_off)
             pick = np.argmax(est.scores.reshape(-1, k), axis=1)
             flat = np.arange(len(chunk)) * k + pick
             rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]

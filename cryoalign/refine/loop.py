@@ -12,22 +12,21 @@ never see each other's particles; only the FSC between them is shared. The run s
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from cryoalign.fourier.filters import lowpass, shell_average, soft_sphere_mask
+from cryoalign.fourier.filters import lowpass, soft_sphere_mask
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import geodesic_distance_deg, matrix_to_euler
 from cryoalign.reconstruct.backproject import combine, reconstruct_map
-from cryoalign.reconstruct.pipeline import ReconstructConfig, accumulate_images, half_subsets
+from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
 from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.estep import HalfResult, particle_spectra, plan_iteration, run_estep
+from cryoalign.refine.estep import HalfResult, plan_iteration, run_estep
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
 
-ImageLoader = Callable[[np.ndarray], np.ndarray]
 ProgressFactory = Callable[[str, int], Callable[[int], None]]
 
 
@@ -61,48 +60,35 @@ def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarr
     return soft_sphere_mask(box_size, 0.5 * config.diameter_angstrom / pixel, 3.0)
 
 
-def noise_whitening(particles: ParticleSet, load_images: ImageLoader, config: RefineConfig,
-                    n_sample: int = 1000) -> np.ndarray:
-    """``1/sigma^2`` per shell from the power spectrum of (up to ``n_sample``) masked
-    particles: at cryo-EM SNRs the particles' power is the noise power."""
-    d, pixel = particles.box_size, particles.pixel_size_angstrom
-    disc = soft_sphere_mask(d, 0.5 * config.diameter_angstrom / pixel, 3.0, ndim=2)
-    idx = np.arange(min(n_sample, len(particles)))
-    power = np.zeros((d, d // 2 + 1))
-    for start in range(0, len(idx), config.chunk_size):
-        power += (np.abs(particle_spectra(load_images(idx[start:start + config.chunk_size]), disc)) ** 2).sum(0)
-    sigma2 = shell_average(power / len(idx), (d, d))
-    return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
-
-
-def initial_state(particles: ParticleSet, reference: np.ndarray, load_images: ImageLoader,
-                  config: RefineConfig) -> RefineState:
+def initial_state(model, reference: np.ndarray, config: RefineConfig) -> RefineState:
     """Iteration 0: the low-passed, masked reference for both halves, the half split, the
-    noise model."""
+    noise model of the data ``model`` (:mod:`cryoalign.refine.models`)."""
+    particles = model.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     if reference.shape != (d, d, d):
         raise ValueError(f"reference box {reference.shape} differs from the particles' {d}")
     start = lowpass(reference, config.initial_lowpass_angstrom, pixel) * particle_mask(d, pixel, config)
     n = len(particles)
     return RefineState(iteration=0, rotations=np.tile(np.eye(3), (n, 1, 1)),
-                       origins_px=np.zeros((n, 2)), scores=np.zeros(n),
+                       origins_px=np.zeros((n, model.ndim)), scores=np.zeros(n),
                        subsets=half_subsets(particles, config.seed),
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.initial_lowpass_angstrom,
-                       inv_sigma2=noise_whitening(particles, load_images, config))
+                       inv_sigma2=model.whitening(config.chunk_size))
 
 
 def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
-    """The particle set carrying the state's poses, origins and half assignment."""
+    """The particle set carrying the state's poses, origins (2D or 3D) and half assignment."""
     return particles.replace(euler_deg=matrix_to_euler(state.rotations),
                              origins_angstrom=state.origins_px * particles.pixel_size_angstrom,
                              random_subset=state.subsets)
 
 
-def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader,
-            config: RefineConfig, progress: ProgressFactory | None = None
-            ) -> tuple[RefineState, IterationMaps]:
-    """Run iteration ``state.iteration + 1``; return the new state and its maps."""
+def iterate(state: RefineState, model, config: RefineConfig,
+            progress: ProgressFactory | None = None) -> tuple[RefineState, IterationMaps]:
+    """Run iteration ``state.iteration + 1`` on the data ``model``; return the new state
+    and its maps."""
+    particles = model.particles
     it = state.iteration + 1
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     plan = plan_iteration(it <= config.global_iterations, state.resolution_angstrom, d, pixel,
@@ -117,20 +103,22 @@ def iterate(state: RefineState, particles: ParticleSet, load_images: ImageLoader
         idx = np.nonzero(state.subsets == h)[0]
         previous = None if it == 1 else HalfResult(rotations[idx], origins[idx], scores[idx])
         bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress else None
-        found = run_estep(particles, idx, load_images, prepare_transform(state.references[h - 1], config.pad),
-                          plan, previous, state.inv_sigma2, config.diameter_angstrom,
-                          config.apply_ctf, config.chunk_size,
-                          np.random.default_rng([config.seed, it, h]), bar,
-                          config.marginal_poses)
+        found = run_estep(model.prepare, model.ndim, d, idx,
+                          prepare_transform(state.references[h - 1], config.pad), plan, previous,
+                          state.inv_sigma2, config.chunk_size,
+                          np.random.default_rng([config.seed, it, h]), bar, config.marginal_poses)
         rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
         evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
         candidates[h] = found.candidates
     t1 = time.perf_counter()
-    posed = with_poses(particles, replace(state, rotations=rotations, origins_px=origins))
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size)
-    halves = [accumulate_images(posed, load_images, np.nonzero(state.subsets == h)[0], rconf,
-                                poses=candidates[h]) for h in (1, 2)]
+    halves = []
+    for h in (1, 2):
+        idx = np.nonzero(state.subsets == h)[0]
+        poses = candidates[h] or WeightedPoses(rotations[idx, None], origins[idx, None],
+                                               np.ones((len(idx), 1)))
+        halves.append(model.accumulate(idx, poses, rconf))
     mask = particle_mask(d, pixel, config)
     raw = [reconstruct_map(a) for a in halves]
     half_fsc = fsc(raw[0], raw[1], pixel, mask)

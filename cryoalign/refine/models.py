@@ -1,0 +1,126 @@
+"""What differs between single particles and subtomograms in the one refinement loop.
+
+A data model prepares chunks of particles for scoring (spectra and weights), inserts them
+with poses for the M-step, and estimates the noise per shell. Single particles: 2D
+images masked by a soft disc, weighted by their CTFs, inserted as central sections.
+Subtomograms: 3D volumes masked by a soft sphere, weighted by their Fourier weights
+(binary wedge or tilt-sampled 3D CTF, from ``rlnCtfImage``), inserted as volumes. With
+``wedge_aware`` (default) the reference's energy is taken over each particle's measured
+region only, the constrained correlation of Förster et al. 2008 in its Fourier form (Xu,
+Beck & Alber 2012); ``wedge_aware=False`` normalises over the whole of Fourier space (the
+plain correlation, kept for comparison).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from cryoalign.fourier.filters import shell_average, soft_sphere_mask
+from cryoalign.fourier.transforms import phase_shift, rfft_centered
+from cryoalign.optics.ctf import ctf_2d
+from cryoalign.reconstruct.backproject import Accumulator, insert_volumes
+from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, accumulate_images
+from cryoalign.refine.estep import PreparedChunk
+from cryoalign.types import ParticleSet
+
+Loader = Callable[[np.ndarray], np.ndarray]
+
+
+def _whitening(model, indices: np.ndarray, chunk_size: int) -> np.ndarray:
+    """``1/sigma^2`` per shell from the mean power of the particles' measured coefficients
+    (at cryo-EM SNRs the particles' power is the noise power)."""
+    d = model.particles.box_size
+    shape = (d,) * model.ndim
+    power = np.zeros(shape[:-1] + (d // 2 + 1,))
+    count = np.zeros_like(power)
+    for start in range(0, len(indices), chunk_size):
+        chunk = model.prepare(indices[start:start + chunk_size])
+        measured = np.ones(chunk.spectra.shape) if chunk.weights is None else chunk.weights != 0
+        power += (np.abs(chunk.spectra) ** 2 * measured).sum(0)
+        count += measured.sum(0)
+    sigma2 = shell_average(power / np.maximum(count, 1), shape)
+    return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
+
+
+class SingleParticleModel:
+    """2D particle images with CTFs (see the module docstring)."""
+
+    ndim = 2
+
+    def __init__(self, particles: ParticleSet, load_images: Loader, diameter_angstrom: float,
+                 apply_ctf: bool = True):
+        self.particles, self.load, self.apply_ctf = particles, load_images, apply_ctf
+        d, pixel = particles.box_size, particles.pixel_size_angstrom
+        self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=2)
+
+    def prepare(self, chunk: np.ndarray) -> PreparedChunk:
+        d, p = self.particles.box_size, self.particles
+        spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 2)
+        ctf = ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom) if self.apply_ctf else None
+        return PreparedChunk(spectra, ctf)
+
+    def whitening(self, chunk_size: int, n_sample: int = 1000) -> np.ndarray:
+        return _whitening(self, np.arange(min(n_sample, len(self.particles))), chunk_size)
+
+    def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
+                   ) -> Accumulator:
+        return accumulate_images(self.particles, self.load, indices, config, poses=poses)
+
+
+class SubtomogramModel:
+    """3D subtomograms with per-particle Fourier weights (see the module docstring).
+
+    ``load_weights(indices)`` gives the weights on the rfft grid ``(n, D, D, D//2 + 1)``.
+    """
+
+    ndim = 3
+
+    def __init__(self, particles: ParticleSet, load_volumes: Loader, load_weights: Loader,
+                 diameter_angstrom: float, wedge_aware: bool = True):
+        self.particles, self.load, self.load_weights = particles, load_volumes, load_weights
+        self.wedge_aware = wedge_aware
+        d, pixel = particles.box_size, particles.pixel_size_angstrom
+        self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=3)
+
+    def prepare(self, chunk: np.ndarray) -> PreparedChunk:
+        spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 3)
+        weights = self.load_weights(chunk).astype(np.float32)
+        norm = None if self.wedge_aware else np.ones((1,) + weights.shape[1:], np.float32)
+        return PreparedChunk(spectra, weights, norm)
+
+    def whitening(self, chunk_size: int, n_sample: int = 300) -> np.ndarray:
+        return _whitening(self, np.arange(min(n_sample, len(self.particles))), chunk_size)
+
+    def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
+                   ) -> Accumulator:
+        """Wedge-compensated insertion: each particle, zero-padded to the accumulator's box,
+        re-centred and weighted by its Fourier weight ``W``, goes in with weight ``W^2``."""
+        d = self.particles.box_size
+        dp = config.pad * d
+        lo = dp // 2 - d // 2
+        acc = Accumulator.empty(d, config.pad, config.threads)
+        for start in range(0, len(indices), config.chunk_size):
+            sl = slice(start, start + config.chunk_size)
+            chunk = indices[sl]
+            padded = np.zeros((len(chunk), dp, dp, dp), np.float32)
+            padded[:, lo:lo + d, lo:lo + d, lo:lo + d] = self.load(chunk)
+            spectra = rfft_centered(padded, 3)
+            weights = _upsample_rfft_weights(self.load_weights(chunk), d, config.pad)
+            for m in range(poses.weights.shape[1]):
+                spec = phase_shift(spectra, poses.origins_px[sl, m]) * weights
+                pw = poses.weights[sl, m][:, None, None, None]
+                insert_volumes(acc, poses.rotations[sl, m], spec * pw, weights ** 2 * pw)
+        return acc
+
+
+def _upsample_rfft_weights(weights: np.ndarray, box_size: int, pad: int) -> np.ndarray:
+    """Weights on a ``D^3`` rfft grid ``(n, D, D, D//2+1)`` resampled (nearest frequency)
+    onto the ``pad D`` rfft grid ``(n, Dp, Dp, Dp//2+1)``."""
+    dp = pad * box_size
+    f = np.fft.fftfreq(dp) * dp / pad                         # padded frequency in unpadded units
+    full_index = np.rint(f).astype(int) % box_size            # fft-order index on the D grid
+    half = np.rint(np.arange(dp // 2 + 1) / pad).astype(int)
+    half = np.minimum(half, box_size // 2)
+    return weights[:, full_index][:, :, full_index][:, :, :, half]
