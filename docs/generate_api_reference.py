@@ -46,6 +46,7 @@ MODULES = (
     "cryoalign.refine.estep",
     "cryoalign.refine.loop",
     "cryoalign.refine.driver",
+    "cryoalign.refine.models",
     "cryoalign.validate.poses",
     "cryoalign.io.rundir",
     "cryoalign.types",

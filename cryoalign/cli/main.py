@@ -6,9 +6,9 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, evaluate, fsc, reconstruct, refine, simulate
+from cryoalign.cli import demo, evaluate, fsc, reconstruct, refine, simulate, sta
 
-COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine,
+COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "sta": sta,
             "evaluate": evaluate, "fsc": fsc,
             "demo": demo}
 

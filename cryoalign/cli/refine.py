@@ -55,19 +55,24 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help=f"particles per E-step chunk ({d.chunk_size})")
 
 
+def config_from_args(args: argparse.Namespace):
+    """The :class:`~cryoalign.refine.config.RefineConfig` of parsed arguments."""
+    from cryoalign.refine.config import RefineConfig
+    return RefineConfig(diameter_angstrom=args.diameter, max_iter=args.max_iter, seed=args.seed,
+                        initial_lowpass_angstrom=args.ini_lowpass, global_step_deg=args.angular_step,
+                        finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
+                        shift_step_px=args.shift_step, global_iterations=args.global_iterations,
+                        top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
+                        threads=args.threads, chunk_size=args.chunk_size)
+
+
 def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import ProgressBars
-    from cryoalign.refine.config import RefineConfig
     from cryoalign.refine.driver import run_refinement
 
-    config = RefineConfig(diameter_angstrom=args.diameter, max_iter=args.max_iter, seed=args.seed,
-                          initial_lowpass_angstrom=args.ini_lowpass, global_step_deg=args.angular_step,
-                          finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
-                          shift_step_px=args.shift_step, global_iterations=args.global_iterations,
-                          top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf, threads=args.threads,
-                          chunk_size=args.chunk_size)
     bars = ProgressBars()
-    state = run_refinement(args.particles, args.reference, args.out, config, args.resume, bars)
+    state = run_refinement(args.particles, args.reference, args.out, config_from_args(args),
+                           args.resume, bars)
     bars.close()
     print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
           f"{state.resolution_angstrom:.2f} Å; map in {args.out / 'map.mrc'}")
