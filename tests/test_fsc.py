@@ -59,3 +59,19 @@ def test_ssnr_relation():
     assert ssnr_from_half_fsc(np.array([0.5]), full_map=False)[0] == pytest.approx(1.0)
     # full-map FSC' = 2F/(1+F): F = 1/3 -> 1/2 -> SSNR 1
     assert ssnr_from_half_fsc(np.array([1 / 3]))[0] == pytest.approx(1.0)
+
+
+def test_directional_fsc_sees_a_missing_wedge(rng):
+    """A map missing a ±30° wedge around z has FSC ~0 against the truth along z only."""
+    from cryoalign.fourier.frequencies import rfft_frequencies
+    from cryoalign.fourier.transforms import irfft_centered, rfft_centered
+    from cryoalign.optics.wedge import wedge_mask
+    from cryoalign.types import TiltGeometry
+    d = 32
+    truth = rng.standard_normal((d, d, d))
+    wedged = irfft_centered(rfft_centered(truth, 3) * wedge_mask(rfft_frequencies((d,) * 3),
+                                                                 TiltGeometry(-60, 60)), (d,) * 3)
+    along_z = fsc(wedged, truth, 1.0, cone_axis=(0, 0, 1), cone_half_angle_deg=20).values[3:]
+    along_x = fsc(wedged, truth, 1.0, cone_axis=(1, 0, 0), cone_half_angle_deg=20).values[3:]
+    assert np.all(along_x > 0.99)
+    assert np.all(np.abs(along_z) < 0.2)

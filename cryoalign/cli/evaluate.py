@@ -4,7 +4,8 @@ Example usage:
   cryoalign evaluate --run run1 --truth sim/particles.star --truth-map sim/truth.mrc
 
 Angular errors are geodesic, after the best global rotation of the pose set (and, with
---allow-flip, a handedness flip). Writes DIR/evaluation.json, DIR/angular_error.png and,
+--allow-flip, a handedness flip). For subtomograms the FSC against the truth is also
+given within 30° cones about z (the beam) and x (directional FSC). Writes DIR/evaluation.json, DIR/angular_error.png and,
 with --truth-map, DIR/fsc_truth.png and DIR/fsc_truth.csv.
 """
 
@@ -47,6 +48,11 @@ def main(args: argparse.Namespace) -> int:
             raise ValueError(f"{args.truth_map}: box {true_map.shape} differs from {args.run / 'map.mrc'}")
         curve = fsc(refined, true_map, estimated.pixel_size_angstrom)
         summary["fsc_truth_0.5_angstrom"] = curve.resolution_angstrom(0.5)
+        if estimated.dimensionality == 3:       # anisotropy: along the beam (z) vs across (x)
+            for name, axis in (("z", (0, 0, 1)), ("x", (1, 0, 0))):
+                cone = fsc(refined, true_map, estimated.pixel_size_angstrom, cone_axis=axis)
+                summary[f"fsc_truth_{name}_cone30_0.5_angstrom"] = cone.resolution_angstrom(0.5)
+                summary[f"fsc_truth_{name}_cone30_mean"] = float(np.mean(cone.values[1:]))
         write_fsc_csv(args.run / "fsc_truth.csv", {"map vs truth": curve})
         fsc_figure({"map vs truth": curve}).savefig(args.run / "fsc_truth.png", dpi=150)
     metrics = args.run / "metrics.json"

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cryoalign.fourier.frequencies import hermitian_weights, shell_index
+from cryoalign.fourier.frequencies import hermitian_weights, rfft_frequencies, shell_index
 from cryoalign.fourier.transforms import rfft_centered
 
 
@@ -39,8 +39,13 @@ class FSCCurve:
 
 
 def fsc(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: float,
-        mask: np.ndarray | None = None) -> FSCCurve:
-    """FSC of two ``(D, D, D)`` maps (optionally both multiplied by ``mask``), shells 0..D//2."""
+        mask: np.ndarray | None = None, cone_axis: tuple[float, float, float] | None = None,
+        cone_half_angle_deg: float = 30.0) -> FSCCurve:
+    """FSC of two ``(D, D, D)`` maps (optionally both multiplied by ``mask``), shells 0..D//2.
+
+    With ``cone_axis`` (``(x, y, z)``) only the coefficients within ``cone_half_angle_deg``
+    of that axis (either direction) count: a directional FSC, e.g. along z, the beam and
+    missing-wedge axis of tomograms, against x."""
     if map1.shape != map2.shape or map1.ndim != 3:
         raise ValueError(f"FSC needs two maps of the same 3D shape, got {map1.shape} and {map2.shape}")
     if mask is not None:
@@ -51,6 +56,12 @@ def fsc(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: float,
     shells = shell_index(shape)
     n = shape[0] // 2 + 1
     keep = shells < n
+    if cone_axis is not None:
+        kz, ky, kx = rfft_frequencies(shape)
+        axis = np.asarray(cone_axis, dtype=np.float64) / np.linalg.norm(cone_axis)
+        radius = np.sqrt(kx ** 2 + ky ** 2 + kz ** 2)
+        along = np.abs(kx * axis[0] + ky * axis[1] + kz * axis[2])
+        keep &= along >= np.cos(np.radians(cone_half_angle_deg)) * radius
     w = hermitian_weights(shape)[keep]
     s = shells[keep]
 
@@ -59,7 +70,8 @@ def fsc(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: float,
 
     num = per_shell((a * np.conj(b)).real)
     den = np.sqrt(per_shell(np.abs(a) ** 2) * per_shell(np.abs(b) ** 2))
-    values = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    filled = den > 1e-10 * den.max()         # shells with no signal in either map (e.g. a wedge): 0
+    values = np.where(filled, num / np.where(filled, den, 1.0), 0.0)
     freqs = np.arange(n) / (shape[0] * pixel_size_angstrom)
     return FSCCurve(values=values, frequency_per_angstrom=freqs,
                     pixel_size_angstrom=pixel_size_angstrom)
