@@ -42,7 +42,7 @@ def test_refinement_recovers_the_true_poses(small_dataset, tmp_path):
     result = evaluate_poses(read_particles(out / "particles.star"), truth).summary()
     assert result["median_angular_error_deg"] < 5.0     # Nyquist is 12 Å here
     assert result["median_shift_error_angstrom"] < 0.5 * 6.0
-    for name in ("map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "metrics.json", "fsc.png",
+    for name in ("map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "metrics.json", "fsc.png", "coverage.png",
                  "angular_distribution.png", "pose_change.png", "run.log", "run.json"):
         assert (out / name).stat().st_size > 0, name
     metrics = json.loads((out / "metrics.json").read_text())

@@ -46,3 +46,23 @@ def progress_figure(history: list[dict]) -> Figure:
         ax2.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def coverage_figure(weights: np.ndarray, title: str = "") -> Figure:
+    """Central sections (``k_y = 0``: x-z; ``k_z = 0``: x-y) of summed Fourier weights on a
+    half grid ``[z, y, x >= 0]`` (zero frequency at index ``Dp//2`` on z and y), as
+    ``log10(1 + weight)``: holes show the frequencies the average lacks (a missing wedge
+    common to all particles, or missing views)."""
+    c = weights.shape[0] // 2
+    fig = Figure(figsize=(7.0, 3.4))
+    for i, (plane, label) in enumerate(((weights[:, c, :], "k_y = 0: rows k_z, columns k_x"),
+                                        (weights[c, :, :], "k_z = 0: rows k_y, columns k_x"))):
+        ax = fig.add_subplot(1, 2, i + 1)
+        im = ax.imshow(np.log10(1.0 + plane), origin="lower", cmap="magma", aspect="equal",
+                       extent=(0, plane.shape[1], -c, plane.shape[0] - c))
+        ax.set_title(label, fontsize=8)
+        fig.colorbar(im, ax=ax, shrink=0.8, label="log10(1 + summed weight)")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -57,11 +57,14 @@ def _write_iteration(folder: Path, state: RefineState, maps, particles, pixel: f
 
 def _plots(run: RunDirectory, state: RefineState, maps) -> None:
     from cryoalign.plotting.fsc import fsc_figure
-    from cryoalign.plotting.refine import angular_distribution_figure, progress_figure
+    from cryoalign.plotting.refine import (angular_distribution_figure, coverage_figure,
+                                           progress_figure)
     fsc_figure({"half maps": maps.half_fsc}, title=f"iteration {state.iteration}").savefig(
         run.path / "fsc.png", dpi=150)
     angular_distribution_figure(state.rotations).savefig(run.path / "angular_distribution.png", dpi=150)
     progress_figure(state.history).savefig(run.path / "pose_change.png", dpi=150)
+    coverage_figure(maps.coverage, title=f"Fourier coverage, iteration {state.iteration}").savefig(
+        run.path / "coverage.png", dpi=150)
 
 
 def data_model(particles, config: RefineConfig, wedge_aware: bool = True):

@@ -47,12 +47,14 @@ class RefineState:
 
 @dataclass(frozen=True)
 class IterationMaps:
-    """Maps and FSC of a finished iteration."""
+    """Maps and FSC of a finished iteration, and the Fourier coverage of the combined map
+    (summed insertion weights on the padded half grid, ``[z, y, x >= 0]``)."""
 
     full: np.ndarray
     half1: np.ndarray
     half2: np.ndarray
     half_fsc: FSCCurve
+    coverage: np.ndarray
 
 
 def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarray:
@@ -125,7 +127,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
     resolution = half_fsc.resolution_angstrom(0.143)
     half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
     refs = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
-    full = reconstruct_map(combine(*halves), ssnr_from_half_fsc(half_fsc.values)) * mask
+    both = combine(*halves)
+    full = reconstruct_map(both, ssnr_from_half_fsc(half_fsc.values)) * mask
     t2 = time.perf_counter()
     change = (geodesic_distance_deg(rotations, state.rotations) if it > 1
               else np.full(len(rotations), np.nan))
@@ -141,7 +144,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
                       inv_sigma2=state.inv_sigma2, history=state.history + [record])
-    return new, IterationMaps(full, refs[0], refs[1], half_fsc)
+    return new, IterationMaps(full, refs[0], refs[1], half_fsc, both.summed()[1])
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:
