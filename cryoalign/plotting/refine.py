@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 
 def angular_distribution_figure(rotations: np.ndarray, title: str = "") -> Figure:
@@ -41,6 +42,8 @@ def progress_figure(history: list[dict]) -> Figure:
             ax2.plot(*zip(*pts), "o-", label=label)
     ax2.set_xlabel("iteration")
     ax2.set_ylabel("pose change from previous (deg)")
+    for ax in (ax1, ax2):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if any(h.get("median_angular_change_deg") is not None for h in history):
         ax2.set_yscale("log")
         ax2.legend(fontsize=8)
