@@ -75,6 +75,8 @@ def main() -> None:
     ap.add_argument("--diameter", type=float, default=160.0)
     ap.add_argument("--work", type=Path, default=None, help="keep the runs here (default: temp)")
     ap.add_argument("--skip-relion", action="store_true")
+    ap.add_argument("--relion-timeout", type=float, default=None, metavar="SECONDS",
+                    help="stop RELION after this long and report its last finished iteration")
     ap.add_argument("--refine-args", default="--threads 2", help="extra cryoalign refine options")
     ap.add_argument("--relion-simulated", action="store_true",
                     help="also refine particles made by relion_project (same poses, CTFs and "
@@ -112,10 +114,14 @@ def main() -> None:
     if not args.skip_relion:
         shutil.rmtree(work / "relion", ignore_errors=True)
         (work / "relion").mkdir()
-        wall, rss = run_measured(relion_command(args.diameter), work / "sim")
-        rows.append(summarise("RELION 3.1 auto-refine", wall, rss, work / "relion" / "run_data.star",
-                              work / "relion" / "run_class001.mrc", truth, volume, pixel,
-                              relion_resolution(work / "relion" / "run_model.star")))
+        try:
+            wall, rss = run_measured(relion_command(args.diameter), work / "sim",
+                                     timeout=args.relion_timeout)
+            rows.append(summarise("RELION 3.1 auto-refine", wall, rss, work / "relion" / "run_data.star",
+                                  work / "relion" / "run_class001.mrc", truth, volume, pixel,
+                                  relion_resolution(work / "relion" / "run_model.star")))
+        except TimeoutError:
+            rows.append(relion_unfinished(work / "relion", args.relion_timeout, truth, volume, pixel))
     print(f"# refinement benchmark: {args.n} particles, 64 px, 3 Å/px, SNR {args.snr}, "
           f"CTF 1-3 µm, origins ±3 px, start = truth low-passed to 40 Å; {os.cpu_count()} cores")
     cols = ["wall_s", "cpu_s", "peak_rss_mib", "median_angular_error_deg", "p90_angular_error_deg",
@@ -160,12 +166,26 @@ def refine_relion_project_particles(work: Path, cli, env, args, truth, volume, p
                      metrics[-1]["resolution_angstrom"])
 
 
+def relion_unfinished(folder: Path, wall: float, truth, volume, pixel) -> dict:
+    """The row of a RELION run stopped early: its last finished iteration's poses and the
+    average of its two half maps."""
+    last = sorted(folder.glob("run_it*_data.star"))[-1]
+    it = last.name.split("_")[1]
+    halves = [mrcfile.read(folder / f"run_{it}_half{h}_class001.mrc") for h in (1, 2)]
+    mrcfile.new(folder / f"run_{it}_halves_average.mrc", data=(halves[0] + halves[1]) / 2,
+                overwrite=True).close()
+    return summarise(f"RELION 3.1 (stopped, {it})", wall, float("nan"), last,
+                     folder / f"run_{it}_halves_average.mrc", truth, volume, pixel,
+                     relion_resolution(folder / f"run_{it}_half1_model.star"))
+
+
 def relion_resolution(model_star: Path) -> float | None:
     """``_rlnCurrentResolution`` of RELION's final model STAR."""
     from cryoalign.io.star import read_star
     if not model_star.exists():
         return None
-    general = read_star(model_star).get("model_general")
+    blocks = read_star(model_star)
+    general = blocks.get("model_general")
     return float(np.asarray(general["rlnCurrentResolution"])[0]) if general is not None else None
 
 

@@ -11,13 +11,23 @@ from pathlib import Path
 import numpy as np
 
 
-def run_measured(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, float]:
+def run_measured(cmd: list[str], cwd: Path, env: dict | None = None,
+                 timeout: float | None = None) -> tuple[float, float]:
     """Run ``cmd``; return (wall seconds, peak RSS in MiB) of that child process. Its CPU
-    seconds (user + system, children included) are kept in ``LAST_CPU_SECONDS``."""
+    seconds (user + system, children included) are kept in ``LAST_CPU_SECONDS``. Past
+    ``timeout`` seconds the process group is killed and TimeoutError raised."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
+                            stderr=subprocess.PIPE, start_new_session=True)
+    while True:
+        pid, status, usage = os.wait4(proc.pid, 0 if timeout is None else os.WNOHANG)
+        if pid:
+            break
+        if time.perf_counter() - t0 > timeout:
+            os.killpg(proc.pid, 9)
+            os.wait4(proc.pid, 0)
+            raise TimeoutError(f"{cmd[0]} stopped after {timeout:.0f} s")
+        time.sleep(1.0)
     wall = time.perf_counter() - t0
     LAST_CPU_SECONDS[0] = usage.ru_utime + usage.ru_stime
     if os.waitstatus_to_exitcode(status) != 0:
