@@ -16,8 +16,6 @@ from cryoalign.cli.main import main as cli
 from cryoalign.io.mrc import write_map
 from cryoalign.io.relion import read_particles, write_particles
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
-from cryoalign.simulate.subtomograms import SubtomoConfig
-from cryoalign.types import TiltGeometry
 from relion_tools import run_relion
 
 pytestmark = pytest.mark.relion

@@ -40,7 +40,7 @@ def test_same_seed_same_dataset_other_seed_differs(phantom_48):
         rng = np.random.default_rng(seed)
         p = random_particle_set(config, 48, 2.0, rng)
         return p, simulate_images(phantom_48, p, 0.1, rng)[0]
-    (p1, a), (p2, b), (p3, c) = make(7), make(7), make(8)
+    (p1, a), (p2, b), (_, c) = make(7), make(7), make(8)
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(p1.euler_deg, p2.euler_deg)
     assert not np.allclose(a, c)

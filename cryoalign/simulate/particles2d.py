@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.slicing import extract_slices, prepare_transform
 from cryoalign.fourier.transforms import irfft_centered, phase_shift
 from cryoalign.geometry.rotations import euler_to_matrix
@@ -63,7 +62,6 @@ def clean_images(volume: np.ndarray, particles: ParticleSet, apply_ctf: bool = T
     """Noise-free particle images ``(N, D, D)`` float32 for the poses, origins and CTFs given."""
     d = volume.shape[0]
     transform = prepare_transform(volume, pad)
-    freqs = rfft_frequencies((d, d))
     out = np.empty((len(particles), d, d), dtype=np.float32)
     rotations = euler_to_matrix(particles.euler_deg)
     for start in range(0, len(particles), chunk_size):
