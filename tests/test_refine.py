@@ -51,6 +51,12 @@ def test_refinement_recovers_the_true_poses(small_dataset, tmp_path):
     assert resolutions[-1] < 40.0                      # better than the starting low-pass
     subsets = read_particles(out / "particles.star").random_subset
     assert set(np.unique(subsets)) == {1, 2}
+    # the run's STAR files name the input stacks correctly from where they are
+    from cryoalign.io.relion import load_particle_images
+    original = load_particle_images(truth, np.array([0, 399]))
+    for star in (out / "particles.star", out / "iterations" / "it_004" / "particles.star"):
+        np.testing.assert_array_equal(load_particle_images(read_particles(star), np.array([0, 399])),
+                                      original)
 
 
 def test_continue_gives_the_same_result_as_an_uninterrupted_run(small_dataset, tmp_path):
@@ -71,3 +77,17 @@ def test_a_new_run_refuses_a_folder_holding_another_run(small_dataset, tmp_path,
     assert "already holds a run" in capsys.readouterr().err
     assert refine(small_dataset, out, "--max-iter", "2", "--continue", "--diameter", "120") == 2
     assert "different run" in capsys.readouterr().err
+
+
+@pytest.mark.relion
+def test_relion_reconstructs_from_the_refined_star(small_dataset, tmp_path):
+    """RELION reads the run's particles.star as it is (run in its folder, as RELION resolves
+    names against the working directory) and its map agrees with ours."""
+    import mrcfile
+    from cryoalign.validate.fsc import fsc
+    from relion_tools import run_relion
+    out = tmp_path / "run"
+    assert refine(small_dataset, out, "--max-iter", "2") == 0
+    run_relion(["relion_reconstruct", "--i", "particles.star", "--o", "relion.mrc", "--ctf"], out)
+    curve = fsc(mrcfile.read(out / "relion.mrc"), mrcfile.read(out / "map.mrc"), 6.0)
+    assert curve.values[1:8].min() > 0.8

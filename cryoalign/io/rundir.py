@@ -107,9 +107,12 @@ class RunDirectory:
     def iteration_dir(self, iteration: int) -> Path:
         return self.iterations / f"it_{iteration:03d}"
 
-    def commit_iteration(self, iteration: int, write_files) -> Path:
+    def commit_iteration(self, iteration: int, write_files,
+                         keep_in_iteration: tuple[str, ...] = ("state.npz",)) -> Path:
         """Write an iteration's files with ``write_files(folder)`` into a temporary folder,
-        rename it into place, copy its files to the top level, then update ``latest``."""
+        rename it into place, copy its files to the top level (except
+        ``keep_in_iteration``: files the caller writes there itself, or not at all), then
+        update ``latest``."""
         final = self.iteration_dir(iteration)
         tmp = Path(tempfile.mkdtemp(dir=self.iterations, prefix=f".it_{iteration:03d}."))
         try:
@@ -121,7 +124,7 @@ class RunDirectory:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         for f in final.iterdir():
-            if f.name != "state.npz":
+            if f.name not in keep_in_iteration:
                 with atomic_target(self.path / f.name) as t:
                     shutil.copyfile(f, t)
         with atomic_target(self.path / "latest") as t:

@@ -50,9 +50,14 @@ def _write_iteration(folder: Path, state: RefineState, maps, particles, pixel: f
     write_map(folder / "half1.mrc", maps.half1, pixel)
     write_map(folder / "half2.mrc", maps.half2, pixel)
     write_fsc_csv(folder / "fsc.csv", {"half maps": maps.half_fsc})
+    write_particles(folder / "particles.star", refined_particles(particles, state))
+
+
+def refined_particles(particles, state: RefineState):
+    """The particles with the state's poses and scores; their image names stay relative to
+    the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
     posed = with_poses(particles, state)
-    extra = dict(posed.extra, rlnCryoalignScore=state.scores)
-    write_particles(folder / "particles.star", posed.replace(extra=extra, root=str(folder)))
+    return posed.replace(extra=dict(posed.extra, rlnCryoalignScore=state.scores))
 
 
 def _plots(run: RunDirectory, state: RefineState, maps) -> None:
@@ -107,8 +112,11 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
     while not converged(state, config):
         t = time.perf_counter()
         state, maps = iterate(state, model, config, progress)
+        # particles.star names its stacks relative to its own folder: written at each level
         run.commit_iteration(state.iteration,
-                             lambda folder: _write_iteration(folder, state, maps, particles, pixel))
+                             lambda folder: _write_iteration(folder, state, maps, particles, pixel),
+                             keep_in_iteration=("state.npz", "particles.star"))
+        write_particles(run.path / "particles.star", refined_particles(particles, state))
         write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
                                                "iterations": state.history})
         _plots(run, state, maps)
