@@ -55,3 +55,44 @@ def test_refine_refuses_subtomograms_and_sta_refuses_images(tomo, tmp_path, caps
     assert cli(["refine", "--particles", str(tomo / "tomo" / "particles.star"), "--reference",
                 str(tomo / "start.mrc"), "--out", str(tmp_path / "x")]) == 2
     assert "cryoalign sta" in capsys.readouterr().err
+
+
+def test_tilt_ranges_in_place_of_weight_volumes_give_the_same_search(tomo, tmp_path):
+    """The simulator's tomogram table and the rlnCtfImage volumes describe the same wedges,
+    so one iteration from either finds the same poses."""
+    from cryoalign.io.tomograms import read_tomogram_table
+    table = read_tomogram_table(tomo / "tomo" / "tomograms.star")
+    assert table == {"tomo1": TiltGeometry(-60.0, 60.0), "tomo2": TiltGeometry(-45.0, 65.0)}
+    common = ["--particles", str(tomo / "tomo" / "particles.star"), "--reference",
+              str(tomo / "start.mrc"), "--diameter", "160", "--max-iter", "1"]
+    assert cli(["sta", *common, "--out", str(tmp_path / "volumes")]) == 0
+    assert cli(["sta", *common, "--out", str(tmp_path / "table"), "--tomograms",
+                str(tomo / "tomo" / "tomograms.star")]) == 0
+    a, b = (read_particles(tmp_path / f / "particles.star") for f in ("volumes", "table"))
+    np.testing.assert_allclose(a.euler_deg, b.euler_deg, atol=1e-6)
+    np.testing.assert_allclose(a.origins_angstrom, b.origins_angstrom, atol=1e-6)
+
+
+def test_one_tilt_range_for_all_differs_from_the_two_tomograms(tomo, tmp_path):
+    common = ["--particles", str(tomo / "tomo" / "particles.star"), "--reference",
+              str(tomo / "start.mrc"), "--diameter", "160", "--max-iter", "1"]
+    assert cli(["sta", *common, "--out", str(tmp_path / "one"), "--tilt-range=-60,60"]) == 0
+    run = (tmp_path / "one" / "run.json").read_text()
+    assert '"min_tilt_deg": -60.0' in run and '"max_tilt_deg": 60.0' in run
+
+
+@pytest.mark.parametrize("rows, message", [
+    ("tomo1 -60 60 0\ntomo2 -45 95 0\n", "row 2"),            # beyond +90°
+    ("tomo1 -60 60 0\n", "'tomo2'"),                          # a tomogram the particles name
+    ("tomo1 -60 abc 0\ntomo2 -45 65 0\n", "cryoalignTiltMax"),
+])
+def test_bad_tomogram_tables_are_refused_before_work(tomo, tmp_path, capsys, rows, message):
+    table = tmp_path / "tomograms.star"
+    table.write_text("data_tomograms\nloop_\n_rlnMicrographName\n_cryoalignTiltMin\n"
+                     "_cryoalignTiltMax\n_cryoalignTiltAxisAngle\n" + rows)
+    out = tmp_path / "run"
+    assert cli(["sta", "--particles", str(tomo / "tomo" / "particles.star"), "--reference",
+                str(tomo / "start.mrc"), "--out", str(out), "--tomograms", str(table)]) == 2
+    err = capsys.readouterr().err
+    assert str(table) in err and message in err
+    assert not out.exists()

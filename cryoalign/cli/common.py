@@ -6,6 +6,14 @@ import argparse
 from pathlib import Path
 
 
+def number_pair(text: str) -> tuple[float, float]:
+    """argparse type of ``MIN,MAX`` (a range; a value starting with ``-`` needs ``--opt=-60,60``)."""
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected MIN,MAX (two numbers)") from err
+    return lo, hi
+
 
 def add_density_args(parser: argparse.ArgumentParser) -> None:
     """``--map`` or ``--model`` (with ``--box`` and ``--angpix``)."""

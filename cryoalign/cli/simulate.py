@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cryoalign.cli.common import add_density_args
+from cryoalign.cli.common import add_density_args, number_pair
 
 
 
@@ -37,14 +37,6 @@ def _common(p: argparse.ArgumentParser, n_default: int, shift_default: float) ->
     p.add_argument("--seed", type=int, default=0, help="random seed, recorded (0)")
 
 
-def _tilt_range(text: str) -> tuple[float, float]:
-    try:
-        lo, hi = (float(x) for x in text.split(","))
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected MIN,MAX in degrees") from err
-    return lo, hi
-
-
 def add_args(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="kind", required=True, metavar="KIND")
     spa = sub.add_parser("spa", help="single-particle images",
@@ -52,7 +44,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     _common(spa, 1000, 3.0)
     spa.add_argument("--poses", type=Path, default=None,
                      help="RELION particles STAR: use its poses, origins and CTFs (--n ignored)")
-    spa.add_argument("--defocus-range", type=_tilt_range, default=(10000.0, 30000.0),
+    spa.add_argument("--defocus-range", type=number_pair, default=(10000.0, 30000.0),
                      metavar="MIN,MAX", help="mean defocus range in Å (10000,30000)")
     spa.add_argument("--astigmatism", type=float, default=500.0,
                      help="maximum defocus U - V in Å (500)")
@@ -61,7 +53,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     tomo = sub.add_parser("subtomo", help="subtomograms with a missing wedge",
                           description="Subtomograms: rotated, shifted maps with a missing wedge.")
     _common(tomo, 300, 2.0)
-    tomo.add_argument("--tilt-range", type=_tilt_range, action="append", metavar="MIN,MAX",
+    tomo.add_argument("--tilt-range", type=number_pair, action="append", metavar="MIN,MAX",
                       help="tilt range of one tomogram in degrees; repeat for several "
                            "tomograms (default -60,60 and -45,65)")
     tomo.add_argument("--tilt-axis-deg", type=float, default=0.0,
@@ -70,7 +62,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                       help="tilt increment in degrees for the 3D CTF (3)")
     tomo.add_argument("--ctf3d", action="store_true",
                       help="apply a tilt-sampled 3D CTF instead of a binary wedge")
-    tomo.add_argument("--defocus-range", type=_tilt_range, default=(20000.0, 40000.0),
+    tomo.add_argument("--defocus-range", type=number_pair, default=(20000.0, 40000.0),
                       metavar="MIN,MAX", help="defocus range in Å for --ctf3d (20000,40000)")
 
 

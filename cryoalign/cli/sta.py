@@ -3,10 +3,15 @@
 Example usage:
   cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta1 --diameter 150
   cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta_plain --plain-cc
+  cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta2 --tomograms tomo/tomograms.star
+  cryoalign sta --particles p.star --reference start.mrc --out sta3 --tilt-range=-60,60 --tilt-axis 0
 
 Reads RELION 3.1 subtomogram STAR files: rlnImageName names one 3D MRC per particle,
 rlnCtfImage its Fourier weight (missing wedge or 3D CTF; full box, zero frequency at
-D//2), rlnOriginX/Y/ZAngst, optics with rlnImageDimensionality 3. Scoring is the
+D//2), rlnOriginX/Y/ZAngst, optics with rlnImageDimensionality 3. In place of weight
+volumes, --tomograms gives a tilt range per tomogram (a STAR table, as `cryoalign
+simulate subtomo` writes: rlnTomoName or rlnMicrographName, cryoalignTiltMin,
+cryoalignTiltMax, cryoalignTiltAxisAngle in degrees) and --tilt-range one for all. Scoring is the
 constrained (wedge-aware) Fourier cross-correlation: the reference's energy is taken over
 each particle's measured region only (Förster et al. 2008, in the Fourier form of Xu,
 Beck & Alber 2012); --plain-cc normalises over the whole of Fourier space instead, for
@@ -19,7 +24,10 @@ from __future__ import annotations
 
 import argparse
 
+from pathlib import Path
+
 from cryoalign.cli import refine
+from cryoalign.cli.common import number_pair
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +35,28 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(shift_range=2.0, finest_step=1.875, ctf=False)
     parser.add_argument("--plain-cc", action="store_true",
                         help="normalise the reference over all of Fourier space (not wedge-aware)")
+    wedges = parser.add_mutually_exclusive_group()
+    wedges.add_argument("--tomograms", type=Path, default=None, metavar="STAR",
+                        help="tilt range per tomogram, in place of the rlnCtfImage weight volumes")
+    wedges.add_argument("--tilt-range", type=number_pair, default=None, metavar="MIN,MAX",
+                        help="one tilt range (degrees) for every particle, in place of rlnCtfImage")
+    parser.add_argument("--tilt-axis", type=float, default=0.0, metavar="DEG",
+                        help="tilt axis angle from y in the x-y plane with --tilt-range (0)")
+
+
+def _tilts(args: argparse.Namespace):
+    """The wedges asked for on the command line (``None``: the rlnCtfImage volumes)."""
+    from cryoalign.io.errors import InputError
+    from cryoalign.io.tomograms import read_tomogram_table
+    from cryoalign.types import TiltGeometry
+    if args.tomograms is not None:
+        return read_tomogram_table(args.tomograms)
+    if args.tilt_range is not None:
+        try:
+            return TiltGeometry(*args.tilt_range, args.tilt_axis)
+        except ValueError as e:
+            raise InputError(f"--tilt-range {args.tilt_range[0]:g},{args.tilt_range[1]:g}: {e}") from None
+    return None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -35,7 +65,8 @@ def main(args: argparse.Namespace) -> int:
 
     bars = ProgressBars()
     state = run_refinement(args.particles, args.reference, args.out, refine.config_from_args(args),
-                           args.resume, bars, dimensionality=3, wedge_aware=not args.plain_cc)
+                           args.resume, bars, dimensionality=3, wedge_aware=not args.plain_cc,
+                           tilts=_tilts(args), tilts_source=str(args.tomograms or "--tilt-range"))
     bars.close()
     print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
           f"{state.resolution_angstrom:.2f} Å; average in {args.out / 'map.mrc'}")

@@ -11,20 +11,25 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from cryoalign import __version__
+from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.io.errors import InputError
 from cryoalign.io.fsc_table import write_fsc_csv
 from cryoalign.io.mrc import read_map, write_map
-from cryoalign.io.relion import (load_fourier_weights, load_particle_images, read_particles,
-                                 write_particles)
+from cryoalign.io.relion import (check_particle_files, load_fourier_weights, load_particle_images,
+                                 read_particles, write_particles)
+from cryoalign.io.tomograms import particle_tilts
 from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_json
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.loop import RefineState, converged, initial_state, iterate, with_poses
 from cryoalign.refine.models import SingleParticleModel, SubtomogramModel
+from cryoalign.simulate.subtomograms import fourier_weights
+from cryoalign.types import TiltGeometry
 
 
 def _check_inputs(particles_star: Path, reference_path: Path, dimensionality: int):
@@ -40,7 +45,7 @@ def _check_inputs(particles_star: Path, reference_path: Path, dimensionality: in
     if voxel > 0 and abs(voxel - particles.pixel_size_angstrom) > 0.01 * particles.pixel_size_angstrom:
         raise InputError(f"{reference_path}: pixel size {voxel} Å: expected the particles' "
                          f"{particles.pixel_size_angstrom} Å ({particles_star})")
-    load_particle_images(particles, np.array([0, len(particles) - 1]))    # stacks readable
+    check_particle_files(particles)     # every file, image number, box, pixel size, value
     return particles, reference
 
 
@@ -72,35 +77,58 @@ def _plots(run: RunDirectory, state: RefineState, maps) -> None:
         run.path / "coverage.png", dpi=150)
 
 
-def data_model(particles, config: RefineConfig, wedge_aware: bool = True):
+def _describe_tilts(tilts, source: str):
+    """The run identity's record of where the wedges come from."""
+    if tilts is None:
+        return "rlnCtfImage"
+    if isinstance(tilts, TiltGeometry):
+        return asdict(tilts)
+    return {"table": source, "tomograms": {k: asdict(v) for k, v in tilts.items()}}
+
+
+def data_model(particles, config: RefineConfig, wedge_aware: bool = True,
+               tilts: list[TiltGeometry] | None = None):
     """The data model of the particles: 2D images with CTFs, or subtomograms with their
-    ``rlnCtfImage`` Fourier weights (:mod:`cryoalign.refine.models`)."""
+    ``rlnCtfImage`` Fourier weights, or with the wedges of ``tilts`` (one per particle) in
+    place of weight volumes (:mod:`cryoalign.refine.models`)."""
     load = lambda idx: load_particle_images(particles, idx)          # noqa: E731
     if particles.dimensionality == 3:
-        if particles.ctf_image_names is None:
+        if tilts is not None:
+            grid = rfft_frequencies((particles.box_size,) * 3)
+            weights = lambda idx: fourier_weights(grid, particles, [tilts[i] for i in idx],  # noqa: E731
+                                                  with_ctf=False)
+        elif particles.ctf_image_names is None:
             raise InputError(f"{particles.root}: column rlnCtfImage: expected each subtomogram's "
-                             "Fourier weight (missing wedge) volume")
-        return SubtomogramModel(particles, load, lambda idx: load_fourier_weights(particles, idx),
-                                config.diameter_angstrom, wedge_aware)
+                             "Fourier weight (missing wedge) volume, or a tilt range "
+                             "(--tilt-range or --tomograms)")
+        else:
+            weights = lambda idx: load_fourier_weights(particles, idx)   # noqa: E731
+        return SubtomogramModel(particles, load, weights, config.diameter_angstrom, wedge_aware)
     return SingleParticleModel(particles, load, config.diameter_angstrom, config.apply_ctf)
 
 
 def run_refinement(particles_star: str | Path, reference_path: str | Path, out_dir: str | Path,
                    config: RefineConfig, resume: bool = False, progress=None,
-                   dimensionality: int = 2, wedge_aware: bool = True) -> RefineState:
+                   dimensionality: int = 2, wedge_aware: bool = True,
+                   tilts: dict[str, TiltGeometry] | TiltGeometry | None = None,
+                   tilts_source: str = "") -> RefineState:
     """Refine until converged (or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
-    switches to the plain correlation, for comparison)."""
+    switches to the plain correlation, for comparison). Subtomograms take their missing
+    wedges from ``tilts`` when given (one geometry for all, or ``{tomogram name:
+    geometry}`` read from ``tilts_source``), else from their ``rlnCtfImage`` volumes."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
     particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
+    per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     run = RunDirectory(out_dir)
     identity = {"inputs": {"particles": file_identity(particles_star),
-                           "reference": file_identity(reference_path)},
+                           "reference": file_identity(reference_path),
+                           "wedges": _describe_tilts(tilts, tilts_source)},
                 "config": dict(config.to_dict(), wedge_aware=wedge_aware), "seed": config.seed,
                 "cryoalign_version": __version__, "command": sys.argv}
     done = run.start(identity, resume)
-    model = data_model(particles, config, wedge_aware)
+    model = data_model(particles, config, wedge_aware, per_particle)
     pixel = particles.pixel_size_angstrom
     if done:
         state = load_state(run.iteration_dir(done) / "state.npz")

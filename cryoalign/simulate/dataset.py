@@ -17,6 +17,7 @@ from cryoalign import __version__
 from cryoalign.fourier.frequencies import centered_frequencies
 from cryoalign.io.mrc import atomic_target, write_map, write_stack
 from cryoalign.io.relion import write_particles
+from cryoalign.io.tomograms import write_tomogram_table
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
 from cryoalign.simulate.subtomograms import (SubtomoConfig, fourier_weights,
                                              random_subtomo_set, simulate_subtomograms)
@@ -67,7 +68,8 @@ def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
                           map_source: str = "") -> dict:
     """Simulate subtomograms and write one MRC per particle (``subtomograms/``), its
     Fourier weight as a full-box, ``fftshift``-ed MRC (``weights/``, zero frequency at
-    ``D//2``, referenced by ``rlnCtfImage``), ``particles.star`` and ``simulation.json``."""
+    ``D//2``, referenced by ``rlnCtfImage``), ``particles.star``, the tilt range of each
+    tomogram in ``tomograms.star`` (:mod:`cryoalign.io.tomograms`) and ``simulation.json``."""
     out = Path(out_dir)
     (out / "subtomograms").mkdir(parents=True, exist_ok=True)
     (out / "weights").mkdir(exist_ok=True)
@@ -89,6 +91,8 @@ def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
         ctf_names.append(weight_name)
     particles = particles.replace(ctf_image_names=tuple(ctf_names), root=str(out))
     write_particles(out / "particles.star", particles)
+    write_tomogram_table(out / "tomograms.star",
+                         {f"tomo{t + 1}": g for t, g in enumerate(config.tomograms)})
     record = {"kind": "subtomo", "cryoalign_version": __version__, "seed": config.seed,
               "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
               "n_particles": len(particles), "box_size": d,
