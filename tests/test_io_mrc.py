@@ -98,7 +98,7 @@ def test_truncated_map(tmp_path):
     path = tmp_path / "trunc.mrc"
     _raw_mrc(path, np.zeros((8, 8, 8)))
     path.write_bytes(path.read_bytes()[:-100])
-    with pytest.raises(InputError, match=r"trunc\.mrc: file: expected a readable, complete"):
+    with pytest.raises(InputError, match=r"trunc\.mrc: file size vs header: expected 3072 bytes"):
         read_map(path)
     with pytest.raises(InputError, match="trunc.mrc"):
         open_stack(path)

@@ -43,12 +43,13 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import save_figure, sibling
     from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.io.mrc import atomic_target, read_map, write_map
-    from cryoalign.io.relion import load_particle_images, read_particles
+    from cryoalign.io.relion import check_particle_files, load_particle_images, read_particles
     from cryoalign.plotting.fsc import fsc_figure
     from cryoalign.reconstruct.pipeline import ReconstructConfig, reconstruct_particles
     from cryoalign.validate.fsc import fsc
 
     particles = read_particles(args.particles)
+    check_particle_files(particles)           # before any insertion
     truth = None
     if args.truth is not None:
         truth, _ = read_map(args.truth)

@@ -46,8 +46,40 @@ def _open(path: PathLike, *, mmap: bool = False, header_only: bool = False):
             if mmap:
                 return mrcfile.mmap(path, mode="r", permissive=False)
             return mrcfile.open(path, mode="r", permissive=False, header_only=header_only)
-    except (ValueError, OSError, EOFError) as e:
+    except (ValueError, OSError, EOFError, OverflowError, MemoryError) as e:
+        mismatch = _size_mismatch(path)
+        if mismatch is not None:
+            expected, size, layout = mismatch
+            raise InputError.at(path, "file size vs header", f"{expected} bytes ({layout})",
+                                got=f"{size} bytes",
+                                where="truncated, or a wrong header") from e
         raise InputError.at(path, "file", "a readable, complete MRC file", where=str(e)) from e
+
+
+_MODE_BYTES = {0: 1, 1: 2, 2: 4, 3: 4, 4: 8, 6: 2, 12: 2}
+
+
+def _size_mismatch(path: PathLike) -> tuple[int, int, str] | None:
+    """``(bytes the header implies, bytes in the file, the layout)`` when the file's size
+    disagrees with its header (dimensions, mode, extended header size); None when it
+    agrees or the header is not an MRC header."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(1024)
+        if len(head) < 1024:
+            return 1024, size, "at least the 1024-byte MRC header"
+        nx, ny, nz, mode = (int(v) for v in np.frombuffer(head[:16], dtype="<i4"))
+        nsymbt = int(np.frombuffer(head[92:96], dtype="<i4")[0])
+    except (OSError, ValueError):
+        return None
+    if head[208:211] != b"MAP" or mode not in _MODE_BYTES:
+        return None
+    expected = 1024 + nsymbt + nx * ny * nz * _MODE_BYTES[mode]
+    if expected == size:
+        return None
+    return expected, size, (f"1024 + extended header {nsymbt} + nx*ny*nz {nx}*{ny}*{nz} "
+                            f"* {_MODE_BYTES[mode]} (mode {mode})")
 
 
 def _voxel_size(mrc, path: PathLike) -> float:
@@ -129,6 +161,9 @@ def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float
             m.set_image_stack() if stack else m.set_volume()
             m.voxel_size = v
             m.update_header_stats()
+            # a fixed label in place of mrcfile's creation time: equal data, equal bytes
+            m.header.label[0] = b"Created by cryoalign"
+            m.header.nlabl = 1
 
 
 def write_stack(path: PathLike, stack: np.ndarray, voxel_size_angstrom: float) -> None:
@@ -161,6 +196,14 @@ class MrcStack:
             shape = None if data is None else tuple(data.shape)
             self._mrc.close()
             raise InputError.at(path, "shape", "an image stack (N, D, D)", got=shape)
+        if data.ndim == 3 and data.shape[0] == 0:
+            self._mrc.close()
+            raise InputError.at(path, "nz (number of images)", "at least one image",
+                                got=0, where="empty stack")
+        if data.shape[-1] != data.shape[-2]:
+            self._mrc.close()
+            raise InputError.at(path, "nx, ny", "square images (D, D)",
+                                got=tuple(data.shape[-2:][::-1]))
         self.data: np.ndarray = data[None] if data.ndim == 2 else data
         self.voxel_size_angstrom: float = float(self._mrc.voxel_size.x)
 

@@ -460,8 +460,65 @@ def load_particle_images(particles: ParticleSet, indices) -> np.ndarray:
                 raise InputError.at(f, "image index", f"an image number <= stack length "
                                     f"{len(s)}", got=particles.image_names[j],
                                     where=f"particle {j}")
-            out[[pos for pos, _, _ in items]] = read_from_stack(s, ks)
+            images = read_from_stack(s, ks)
+            _check_finite(f, images, [(k, j) for (_, k, j) in items], particles)
+            out[[pos for pos, _, _ in items]] = images
     return out
+
+
+def _check_finite(f: str, images: np.ndarray, labels, particles: ParticleSet) -> None:
+    """InputError naming the file, image and particle of the first image with NaN/Inf."""
+    ok = np.isfinite(images.reshape(len(images), -1)).all(axis=1)
+    if not ok.all():
+        k, j = labels[int(np.flatnonzero(~ok)[0])]
+        raise InputError.at(f, "pixel values", "finite numbers (no NaN or Inf)",
+                            where=f"image {1 if k is None else k + 1}, particle {j + 1}: "
+                            f"{particles.image_names[j]!r}")
+
+
+def check_particle_files(particles: ParticleSet, scan_values: bool = True,
+                         chunk_images: int = 1024) -> None:
+    """Check every file the particles name before any heavy work: each image file exists,
+    is a complete MRC of the data set's box and pixel size (within 1%), every image number
+    is within its stack, every ``rlnCtfImage`` volume is readable and of the same box;
+    with ``scan_values`` also that every referenced image is finite (one read of the data,
+    ``chunk_images`` images at a time). Raises :class:`InputError` naming the file, the
+    field, the particle and what was expected."""
+    by_file: dict[str, list[tuple[int, int | None]]] = {}
+    for i in range(len(particles)):
+        f, k = resolve_image_path(particles, i)
+        by_file.setdefault(f, []).append((i, k))
+    for f, items in by_file.items():
+        first = items[0][0]
+        if not os.path.isfile(f):
+            raise InputError.at(f, "file", "an existing image file",
+                                where=f"not found; rlnImageName of particle {first + 1}: "
+                                f"{particles.image_names[first]!r}")
+        if particles.dimensionality == 3:
+            vol, voxel = read_map(f)              # read_map checks the values are finite
+            _check_header(f, particles, vol.shape, voxel)
+            continue
+        with open_stack(f) as s:
+            _check_header(f, particles, s.shape[1:], s.voxel_size_angstrom)
+            ks = np.array([0 if k is None else k for _, k in items], dtype=np.int64)
+            past = np.flatnonzero(ks >= len(s))
+            if past.size:
+                j = items[int(past[0])][0]
+                raise InputError.at(f, "image index", f"an image number <= stack length "
+                                    f"{len(s)}", got=particles.image_names[j],
+                                    where=f"rlnImageName of particle {j + 1}")
+            if not scan_values:
+                continue
+            order = np.argsort(ks, kind="stable")
+            for a in range(0, len(order), chunk_images):
+                sel = order[a:a + chunk_images]
+                _check_finite(f, read_from_stack(s, ks[sel]),
+                              [(int(ks[m]), items[m][0]) for m in sel], particles)
+    if particles.ctf_image_names is not None:
+        for name in dict.fromkeys(particles.ctf_image_names):
+            path = _resolve(particles.root, name)
+            volume, voxel = read_map(path)
+            _check_header(path, particles, volume.shape, voxel)
 
 
 def load_fourier_weights(particles: ParticleSet, indices) -> np.ndarray:
