@@ -16,6 +16,18 @@ second, ``1/S`` smaller GEMM for the norms (``cryoalign`` ALGORITHMS §2.1).
 
 Only the half-plane coefficients with ``0 < |k| D <= r`` are used, each of which stands
 for itself and its Hermitian mirror (the DC term is dropped: mean subtraction).
+
+When the reference itself is measured only on part of Fourier space (a subtomogram
+average: coverage ``C_m``, the reference's measured region rotated to orientation ``m``),
+the sums run over ``Omega = W_n ∩ C_m`` only and the particle side is normalised over
+``Omega`` too (the constrained correlation of Förster et al. 2008)::
+
+    score[n, s, m] = Re sum_Omega (...) / sqrt( sum_Omega c^2 |Y_m|^2 / sigma^2 )
+                     * sqrt( E_n / sum_Omega |c X|^2 / sigma^2 )
+
+``E_n`` (the particle's whitened energy over all of its measured coefficients) keeps the
+scale of the score without coverage, to which this reduces when ``C_m = 1``. The
+particle's energy over ``Omega`` is a third GEMM, ``(M, P) @ (P, B)``.
 """
 
 from __future__ import annotations
@@ -83,11 +95,22 @@ class ParticleTerms:
     """Per-particle factors of the score for a chunk of ``B`` particles.
 
     ``data`` ``(B, P)`` complex64 = ``c X / sigma^2``; ``ctf2`` ``(B, P)`` float32 =
-    ``c^2 / sigma^2``.
+    ``c^2 / sigma^2``; ``energy`` ``(B, P)`` float32 = ``|c X|^2 / sigma^2``, needed only
+    to score against references with a coverage.
     """
 
     data: np.ndarray
     ctf2: np.ndarray
+    energy: np.ndarray | None = None
+
+    def repeat(self, k: int) -> "ParticleTerms":
+        """Each particle's terms ``k`` times in a row (for ``k`` candidates each)."""
+        return ParticleTerms(*(None if a is None else np.repeat(a, k, 0)
+                               for a in (self.data, self.ctf2, self.energy)))
+
+    def recentred(self, phases: np.ndarray) -> "ParticleTerms":
+        """The terms of the particles multiplied by per-particle phases ``(B, P)``."""
+        return ParticleTerms(self.data * phases, self.ctf2, self.energy)
 
 
 def particle_terms(spectra: np.ndarray, ctf: np.ndarray | None, inv_sigma2: np.ndarray,
@@ -103,28 +126,44 @@ def particle_terms(spectra: np.ndarray, ctf: np.ndarray | None, inv_sigma2: np.n
     w = inv_sigma2[freqs.shell][None].astype(np.float32)
     c = np.ones((1, x.shape[1]), np.float32) if ctf is None else ctf.reshape(b, -1)[:, freqs.flat_index]
     c2 = c * c if norm_weights is None else norm_weights.reshape(len(norm_weights), -1)[:, freqs.flat_index]
-    return ParticleTerms((c * x * w).astype(np.complex64),
-                         np.broadcast_to(c2 * w, x.shape).astype(np.float32))
+    data = (c * x * w).astype(np.complex64)
+    return ParticleTerms(data, np.broadcast_to(c2 * w, x.shape).astype(np.float32),
+                         (np.abs(data) ** 2 / w).astype(np.float32))
 
 
 @dataclass(frozen=True)
 class ReferenceBlock:
     """Shared reference projections in GEMM form: ``stacked`` ``(M, 2P)`` float32
-    ``[Re | Im]`` and ``power`` ``(M, P)`` float32 ``|Y|^2`` (built once per iteration)."""
+    ``[Re | Im]``, ``power`` ``(M, P)`` float32 ``|Y|^2`` (built once per iteration) and,
+    for a reference measured on part of Fourier space, its rotated ``coverage`` ``(M, P)``
+    0/1 (the projections are already zero outside it)."""
 
     stacked: np.ndarray
     power: np.ndarray
+    coverage: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.stacked)
 
     def slice(self, sl: slice) -> "ReferenceBlock":
-        return ReferenceBlock(self.stacked[sl], self.power[sl])
+        return ReferenceBlock(self.stacked[sl], self.power[sl],
+                              None if self.coverage is None else self.coverage[sl])
 
 
-def reference_block(projections: np.ndarray) -> ReferenceBlock:
-    """GEMM-ready form of ``(M, P)`` complex reference projections."""
-    return ReferenceBlock(stack_real(projections), (np.abs(projections) ** 2).astype(np.float32))
+def reference_block(projections: np.ndarray, coverage: np.ndarray | None = None) -> ReferenceBlock:
+    """GEMM-ready form of ``(M, P)`` complex reference projections, restricted to their
+    ``coverage`` ``(M, P)`` if given."""
+    if coverage is not None:
+        projections = projections * coverage
+    return ReferenceBlock(stack_real(projections), (np.abs(projections) ** 2).astype(np.float32),
+                          coverage)
+
+
+def _over_region(scores: np.ndarray, total: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Rescale scores by ``sqrt(total / seen)``: the particle normalised over the region
+    scored (``seen``, broadcastable to the scores without their origin axis) rather than
+    over all its coefficients (``total``)."""
+    return scores * np.sqrt(total / np.maximum(seen, 1e-30))[..., None]
 
 
 def shifted_particles(terms: ParticleTerms, phases: np.ndarray) -> np.ndarray:
@@ -141,16 +180,26 @@ def score_against_set(terms: ParticleTerms, shifted: np.ndarray, references: Ref
     b = len(terms.data)
     cross = references.stacked @ shifted.T                             # (M, B*S)
     norms = references.power @ terms.ctf2.T                            # (M, B)
-    return cross.reshape(len(references), b, -1) / np.sqrt(np.maximum(norms, 1e-30))[:, :, None]
+    scores = cross.reshape(len(references), b, -1) / np.sqrt(np.maximum(norms, 1e-30))[:, :, None]
+    if references.coverage is None:
+        return scores
+    return _over_region(scores, terms.energy.sum(1)[None], references.coverage @ terms.energy.T)
 
 
-def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray
-                       ) -> np.ndarray:
-    """Scores ``(B, S, K)`` against each particle's own ``K`` projections ``(B, K, P)``;
-    ``phases`` may be shared ``(S, P)`` or per particle ``(B, S, P)``."""
+def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray,
+                       coverage: np.ndarray | None = None) -> np.ndarray:
+    """Scores ``(B, S, K)`` against each particle's own ``K`` projections ``(B, K, P)``
+    (restricted to their ``coverage`` ``(B, K, P)`` if given); ``phases`` may be shared
+    ``(S, P)`` or per particle ``(B, S, P)``."""
+    if coverage is not None:
+        references = references * coverage
     if phases.ndim == 2:
         phases = np.broadcast_to(phases[None], (len(terms.data),) + phases.shape)
     shifted = stack_real(terms.data[:, None, :] * phases)              # (B, S, 2P)
     cross = np.matmul(shifted, np.swapaxes(stack_real(references), 1, 2))  # (B, S, K)
     norms = np.einsum("bp,bkp->bk", terms.ctf2, (np.abs(references) ** 2).astype(np.float32))
-    return cross / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
+    scores = cross / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
+    if coverage is None:
+        return scores
+    seen = np.einsum("bp,bkp->bk", terms.energy, coverage)
+    return np.swapaxes(_over_region(np.swapaxes(scores, 1, 2), terms.energy.sum(1)[:, None], seen), 1, 2)

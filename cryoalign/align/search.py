@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cryoalign.align.coverage import sample_coverage
 from cryoalign.align.scoring import (FrequencySet, ParticleTerms, ReferenceBlock,
                                      score_against_set, score_per_particle, shift_phases,
                                      shifted_particles)
@@ -78,7 +79,8 @@ def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_project
 
 def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
                  centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
-                 origin_offsets_px: np.ndarray, keep: int = 1) -> PoseEstimate:
+                 origin_offsets_px: np.ndarray, keep: int = 1,
+                 coverage: PaddedTransform | None = None) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
@@ -91,8 +93,10 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     k = len(rotation_offsets)
     rotations = np.einsum("bij,kjl->bkil", centers, rotation_offsets)
     refs = project_set(transform, rotations.reshape(-1, 3, 3), freqs).reshape(b, k, -1)
-    centred = ParticleTerms(terms.data * shift_phases(freqs, center_origins_px), terms.ctf2)
-    scores = score_per_particle(centred, shift_phases(freqs, origin_offsets_px), refs)
+    seen = (None if coverage is None else
+            sample_coverage(coverage, rotations.reshape(-1, 3, 3), freqs.points).reshape(b, k, -1))
+    centred = terms.recentred(shift_phases(freqs, center_origins_px))
+    scores = score_per_particle(centred, shift_phases(freqs, origin_offsets_px), refs, seen)
     flat = scores.reshape(b, -1)
     order = np.argsort(-flat, axis=1, kind="stable")[:, :keep]
     s, m = np.divmod(order, k)

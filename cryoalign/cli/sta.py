@@ -11,11 +11,13 @@ rlnCtfImage its Fourier weight (missing wedge or 3D CTF; full box, zero frequenc
 D//2), rlnOriginX/Y/ZAngst, optics with rlnImageDimensionality 3. In place of weight
 volumes, --tomograms gives a tilt range per tomogram (a STAR table, as `cryoalign
 simulate subtomo` writes: rlnTomoName or rlnMicrographName, cryoalignTiltMin,
-cryoalignTiltMax, cryoalignTiltAxisAngle in degrees) and --tilt-range one for all. Scoring is the
-constrained (wedge-aware) Fourier cross-correlation: the reference's energy is taken over
-each particle's measured region only (Förster et al. 2008, in the Fourier form of Xu,
-Beck & Alber 2012); --plain-cc normalises over the whole of Fourier space instead, for
-comparison. The average divides the summed, back-rotated, weighted subtomograms by the
+cryoalignTiltMax, cryoalignTiltAxisAngle in degrees) and --tilt-range one for all.
+
+Scoring is the constrained (wedge-aware) Fourier cross-correlation over the coefficients
+measured in both the particle and the rotated reference (the reference's coverage: its
+summed insertion weights, or --reference-weight for the starting map), each side
+normalised over that region (Förster et al. 2008, in the Fourier form of Xu, Beck & Alber
+2012); --plain-cc normalises over the whole of Fourier space instead, for comparison. The average divides the summed, back-rotated, weighted subtomograms by the
 summed back-rotated squared weights (Wiener-regularised from the half-map FSC). Options
 and outputs are those of `cryoalign refine` (3D origins in particles.star).
 """
@@ -40,6 +42,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="tilt range per tomogram, in place of the rlnCtfImage weight volumes")
     wedges.add_argument("--tilt-range", type=number_pair, default=None, metavar="MIN,MAX",
                         help="one tilt range (degrees) for every particle, in place of rlnCtfImage")
+    parser.add_argument("--reference-weight", type=Path, default=None, metavar="MRC",
+                        help="where the starting reference is measured in Fourier space (full "
+                             "box, zero frequency at D//2, as rlnCtfImage; default: everywhere)")
     parser.add_argument("--tilt-axis", type=float, default=0.0, metavar="DEG",
                         help="tilt axis angle from y in the x-y plane with --tilt-range (0)")
 
@@ -66,7 +71,8 @@ def main(args: argparse.Namespace) -> int:
     bars = ProgressBars()
     state = run_refinement(args.particles, args.reference, args.out, refine.config_from_args(args),
                            args.resume, bars, dimensionality=3, wedge_aware=not args.plain_cc,
-                           tilts=_tilts(args), tilts_source=str(args.tomograms or "--tilt-range"))
+                           tilts=_tilts(args), tilts_source=str(args.tomograms or "--tilt-range"),
+                           reference_weight_path=args.reference_weight)
     bars.close()
     print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
           f"{state.resolution_angstrom:.2f} Å; average in {args.out / 'map.mrc'}")

@@ -11,12 +11,14 @@ Layout of ``DIR``::
     map.mrc half1.mrc half2.mrc particles.star fsc.csv     copies of the latest iteration
     *.png, run.log           plots and the log
 
-An interrupted run loses at most the iteration in flight; ``--continue`` restarts from
+An interrupted run loses at most the iteration in flight; ``--continue`` removes what it
+left half-written (temporary ``.it_NNN.*`` folders and ``.*.tmp`` files), restarts from
 ``latest`` and refuses a folder whose ``run.json`` names other inputs or options.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -90,6 +92,7 @@ class RunDirectory:
                 if old != new:
                     raise InputError(f"{run_json}: field {key}: the folder holds a different run "
                                      f"than the one asked to continue")
+            self._remove_leftovers()
             return self.latest()
         if resume:
             raise InputError(f"{self.path}: no run to continue (run.json missing)")
@@ -98,6 +101,18 @@ class RunDirectory:
         self.iterations.mkdir(parents=True, exist_ok=True)
         write_json(run_json, identity)
         return 0
+
+    def _remove_leftovers(self) -> None:
+        """Remove what a killed run left half-written: temporary iteration folders
+        (``iterations/.it_NNN.*``) and temporary files (``.NAME.*.tmp``); finished
+        iterations, ``latest`` and the other files are never temporary."""
+        if self.iterations.is_dir():
+            for tmp in self.iterations.glob(".it_*"):
+                shutil.rmtree(tmp, ignore_errors=True)
+        for folder in (self.path, self.iterations):
+            for tmp in folder.glob(".*.tmp") if folder.is_dir() else ():
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
 
     def latest(self) -> int:
         """The last finished iteration (0 if none)."""
@@ -137,7 +152,8 @@ class RunDirectory:
             f.write(line.rstrip("\n") + "\n")
 
 
-STATE_ARRAYS = ("rotations", "origins_px", "scores", "subsets", "references", "inv_sigma2")
+STATE_ARRAYS = ("rotations", "origins_px", "scores", "subsets", "references", "inv_sigma2",
+                "reference_coverage")
 
 
 def save_state(path: Path, state) -> None:

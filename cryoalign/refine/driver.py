@@ -77,6 +77,16 @@ def _plots(run: RunDirectory, state: RefineState, maps) -> None:
         run.path / "coverage.png", dpi=150)
 
 
+def _read_reference_weight(path, box_size: int) -> np.ndarray | None:
+    if path is None:
+        return None
+    weight, _ = read_map(path)
+    if weight.shape != (box_size,) * 3:
+        raise InputError(f"{path}: box {weight.shape}: expected the particles' {box_size}^3 "
+                         "(a Fourier weight, zero frequency at D//2)")
+    return weight
+
+
 def _describe_tilts(tilts, source: str):
     """The run identity's record of where the wedges come from."""
     if tilts is None:
@@ -111,20 +121,26 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                    config: RefineConfig, resume: bool = False, progress=None,
                    dimensionality: int = 2, wedge_aware: bool = True,
                    tilts: dict[str, TiltGeometry] | TiltGeometry | None = None,
-                   tilts_source: str = "") -> RefineState:
+                   tilts_source: str = "", reference_weight_path: str | Path | None = None
+                   ) -> RefineState:
     """Refine until converged (or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
     switches to the plain correlation, for comparison). Subtomograms take their missing
     wedges from ``tilts`` when given (one geometry for all, or ``{tomogram name:
-    geometry}`` read from ``tilts_source``), else from their ``rlnCtfImage`` volumes."""
+    geometry}`` read from ``tilts_source``), else from their ``rlnCtfImage`` volumes.
+    ``reference_weight_path`` (an MRC in the ``rlnCtfImage`` layout) says where the
+    starting reference is measured, for the wedge-aware score's first iteration."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
     particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
+    reference_weight = _read_reference_weight(reference_weight_path, particles.box_size)
     run = RunDirectory(out_dir)
     identity = {"inputs": {"particles": file_identity(particles_star),
                            "reference": file_identity(reference_path),
-                           "wedges": _describe_tilts(tilts, tilts_source)},
+                           "wedges": _describe_tilts(tilts, tilts_source),
+                           "reference_weight": None if reference_weight_path is None
+                           else file_identity(Path(reference_weight_path))},
                 "config": dict(config.to_dict(), wedge_aware=wedge_aware), "seed": config.seed,
                 "cryoalign_version": __version__, "command": sys.argv}
     done = run.start(identity, resume)
@@ -134,7 +150,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         state = load_state(run.iteration_dir(done) / "state.npz")
         run.log(f"continuing after iteration {done}")
     else:
-        state = initial_state(model, reference, config)
+        state = initial_state(model, reference, config, reference_weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {particles.box_size}, "
                 f"{pixel} Å/px, seed {config.seed}")
     while not converged(state, config):

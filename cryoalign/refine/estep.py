@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from cryoalign.align.coverage import sample_coverage
 from cryoalign.align.scoring import (FrequencySet, ParticleTerms, frequency_set, particle_terms,
                                      reference_block)
 from cryoalign.align.search import (PoseEstimate, global_search, local_search, project_set,
@@ -137,7 +138,7 @@ def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_siz
               indices: np.ndarray, transform: PaddedTransform, plan: SearchPlan,
               previous: HalfResult | None, inv_sigma2: np.ndarray, chunk_size: int,
               rng: np.random.Generator, progress: Callable[[int], None] | None = None,
-              marginal_poses: int = 1) -> HalfResult:
+              marginal_poses: int = 1, coverage: PaddedTransform | None = None) -> HalfResult:
     """Search poses for ``indices`` (images, ``ndim = 2``, or subtomograms, ``ndim = 3``)
     against one half's reference ``transform``; ``prepare`` turns a chunk of indices into
     spectra and weights.
@@ -146,13 +147,16 @@ def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_siz
     ``rng``, one per pass, as RELION perturbs its sampling every iteration), so poses are
     not locked to the lattice of the previous iteration. With ``marginal_poses > 1`` the
     last pass also keeps that many best poses with their posterior weights, for a
-    weighted M-step."""
+    weighted M-step. ``coverage`` (the reference's measured region,
+    :mod:`cryoalign.align.coverage`) restricts every score to where both the particle and
+    the rotated reference are measured."""
     freqs = frequency_set(box_size, plan.radius_shells, ndim)
     grid = None
     if plan.global_order is not None:
         gfreqs = frequency_set(box_size, plan.global_radius_shells, ndim)
         grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
-        grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs)),
+        seen = None if coverage is None else sample_coverage(coverage, grid_rot, gfreqs.points)
+        grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs), seen),
                 shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
     elif previous is None:
         raise ValueError("a local-only search needs previous poses")
@@ -176,10 +180,11 @@ def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_siz
             gfreqs, grid_rot, grid_proj, origins = grid
             cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k)
             k = plan.top_k
-            rep = ParticleTerms(np.repeat(terms.data, k, 0), np.repeat(terms.ctf2, k, 0))
+            rep = terms.repeat(k)
             rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
             est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
-                               cand.origins_px.reshape(-1, ndim), rot_off, shift_off)
+                               cand.origins_px.reshape(-1, ndim), rot_off, shift_off,
+                               coverage=coverage)
             pick = np.argmax(est.scores.reshape(-1, k), axis=1)
             flat = np.arange(len(chunk)) * k + pick
             rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]
@@ -189,7 +194,7 @@ def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_siz
             remaining = offsets
         for i, (rot_off, shift_off) in enumerate(remaining):
             keep = marginal_poses if i == len(remaining) - 1 else 1
-            est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep)
+            est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage)
             if keep > 1:
                 out.candidates.rotations[sl] = est.rotations
                 out.candidates.origins_px[sl] = est.origins_px

@@ -18,7 +18,9 @@ from typing import Callable
 import numpy as np
 
 from cryoalign.fourier.filters import lowpass, soft_sphere_mask
-from cryoalign.fourier.slicing import prepare_transform
+from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_from_weights,
+                                      coverage_transform)
+from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
 from cryoalign.geometry.rotations import geodesic_distance_deg, matrix_to_euler
 from cryoalign.reconstruct.backproject import combine, reconstruct_map
 from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
@@ -42,6 +44,8 @@ class RefineState:
     references: np.ndarray         # (2, D, D, D) the next iteration's half references
     resolution_angstrom: float     # half-map FSC 0.143 (the initial low-pass before iter 1)
     inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell
+    reference_coverage: np.ndarray  # (2, Dp, Dp, Dp//2+1) bool where each half reference is
+    #                                 measured (constrained correlation); size 0: everywhere
     history: list = field(default_factory=list)
 
 
@@ -62,9 +66,14 @@ def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarr
     return soft_sphere_mask(box_size, 0.5 * config.diameter_angstrom / pixel, 3.0)
 
 
-def initial_state(model, reference: np.ndarray, config: RefineConfig) -> RefineState:
+def initial_state(model, reference: np.ndarray, config: RefineConfig,
+                  reference_weight: np.ndarray | None = None) -> RefineState:
     """Iteration 0: the low-passed, masked reference for both halves, the half split, the
-    noise model of the data ``model`` (:mod:`cryoalign.refine.models`)."""
+    noise model of the data ``model`` (:mod:`cryoalign.refine.models`).
+
+    ``reference_weight`` (full ``(D, D, D)`` box, zero frequency at ``D//2``) says where the
+    starting reference is measured (e.g. the missing wedge of an earlier average); with a
+    wedge-aware model it restricts the first iteration's scores to that region."""
     particles = model.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     if reference.shape != (d, d, d):
@@ -76,7 +85,22 @@ def initial_state(model, reference: np.ndarray, config: RefineConfig) -> RefineS
                        subsets=half_subsets(particles, config.seed),
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.initial_lowpass_angstrom,
-                       inv_sigma2=model.whitening(config.chunk_size))
+                       inv_sigma2=model.whitening(config.chunk_size),
+                       reference_coverage=_start_coverage(model, reference_weight, config.pad))
+
+
+def _start_coverage(model, reference_weight: np.ndarray | None, pad: int) -> np.ndarray:
+    if reference_weight is None or not model.uses_coverage:
+        return np.zeros(0, bool)
+    if reference_weight.shape != (model.particles.box_size,) * 3:
+        raise ValueError(f"reference weight box {reference_weight.shape} differs from the "
+                         f"particles' {model.particles.box_size}")
+    return np.stack([coverage_from_centered_volume(reference_weight, pad)] * 2)
+
+
+def _coverage(state: RefineState, half: int, pad: int) -> PaddedTransform | None:
+    cov = state.reference_coverage
+    return coverage_transform(cov[half - 1], pad) if cov.size else None
 
 
 def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
@@ -108,7 +132,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
         found = run_estep(model.prepare, model.ndim, d, idx,
                           prepare_transform(state.references[h - 1], config.pad), plan, previous,
                           state.inv_sigma2, config.chunk_size,
-                          np.random.default_rng([config.seed, it, h]), bar, config.marginal_poses)
+                          np.random.default_rng([config.seed, it, h]), bar, config.marginal_poses,
+                          _coverage(state, h, config.pad))
         rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
         evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
         candidates[h] = found.candidates
@@ -127,6 +152,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
     resolution = half_fsc.resolution_angstrom(0.143)
     half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
     refs = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
+    coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
+                if model.uses_coverage else np.zeros(0, bool))
     both = combine(*halves)
     full = reconstruct_map(both, ssnr_from_half_fsc(half_fsc.values)) * mask
     t2 = time.perf_counter()
@@ -143,7 +170,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
               "scores_evaluated": evaluated, "estep_flop": flop}
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
-                      inv_sigma2=state.inv_sigma2, history=state.history + [record])
+                      inv_sigma2=state.inv_sigma2, reference_coverage=coverage,
+                      history=state.history + [record])
     return new, IterationMaps(full, refs[0], refs[1], half_fsc, both.summed()[1])
 
 

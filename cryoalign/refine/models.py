@@ -5,10 +5,12 @@ with poses for the M-step, and estimates the noise per shell. Single particles: 
 images masked by a soft disc, weighted by their CTFs, inserted as central sections.
 Subtomograms: 3D volumes masked by a soft sphere, weighted by their Fourier weights
 (binary wedge or tilt-sampled 3D CTF, from ``rlnCtfImage``), inserted as volumes. With
-``wedge_aware`` (default) the reference's energy is taken over each particle's measured
-region only, the constrained correlation of Förster et al. 2008 in its Fourier form (Xu,
-Beck & Alber 2012); ``wedge_aware=False`` normalises over the whole of Fourier space (the
-plain correlation, kept for comparison).
+``wedge_aware`` (default) each score runs over ``Omega = W_particle ∩ R W_reference``
+(the particle's measured region and the rotated reference's, from the summed insertion
+weights of its average, :mod:`cryoalign.align.coverage`) with both sides normalised over
+``Omega``: the constrained correlation of Förster et al. 2008 in its Fourier form (Xu,
+Beck & Alber 2012). ``wedge_aware=False`` takes the reference as measured everywhere and
+normalises it over the whole of Fourier space (the plain correlation, kept for comparison).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ class SingleParticleModel:
     """2D particle images with CTFs (see the module docstring)."""
 
     ndim = 2
+    uses_coverage = False            # references are taken as measured everywhere
 
     def __init__(self, particles: ParticleSet, load_images: Loader, diameter_angstrom: float,
                  apply_ctf: bool = True):
@@ -81,6 +84,7 @@ class SubtomogramModel:
                  diameter_angstrom: float, wedge_aware: bool = True):
         self.particles, self.load, self.load_weights = particles, load_volumes, load_weights
         self.wedge_aware = wedge_aware
+        self.uses_coverage = wedge_aware    # score over W_particle ∩ R W_reference
         d, pixel = particles.box_size, particles.pixel_size_angstrom
         self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=3)
 
