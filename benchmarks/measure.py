@@ -38,17 +38,22 @@ def run_measured(cmd: list[str], cwd: Path, env: dict | None = None,
 LAST_CPU_SECONDS = [0.0]
 
 
-def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5) -> float:
-    """Best-of-``repeats`` float32 GEMM rate of numpy's BLAS on this machine, GFLOP/s."""
+def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5,
+                complex_valued: bool = False) -> float:
+    """Best-of-``repeats`` GEMM rate of numpy's BLAS on this machine, GFLOP/s: float32
+    (sgemm), or complex64 (cgemm, 8 real FLOP per multiply-add) with ``complex_valued``."""
     a = np.random.default_rng(0).standard_normal((n, k), dtype=np.float32)
     b = np.random.default_rng(1).standard_normal((k, m), dtype=np.float32)
+    if complex_valued:
+        a, b = a + 1j * a[:, ::-1], b + 1j * b[::-1]
+        a, b = a.astype(np.complex64), b.astype(np.complex64)
     a @ b
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
         a @ b
         best = min(best, time.perf_counter() - t)
-    return 2.0 * n * k * m / best / 1e9
+    return (8.0 if complex_valued else 2.0) * n * k * m / best / 1e9
 
 
 def cryoalign_env(root: Path, threads: int | None = None) -> dict:
