@@ -51,8 +51,8 @@ def _open(path: PathLike, *, mmap: bool = False, header_only: bool = False):
         if mismatch is not None:
             expected, size, layout = mismatch
             raise InputError.at(path, "file size vs header", f"{expected} bytes ({layout})",
-                                got=f"{size} bytes",
-                                where="truncated, or a wrong header") from e
+                                where=f"the file has {size} bytes: truncated, or a wrong "
+                                "header") from e
         raise InputError.at(path, "file", "a readable, complete MRC file", where=str(e)) from e
 
 

@@ -185,9 +185,18 @@ class _Reader:
     @cached_property
     def first_header(self) -> tuple[str, tuple[int, int, int], float]:
         """``(file, (nz, ny, nx), voxel size Å)`` of the first particle's image file."""
-        _, rel = split_image_name(self.names[0])
+        try:
+            _, rel = split_image_name(self.names[0])
+        except ValueError:
+            raise InputError.at(self.path, "column rlnImageName", "'N@path' with N >= 1 or a "
+                                "plain path", got=self.names[0], where=self.parts.where(0))
         f = os.path.normpath(os.path.join(self.root, _file_part(rel)))
-        shape, voxel = header_info(f)
+        try:
+            shape, voxel = header_info(f)
+        except InputError as err:                 # say which STAR row named the file
+            raise InputError(f"{err} (rlnImageName {self.names[0]!r}, {self.parts.where(0)} "
+                             f"of {self.path}; needed for the pixel size, box or "
+                             "dimensionality the STAR file does not give)") from err
         return f, shape, voxel
 
     def pixel_size(self) -> float:

@@ -7,6 +7,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 
+_EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
+             "finest_step_deg": "0 < finest step <= global_step_deg",
+             "max_shift_px": ">= 0", "top_k": ">= 1", "marginal_poses": ">= 1",
+             "chunk_size": ">= 1", "threads": ">= 1"}
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Projection-matching refinement options (units in the names).
@@ -59,7 +65,8 @@ class RefineConfig:
         }
         bad = [k for k, ok in checks.items() if not (ok and np.isfinite(getattr(self, k)))]
         if bad:
-            raise ValueError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range")
+            raise ValueError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range: "
+                             f"expected {_EXPECTED.get(bad[0], 'a positive value')}")
 
     def to_dict(self) -> dict:
         """Plain dict (JSON-serialisable)."""

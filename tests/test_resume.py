@@ -1,0 +1,208 @@
+"""Interruption and determinism of `cryoalign refine` (see docs/reliability.md).
+
+A refinement killed with SIGKILL in the middle of an iteration and resumed with
+``--continue`` ends with the same poses and map, byte for byte, as an uninterrupted run
+with the same seed; every committed iteration folder is complete; two runs with the same
+seed give the same files; ``--threads 1`` and ``--threads 2`` give the same results.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mrcfile
+import numpy as np
+import pytest
+
+from cryoalign.io.errors import InputError
+from cryoalign.io.mrc import read_map, write_map
+from cryoalign.io.relion import read_particles
+from cryoalign.io.rundir import RunDirectory, load_state
+from cryoalign.io.star import read_star
+
+ROOT = Path(__file__).resolve().parents[1]
+N, BOX = 200, 32
+ITERATION_FILES = ("state.npz", "map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "particles.star")
+RESULT_FILES = ("map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "particles.star")
+POSE_COLUMNS = ("rlnAngleRot", "rlnAngleTilt", "rlnAnglePsi", "rlnOriginXAngst",
+                "rlnOriginYAngst", "rlnCryoalignScore")
+
+
+def cryoalign(*args: str, **kw) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "cryoalign.cli.main", *args], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def run_ok(*args: str) -> None:
+    p = cryoalign(*args)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, cftr_map):
+    """200 CFTR particles at 32 px (6 Å/px), SNR 0.5, and a 40-Å start."""
+    from cryoalign.fourier.filters import fourier_crop, lowpass
+    folder = tmp_path_factory.mktemp("resume")
+    small = fourier_crop(cftr_map[0], BOX)
+    write_map(folder / "truth.mrc", small, 6.0)
+    write_map(folder / "start.mrc", lowpass(small, 40.0, 6.0), 6.0)
+    run_ok("simulate", "spa", "--map", str(folder / "truth.mrc"), "--out", str(folder / "sim"),
+           "--n", str(N), "--snr", "0.5", "--max-shift-px", "1.5", "--seed", "8")
+    return folder
+
+
+def refine_args(data: Path, out: Path, threads: int = 1, *extra: str) -> list[str]:
+    return ["refine", "--particles", str(data / "sim" / "particles.star"), "--reference",
+            str(data / "start.mrc"), "--out", str(out), "--diameter", "170", "--shift-range",
+            "2", "--chunk-size", "64", "--max-iter", "3", "--seed", "4", "--threads",
+            str(threads), *extra]
+
+
+@pytest.fixture(scope="module")
+def straight(data):
+    """An uninterrupted run (seed 4, one thread)."""
+    out = data / "straight"
+    run_ok(*refine_args(data, out))
+    return out
+
+
+def assert_iteration_complete(folder: Path, n: int = N, box: int = BOX) -> None:
+    """Every file of a committed iteration is present, readable and of the right size."""
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == sorted(ITERATION_FILES), names
+    for name in ("map.mrc", "half1.mrc", "half2.mrc"):
+        vol, _ = read_map(folder / name)             # complete: size matches the header
+        assert vol.shape == (box,) * 3 and (folder / name).stat().st_size == 1024 + 4 * box ** 3
+    assert len(read_particles(folder / "particles.star")) == n
+    state = load_state(folder / "state.npz")
+    assert state.rotations.shape == (n, 3, 3) and state.iteration == int(folder.name[3:])
+    assert (folder / "fsc.csv").read_text().count("\n") > box // 2
+
+
+def poses(run: Path) -> np.ndarray:
+    df = read_star(run / "particles.star")["particles"]
+    return np.stack([df[c].to_numpy(dtype=float) for c in POSE_COLUMNS], axis=1)
+
+
+def differences(a: Path, b: Path) -> dict:
+    """Max abs difference of the maps and pose columns; which result files differ in bytes."""
+    da = poses(a) - poses(b)
+    da[:, :3] = (da[:, :3] + 180.0) % 360.0 - 180.0             # angles: modulo 360
+    return {"map": float(np.abs(mrcfile.read(a / "map.mrc") - mrcfile.read(b / "map.mrc")).max()),
+            **{c: float(np.abs(da[:, k]).max()) for k, c in enumerate(POSE_COLUMNS)},
+            "differing_files": [f for f in RESULT_FILES
+                                if (a / f).read_bytes() != (b / f).read_bytes()]}
+
+
+def without_timings(history: list[dict]) -> list[dict]:
+    return [{k: v for k, v in h.items() if not k.endswith("_seconds")} for h in history]
+
+
+# ---------------------------------------------------------------------------- tests
+
+
+@pytest.mark.slow
+def test_sigkill_mid_iteration_then_continue_matches_an_uninterrupted_run(data, straight):
+    out = data / "killed"
+    p = cryoalign(*refine_args(data, out))
+    deadline = time.monotonic() + 240
+    log = out / "run.log"
+    while not (log.exists() and "iteration 1:" in log.read_text()):
+        assert p.poll() is None, p.stderr.read()
+        assert time.monotonic() < deadline, "iteration 1 never finished"
+        time.sleep(0.05)
+    time.sleep(1.0)                                   # well into iteration 2 (~4 s here)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    assert p.returncode == -signal.SIGKILL
+    assert (out / "latest").read_text().strip() == "1"
+    assert not (out / "iterations" / "it_002").exists(), "killed too late: iteration 2 done"
+    assert_iteration_complete(out / "iterations" / "it_001")
+
+    run_ok(*refine_args(data, out, 1, "--continue"))
+    assert "continuing after iteration 1" in log.read_text()
+    d = differences(straight, out)
+    assert d["differing_files"] == [], d             # identical bytes, not just close
+    assert all(v == 0.0 for k, v in d.items() if k != "differing_files"), d
+    for it in (1, 2, 3):
+        assert_iteration_complete(out / "iterations" / f"it_{it:03d}")
+        a = load_state(straight / "iterations" / f"it_{it:03d}" / "state.npz")
+        b = load_state(out / "iterations" / f"it_{it:03d}" / "state.npz")
+        for name in ("rotations", "origins_px", "scores", "references", "inv_sigma2"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    leftovers = [p.name for p in (out / "iterations").iterdir() if p.name.startswith(".")]
+    assert leftovers == [] and not list(out.glob(".*.tmp")), leftovers
+    history = json.loads((out / "metrics.json").read_text())["iterations"]
+    assert without_timings(history) == without_timings(
+        json.loads((straight / "metrics.json").read_text())["iterations"])
+
+
+@pytest.mark.slow
+def test_same_seed_and_threads_give_identical_files(data, straight):
+    again = data / "again"
+    run_ok(*refine_args(data, again))
+    assert differences(straight, again)["differing_files"] == []
+    for it in (1, 2, 3):
+        for name in ITERATION_FILES[1:]:
+            a = straight / "iterations" / f"it_{it:03d}" / name
+            assert a.read_bytes() == (again / "iterations" / f"it_{it:03d}" / name).read_bytes(), a
+    m1, m2 = (json.loads((r / "metrics.json").read_text()) for r in (straight, again))
+    assert without_timings(m1["iterations"]) == without_timings(m2["iterations"])
+
+
+@pytest.mark.slow
+def test_one_and_two_threads_agree(data, straight):
+    """Measured on this dataset: identical poses, scores and maps (max abs difference 0).
+    The two insertion threads sum into separate float64 accumulators that are added at the
+    end, so the order of the additions differs from one thread's; the maps are float32
+    and the difference did not survive the rounding here. The tolerance below allows a
+    last-bit difference of the map without allowing a changed pose."""
+    two = data / "two_threads"
+    run_ok(*refine_args(data, two, 2))
+    d = differences(straight, two)
+    print("threads 1 vs 2:", d)
+    peak = float(np.abs(mrcfile.read(straight / "map.mrc")).max())
+    assert d["map"] <= 1e-5 * peak, d
+    for c in POSE_COLUMNS[:5]:
+        assert d[c] <= 1e-6, d
+
+
+def test_a_failed_iteration_commit_leaves_no_folder_and_keeps_latest(tmp_path):
+    run = RunDirectory(tmp_path / "run")
+    assert run.start({"inputs": {}, "config": {}}, resume=False) == 0
+    run.commit_iteration(1, lambda f: (f / "a.txt").write_text("one\n"), keep_in_iteration=())
+
+    def half_written(folder):
+        (folder / "a.txt").write_text("partial")
+        raise KeyboardInterrupt                      # as a crash in the middle of writing
+    with pytest.raises(KeyboardInterrupt):
+        run.commit_iteration(2, half_written, keep_in_iteration=())
+    assert run.latest() == 1 and not run.iteration_dir(2).exists()
+    assert sorted(p.name for p in run.iterations.iterdir()) == ["it_001"]
+    assert (run.path / "a.txt").read_text() == "one\n"
+
+
+def test_continue_removes_what_a_killed_run_left_half_written(tmp_path):
+    """SIGKILL skips the clean-up: a temporary iteration folder and a temporary file stay;
+    --continue removes them and resumes after the last committed iteration."""
+    run = RunDirectory(tmp_path / "run")
+    identity = {"inputs": {"x": 1}, "config": {"y": 2}}
+    run.start(identity, resume=False)
+    run.commit_iteration(1, lambda f: (f / "a.txt").write_text("one\n"), keep_in_iteration=())
+    stale = run.iterations / ".it_002.abc123"
+    stale.mkdir()
+    (stale / "map.mrc").write_bytes(b"half")
+    (run.path / ".map.mrc.xyz.tmp").write_bytes(b"half")
+    assert run.start(identity, resume=True) == 1
+    assert not stale.exists() and not (run.path / ".map.mrc.xyz.tmp").exists()
+    assert (run.iteration_dir(1) / "a.txt").read_text() == "one\n"
+    with pytest.raises(InputError, match="different run"):
+        run.start({"inputs": {"x": 2}, "config": {"y": 2}}, resume=True)
