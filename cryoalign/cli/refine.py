@@ -53,6 +53,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
     parser.add_argument("--chunk-size", type=int, default=d.chunk_size,
                         help=f"particles per E-step chunk ({d.chunk_size})")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="run the E-step chunks and M-step insertions on a dask LocalCluster "
+                            "of N single-threaded worker processes (default: in this process)")
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run them on the dask.distributed cluster at ADDRESS "
+                            "(tcp://host:8786, or a scheduler file *.json); see docs/distributed.md")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -66,13 +73,27 @@ def config_from_args(args: argparse.Namespace):
                         threads=args.threads, chunk_size=args.chunk_size)
 
 
+def backend_from_args(args: argparse.Namespace):
+    """The backend of ``--workers`` / ``--scheduler`` (``None``: in process)."""
+    from cryoalign.io.errors import InputError
+    from cryoalign.refine.backend import make_backend
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers {args.workers}: expected >= 1")
+    return make_backend(args.workers, args.scheduler)
+
+
 def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import ProgressBars
     from cryoalign.refine.driver import run_refinement
 
     bars = ProgressBars()
-    state = run_refinement(args.particles, args.reference, args.out, config_from_args(args),
-                           args.resume, bars)
+    backend = backend_from_args(args)
+    try:
+        state = run_refinement(args.particles, args.reference, args.out, config_from_args(args),
+                               args.resume, bars, backend=backend)
+    finally:
+        if backend is not None:
+            backend.close()
     bars.close()
     print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
           f"{state.resolution_angstrom:.2f} Å; map in {args.out / 'map.mrc'}")

@@ -121,8 +121,8 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                    config: RefineConfig, resume: bool = False, progress=None,
                    dimensionality: int = 2, wedge_aware: bool = True,
                    tilts: dict[str, TiltGeometry] | TiltGeometry | None = None,
-                   tilts_source: str = "", reference_weight_path: str | Path | None = None
-                   ) -> RefineState:
+                   tilts_source: str = "", reference_weight_path: str | Path | None = None,
+                   backend=None) -> RefineState:
     """Refine until converged (or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
@@ -130,7 +130,10 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
     wedges from ``tilts`` when given (one geometry for all, or ``{tomogram name:
     geometry}`` read from ``tilts_source``), else from their ``rlnCtfImage`` volumes.
     ``reference_weight_path`` (an MRC in the ``rlnCtfImage`` layout) says where the
-    starting reference is measured, for the wedge-aware score's first iteration."""
+    starting reference is measured, for the wedge-aware score's first iteration.
+    ``backend`` (:mod:`cryoalign.refine.backend`; ``None``: in process) runs the E-step
+    chunks and M-step insertions; it is not part of the run's identity, so a run may be
+    continued on another number of workers."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
     particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
@@ -153,9 +156,11 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         state = initial_state(model, reference, config, reference_weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {particles.box_size}, "
                 f"{pixel} Å/px, seed {config.seed}")
+    if backend is not None:
+        run.log(f"E-step and M-step on {backend.describe()}")
     while not converged(state, config):
         t = time.perf_counter()
-        state, maps = iterate(state, model, config, progress)
+        state, maps = iterate(state, model, config, progress, backend)
         # particles.star names its stacks relative to its own folder: written at each level
         run.commit_iteration(state.iteration,
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel),

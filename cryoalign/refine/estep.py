@@ -134,6 +134,145 @@ class PreparedChunk:
     norm_weights: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class SearchSetup:
+    """What every chunk of one half's E-step shares: the reference, the plan, the scoring
+    frequencies, the global grid with its reference projections (``None``: local only)
+    and the randomly turned local lattices (drawn once per pass, :func:`prepare_search`).
+
+    A chunk's poses are a pure function of this setup and the chunk's data, so they do not
+    depend on how the particles are split into chunks or tasks, or on the number of
+    workers (:mod:`cryoalign.refine.backend`)."""
+
+    ndim: int
+    transform: PaddedTransform
+    plan: SearchPlan
+    freqs: FrequencySet
+    grid: tuple | None
+    offsets: tuple
+    inv_sigma2: np.ndarray
+    marginal_poses: int = 1
+    coverage: PaddedTransform | None = None
+
+
+@dataclass
+class ChunkResult:
+    """Poses of one chunk (:func:`search_chunk`): best rotations, origins and scores,
+    the weighted candidates (``marginal_poses > 1``) and the search's cost."""
+
+    rotations: np.ndarray
+    origins_px: np.ndarray
+    scores: np.ndarray
+    candidates: WeightedPoses | None
+    scores_evaluated: float
+    gemm_flop: float
+
+
+def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: SearchPlan,
+                   inv_sigma2: np.ndarray, rng: np.random.Generator, marginal_poses: int = 1,
+                   coverage: PaddedTransform | None = None, local_only_ok: bool = True
+                   ) -> SearchSetup:
+    """The shared part of one half's E-step (see :class:`SearchSetup`): the global grid's
+    reference projections and one random lattice perturbation per local pass from ``rng``
+    (the only random draws of the E-step)."""
+    freqs = frequency_set(box_size, plan.radius_shells, ndim)
+    grid = None
+    if plan.global_order is not None:
+        gfreqs = frequency_set(box_size, plan.global_radius_shells, ndim)
+        grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
+        seen = None if coverage is None else sample_coverage(coverage, grid_rot, gfreqs.points)
+        grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs), seen),
+                shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
+    elif not local_only_ok:
+        raise ValueError("a local-only search needs previous poses")
+    offsets = tuple((perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
+                     shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes)
+    return SearchSetup(ndim, transform, plan, freqs, grid, offsets, inv_sigma2, marginal_poses,
+                       coverage)
+
+
+def search_chunk(setup: SearchSetup, data: PreparedChunk,
+                 previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> ChunkResult:
+    """Search the poses of one prepared chunk against ``setup`` (a pure function);
+    ``previous`` (rotations, origins, scores of the chunk) seeds a local-only search."""
+    ndim, plan, freqs, grid, offsets = setup.ndim, setup.plan, setup.freqs, setup.grid, setup.offsets
+    transform, coverage, marginal_poses = setup.transform, setup.coverage, setup.marginal_poses
+    n = len(data.spectra)
+    candidates = None
+    if marginal_poses > 1:
+        candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
+                                   np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
+
+    def terms_at(f: FrequencySet) -> ParticleTerms:
+        return particle_terms(data.spectra, data.weights, setup.inv_sigma2, f, data.norm_weights)
+
+    terms = terms_at(freqs)
+    if grid is not None:
+        gfreqs, grid_rot, grid_proj, origins = grid
+        cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k)
+        k = plan.top_k
+        rep = terms.repeat(k)
+        rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
+        est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
+                           cand.origins_px.reshape(-1, ndim), rot_off, shift_off,
+                           coverage=coverage)
+        pick = np.argmax(est.scores.reshape(-1, k), axis=1)
+        flat = np.arange(n) * k + pick
+        rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]
+        remaining = offsets[1:]
+    else:
+        if previous is None:
+            raise ValueError("a local-only search needs previous poses")
+        rot, org, score = previous
+        remaining = offsets
+    for i, (rot_off, shift_off) in enumerate(remaining):
+        keep = marginal_poses if i == len(remaining) - 1 else 1
+        est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage)
+        if keep > 1:
+            candidates.rotations[:] = est.rotations
+            candidates.origins_px[:] = est.origins_px
+            candidates.weights[:] = posterior_weights(est.scores)
+            est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
+        rot, org, score = est.rotations, est.origins_px, est.scores
+    if marginal_poses > 1 and not remaining:       # no local pass left: the best pose only
+        candidates.rotations[:] = rot[:, None]
+        candidates.origins_px[:] = org[:, None]
+        candidates.weights[:] = np.eye(marginal_poses)[0]
+    p = len(freqs.flat_index)
+    costs = [score_cost(n, len(sh), len(ro), p) for ro, sh in offsets]
+    if grid is not None:
+        costs[0] = score_cost(n * plan.top_k, len(offsets[0][1]), len(offsets[0][0]), p)
+        costs.append(score_cost(n, len(grid[3]), len(grid[1]), len(grid[0].flat_index)))
+    return ChunkResult(rot, org, score, candidates, sum(c[0] for c in costs),
+                       sum(c[1] for c in costs))
+
+
+def chunk_slices(n: int, chunk_size: int) -> list[slice]:
+    """The E-step's chunks of ``n`` particles (fixed by ``chunk_size`` alone)."""
+    return [slice(start, start + chunk_size) for start in range(0, n, chunk_size)]
+
+
+def merge_chunks(results: list[ChunkResult], ndim: int, marginal_poses: int = 1) -> HalfResult:
+    """One half's :class:`HalfResult` from its chunks' results, in chunk order."""
+    n = sum(len(r.scores) for r in results)
+    out = HalfResult(np.empty((n, 3, 3)), np.empty((n, ndim)), np.empty(n))
+    if marginal_poses > 1:
+        out.candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
+                                       np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
+    start = 0
+    for r in results:
+        sl = slice(start, start + len(r.scores))
+        out.rotations[sl], out.origins_px[sl], out.scores[sl] = r.rotations, r.origins_px, r.scores
+        if marginal_poses > 1:
+            out.candidates.rotations[sl] = r.candidates.rotations
+            out.candidates.origins_px[sl] = r.candidates.origins_px
+            out.candidates.weights[sl] = r.candidates.weights
+        out.scores_evaluated += r.scores_evaluated
+        out.gemm_flop += r.gemm_flop
+        start = sl.stop
+    return out
+
+
 def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_size: int,
               indices: np.ndarray, transform: PaddedTransform, plan: SearchPlan,
               previous: HalfResult | None, inv_sigma2: np.ndarray, chunk_size: int,
@@ -149,70 +288,18 @@ def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_siz
     last pass also keeps that many best poses with their posterior weights, for a
     weighted M-step. ``coverage`` (the reference's measured region,
     :mod:`cryoalign.align.coverage`) restricts every score to where both the particle and
-    the rotated reference are measured."""
-    freqs = frequency_set(box_size, plan.radius_shells, ndim)
-    grid = None
-    if plan.global_order is not None:
-        gfreqs = frequency_set(box_size, plan.global_radius_shells, ndim)
-        grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
-        seen = None if coverage is None else sample_coverage(coverage, grid_rot, gfreqs.points)
-        grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs), seen),
-                shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
-    elif previous is None:
-        raise ValueError("a local-only search needs previous poses")
-    offsets = [(perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
-                shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes]
-    n = len(indices)
-    out = HalfResult(np.empty((n, 3, 3)), np.empty((n, ndim)), np.empty(n))
-    if marginal_poses > 1:
-        out.candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
-                                       np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
-    for start in range(0, len(indices), chunk_size):
-        sl = slice(start, start + chunk_size)
+    the rotated reference are measured.
+
+    In process, chunk after chunk: :func:`prepare_search` once, then :func:`search_chunk`
+    per chunk (:mod:`cryoalign.refine.backend` spreads the chunks over workers)."""
+    setup = prepare_search(ndim, box_size, transform, plan, inv_sigma2, rng, marginal_poses,
+                           coverage, local_only_ok=previous is not None)
+    results = []
+    for sl in chunk_slices(len(indices), chunk_size):
         chunk = indices[sl]
-        data = prepare(chunk)
-
-        def terms_at(f: FrequencySet) -> ParticleTerms:
-            return particle_terms(data.spectra, data.weights, inv_sigma2, f, data.norm_weights)
-
-        terms = terms_at(freqs)
-        if grid is not None:
-            gfreqs, grid_rot, grid_proj, origins = grid
-            cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k)
-            k = plan.top_k
-            rep = terms.repeat(k)
-            rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
-            est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
-                               cand.origins_px.reshape(-1, ndim), rot_off, shift_off,
-                               coverage=coverage)
-            pick = np.argmax(est.scores.reshape(-1, k), axis=1)
-            flat = np.arange(len(chunk)) * k + pick
-            rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]
-            remaining = offsets[1:]
-        else:
-            rot, org, score = previous.rotations[sl], previous.origins_px[sl], previous.scores[sl]
-            remaining = offsets
-        for i, (rot_off, shift_off) in enumerate(remaining):
-            keep = marginal_poses if i == len(remaining) - 1 else 1
-            est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage)
-            if keep > 1:
-                out.candidates.rotations[sl] = est.rotations
-                out.candidates.origins_px[sl] = est.origins_px
-                out.candidates.weights[sl] = posterior_weights(est.scores)
-                est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
-            rot, org, score = est.rotations, est.origins_px, est.scores
-        if marginal_poses > 1 and not remaining:       # no local pass left: the best pose only
-            out.candidates.rotations[sl] = rot[:, None]
-            out.candidates.origins_px[sl] = org[:, None]
-            out.candidates.weights[sl] = np.eye(marginal_poses)[0]
-        out.rotations[sl], out.origins_px[sl], out.scores[sl] = rot, org, score
-        p = len(freqs.flat_index)
-        costs = [score_cost(len(chunk), len(sh), len(ro), p) for ro, sh in offsets]
-        if grid is not None:
-            costs[0] = score_cost(len(chunk) * plan.top_k, len(offsets[0][1]), len(offsets[0][0]), p)
-            costs.append(score_cost(len(chunk), len(grid[3]), len(grid[1]), len(grid[0].flat_index)))
-        out.scores_evaluated += sum(c[0] for c in costs)
-        out.gemm_flop += sum(c[1] for c in costs)
+        prev = None if previous is None else (previous.rotations[sl], previous.origins_px[sl],
+                                              previous.scores[sl])
+        results.append(search_chunk(setup, prepare(chunk), prev))
         if progress is not None:
             progress(len(chunk))
-    return out
+    return merge_chunks(results, ndim, marginal_poses)

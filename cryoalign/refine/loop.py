@@ -25,7 +25,8 @@ from cryoalign.geometry.rotations import geodesic_distance_deg, matrix_to_euler
 from cryoalign.reconstruct.backproject import combine, reconstruct_map
 from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
 from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.estep import HalfResult, plan_iteration, run_estep
+from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
+from cryoalign.refine.estep import chunk_slices, merge_chunks, plan_iteration, prepare_search
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
 
@@ -111,9 +112,11 @@ def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
 
 
 def iterate(state: RefineState, model, config: RefineConfig,
-            progress: ProgressFactory | None = None) -> tuple[RefineState, IterationMaps]:
+            progress: ProgressFactory | None = None, backend=None
+            ) -> tuple[RefineState, IterationMaps]:
     """Run iteration ``state.iteration + 1`` on the data ``model``; return the new state
-    and its maps."""
+    and its maps. ``backend`` (:mod:`cryoalign.refine.backend`; ``None``: in process)
+    runs the E-step chunks and the M-step insertions."""
     particles = model.particles
     it = state.iteration + 1
     d, pixel = particles.box_size, particles.pixel_size_angstrom
@@ -122,30 +125,49 @@ def iterate(state: RefineState, model, config: RefineConfig,
                           config.shift_step_px, config.top_k, config.resolution_margin_shells,
                           config.diameter_angstrom)
     t0 = time.perf_counter()
+    backend = SerialBackend() if backend is None else backend
+    serial = isinstance(backend, SerialBackend)
     rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
     evaluated = flop = 0.0
     candidates = {}
-    for h in (1, 2):
+    shared_model = backend.share(model)
+    pending = []
+    for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
-        previous = None if it == 1 else HalfResult(rotations[idx], origins[idx], scores[idx])
-        bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress else None
-        found = run_estep(model.prepare, model.ndim, d, idx,
-                          prepare_transform(state.references[h - 1], config.pad), plan, previous,
-                          state.inv_sigma2, config.chunk_size,
-                          np.random.default_rng([config.seed, it, h]), bar, config.marginal_poses,
-                          _coverage(state, h, config.pad))
+        setup = prepare_search(model.ndim, d, prepare_transform(state.references[h - 1], config.pad),
+                               plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
+                               config.marginal_poses, _coverage(state, h, config.pad),
+                               local_only_ok=it > 1)
+        slices = chunk_slices(len(idx), config.chunk_size)
+        items = [(idx[sl], None if it == 1 else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
+                 for sl in slices]
+        sizes = [len(idx[sl]) for sl in slices]
+        bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress and serial else None
+        pending.append((idx, setup, sizes,
+                        backend.map(estep_task, items, shared_model, backend.share(setup),
+                                    progress=bar, sizes=sizes)))
+    bar = (progress(f"iteration {it} E-step ({backend.describe()})", len(rotations))
+           if progress and not serial else None)
+    for h, (idx, setup, sizes, handles) in zip((1, 2), pending):
+        found = merge_chunks(backend.results(handles, bar, sizes), model.ndim, config.marginal_poses)
+        if not serial:
+            backend.forget(setup)
         rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
         evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
         candidates[h] = found.candidates
     t1 = time.perf_counter()
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size)
-    halves = []
+    group = backend.mstep_group_size(config.chunk_size)
+    partial = []
     for h in (1, 2):
         idx = np.nonzero(state.subsets == h)[0]
         poses = candidates[h] or WeightedPoses(rotations[idx, None], origins[idx, None],
                                                np.ones((len(idx), 1)))
-        halves.append(model.accumulate(idx, poses, rconf))
+        items = [(idx[sl], WeightedPoses(poses.rotations[sl], poses.origins_px[sl], poses.weights[sl]))
+                 for sl in groups(idx, group)]
+        partial.append(backend.map(mstep_task, items, shared_model, rconf))
+    halves = [backend.sum_accumulators(handles) for handles in partial]
     mask = particle_mask(d, pixel, config)
     raw = [reconstruct_map(a) for a in halves]
     half_fsc = fsc(raw[0], raw[1], pixel, mask)
