@@ -53,9 +53,38 @@ def sibling(path: Path, suffix: str) -> Path:
     return path.with_name(path.stem + suffix)
 
 
+#: Set by the global options of ``cryoalign`` (:func:`configure_output`).
+QUIET = False
+
+
+def configure_output(quiet: bool = False, verbose: bool = False) -> None:
+    """``--quiet``: no progress bars; ``--verbose``: the ``cryoalign`` logger's lines (a
+    run's ``run.log`` lines among them) to stderr as they are written."""
+    import logging
+    global QUIET
+    QUIET = bool(quiet)
+    logger = logging.getLogger("cryoalign")
+    for handler in [h for h in logger.handlers if getattr(h, "_cryoalign_cli", False)]:
+        logger.removeHandler(handler)
+    if verbose:
+        handler = logging.StreamHandler()          # stderr, looked up when each line is written
+        handler.setFormatter(logging.Formatter("cryoalign: %(message)s"))
+        handler._cryoalign_cli = True
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    else:
+        logger.setLevel(logging.WARNING)
+
+
+def progress_disabled() -> bool | None:
+    """tqdm's ``disable``: ``True`` with ``--quiet``, else ``None`` (hidden when stderr is
+    not a terminal)."""
+    return True if QUIET else None
+
+
 class ProgressBars:
     """A ``(label, total) -> update`` factory for the refinement loop: one tqdm bar at a
-    time on stderr (hidden when stderr is not a terminal)."""
+    time on stderr (hidden when stderr is not a terminal, and with ``--quiet``)."""
 
     def __init__(self) -> None:
         self._bar = None
@@ -63,7 +92,8 @@ class ProgressBars:
     def __call__(self, label: str, total: int):
         from tqdm import tqdm
         self.close()
-        self._bar = tqdm(total=total, desc=label, unit="particle", disable=None, leave=False)
+        self._bar = tqdm(total=total, desc=label, unit="particle", disable=progress_disabled(),
+                         leave=False)
         return self._bar.update
 
     def close(self) -> None:

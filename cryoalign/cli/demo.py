@@ -36,7 +36,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import numpy as np
     
-    from cryoalign.cli.common import save_figure
+    from cryoalign.cli.common import ProgressBars, save_figure
     from cryoalign.density.phantom import load_phantom
     from cryoalign.io.mrc import write_map
     from cryoalign.io.relion import read_particles, load_particle_images
@@ -62,7 +62,10 @@ def main(args: argparse.Namespace) -> int:
     fig = image_gallery(np.concatenate([clean, noisy]), titles + [f"#{i + 1} noisy" for i in shown],
                         suptitle=f"CFTR (6MSM): noise-free (top) and SNR {args.snr} (bottom)")
     save_figure(fig, args.out / "gallery.png")
-    result = reconstruct_particles(particles, lambda i: load_particle_images(particles, i))
+    bars = ProgressBars()
+    result = reconstruct_particles(particles, lambda i: load_particle_images(particles, i),
+                                   progress=bars("true-pose reconstruction", len(particles)))
+    bars.close()
     write_map(args.out / "reconstruction.mrc", result.full, pixel)
     write_map(args.out / "reconstruction_half1.mrc", result.half1, pixel)
     write_map(args.out / "reconstruction_half2.mrc", result.half2, pixel)

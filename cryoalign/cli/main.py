@@ -6,23 +6,34 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, evaluate, fsc, reconstruct, refine, simulate, sta
+from cryoalign.cli import demo, evaluate, fsc, info, reconstruct, refine, simulate, sta
 
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "sta": sta,
-            "evaluate": evaluate, "fsc": fsc,
+            "evaluate": evaluate, "fsc": fsc, "info": info,
             "demo": demo}
+
+
+def _add_output_options(parser: argparse.ArgumentParser, default=None) -> None:
+    """``--quiet`` / ``--verbose``, accepted before or after the sub-command."""
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", default=default,
+                   help="no progress bars")
+    g.add_argument("-v", "--verbose", action="store_true", default=default,
+                   help="log lines (a run's run.log among them) to stderr as they are written")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every sub-command registered."""
     parser = argparse.ArgumentParser(prog="cryoalign", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=f"cryoalign {__version__}")
+    _add_output_options(parser, default=False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module in COMMANDS.items():
         doc = module.__doc__ or ""
         p = sub.add_parser(name, help=doc.split("\n")[0], description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_args(p)
+        _add_output_options(p, default=argparse.SUPPRESS)
         p.set_defaults(func=module.main)
     return parser
 
@@ -31,6 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the sub-command; bad input exits with status 2 and a message."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.quiet and args.verbose:
+        parser.error("--quiet and --verbose exclude each other")
+    from cryoalign.cli.common import configure_output
+    configure_output(args.quiet, args.verbose)
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as err:     # InputError is a ValueError

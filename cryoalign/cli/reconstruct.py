@@ -40,7 +40,7 @@ def main(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from cryoalign.cli.common import save_figure, sibling
+    from cryoalign.cli.common import progress_disabled, save_figure, sibling
     from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.io.mrc import atomic_target, read_map, write_map
     from cryoalign.io.relion import check_particle_files, load_particle_images, read_particles
@@ -59,7 +59,8 @@ def main(args: argparse.Namespace) -> int:
     config = ReconstructConfig(apply_ctf=args.ctf, threads=args.threads,
                                chunk_size=args.chunk_size, wiener=args.wiener,
                                mask_diameter_angstrom=args.mask_diameter, seed=args.seed)
-    with tqdm(total=len(particles), unit="particle", desc="inserting", disable=None) as bar:
+    with tqdm(total=len(particles), unit="particle", desc="inserting",
+              disable=progress_disabled()) as bar:
         result = reconstruct_particles(particles, lambda i: load_particle_images(particles, i),
                                        config, bar.update)
     pixel = result.pixel_size_angstrom

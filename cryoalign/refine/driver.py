@@ -9,6 +9,7 @@ FSC, ``metrics.json`` and the plots.
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from dataclasses import asdict
@@ -58,6 +59,12 @@ def _write_iteration(folder: Path, state: RefineState, maps, particles, pixel: f
     write_particles(folder / "particles.star", refined_particles(particles, state))
 
 
+class _LoggedRun(RunDirectory):
+    def log(self, line: str) -> None:
+        super().log(line)
+        logging.getLogger("cryoalign.refine").info(line)
+
+
 def refined_particles(particles, state: RefineState):
     """The particles with the state's poses and scores; their image names stay relative to
     the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
@@ -75,6 +82,9 @@ def _plots(run: RunDirectory, state: RefineState, maps) -> None:
     progress_figure(state.history).savefig(run.path / "pose_change.png", dpi=150)
     coverage_figure(maps.coverage, title=f"Fourier coverage, iteration {state.iteration}").savefig(
         run.path / "coverage.png", dpi=150)
+    from cryoalign.report.html import central_slices_png, write_report
+    central_slices_png(maps.full, run.path / "central_slices.png", f"map, iteration {state.iteration}")
+    write_report(run.path)                     # report.html: after the plots it shows
 
 
 def _read_reference_weight(path, box_size: int) -> np.ndarray | None:
@@ -138,7 +148,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
     particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     reference_weight = _read_reference_weight(reference_weight_path, particles.box_size)
-    run = RunDirectory(out_dir)
+    run = _LoggedRun(out_dir)             # run.log lines also to the logger (--verbose)
     identity = {"inputs": {"particles": file_identity(particles_star),
                            "reference": file_identity(reference_path),
                            "wedges": _describe_tilts(tilts, tilts_source),

@@ -1,0 +1,133 @@
+"""Figures of 3D maps: central slices, projections, power spectrum, FSC of two maps,
+viewing directions on a sphere and the Fourier coverage of a set of orientations.
+
+Arrays are ``[z, y, x]`` with the centre at ``D//2`` (the package's convention); images
+are drawn with y up (``origin="lower"``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from cryoalign.plotting.gallery import central_slices, image_gallery
+
+SLICE_NAMES = ("xy (z = D/2)", "xz (y = D/2)", "yz (x = D/2)")
+
+
+def map_slices_figure(volume: np.ndarray, title: str = "") -> Figure:
+    """The three orthogonal central slices of a ``(D, D, D)`` map, ``volume[D//2]``,
+    ``volume[:, D//2]`` and ``volume[:, :, D//2]`` (:func:`central_slices`), one grey
+    scale for all three so their densities compare."""
+    slices = central_slices(np.asarray(volume)[None])[0]
+    lo, hi = float(slices.min()), float(slices.max())
+    fig = Figure(figsize=(9.0, 3.4))
+    for i in range(3):
+        ax = fig.add_subplot(1, 3, i + 1)
+        im = ax.imshow(slices[i], cmap="gray", origin="lower", vmin=lo, vmax=hi)
+        ax.set_title(SLICE_NAMES[i], fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.colorbar(im, ax=fig.axes, shrink=0.8, label="density")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return fig
+
+
+def projections_figure(volume: np.ndarray, euler_deg: np.ndarray | None = None,
+                       n_columns: int = 4, title: str = "") -> Figure:
+    """Projections of a map (:func:`cryoalign.fourier.slicing.project`) at RELION ZYZ
+    angles ``(N, 3)`` (rot, tilt, psi in degrees); default: along z, y and x and one
+    oblique view."""
+    from cryoalign.fourier.slicing import project
+    from cryoalign.geometry.rotations import euler_to_matrix
+    if euler_deg is None:
+        euler_deg = np.array([[0.0, 0.0, 0.0], [90.0, 90.0, 0.0], [0.0, 90.0, 0.0],
+                              [30.0, 45.0, 60.0]])
+    euler_deg = np.atleast_2d(np.asarray(euler_deg, dtype=np.float64))
+    images = project(np.asarray(volume, dtype=np.float32), euler_to_matrix(euler_deg))
+    titles = [f"rot {e[0]:.0f} tilt {e[1]:.0f} psi {e[2]:.0f}" for e in euler_deg]
+    return image_gallery(images, titles, n_columns=min(n_columns, len(images)), suptitle=title)
+
+
+def power_spectrum(volume: np.ndarray) -> np.ndarray:
+    """Rotationally averaged power ``|F|^2`` per integer Fourier shell ``0 .. D//2`` of a
+    cubic map (2D or 3D), each rfft coefficient counted with its Hermitian multiplicity."""
+    from cryoalign.fourier.filters import shell_average
+    from cryoalign.fourier.frequencies import hermitian_weights
+    from cryoalign.fourier.transforms import rfft_centered
+    volume = np.asarray(volume, dtype=np.float64)
+    spectrum = rfft_centered(volume, volume.ndim)
+    return shell_average(np.abs(spectrum) ** 2, volume.shape, hermitian_weights(volume.shape))
+
+
+def power_spectrum_figure(maps: dict[str, np.ndarray], pixel_size_angstrom: float,
+                          title: str = "") -> Figure:
+    """``log10`` rotationally averaged power spectra (:func:`power_spectrum`) of each
+    labelled map against spatial frequency (1/Å)."""
+    fig = Figure(figsize=(6.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for label, volume in maps.items():
+        p = power_spectrum(volume)
+        freq = np.arange(len(p)) / (volume.shape[0] * pixel_size_angstrom)
+        ax.semilogy(freq[1:], p[1:], lw=1.5, label=label)
+    ax.set_xlabel("spatial frequency (1/Å)")
+    ax.set_ylabel("rotationally averaged power")
+    ax.legend(fontsize=8)
+    ax.set_title(title or "power spectrum", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def map_fsc_figure(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: float,
+                   label: str = "map 1 vs map 2", title: str = "") -> Figure:
+    """The FSC of two maps (:func:`cryoalign.validate.fsc.fsc`) drawn by
+    :func:`cryoalign.plotting.fsc.fsc_figure`."""
+    from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.validate.fsc import fsc
+    return fsc_figure({label: fsc(map1, map2, pixel_size_angstrom)}, title=title)
+
+
+def viewing_directions(rotations: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` unit viewing directions ``(x, y, z)`` in map coordinates: the third rows
+    of the poses ``A`` (``(sin tilt cos rot, sin tilt sin rot, cos tilt)``)."""
+    return np.asarray(rotations)[:, 2, :]
+
+
+def orientation_sphere_figure(rotations: np.ndarray, title: str = "") -> Figure:
+    """Viewing directions (:func:`viewing_directions`) as points on the unit sphere, seen
+    from two opposite sides, over a wire-frame sphere."""
+    v = viewing_directions(rotations)
+    fig = Figure(figsize=(8.0, 4.0))
+    u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 25), np.linspace(0, np.pi, 13))
+    for i, azim in enumerate((-60.0, 120.0)):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        ax.plot_wireframe(np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w),
+                          color="0.85", lw=0.5)
+        ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=4, c=v[:, 2], cmap="viridis", vmin=-1, vmax=1,
+                   depthshade=False)
+        ax.view_init(elev=20.0, azim=azim)
+        ax.set_box_aspect((1, 1, 1))
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+        ax.set_xlim(-1, 1)
+        ax.set_ylim(-1, 1)
+        ax.set_zlim(-1, 1)
+    fig.suptitle(title or f"viewing directions of {len(v)} particles", fontsize=9)
+    return fig
+
+
+def fourier_coverage(rotations: np.ndarray, box_size: int, r_max: float = 0.5) -> np.ndarray:
+    """Summed weights of unit-weight central sections at the poses ``rotations`` ``(N, 3, 3)``
+    on the unpadded Hermitian half grid ``(D, D, D//2 + 1)`` (zero frequency at ``D//2`` on
+    z and y), inserted as the reconstruction does (:mod:`cryoalign.reconstruct.backproject`);
+    the layout :func:`cryoalign.plotting.refine.coverage_figure` draws."""
+    from cryoalign.reconstruct.backproject import Accumulator, insert_spectra, slice_multiplicity
+    from cryoalign.fourier.slicing import central_section_points
+    acc = Accumulator.empty(box_size, pad=1)
+    rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    mult = np.broadcast_to(slice_multiplicity(box_size)[None], (len(rotations), box_size * (box_size // 2 + 1)))
+    insert_spectra(acc, rotations, central_section_points(box_size),
+                   np.zeros(mult.shape, np.complex64), mult, r_max)
+    return acc.summed()[1]

@@ -1,0 +1,174 @@
+"""The one-page HTML report of a refinement run folder (``report.html``).
+
+:func:`render_report` reads what the run has written (``run.json``, ``metrics.json``,
+``run.log`` and the PNG plots) and returns the page; :func:`write_report` writes it
+beside them, atomically. The page references the plots by relative path, so the folder
+can be moved or copied as a whole. ``cryoalign refine`` and ``cryoalign sta`` rewrite it
+after every iteration.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+from pathlib import Path
+
+#: The figures of a run folder, in page order: ``(file, heading, caption)``.
+FIGURES = (
+    ("central_slices.png", "Final map: central slices",
+     "Central xy, xz and yz slices of map.mrc (one grey scale)."),
+    ("fsc.png", "Half-map FSC", "FSC of the two half maps with the 0.5 and 0.143 thresholds."),
+    ("pose_change.png", "Resolution and pose change",
+     "Half-map resolution (FSC 0.143) and the pose change from the previous iteration."),
+    ("angular_distribution.png", "Angular distribution",
+     "Viewing directions of the particles (Mollweide projection)."),
+    ("coverage.png", "Fourier coverage",
+     "Central sections of the summed Fourier weights of the last iteration."),
+)
+
+REPORT_FILE = "report.html"
+
+_STYLE = """
+body { font-family: sans-serif; margin: 1.5em auto; max-width: 1100px; color: #222; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.15em; margin-top: 1.5em; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; font-size: 0.85em; }
+td, th { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
+th { background: #eee; } td.k { text-align: left; font-family: monospace; }
+.figures { display: grid; grid-template-columns: 1fr 1fr; gap: 0.8em 1.2em; }
+.figures .wide { grid-column: 1 / 3; } .figures h3 { font-size: 1em; margin: 0.3em 0; }
+figure { margin: 0; } img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { font-size: 0.85em; color: #555; } .missing { color: #a00; }
+pre { font-size: 0.8em; background: #f6f6f6; padding: 0.5em; overflow-x: auto; }
+"""
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        if value != value:
+            return "–"
+        if value == float("inf"):
+            return "∞"
+        return f"{value:.{digits}g}" if abs(value) < 1e4 else f"{value:.4g}"
+    return str(value)
+
+
+def _e(value) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _settings_table(run: dict, metrics: dict) -> list[str]:
+    config = dict(run.get("config") or metrics.get("config") or {})
+    rows = [("seed", run.get("seed", metrics.get("seed"))),
+            ("cryoalign version", run.get("cryoalign_version")),
+            ("command", " ".join(run["command"]) if isinstance(run.get("command"), list)
+             else run.get("command"))]
+    for key, ident in (run.get("inputs") or {}).items():
+        if isinstance(ident, dict) and "path" in ident:
+            rows.append((f"input: {key}", ident["path"]))
+        elif ident is not None:
+            rows.append((f"input: {key}", json.dumps(ident) if not isinstance(ident, str) else ident))
+    rows += sorted(config.items())
+    out = ["<table>"]
+    out += [f'<tr><td class="k">{_e(k)}</td><td class="k">{_e(_fmt(v))}</td></tr>'
+            for k, v in rows if v is not None]
+    return out + ["</table>"]
+
+
+_COLUMNS = (("iteration", "iteration", 0), ("search", "search", None),
+            ("resolution_angstrom", "resolution (Å)", 3),
+            ("median_angular_change_deg", "median pose change (°)", 3),
+            ("p90_angular_change_deg", "90th pct pose change (°)", 3),
+            ("median_shift_change_px", "median shift change (px)", 3),
+            ("mean_score", "mean score", 4),
+            ("estep_seconds", "E-step (s)", 3), ("mstep_seconds", "M-step (s)", 3))
+
+
+def _iteration_table(history: list[dict]) -> list[str]:
+    if not history:
+        return ["<p>No iteration has finished yet.</p>"]
+    out = ["<table>", "<tr>" + "".join(f"<th>{_e(title)}</th>" for _, title, _ in _COLUMNS)
+           + "<th>total (s)</th></tr>"]
+    for h in history:
+        cells = []
+        for key, _, digits in _COLUMNS:
+            v = h.get(key)
+            cells.append(_e(_fmt(v, digits) if digits else _fmt(v)))
+        total = sum(h.get(k) or 0.0 for k in ("estep_seconds", "mstep_seconds"))
+        out.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + f"<td>{total:.3g}</td></tr>")
+    return out + ["</table>"]
+
+
+def _timings(history: list[dict]) -> list[str]:
+    e = sum(h.get("estep_seconds") or 0.0 for h in history)
+    m = sum(h.get("mstep_seconds") or 0.0 for h in history)
+    scores = sum(h.get("scores_evaluated") or 0.0 for h in history)
+    return [f"<p>E-step {e:.1f} s, M-step {m:.1f} s, together {e + m:.1f} s over "
+            f"{len(history)} iteration(s); {scores:.3g} scores evaluated.</p>"]
+
+
+def render_report(run_dir: str | os.PathLike) -> str:
+    """The HTML text of the report of the run folder ``run_dir`` (pure: reads, never
+    writes). Figures are ``<img>`` elements with paths relative to ``run_dir``; a figure
+    the folder lacks is named as missing instead."""
+    folder = Path(run_dir)
+    run = _read_json(folder / "run.json")
+    metrics = _read_json(folder / "metrics.json")
+    history = metrics.get("iterations") or []
+    last = history[-1] if history else {}
+    title = f"cryoalign run {folder.resolve().name}"
+    summary = (f"{len(history)} iteration(s); half-map FSC 0.143 at "
+               f"{_fmt(last.get('resolution_angstrom'), 4)} Å" if history else "no iteration yet")
+    out = ["<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
+           f"<title>{_e(title)}</title>", f"<style>{_STYLE}</style>", "</head>", "<body>",
+           f"<h1>{_e(title)}</h1>", f"<p>{_e(summary)}.</p>",
+           "<h2>Iterations</h2>"]
+    out += _iteration_table(history)
+    out += ["<h2>Timings</h2>"] + _timings(history)
+    out += ["<h2>Figures</h2>", '<div class="figures">']
+    for i, (name, heading, caption) in enumerate(FIGURES):
+        wide = ' class="wide"' if i == 0 else ""
+        out.append(f"<div{wide}><h3>{_e(heading)}</h3>")
+        if (folder / name).is_file():
+            out.append(f'<figure><img src="{_e(name)}" alt="{_e(heading)}">'
+                       f"<figcaption>{_e(caption)} ({_e(name)})</figcaption></figure>")
+        else:
+            out.append(f'<p class="missing">{_e(name)}: not written yet.</p>')
+        out.append("</div>")
+    out.append("</div>")
+    out += ["<h2>Settings</h2>"] + _settings_table(run, metrics)
+    log = folder / "run.log"
+    if log.is_file():
+        lines = log.read_text(encoding="utf-8", errors="replace").splitlines()[-30:]
+        out += ["<h2>run.log (last lines)</h2>", "<pre>" + _e("\n".join(lines)) + "</pre>"]
+    out += ["</body>", "</html>", ""]
+    return "\n".join(out)
+
+
+def write_report(run_dir: str | os.PathLike) -> Path:
+    """Write :func:`render_report` to ``run_dir/report.html`` (a temporary file renamed
+    into place, so a reader never sees half a page); return its path."""
+    from cryoalign.io.mrc import atomic_target
+    path = Path(run_dir) / REPORT_FILE
+    text = render_report(run_dir)
+    with atomic_target(path) as tmp:
+        Path(tmp).write_text(text, encoding="utf-8")
+    return path
+
+
+def central_slices_png(volume, path: str | os.PathLike, title: str = "") -> None:
+    """Save the central slices of a map (:func:`cryoalign.plotting.maps.map_slices_figure`)
+    as a PNG, atomically."""
+    from cryoalign.io.mrc import atomic_target
+    from cryoalign.plotting.maps import map_slices_figure
+    with atomic_target(path) as tmp:
+        map_slices_figure(volume, title).savefig(tmp, dpi=120, format="png", bbox_inches="tight")
