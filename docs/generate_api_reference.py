@@ -46,6 +46,7 @@ MODULES = (
     "cryoalign.align.coverage",
     "cryoalign.refine.config",
     "cryoalign.refine.estep",
+    "cryoalign.refine.backend",
     "cryoalign.refine.loop",
     "cryoalign.refine.driver",
     "cryoalign.refine.models",

@@ -140,9 +140,9 @@ class SearchSetup:
     frequencies, the global grid with its reference projections (``None``: local only)
     and the randomly turned local lattices (drawn once per pass, :func:`prepare_search`).
 
-    A chunk's poses are a pure function of this setup and the chunk's data, so they do not
-    depend on how the particles are split into chunks or tasks, or on the number of
-    workers (:mod:`cryoalign.refine.backend`)."""
+    A chunk's poses are a pure function of this setup and the chunk's data: the random
+    draws are made once, before any chunk, so the poses do not depend on which worker
+    searches which chunk or on the number of workers (:mod:`cryoalign.refine.backend`)."""
 
     ndim: int
     transform: PaddedTransform
