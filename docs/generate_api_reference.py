@@ -53,13 +53,18 @@ MODULES = (
     "cryoalign.validate.poses",
     "cryoalign.io.rundir",
     "cryoalign.types",
+    "cryoalign.plot",
+    "cryoalign.plotting.maps",
+    "cryoalign.plotting.refine",
+    "cryoalign.plotting.fsc",
+    "cryoalign.plotting.gallery",
+    "cryoalign.report.html",
 )
 
 #: Modules deliberately left out of the API reference (internal, or reached through the CLI).
 #: ``tests/test_docs.py`` fails when a module of the package is in neither tuple.
 EXCLUDED = (
     "cryoalign.cli",
-    "cryoalign.plotting",
     "cryoalign.data",
     "cryoalign.density.phantom",
     "cryoalign.simulate.poses",
