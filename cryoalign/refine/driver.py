@@ -65,6 +65,13 @@ class _LoggedRun(RunDirectory):
         logging.getLogger("cryoalign.refine").info(line)
 
 
+def _write_summary(run: RunDirectory, state: RefineState, particles, config: RefineConfig) -> None:
+    """The top-level particles.star and metrics.json of the state's iteration."""
+    write_particles(run.path / "particles.star", refined_particles(particles, state))
+    write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
+                                           "iterations": state.history})
+
+
 def refined_particles(particles, state: RefineState):
     """The particles with the state's poses and scores; their image names stay relative to
     the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
@@ -156,11 +163,12 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                            else file_identity(Path(reference_weight_path))},
                 "config": dict(config.to_dict(), wedge_aware=wedge_aware), "seed": config.seed,
                 "cryoalign_version": __version__, "command": sys.argv}
+    model = data_model(particles, config, wedge_aware, per_particle)    # refuses before run.json
     done = run.start(identity, resume)
-    model = data_model(particles, config, wedge_aware, per_particle)
     pixel = particles.pixel_size_angstrom
     if done:
         state = load_state(run.iteration_dir(done) / "state.npz")
+        _write_summary(run, state, particles, config)     # in case the kill came just after `latest`
         run.log(f"continuing after iteration {done}")
     else:
         state = initial_state(model, reference, config, reference_weight)
@@ -175,9 +183,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         run.commit_iteration(state.iteration,
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel),
                              keep_in_iteration=("state.npz", "particles.star"))
-        write_particles(run.path / "particles.star", refined_particles(particles, state))
-        write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
-                                               "iterations": state.history})
+        _write_summary(run, state, particles, config)
         _plots(run, state, maps)
         h = state.history[-1]
         run.log(f"iteration {state.iteration}: {h['search']}; resolution "
