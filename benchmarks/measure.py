@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -17,8 +18,9 @@ def run_measured(cmd: list[str], cwd: Path, env: dict | None = None,
     seconds (user + system, children included) are kept in ``LAST_CPU_SECONDS``. Past
     ``timeout`` seconds the process group is killed and TimeoutError raised."""
     t0 = time.perf_counter()
+    errors = tempfile.TemporaryFile()       # a file, not a pipe: a chatty child never blocks
     proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, start_new_session=True)
+                            stderr=errors, start_new_session=True)
     while True:
         pid, status, usage = os.wait4(proc.pid, 0 if timeout is None else os.WNOHANG)
         if pid:
@@ -31,7 +33,8 @@ def run_measured(cmd: list[str], cwd: Path, env: dict | None = None,
     wall = time.perf_counter() - t0
     LAST_CPU_SECONDS[0] = usage.ru_utime + usage.ru_stime
     if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.read().decode()[-2000:]}")
+        errors.seek(0)
+        raise RuntimeError(f"{' '.join(cmd)} failed: {errors.read().decode(errors='replace')[-2000:]}")
     return wall, usage.ru_maxrss / 1024.0
 
 
