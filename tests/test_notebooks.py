@@ -13,8 +13,9 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-#: notebook -> (its time limit in seconds, the fewest figures it must draw)
-NOTEBOOKS = {"explore_maps.ipynb": (60, 8), "small_refinement.ipynb": (60, 5)}
+#: notebook -> (a cell's time limit in seconds, the fewest figures it must draw). The limits
+#: catch hangs, not slowness: idle, the notebooks take about 20 s and 45 s on 2 cores.
+NOTEBOOKS = {"explore_maps.ipynb": (300, 8), "small_refinement.ipynb": (300, 5)}
 
 
 def run_notebook(path: Path, workdir: Path, timeout: int):
