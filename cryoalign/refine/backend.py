@@ -146,7 +146,8 @@ class DaskBackend:
 
     def describe(self) -> str:
         where = "LocalCluster" if self.cluster is not None else self.client.scheduler.address
-        return f"dask ({where}, {self.workers} workers)"
+        n = self.workers
+        return f"dask ({where}, {n} worker{'' if n == 1 else 's'})"
 
     def mstep_group_size(self, chunk_size: int) -> int:
         """Particles per M-step task: ``mstep_group``, or 4 chunks."""
