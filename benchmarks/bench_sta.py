@@ -15,7 +15,8 @@ asymmetric -45..65°, both about y), SNR 0.1. Two starting references:
   the constrained score.
 
 From each, ``cryoalign sta`` runs with the constrained score and with ``--plain-cc``.
-Per run: wall time, CPU seconds, peak RSS; median and 90th-percentile rotation error; the
+Per run: wall time, CPU seconds, peak RSS; median and 90th-percentile rotation error
+after the first iteration (``it1``, against the starting reference) and at the end; the
 **wedge bias**: for each particle, ``|cos|`` of the angle between its beam (missing-wedge)
 axis in the reference frame, ``A^T z``, and the reference's z axis. Under uniform poses it
 is uniform on [0, 1] (mean 0.5); particles pulled into the reference's wedge push it to 1.
@@ -123,6 +124,9 @@ def main() -> None:
                "median_err_deg": summary["median_angular_error_deg"],
                "p90_err_deg": summary["p90_angular_error_deg"]}
         row["bias_mean_abs_cos"], row["bias_ks_p"] = wedge_bias(refined.euler_deg)
+        first = read_particles(work / out / "iterations" / "it_001" / "particles.star")
+        row["it1_median_err_deg"] = evaluate_poses(first, true_set).summary()["median_angular_error_deg"]
+        row["it1_bias_mean_abs_cos"], row["it1_bias_ks_p"] = wedge_bias(first.euler_deg)
         row["fsc_z"], row["fsc_x"] = directional_fsc(average, truth, pixel)
         row["fsc_truth_0.5_angstrom"] = fsc(average, truth, pixel).resolution_angstrom(0.5)
         rows.append(row)
@@ -132,6 +136,8 @@ def main() -> None:
     print(f"# STA benchmark: {args.n} subtomograms {BOX}³, {pixel:g} Å/px, SNR {args.snr}, tilts "
           "-60..60 and -45..65 about y, origins ±1.5 px")
     cols = [("wall_s", "wall s"), ("cpu_s", "CPU s"), ("peak_rss_mib", "peak MiB"),
+            ("it1_median_err_deg", "it1 med°"), ("it1_bias_mean_abs_cos", "it1 |cos|"),
+            ("it1_bias_ks_p", "it1 KS p"),
             ("iterations", "iters"), ("median_err_deg", "median°"), ("p90_err_deg", "p90°"),
             ("bias_mean_abs_cos", "mean|cos|"), ("bias_ks_p", "KS p"), ("fsc_z", "FSC z"),
             ("fsc_x", "FSC x"), ("fsc_truth_0.5_angstrom", "FSC0.5 Å")]

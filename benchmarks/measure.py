@@ -28,6 +28,7 @@ def run_measured(cmd: list[str], cwd: Path, env: dict | None = None,
         if time.perf_counter() - t0 > timeout:
             os.killpg(proc.pid, 9)
             os.wait4(proc.pid, 0)
+            LAST_CPU_SECONDS[0] = float("nan")       # the killed ranks were never waited for
             raise TimeoutError(f"{cmd[0]} stopped after {timeout:.0f} s")
         time.sleep(1.0)
     wall = time.perf_counter() - t0

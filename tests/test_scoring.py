@@ -91,3 +91,25 @@ def test_shift_grid_is_a_disc_centre_first():
     g = shift_grid(2.0, 1.0)
     assert tuple(g[0]) == (0.0, 0.0) and len(g) == 13
     assert np.all(np.hypot(g[:, 0], g[:, 1]) <= 2.0)
+
+
+def test_local_search_in_blocks_equals_one_block(phantom_48):
+    """Bounding memory by scoring particles in blocks must not change any result."""
+    from cryoalign.fourier.slicing import extract_slices
+    from cryoalign.geometry.rotations import random_rotations
+    volume = phantom_48
+    d = volume.shape[0]
+    transform = prepare_transform(volume, 2)
+    rng = np.random.default_rng(4)
+    rot = random_rotations(7, rng)
+    spectra = extract_slices(transform, rot) + 0.5 * (rng.standard_normal((7, d, d // 2 + 1))
+                                                      + 1j * rng.standard_normal((7, d, d // 2 + 1)))
+    freqs = frequency_set(d, 10)
+    terms = particle_terms(spectra, None, np.ones(d), freqs)
+    offsets = local_grid(np.eye(3), 6.0, 3.0)
+    args = (terms, transform, freqs, rot, np.zeros((7, 2)), offsets, shift_grid(1.0, 1.0), 3)
+    whole = local_search(*args)
+    blocked = local_search(*args, max_coefficients=2 * len(offsets) * len(freqs.flat_index))
+    np.testing.assert_array_equal(whole.rotations, blocked.rotations)
+    np.testing.assert_array_equal(whole.origins_px, blocked.origins_px)
+    np.testing.assert_allclose(whole.scores, blocked.scores, rtol=1e-6)

@@ -29,6 +29,11 @@ class PoseEstimate:
     scores: np.ndarray
 
 
+#: Projected coefficients (particles x rotations x frequencies) a local search scores at
+#: once: 2^23 complex64 values are 64 MB per array.
+LOCAL_BLOCK_COEFFICIENTS = 2 ** 23
+
+
 def shift_grid(max_shift_px: float, step_px: float, ndim: int = 2) -> np.ndarray:
     """``(S, ndim)`` origins ``(x, y[, z])`` on a lattice of ``step_px`` inside a disc (ball)
     of ``max_shift_px`` (the centre first)."""
@@ -80,7 +85,8 @@ def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_project
 def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
                  centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
                  origin_offsets_px: np.ndarray, keep: int = 1,
-                 coverage: PaddedTransform | None = None) -> PoseEstimate:
+                 coverage: PaddedTransform | None = None,
+                 max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
@@ -88,15 +94,28 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     are shared by the chunk. Returns the best pose, ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``;
     with ``keep > 1`` the ``keep`` best (rotation, origin) pairs, best first, with a
     candidate axis: ``(B, keep, 3, 3)``, ``(B, keep, 2)``, ``(B, keep)``.
+    ``coverage`` (:func:`cryoalign.align.coverage.coverage_transform`) restricts each
+    score to where the rotated reference is measured. Particles are scored in blocks of
+    at most ``max_coefficients`` projected coefficients (``block x K x P``), so memory
+    stays bounded for 3D searches.
     """
     b = len(centers)
     k = len(rotation_offsets)
+    p = len(freqs.flat_index)
     rotations = np.einsum("bij,kjl->bkil", centers, rotation_offsets)
-    refs = project_set(transform, rotations.reshape(-1, 3, 3), freqs).reshape(b, k, -1)
-    seen = (None if coverage is None else
-            sample_coverage(coverage, rotations.reshape(-1, 3, 3), freqs.points).reshape(b, k, -1))
-    centred = terms.recentred(shift_phases(freqs, center_origins_px))
-    scores = score_per_particle(centred, shift_phases(freqs, origin_offsets_px), refs, seen)
+    phases = shift_phases(freqs, origin_offsets_px)
+    step = max(1, max_coefficients // (k * p))
+    blocks = []
+    for start in range(0, b, step):
+        sl = slice(start, start + step)
+        rot = rotations[sl].reshape(-1, 3, 3)
+        refs = project_set(transform, rot, freqs).reshape(-1, k, p)
+        seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points).reshape(-1, k, p)
+        part = ParticleTerms(*(None if a is None else a[sl]
+                               for a in (terms.data, terms.ctf2, terms.energy)))
+        centred = part.recentred(shift_phases(freqs, center_origins_px[sl]))
+        blocks.append(score_per_particle(centred, phases, refs, seen))
+    scores = np.concatenate(blocks)
     flat = scores.reshape(b, -1)
     order = np.argsort(-flat, axis=1, kind="stable")[:, :keep]
     s, m = np.divmod(order, k)
