@@ -59,6 +59,9 @@ MODULES = (
     "cryoalign.plotting.fsc",
     "cryoalign.plotting.gallery",
     "cryoalign.report.html",
+    "cryoalign.workflow.spec",
+    "cryoalign.workflow.runner",
+    "cryoalign.workflow.summary",
 )
 
 #: Modules deliberately left out of the API reference (internal, or reached through the CLI).

@@ -6,10 +6,11 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, evaluate, fsc, info, reconstruct, refine, simulate, sta
+from cryoalign.cli import (demo, evaluate, fsc, info, reconstruct, refine, simulate, sta,
+                           workflow)
 
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "sta": sta,
-            "evaluate": evaluate, "fsc": fsc, "info": info,
+            "evaluate": evaluate, "fsc": fsc, "info": info, "workflow": workflow,
             "demo": demo}
 
 

@@ -1,0 +1,1 @@
+"""Batch workflows: declared sweeps of simulate -> refine or sta -> evaluate cases."""
