@@ -18,7 +18,8 @@ the same scoring radius ``--radius`` shells for their final choice:
   7.5° and 3.75° around them (27 rotations x 3 x 3 origins each), the best kept.
 
 Printed: scores evaluated, wall time, the speed-up, how many chosen poses differ from the
-exhaustive choice by more than one final step (3.75°), and each search's median error
+exhaustive choice by more than one final step (3.75°; for the JAX kernel's exhaustive
+search, by more than 0.01°, i.e. at all), and each search's median error
 against the true poses. Then the GEMM rate of the exhaustive search (which is all GEMM)
 as a share of this machine's sgemm and cgemm peaks, measured in the same run.
 """
@@ -51,7 +52,8 @@ from cryoalign.simulate.particles2d import SPAConfig  # noqa: E402
 from measure import gemm_gflops  # noqa: E402
 
 
-def exhaustive(terms, transform, freqs, order: int, origins, block: int = 16384):
+def exhaustive(terms, transform, freqs, order: int, origins, block: int = 16384,
+               kernel: str = "numpy"):
     """Best (rotation, origin, score) over the whole grid, block by block; and its cost."""
     grid = euler_to_matrix(healpix_grid(order)[0])
     best_score = np.full(len(terms.data), -np.inf)
@@ -60,7 +62,7 @@ def exhaustive(terms, transform, freqs, order: int, origins, block: int = 16384)
     for start in range(0, len(grid), block):
         rot = grid[start:start + block]
         est = global_search(terms, rot, reference_block(project_set(transform, rot, freqs)),
-                            origins, freqs, top_k=1)
+                            origins, freqs, top_k=1, kernel=kernel)
         better = est.scores[:, 0] > best_score
         best_score[better] = est.scores[better, 0]
         best_rot[better] = est.rotations[better, 0]
@@ -120,6 +122,9 @@ def main() -> None:
     t = time.perf_counter()
     ex_rot, _, (ex_scores, ex_flop) = exhaustive(terms, transform, freqs, args.order, origins)
     ex_wall = time.perf_counter() - t
+    t = time.perf_counter()                         # XLA compilation (~1 s) included
+    jax_rot, _, _ = exhaustive(terms, transform, freqs, args.order, origins, kernel="jax")
+    jax_wall = time.perf_counter() - t
     sgemm, cgemm = gemm_gflops(), gemm_gflops(complex_valued=True)
     step = 60.0 / 2 ** args.order
     print(f"# search benchmark: {args.n} particles, 64 px, SNR {args.snr}, true map as reference, "
@@ -128,6 +133,9 @@ def main() -> None:
     err = np.median(geodesic_distance_deg(ex_rot, truth))
     print(f"{f'exhaustive order {args.order} ({step:g}°)':<28}{ex_scores:>12.3g}{ex_wall:>10.1f}"
           f"{1.0:>10.2f}{'-':>10}{err:>13.2f}")
+    print(f"{'exhaustive, jax kernel':<28}{ex_scores:>12.3g}{jax_wall:>10.1f}{ex_wall / jax_wall:>10.2f}"
+          f"{int(np.sum(geodesic_distance_deg(jax_rot, ex_rot) > 0.01)):>10d}"
+          f"{np.median(geodesic_distance_deg(jax_rot, truth)):>13.2f}")
     for k in args.top_k:
         t = time.perf_counter()
         rot, _, (scores, _) = pruned(model, idx, inv_sigma2, transform, freqs, origins, k)
@@ -138,7 +146,8 @@ def main() -> None:
     rate = ex_flop / ex_wall / 1e9
     print(f"exhaustive search kernel: {ex_scores / ex_wall:.3g} scores/s, {rate:.1f} GFLOP/s = "
           f"{100 * rate / sgemm:.0f}% of sgemm {sgemm:.1f} GFLOP/s, {100 * rate / cgemm:.0f}% of "
-          f"cgemm {cgemm:.1f} GFLOP/s (projections included in the wall time)")
+          f"cgemm {cgemm:.1f} GFLOP/s (projections included in the wall time); jax kernel "
+          f"{ex_flop / jax_wall / 1e9:.1f} GFLOP/s")
 
 
 if __name__ == "__main__":

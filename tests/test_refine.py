@@ -91,3 +91,14 @@ def test_relion_reconstructs_from_the_refined_star(small_dataset, tmp_path):
     run_relion(["relion_reconstruct", "--i", "particles.star", "--o", "relion.mrc", "--ctf"], out)
     curve = fsc(mrcfile.read(out / "relion.mrc"), mrcfile.read(out / "map.mrc"), 6.0)
     assert curve.values[1:8].min() > 0.8
+
+
+def test_jax_kernel_refines_to_the_numpy_kernels_poses(small_dataset, tmp_path):
+    """One global iteration with the XLA kernel picks the BLAS kernel's poses (float32
+    rounding may flip a near-tie; at most 1% of the particles)."""
+    assert refine(small_dataset, tmp_path / "np", "--max-iter", "1") == 0
+    assert refine(small_dataset, tmp_path / "jax", "--max-iter", "1", "--kernel", "jax") == 0
+    from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg
+    a, b = (read_particles(tmp_path / f / "particles.star") for f in ("np", "jax"))
+    differ = geodesic_distance_deg(euler_to_matrix(a.euler_deg), euler_to_matrix(b.euler_deg)) > 0.01
+    assert differ.mean() <= 0.01

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from cryoalign.align.scoring import (frequency_set, particle_terms, reference_block,
@@ -113,3 +114,25 @@ def test_local_search_in_blocks_equals_one_block(phantom_48):
     np.testing.assert_array_equal(whole.rotations, blocked.rotations)
     np.testing.assert_array_equal(whole.origins_px, blocked.origins_px)
     np.testing.assert_allclose(whole.scores, blocked.scores, rtol=1e-6)
+
+
+@pytest.mark.parametrize("with_coverage", [False, True])
+def test_jax_kernel_equals_the_numpy_kernel(rng, with_coverage):
+    """The XLA kernel (padded to shape buckets) must give the BLAS kernel's best scores
+    and origins; shapes are deliberately off the buckets."""
+    from cryoalign.align.jax_scoring import best_origin_scores_jax
+    from cryoalign.align.scoring import best_origin_scores
+    d, b, m = 32, 5, 37
+    freqs = frequency_set(d, 9)
+    p = len(freqs.flat_index)
+    grid = (b, d, d // 2 + 1)
+    spectra = (rng.standard_normal(grid) + 1j * rng.standard_normal(grid)).astype(np.complex64)
+    terms = particle_terms(spectra, rng.random(grid).astype(np.float32), np.ones(d), freqs)
+    y = (rng.standard_normal((m, p)) + 1j * rng.standard_normal((m, p))).astype(np.complex64)
+    cover = (rng.random((m, p)) > 0.3).astype(np.float32) if with_coverage else None
+    shifted = shifted_particles(terms, shift_phases(freqs, shift_grid(1.5, 1.0)))
+    block = reference_block(y, cover)
+    value, arg = best_origin_scores(terms, shifted, block)
+    jvalue, jarg = best_origin_scores_jax(terms, shifted, block)
+    np.testing.assert_allclose(jvalue, value, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(jarg, arg)

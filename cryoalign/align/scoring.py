@@ -186,6 +186,15 @@ def score_against_set(terms: ParticleTerms, shifted: np.ndarray, references: Ref
     return _over_region(scores, terms.energy.sum(1)[None], references.coverage @ terms.energy.T)
 
 
+def best_origin_scores(terms: ParticleTerms, shifted: np.ndarray, references: ReferenceBlock
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """For every (reference, particle), the best score over the ``S`` origins and its
+    origin index: ``(M, B)`` float32 and ``(M, B)`` int (numpy/BLAS kernel)."""
+    scores = score_against_set(terms, shifted, references)
+    arg = np.argmax(scores, axis=2)
+    return np.take_along_axis(scores, arg[..., None], axis=2)[..., 0], arg
+
+
 def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray,
                        coverage: np.ndarray | None = None) -> np.ndarray:
     """Scores ``(B, S, K)`` against each particle's own ``K`` projections ``(B, K, P)``

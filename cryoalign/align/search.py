@@ -15,7 +15,8 @@ import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
 from cryoalign.align.scoring import (FrequencySet, ParticleTerms, ReferenceBlock,
-                                     score_against_set, score_per_particle, shift_phases,
+                                     best_origin_scores,
+                                     score_per_particle, shift_phases,
                                      shifted_particles)
 from cryoalign.fourier.slicing import PaddedTransform, sample_rotated
 
@@ -53,7 +54,7 @@ def project_set(transform: PaddedTransform, rotations: np.ndarray, freqs: Freque
 
 def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_projections: ReferenceBlock,
                   origins_px: np.ndarray, freqs: FrequencySet, top_k: int = 1,
-                  block: int = 1024) -> PoseEstimate:
+                  block: int = 1024, kernel: str = "numpy") -> PoseEstimate:
     """Exhaustive search over ``M`` shared orientations x ``S`` origins, keeping the
     ``top_k`` best orientations per particle (each with its best origin).
 
@@ -61,25 +62,38 @@ def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_project
     (:func:`~cryoalign.align.scoring.reference_block`), made once per iteration for all
     particles; ``origins_px`` ``(S, 2)`` are the trial origins. Returns rotations
     ``(B, K, 3, 3)``, origins ``(B, K, 2)`` and scores ``(B, K)``, best first.
+    ``kernel`` names the scoring kernel (:func:`score_kernel`): ``"numpy"`` (BLAS) or
+    ``"jax"`` (XLA: the same code on a GPU when JAX has one).
     """
+    best = score_kernel(kernel)
     shifted = shifted_particles(terms, shift_phases(freqs, origins_px))
     b = len(terms.data)
-    best = np.full((b, top_k), -np.inf)
+    best_value = np.full((b, top_k), -np.inf)
     best_m = np.zeros((b, top_k), dtype=np.int64)
     best_s = np.zeros((b, top_k), dtype=np.int64)
     for start in range(0, len(grid_projections), block):
-        scores = score_against_set(terms, shifted, grid_projections.slice(slice(start, start + block)))
-        arg = np.argmax(scores, axis=2)                                 # (Mb, B)
-        value = np.take_along_axis(scores, arg[..., None], axis=2)[..., 0].T
-        s_arg = arg.T                                                   # (B, Mb)
-        cand = np.concatenate([best, value], axis=1)
+        value, arg = best(terms, shifted, grid_projections.slice(slice(start, start + block)))
+        value, s_arg = value.T, arg.T                                   # (B, Mb)
+        cand = np.concatenate([best_value, value], axis=1)
         cand_m = np.concatenate([best_m, start + np.arange(value.shape[1])[None].repeat(b, 0)], axis=1)
         cand_s = np.concatenate([best_s, s_arg], axis=1)
         keep = np.argsort(-cand, axis=1, kind="stable")[:, :top_k]
-        best = np.take_along_axis(cand, keep, 1)
+        best_value = np.take_along_axis(cand, keep, 1)
         best_m = np.take_along_axis(cand_m, keep, 1)
         best_s = np.take_along_axis(cand_s, keep, 1)
-    return PoseEstimate(grid_rotations[best_m], origins_px[best_s], best)
+    return PoseEstimate(grid_rotations[best_m], origins_px[best_s], best_value)
+
+
+def score_kernel(name: str):
+    """The ``(terms, shifted, references) -> (best scores, origin index)`` kernel called
+    ``name``: ``"numpy"`` (:func:`~cryoalign.align.scoring.best_origin_scores`) or ``"jax"``
+    (:func:`cryoalign.align.jax_scoring.best_origin_scores_jax`)."""
+    if name == "numpy":
+        return best_origin_scores
+    if name == "jax":
+        from cryoalign.align.jax_scoring import best_origin_scores_jax
+        return best_origin_scores_jax
+    raise ValueError(f"scoring kernel {name!r}: expected 'numpy' or 'jax'")
 
 
 def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,

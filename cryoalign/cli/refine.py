@@ -45,6 +45,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help=f"iterations that start with the global search ({d.global_iterations})")
     parser.add_argument("--top-k", type=int, default=d.top_k,
                         help=f"global candidates refined locally ({d.top_k})")
+    parser.add_argument("--kernel", choices=("numpy", "jax"), default=d.kernel,
+                        help="scoring kernel of the global search: numpy (BLAS) or jax (XLA; "
+                             f"uses a GPU when JAX has one) ({d.kernel})")
     parser.add_argument("--marginal-poses", type=int, default=d.marginal_poses,
                         help="poses per particle in the M-step, posterior-weighted "
                              f"({d.marginal_poses}: best pose only)")
@@ -70,7 +73,7 @@ def config_from_args(args: argparse.Namespace):
                         finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
-                        threads=args.threads, chunk_size=args.chunk_size)
+                        threads=args.threads, chunk_size=args.chunk_size, kernel=args.kernel)
 
 
 def backend_from_args(args: argparse.Namespace):

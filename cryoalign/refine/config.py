@@ -28,6 +28,8 @@ class RefineConfig:
     search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg``, after at least ``global_iterations + 1`` iterations.
+    ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
+    on a GPU when JAX has one; same scores within float32 rounding).
     """
 
     diameter_angstrom: float = 160.0
@@ -44,6 +46,7 @@ class RefineConfig:
     converge_resolution_fraction: float = 0.01
     converge_change_deg: float = 1.0
     marginal_poses: int = 1
+    kernel: str = "numpy"
     apply_ctf: bool = True
     chunk_size: int = 128
     threads: int = 1
@@ -63,6 +66,8 @@ class RefineConfig:
             "chunk_size": self.chunk_size >= 1,
             "threads": self.threads >= 1,
         }
+        if self.kernel not in ("numpy", "jax"):
+            raise ValueError(f"refine option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
         bad = [k for k, ok in checks.items() if not (ok and np.isfinite(getattr(self, k)))]
         if bad:
             raise ValueError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range: "

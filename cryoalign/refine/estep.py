@@ -153,6 +153,7 @@ class SearchSetup:
     inv_sigma2: np.ndarray
     marginal_poses: int = 1
     coverage: PaddedTransform | None = None
+    kernel: str = "numpy"
 
 
 @dataclass
@@ -170,8 +171,8 @@ class ChunkResult:
 
 def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: SearchPlan,
                    inv_sigma2: np.ndarray, rng: np.random.Generator, marginal_poses: int = 1,
-                   coverage: PaddedTransform | None = None, local_only_ok: bool = True
-                   ) -> SearchSetup:
+                   coverage: PaddedTransform | None = None, local_only_ok: bool = True,
+                   kernel: str = "numpy") -> SearchSetup:
     """The shared part of one half's E-step (see :class:`SearchSetup`): the global grid's
     reference projections and one random lattice perturbation per local pass from ``rng``
     (the only random draws of the E-step)."""
@@ -188,7 +189,7 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
     offsets = tuple((perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
                      shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes)
     return SearchSetup(ndim, transform, plan, freqs, grid, offsets, inv_sigma2, marginal_poses,
-                       coverage)
+                       coverage, kernel)
 
 
 def search_chunk(setup: SearchSetup, data: PreparedChunk,
@@ -209,7 +210,8 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     terms = terms_at(freqs)
     if grid is not None:
         gfreqs, grid_rot, grid_proj, origins = grid
-        cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k)
+        cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k,
+                             kernel=setup.kernel)
         k = plan.top_k
         rep = terms.repeat(k)
         rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))

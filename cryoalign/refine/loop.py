@@ -137,7 +137,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
         setup = prepare_search(model.ndim, d, prepare_transform(state.references[h - 1], config.pad),
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
                                config.marginal_poses, _coverage(state, h, config.pad),
-                               local_only_ok=it > 1)
+                               local_only_ok=it > 1, kernel=config.kernel)
         slices = chunk_slices(len(idx), config.chunk_size)
         items = [(idx[sl], None if it == 1 else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
                  for sl in slices]
