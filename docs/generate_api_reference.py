@@ -44,6 +44,7 @@ MODULES = (
     "cryoalign.align.scoring",
     "cryoalign.align.search",
     "cryoalign.align.coverage",
+    "cryoalign.align.jax_scoring",
     "cryoalign.refine.config",
     "cryoalign.refine.estep",
     "cryoalign.refine.backend",
