@@ -72,6 +72,11 @@ class SingleParticleModel:
         return accumulate_images(self.particles, self.load, indices, config, poses=poses)
 
 
+#: Memory for a chunk of subtomograms in insertion: padded volume, spectrum, weights and
+#: their products take about 24 bytes per padded voxel per particle.
+INSERT_BYTES = 2 ** 28
+
+
 class SubtomogramModel:
     """3D subtomograms with per-particle Fourier weights (see the module docstring).
 
@@ -100,13 +105,15 @@ class SubtomogramModel:
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:
         """Wedge-compensated insertion: each particle, zero-padded to the accumulator's box,
-        re-centred and weighted by its Fourier weight ``W``, goes in with weight ``W^2``."""
+        re-centred and weighted by its Fourier weight ``W``, goes in with weight ``W^2``.
+        Particles go in at most ``INSERT_BYTES`` of padded volumes and spectra at a time."""
         d = self.particles.box_size
         dp = config.pad * d
         lo = dp // 2 - d // 2
         acc = Accumulator.empty(d, config.pad, config.threads)
-        for start in range(0, len(indices), config.chunk_size):
-            sl = slice(start, start + config.chunk_size)
+        step = max(1, min(config.chunk_size, INSERT_BYTES // (24 * dp ** 3)))
+        for start in range(0, len(indices), step):
+            sl = slice(start, start + step)
             chunk = indices[sl]
             padded = np.zeros((len(chunk), dp, dp, dp), np.float32)
             padded[:, lo:lo + d, lo:lo + d, lo:lo + d] = self.load(chunk)
