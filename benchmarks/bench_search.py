@@ -19,7 +19,11 @@ the same scoring radius ``--radius`` shells for their final choice:
 
 Printed: scores evaluated, wall time, the speed-up, how many chosen poses differ from the
 exhaustive choice by more than one final step (3.75°; for the JAX kernel's exhaustive
-search, by more than 0.01°, i.e. at all), and each search's median error
+search, by more than 0.01°, i.e. at all) and by more than two steps, for how many
+particles the pruned search's best score is at least the exhaustive one's (the pruned
+search ends on a finer, shifted lattice, so where it differs it may have found a
+better point of the same objective rather than missed the exhaustive optimum), and
+each search's median error
 against the true poses. Then the GEMM rate of the exhaustive search (which is all GEMM)
 as a share of this machine's sgemm and cgemm peaks, measured in the same run.
 """
@@ -67,7 +71,7 @@ def exhaustive(terms, transform, freqs, order: int, origins, block: int = 16384,
         best_score[better] = est.scores[better, 0]
         best_rot[better] = est.rotations[better, 0]
         best_org[better] = est.origins_px[better, 0]
-    return best_rot, best_org, score_cost(len(terms.data), len(origins), len(grid), len(freqs.flat_index))
+    return best_rot, best_score, score_cost(len(terms.data), len(origins), len(grid), len(freqs.flat_index))
 
 
 def pruned(model, idx, inv_sigma2, transform, freqs, origins, top_k: int):
@@ -93,7 +97,7 @@ def pruned(model, idx, inv_sigma2, transform, freqs, origins, top_k: int):
     est = local_search(terms, transform, freqs, est.rotations[pick], est.origins_px[pick], ball,
                        shift_grid(0.75, 0.5))
     s, f = score_cost(len(idx), len(small), len(ball), p)
-    return est.rotations, est.origins_px, (scores + s, flop + f)
+    return est.rotations, est.scores, (scores + s, flop + f)
 
 
 def main() -> None:
@@ -120,7 +124,7 @@ def main() -> None:
     data = model.prepare(idx)
     terms = particle_terms(data.spectra, data.weights, inv_sigma2, freqs)
     t = time.perf_counter()
-    ex_rot, _, (ex_scores, ex_flop) = exhaustive(terms, transform, freqs, args.order, origins)
+    ex_rot, ex_best, (ex_scores, ex_flop) = exhaustive(terms, transform, freqs, args.order, origins)
     ex_wall = time.perf_counter() - t
     t = time.perf_counter()                         # XLA compilation (~1 s) included
     jax_rot, _, _ = exhaustive(terms, transform, freqs, args.order, origins, kernel="jax")
@@ -129,20 +133,23 @@ def main() -> None:
     step = 60.0 / 2 ** args.order
     print(f"# search benchmark: {args.n} particles, 64 px, SNR {args.snr}, true map as reference, "
           f"origins ±3 px step 1 ({len(origins)}), final radius {args.radius:g} shells")
-    print(f"{'search':<28}{'scores':>12}{'wall s':>10}{'speed-up':>10}{'differ':>10}{'median err°':>13}")
+    print(f"{'search':<28}{'scores':>12}{'wall s':>10}{'speed-up':>10}{'differ':>8}{'> 2 st':>8}"
+          f"{'score >=':>10}{'median err°':>13}")
     err = np.median(geodesic_distance_deg(ex_rot, truth))
     print(f"{f'exhaustive order {args.order} ({step:g}°)':<28}{ex_scores:>12.3g}{ex_wall:>10.1f}"
-          f"{1.0:>10.2f}{'-':>10}{err:>13.2f}")
+          f"{1.0:>10.2f}{'-':>8}{'-':>8}{'-':>10}{err:>13.2f}")
     print(f"{'exhaustive, jax kernel':<28}{ex_scores:>12.3g}{jax_wall:>10.1f}{ex_wall / jax_wall:>10.2f}"
-          f"{int(np.sum(geodesic_distance_deg(jax_rot, ex_rot) > 0.01)):>10d}"
+          f"{int(np.sum(geodesic_distance_deg(jax_rot, ex_rot) > 0.01)):>8d}{'':>18}"
           f"{np.median(geodesic_distance_deg(jax_rot, truth)):>13.2f}")
     for k in args.top_k:
         t = time.perf_counter()
-        rot, _, (scores, _) = pruned(model, idx, inv_sigma2, transform, freqs, origins, k)
+        rot, best, (scores, _) = pruned(model, idx, inv_sigma2, transform, freqs, origins, k)
         wall = time.perf_counter() - t
-        differ = int(np.sum(geodesic_distance_deg(rot, ex_rot) > step))
+        apart = geodesic_distance_deg(rot, ex_rot)
+        differ, far = int(np.sum(apart > step)), int(np.sum(apart > 2 * step))
+        at_least = int(np.sum(best >= ex_best - 1e-4 * np.abs(ex_best)))
         print(f"{f'pruned, keep {k}':<28}{scores:>12.3g}{wall:>10.1f}{ex_wall / wall:>10.2f}"
-              f"{differ:>10d}{np.median(geodesic_distance_deg(rot, truth)):>13.2f}")
+              f"{differ:>8d}{far:>8d}{at_least:>10d}{np.median(geodesic_distance_deg(rot, truth)):>13.2f}")
     rate = ex_flop / ex_wall / 1e9
     print(f"exhaustive search kernel: {ex_scores / ex_wall:.3g} scores/s, {rate:.1f} GFLOP/s = "
           f"{100 * rate / sgemm:.0f}% of sgemm {sgemm:.1f} GFLOP/s, {100 * rate / cgemm:.0f}% of "
