@@ -516,13 +516,14 @@ def check_particle_files(particles: ParticleSet, scan_values: bool = True,
                 raise InputError.at(f, "image index", f"an image number <= stack length "
                                     f"{len(s)}", got=particles.image_names[j],
                                     where=f"rlnImageName of particle {j + 1}")
-            if not scan_values:
-                continue
-            order = np.argsort(ks, kind="stable")
-            for a in range(0, len(order), chunk_images):
-                sel = order[a:a + chunk_images]
-                _check_finite(f, read_from_stack(s, ks[sel]),
-                              [(int(ks[m]), items[m][0]) for m in sel], particles)
+        if not scan_values:
+            continue
+        order = np.argsort(ks, kind="stable")
+        for a in range(0, len(order), chunk_images):
+            sel = order[a:a + chunk_images]
+            with open_stack(f) as s:      # mapped per chunk: the pages read do not pile up in RSS
+                images = read_from_stack(s, ks[sel])
+            _check_finite(f, images, [(int(ks[m]), items[m][0]) for m in sel], particles)
     if particles.ctf_image_names is not None:
         for name in dict.fromkeys(particles.ctf_image_names):
             path = _resolve(particles.root, name)
