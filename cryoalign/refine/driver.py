@@ -80,15 +80,19 @@ def refined_particles(particles, state: RefineState):
 
 
 def _plots(run: RunDirectory, state: RefineState, maps) -> None:
+    """The run's PNG plots (each written atomically), then its report."""
+    from cryoalign.io.mrc import atomic_target
     from cryoalign.plotting.fsc import fsc_figure
     from cryoalign.plotting.refine import (angular_distribution_figure, coverage_figure,
                                            progress_figure)
-    fsc_figure({"half maps": maps.half_fsc}, title=f"iteration {state.iteration}").savefig(
-        run.path / "fsc.png", dpi=150)
-    angular_distribution_figure(state.rotations).savefig(run.path / "angular_distribution.png", dpi=150)
-    progress_figure(state.history).savefig(run.path / "pose_change.png", dpi=150)
-    coverage_figure(maps.coverage, title=f"Fourier coverage, iteration {state.iteration}").savefig(
-        run.path / "coverage.png", dpi=150)
+    figures = {"fsc.png": fsc_figure({"half maps": maps.half_fsc}, title=f"iteration {state.iteration}"),
+               "angular_distribution.png": angular_distribution_figure(state.rotations),
+               "pose_change.png": progress_figure(state.history),
+               "coverage.png": coverage_figure(maps.coverage,
+                                               title=f"Fourier coverage, iteration {state.iteration}")}
+    for name, figure in figures.items():
+        with atomic_target(run.path / name) as tmp:
+            figure.savefig(tmp, dpi=150, format="png")
     from cryoalign.report.html import central_slices_png, write_report
     central_slices_png(maps.full, run.path / "central_slices.png", f"map, iteration {state.iteration}")
     write_report(run.path)                     # report.html: after the plots it shows
