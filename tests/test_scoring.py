@@ -136,3 +136,21 @@ def test_jax_kernel_equals_the_numpy_kernel(rng, with_coverage):
     jvalue, jarg = best_origin_scores_jax(terms, shifted, block)
     np.testing.assert_allclose(jvalue, value, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(jarg, arg)
+
+
+def test_best_origin_scores_is_the_max_of_the_full_score_tensor(rng):
+    from cryoalign.align.scoring import best_origin_scores
+    d, b, m = 32, 4, 9
+    freqs = frequency_set(d, 8)
+    p = len(freqs.flat_index)
+    grid = (b, d, d // 2 + 1)
+    spectra = (rng.standard_normal(grid) + 1j * rng.standard_normal(grid)).astype(np.complex64)
+    terms = particle_terms(spectra, rng.random(grid).astype(np.float32), np.ones(d), freqs)
+    y = (rng.standard_normal((m, p)) + 1j * rng.standard_normal((m, p))).astype(np.complex64)
+    for cover in (None, (rng.random((m, p)) > 0.3).astype(np.float32)):
+        block = reference_block(y, cover)
+        shifted = shifted_particles(terms, shift_phases(freqs, shift_grid(2.0, 1.0)))
+        full = score_against_set(terms, shifted, block)                       # (M, B, S)
+        value, arg = best_origin_scores(terms, shifted, block)
+        np.testing.assert_array_equal(arg, np.argmax(full, axis=2))
+        np.testing.assert_allclose(value, full.max(axis=2), rtol=1e-6)

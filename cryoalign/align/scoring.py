@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from cryoalign.fourier.frequencies import rfft_frequencies
@@ -189,10 +190,36 @@ def score_against_set(terms: ParticleTerms, shifted: np.ndarray, references: Ref
 def best_origin_scores(terms: ParticleTerms, shifted: np.ndarray, references: ReferenceBlock
                        ) -> tuple[np.ndarray, np.ndarray]:
     """For every (reference, particle), the best score over the ``S`` origins and its
-    origin index: ``(M, B)`` float32 and ``(M, B)`` int (numpy/BLAS kernel)."""
-    scores = score_against_set(terms, shifted, references)
-    arg = np.argmax(scores, axis=2)
-    return np.take_along_axis(scores, arg[..., None], axis=2)[..., 0], arg
+    origin index: ``(M, B)`` float32 and ``(M, B)`` int (numpy/BLAS kernel).
+
+    The normalisation is positive and the same for all origins of a (reference,
+    particle) pair, so the best origin is found on the raw cross terms (one pass in
+    numba, no ``(M, B, S)`` division) and only the ``(M, B)`` winners are scaled."""
+    b = len(terms.data)
+    cross = references.stacked @ shifted.T                              # (M, B*S)
+    norms = references.power @ terms.ctf2.T                             # (M, B)
+    scale = 1.0 / np.sqrt(np.maximum(norms, 1e-30))
+    if references.coverage is not None:
+        seen = references.coverage @ terms.energy.T
+        scale = scale * np.sqrt(terms.energy.sum(1)[None] / np.maximum(seen, 1e-30))
+    return _max_over_last(cross.reshape(len(references), b, -1), scale.astype(np.float32))
+
+
+@numba.njit(parallel=True, cache=True)
+def _max_over_last(values, scale):
+    """``(max over the last axis x scale, its first index)`` of ``(M, B, S)`` values."""
+    m, b, s = values.shape
+    best = np.empty((m, b), np.float32)
+    arg = np.empty((m, b), np.int64)
+    for i in numba.prange(m):
+        for j in range(b):
+            top, k = values[i, j, 0], 0
+            for q in range(1, s):
+                if values[i, j, q] > top:
+                    top, k = values[i, j, q], q
+            best[i, j] = top * scale[i, j]
+            arg[i, j] = k
+    return best, arg
 
 
 def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray,
