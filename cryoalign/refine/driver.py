@@ -188,10 +188,13 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel),
                              keep_in_iteration=("state.npz", "particles.star"))
         _write_summary(run, state, particles, config)
-        _plots(run, state, maps)
         h = state.history[-1]
         run.log(f"iteration {state.iteration}: {h['search']}; resolution "
                 f"{h['resolution_angstrom']:.2f} Å; median pose change "
                 f"{h['median_angular_change_deg']}; {time.perf_counter() - t:.1f} s")
+        _plots(run, state, maps)                  # after the log line, which the report shows
     run.log(f"finished after iteration {state.iteration}: {state.resolution_angstrom:.2f} Å")
+    if (run.path / "report.html").exists():
+        from cryoalign.report.html import write_report
+        write_report(run.path)                    # its log tail now ends with "finished"
     return state
