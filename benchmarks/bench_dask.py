@@ -22,7 +22,6 @@ import argparse
 import os
 import shutil
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -33,11 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cryoalign.density.phantom import load_phantom  # noqa: E402
-from cryoalign.fourier.filters import lowpass  # noqa: E402
-from cryoalign.io.mrc import read_map, write_map  # noqa: E402
+from cryoalign.io.mrc import read_map  # noqa: E402
 from cryoalign.io.rundir import load_state  # noqa: E402
-from measure import LAST_CPU_SECONDS, cryoalign_env, run_measured  # noqa: E402
+from measure import LAST_CPU_SECONDS, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 
 class TreeRSS:
@@ -87,17 +84,8 @@ def main() -> None:
     ap.add_argument("--diameter", type=float, default=160.0)
     ap.add_argument("--work", type=Path, default=None, help="keep the runs here (default: temp)")
     args = ap.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="bench_dask_"))
-    work.mkdir(parents=True, exist_ok=True)
-    volume, pixel = load_phantom()
-    write_map(work / "truth.mrc", volume, pixel)
-    write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
-    cli = [sys.executable, "-m", "cryoalign.cli.main"]
-    env = cryoalign_env(ROOT)
-    if not (work / "sim" / "particles.star").exists():
-        run_measured(cli + ["simulate", "spa", "--map", "truth.mrc", "--out", "sim", "--n",
-                            str(args.n), "--snr", str(args.snr), "--max-shift-px", "3",
-                            "--defocus-range", "10000,30000", "--seed", "42"], work, env)
+    work, cli, env = spa_workspace(args.work, "bench_dask_", ROOT)
+    simulate_spa(work, "sim", args.n, args.snr, cli, env)
     runs = [("in process", "serial", []), ("--workers 1", "dask1", ["--workers", "1"]),
             ("--workers 2", "dask2", ["--workers", "2"])]
     rows = []

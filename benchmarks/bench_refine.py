@@ -27,7 +27,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import mrcfile
@@ -38,12 +37,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cryoalign.density.phantom import load_phantom  # noqa: E402
-from cryoalign.fourier.filters import lowpass  # noqa: E402
-from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
-from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+from measure import LAST_CPU_SECONDS, gemm_gflops, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 
 def relion_command(diameter: float) -> list[str]:
@@ -82,17 +79,9 @@ def main() -> None:
                     help="also refine particles made by relion_project (same poses, CTFs and "
                          "noise sigma) with cryoalign")
     args = ap.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="bench_refine_"))
-    work.mkdir(parents=True, exist_ok=True)
+    work, cli, env = spa_workspace(args.work, "bench_refine_", ROOT)
     volume, pixel = load_phantom()
-    write_map(work / "truth.mrc", volume, pixel)
-    write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
-    cli = [sys.executable, "-m", "cryoalign.cli.main"]
-    env = cryoalign_env(ROOT)
-    if not (work / "sim" / "particles.star").exists():
-        run_measured(cli + ["simulate", "spa", "--map", "truth.mrc", "--out", "sim", "--n",
-                            str(args.n), "--snr", str(args.snr), "--max-shift-px", "3",
-                            "--defocus-range", "10000,30000", "--seed", "42"], work, env)
+    simulate_spa(work, "sim", args.n, args.snr, cli, env)
     truth = read_particles(work / "sim" / "particles.star")
     rows = []
     wall, rss = run_measured(cli + ["reconstruct", "--particles", "sim/particles.star", "--out",

@@ -20,17 +20,13 @@ from __future__ import annotations
 import argparse
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cryoalign.density.phantom import load_phantom  # noqa: E402
-from cryoalign.fourier.filters import lowpass  # noqa: E402
-from cryoalign.io.mrc import write_map  # noqa: E402
-from measure import LAST_CPU_SECONDS, cryoalign_env, run_measured  # noqa: E402
+from measure import LAST_CPU_SECONDS, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 
 def main() -> None:
@@ -39,19 +35,11 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="keep the data here (default: temp)")
     ap.add_argument("--refine-args", default="--threads 2", help="extra cryoalign refine options")
     args = ap.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="bench_scale_"))
-    work.mkdir(parents=True, exist_ok=True)
-    volume, pixel = load_phantom()
-    write_map(work / "truth.mrc", volume, pixel)
-    write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
-    cli = [sys.executable, "-m", "cryoalign.cli.main"]
-    env = cryoalign_env(ROOT)
+    work, cli, env = spa_workspace(args.work, "bench_scale_", ROOT)
     rows = []
     for n in args.sizes:
         sim = f"sim_{n}"
-        if not (work / sim / "particles.star").exists():
-            run_measured(cli + ["simulate", "spa", "--map", "truth.mrc", "--out", sim, "--n", str(n),
-                                "--snr", "0.05", "--max-shift-px", "3", "--seed", "3"], work, env)
+        simulate_spa(work, sim, n, 0.05, cli, env, seed=3)
         out = work / f"refine_{n}"
         shutil.rmtree(out, ignore_errors=True)
         wall, rss = run_measured(cli + ["refine", "--particles", f"{sim}/particles.star",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -66,3 +67,28 @@ def cryoalign_env(root: Path, threads: int | None = None) -> dict:
     if threads is not None:
         env["NUMBA_NUM_THREADS"] = str(threads)
     return env
+
+
+def spa_workspace(work: Path | None, prefix: str, root: Path) -> tuple[Path, list[str], dict]:
+    """The benchmarks' single-particle work folder (``work``, or a new temporary one) with
+    the shipped CFTR map as ``truth.mrc`` and it low-passed to 40 Å as ``start40.mrc``;
+    returns (folder, the ``cryoalign`` command line, the child environment)."""
+    from cryoalign.density.phantom import load_phantom
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.io.mrc import write_map
+    work = work or Path(tempfile.mkdtemp(prefix=prefix))
+    work.mkdir(parents=True, exist_ok=True)
+    volume, pixel = load_phantom()
+    write_map(work / "truth.mrc", volume, pixel)
+    write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
+    return work, [sys.executable, "-m", "cryoalign.cli.main"], cryoalign_env(root)
+
+
+def simulate_spa(work: Path, folder: str, n: int, snr: float, cli: list[str], env: dict,
+                 seed: int = 42) -> None:
+    """Simulate the refinement benchmark's particles into ``work/folder`` unless there
+    (64 px, CTF 1-3 µm, origins ±3 px)."""
+    if not (work / folder / "particles.star").exists():
+        run_measured(cli + ["simulate", "spa", "--map", "truth.mrc", "--out", folder, "--n", str(n),
+                            "--snr", str(snr), "--max-shift-px", "3", "--defocus-range",
+                            "10000,30000", "--seed", str(seed)], work, env)
