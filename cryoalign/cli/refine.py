@@ -85,7 +85,10 @@ def backend_from_args(args: argparse.Namespace):
     return make_backend(args.workers, args.scheduler)
 
 
-def main(args: argparse.Namespace) -> int:
+def run_from_args(args: argparse.Namespace, result: str, **options) -> int:
+    """Run :func:`~cryoalign.refine.driver.run_refinement` with the parsed ``refine`` /
+    ``sta`` arguments (progress bars, the dask backend closed afterwards) and report
+    where the ``result`` map is; ``options`` go to ``run_refinement``."""
     from cryoalign.cli.common import ProgressBars
     from cryoalign.refine.driver import run_refinement
 
@@ -93,11 +96,15 @@ def main(args: argparse.Namespace) -> int:
     backend = backend_from_args(args)
     try:
         state = run_refinement(args.particles, args.reference, args.out, config_from_args(args),
-                               args.resume, bars, backend=backend)
+                               args.resume, bars, backend=backend, **options)
     finally:
         if backend is not None:
             backend.close()
     bars.close()
     print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
-          f"{state.resolution_angstrom:.2f} Å; map in {args.out / 'map.mrc'}")
+          f"{state.resolution_angstrom:.2f} Å; {result} in {args.out / 'map.mrc'}")
     return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_from_args(args, "map")

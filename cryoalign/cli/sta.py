@@ -65,22 +65,7 @@ def _tilts(args: argparse.Namespace):
 
 
 def main(args: argparse.Namespace) -> int:
-    from cryoalign.cli.common import ProgressBars
-    from cryoalign.refine.driver import run_refinement
-
-    bars = ProgressBars()
-    tilts = _tilts(args)
-    backend = refine.backend_from_args(args)
-    try:
-        state = run_refinement(args.particles, args.reference, args.out,
-                               refine.config_from_args(args), args.resume, bars, dimensionality=3,
-                               wedge_aware=not args.plain_cc, tilts=tilts,
-                               tilts_source=str(args.tomograms or "--tilt-range"),
-                               reference_weight_path=args.reference_weight, backend=backend)
-    finally:
-        if backend is not None:
-            backend.close()
-    bars.close()
-    print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
-          f"{state.resolution_angstrom:.2f} Å; average in {args.out / 'map.mrc'}")
-    return 0
+    return refine.run_from_args(args, "average", dimensionality=3, wedge_aware=not args.plain_cc,
+                                tilts=_tilts(args),
+                                tilts_source=str(args.tomograms or "--tilt-range"),
+                                reference_weight_path=args.reference_weight)
