@@ -102,3 +102,30 @@ def test_jax_kernel_refines_to_the_numpy_kernels_poses(small_dataset, tmp_path):
     a, b = (read_particles(tmp_path / f / "particles.star") for f in ("np", "jax"))
     differ = geodesic_distance_deg(euler_to_matrix(a.euler_deg), euler_to_matrix(b.euler_deg)) > 0.01
     assert differ.mean() <= 0.01
+
+
+def test_global_iterations_0_refines_the_stars_own_poses_locally(small_dataset, tmp_path, capsys):
+    """From the true poses turned by 5° about random axes (written into a STAR), a local-only
+    refinement against the truth finds them again; a STAR without angles is refused."""
+    from cryoalign.geometry.rotations import (euler_to_matrix, geodesic_distance_deg,
+                                              matrix_to_euler, rotvec_to_matrix)
+    from cryoalign.io.relion import write_particles
+    truth = read_particles(small_dataset / "sim" / "particles.star")
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(len(truth), 3))
+    turn = rotvec_to_matrix(np.deg2rad(5.0) * axes / np.linalg.norm(axes, axis=1, keepdims=True))
+    start = truth.replace(euler_deg=matrix_to_euler(turn @ euler_to_matrix(truth.euler_deg)))
+    write_particles(small_dataset / "sim" / "turned.star", start)
+    args = ["refine", "--particles", str(small_dataset / "sim" / "turned.star"), "--reference",
+            str(small_dataset / "truth.mrc"), "--ini-lowpass", "15", "--global-iterations", "0",
+            "--max-iter", "1"] + ARGS
+    assert cli(args + ["--out", str(tmp_path / "local")]) == 0
+    found = read_particles(tmp_path / "local" / "particles.star")
+    error = geodesic_distance_deg(euler_to_matrix(found.euler_deg), euler_to_matrix(truth.euler_deg))
+    assert np.median(error) < 2.5                       # from 5.0 at the start
+    metrics = json.loads((tmp_path / "local" / "metrics.json").read_text())["iterations"][0]
+    assert metrics["search"].startswith("local") and 3.0 < metrics["median_angular_change_deg"] < 7.0
+    write_particles(small_dataset / "sim" / "no_angles.star", truth.replace(euler_deg=np.zeros((len(truth), 3))))
+    args[2] = str(small_dataset / "sim" / "no_angles.star")
+    assert cli(args + ["--out", str(tmp_path / "refused")]) == 2
+    assert "rlnAngleRot/Tilt/Psi are missing" in capsys.readouterr().err

@@ -42,7 +42,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shift-step", type=float, default=d.shift_step_px, metavar="PX",
                         help=f"global origin search step in pixels ({d.shift_step_px:g})")
     parser.add_argument("--global-iterations", type=int, default=d.global_iterations,
-                        help=f"iterations that start with the global search ({d.global_iterations})")
+                        help="iterations that start with the global search; 0 refines the poses "
+                             f"already in the particles STAR locally ({d.global_iterations})")
     parser.add_argument("--top-k", type=int, default=d.top_k,
                         help=f"global candidates refined locally ({d.top_k})")
     parser.add_argument("--kernel", choices=("numpy", "jax"), default=d.kernel,

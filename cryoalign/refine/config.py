@@ -9,7 +9,7 @@ import numpy as np
 
 _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
-             "max_shift_px": ">= 0", "top_k": ">= 1", "marginal_poses": ">= 1",
+             "max_shift_px": ">= 0", "global_iterations": ">= 0", "top_k": ">= 1", "marginal_poses": ">= 1",
              "chunk_size": ">= 1", "threads": ">= 1"}
 
 
@@ -24,7 +24,8 @@ class RefineConfig:
     (RELION HEALPix, 60°/2^k). ``finest_step_deg``: local searches halve the step down to
     this. ``max_shift_px`` / ``shift_step_px``: the global translation search.
     ``global_iterations``: iterations that start with the exhaustive search; later ones
-    search locally around the previous pose. ``top_k``: candidates kept from the global
+    search locally around the previous pose (0: the first iteration already does, around
+    the poses the particles came with). ``top_k``: candidates kept from the global
     search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg``, after at least ``global_iterations + 1`` iterations.
@@ -60,6 +61,7 @@ class RefineConfig:
             "global_step_deg": 0 < self.global_step_deg <= 60,
             "finest_step_deg": 0 < self.finest_step_deg <= self.global_step_deg,
             "max_shift_px": self.max_shift_px >= 0,
+            "global_iterations": self.global_iterations >= 0,
             "shift_step_px": self.shift_step_px > 0,
             "top_k": self.top_k >= 1,
             "marginal_poses": self.marginal_poses >= 1,

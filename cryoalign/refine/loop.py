@@ -21,7 +21,7 @@ from cryoalign.fourier.filters import lowpass, soft_sphere_mask
 from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_from_weights,
                                       coverage_transform)
 from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
-from cryoalign.geometry.rotations import geodesic_distance_deg, matrix_to_euler
+from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
 from cryoalign.reconstruct.backproject import combine, reconstruct_map
 from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
 from cryoalign.refine.config import RefineConfig
@@ -81,8 +81,14 @@ def initial_state(model, reference: np.ndarray, config: RefineConfig,
         raise ValueError(f"reference box {reference.shape} differs from the particles' {d}")
     start = lowpass(reference, config.initial_lowpass_angstrom, pixel) * particle_mask(d, pixel, config)
     n = len(particles)
-    return RefineState(iteration=0, rotations=np.tile(np.eye(3), (n, 1, 1)),
-                       origins_px=np.zeros((n, model.ndim)), scores=np.zeros(n),
+    rotations, origins = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, model.ndim))
+    if config.global_iterations == 0:             # local refinement of the input poses
+        if not np.any(particles.euler_deg):
+            raise ValueError("global_iterations=0 refines the particles' own poses locally, but "
+                             "their rlnAngleRot/Tilt/Psi are missing (all zero); use >= 1")
+        rotations = euler_to_matrix(particles.euler_deg)
+        origins = np.asarray(particles.origins_angstrom, dtype=np.float64) / pixel
+    return RefineState(iteration=0, rotations=rotations, origins_px=origins, scores=np.zeros(n),
                        subsets=half_subsets(particles, config.seed),
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.initial_lowpass_angstrom,
@@ -128,6 +134,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
     backend = SerialBackend() if backend is None else backend
     serial = isinstance(backend, SerialBackend)
     rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
+    has_previous = it > 1 or config.global_iterations == 0
     evaluated = flop = 0.0
     candidates = {}
     shared_model = backend.share(model)
@@ -137,9 +144,11 @@ def iterate(state: RefineState, model, config: RefineConfig,
         setup = prepare_search(model.ndim, d, prepare_transform(state.references[h - 1], config.pad),
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
                                config.marginal_poses, _coverage(state, h, config.pad),
-                               local_only_ok=it > 1, kernel=config.kernel)
+                               local_only_ok=has_previous,
+                               kernel=config.kernel)
         slices = chunk_slices(len(idx), config.chunk_size)
-        items = [(idx[sl], None if it == 1 else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
+        items = [(idx[sl], None if plan.global_order is not None
+                  else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
                  for sl in slices]
         sizes = [len(idx[sl]) for sl in slices]
         bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress and serial else None
@@ -179,14 +188,14 @@ def iterate(state: RefineState, model, config: RefineConfig,
     both = combine(*halves)
     full = reconstruct_map(both, ssnr_from_half_fsc(half_fsc.values)) * mask
     t2 = time.perf_counter()
-    change = (geodesic_distance_deg(rotations, state.rotations) if it > 1
+    change = (geodesic_distance_deg(rotations, state.rotations) if has_previous
               else np.full(len(rotations), np.nan))
     record = {"iteration": it, "resolution_angstrom": resolution,
               "search": plan.describe(), "radius_shells": plan.radius_shells,
-              "median_angular_change_deg": float(np.nanmedian(change)) if it > 1 else None,
-              "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if it > 1 else None,
+              "median_angular_change_deg": float(np.nanmedian(change)) if has_previous else None,
+              "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if has_previous else None,
               "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
-              if it > 1 else None,
+              if has_previous else None,
               "mean_score": float(np.mean(scores)),
               "estep_seconds": t1 - t0, "mstep_seconds": t2 - t1,
               "scores_evaluated": evaluated, "estep_flop": flop}
