@@ -55,8 +55,12 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
                         help="use the CTF (default: --ctf)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
-    parser.add_argument("--chunk-size", type=int, default=d.chunk_size,
-                        help=f"particles per E-step chunk ({d.chunk_size})")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--chunk-size", type=int, default=d.chunk_size,
+                      help=f"particles per E-step chunk ({d.chunk_size})")
+    size.add_argument("--memory-budget", type=float, default=None, metavar="GIB",
+                      help="size the chunks so the run's peak memory stays under GIB GiB "
+                           "(instead of --chunk-size; the chosen size is logged)")
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, default=None, metavar="N",
                        help="run the E-step chunks and M-step insertions on a dask LocalCluster "
@@ -96,8 +100,10 @@ def run_from_args(args: argparse.Namespace, result: str, **options) -> int:
     bars = ProgressBars()
     backend = backend_from_args(args)
     try:
+        budget = None if args.memory_budget is None else args.memory_budget * 2 ** 30
         state = run_refinement(args.particles, args.reference, args.out, config_from_args(args),
-                               args.resume, bars, backend=backend, **options)
+                               args.resume, bars, backend=backend, memory_budget_bytes=budget,
+                               **options)
     finally:
         if backend is not None:
             backend.close()

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ from cryoalign.io.tomograms import particle_tilts
 from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_json
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.loop import RefineState, converged, initial_state, iterate, with_poses
+from cryoalign.refine.memory import chunk_size_for_budget
 from cryoalign.refine.models import SingleParticleModel, SubtomogramModel
 from cryoalign.simulate.subtomograms import fourier_weights
 from cryoalign.types import TiltGeometry
@@ -143,7 +144,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                    dimensionality: int = 2, wedge_aware: bool = True,
                    tilts: dict[str, TiltGeometry] | TiltGeometry | None = None,
                    tilts_source: str = "", reference_weight_path: str | Path | None = None,
-                   backend=None) -> RefineState:
+                   backend=None, memory_budget_bytes: float | None = None) -> RefineState:
     """Refine until converged (or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
@@ -154,9 +155,15 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
     starting reference is measured, for the wedge-aware score's first iteration.
     ``backend`` (:mod:`cryoalign.refine.backend`; ``None``: in process) runs the E-step
     chunks and M-step insertions; it is not part of the run's identity, so a run may be
-    continued on another number of workers."""
+    continued on another number of workers. ``memory_budget_bytes`` replaces
+    ``config.chunk_size`` by the largest chunk that keeps the peak under it
+    (:mod:`cryoalign.refine.memory`)."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
     particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
+    if memory_budget_bytes is not None:
+        chunk = chunk_size_for_budget(memory_budget_bytes, config, particles.box_size,
+                                      particles.pixel_size_angstrom, dimensionality)
+        config = replace(config, chunk_size=chunk)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     reference_weight = _read_reference_weight(reference_weight_path, particles.box_size)
     run = _LoggedRun(out_dir)             # run.log lines also to the logger (--verbose)
@@ -178,6 +185,9 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         state = initial_state(model, reference, config, reference_weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {particles.box_size}, "
                 f"{pixel} Å/px, seed {config.seed}")
+    if memory_budget_bytes is not None:
+        run.log(f"memory budget {memory_budget_bytes / 2 ** 30:.2f} GiB: chunks of "
+                f"{config.chunk_size} particles")
     if backend is not None:
         run.log(f"E-step and M-step on {backend.describe()}")
     while not converged(state, config):
