@@ -22,6 +22,8 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -70,7 +72,7 @@ def main() -> None:
     for command, folder, start, box, pix, ndim, config in cases:
         low = smallest_budget(config, box, pix, ndim)
         for label, extra in [("chunk 8", ["--chunk-size", "8"])] + [
-                (f"{f:.2f}x", ["--memory-budget", f"{f * low / 2 ** 30:.4f}"]) for f in (1.0, 1.25, 1.5, 2.0)]:
+                (f"{f:.2f}x", ["--memory-budget", f"{np.ceil(f * low / 2 ** 30 * 1e4) / 1e4:.4f}"]) for f in (1.0, 1.25, 1.5, 2.0)]:
             out = work / f"{command}_{label.replace(' ', '')}"
             shutil.rmtree(out, ignore_errors=True)
             wall, rss = run_measured(cli + [command, "--particles", f"{folder}/particles.star",

@@ -28,8 +28,9 @@ from cryoalign.io.star import read_star
 
 ROOT = Path(__file__).resolve().parents[1]
 N, BOX = 200, 32
-ITERATION_FILES = ("state.npz", "map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "particles.star")
-RESULT_FILES = ("map.mrc", "half1.mrc", "half2.mrc", "fsc.csv", "particles.star")
+ITERATION_FILES = ("state.npz", "map.mrc", "half1.mrc", "half2.mrc", "mask.mrc", "fsc.csv",
+                   "particles.star")
+RESULT_FILES = ("map.mrc", "half1.mrc", "half2.mrc", "mask.mrc", "fsc.csv", "particles.star")
 POSE_COLUMNS = ("rlnAngleRot", "rlnAngleTilt", "rlnAnglePsi", "rlnOriginXAngst",
                 "rlnOriginYAngst", "rlnCryoalignScore")
 

@@ -9,7 +9,7 @@ searches every particle's orientation and origin against its half's reference
 (noise-whitened, CTF-weighted Fourier cross-correlation: exhaustive on a HEALPix grid in
 the first iterations, then local), rebuilds both half maps, and sets the next resolution
 limit from their FSC at 0.143. Writes into DIR: particles.star (final poses, origins,
-scores, rlnRandomSubset), map.mrc, half1.mrc, half2.mrc, fsc.csv, metrics.json, fsc.png,
+scores, rlnRandomSubset), map.mrc, half1.mrc, half2.mrc, mask.mrc, fsc.csv, metrics.json, fsc.png,
 angular_distribution.png, pose_change.png, run.log and iterations/it_NNN/ checkpoints.
 """
 
@@ -52,6 +52,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--marginal-poses", type=int, default=d.marginal_poses,
                         help="poses per particle in the M-step, posterior-weighted "
                              f"({d.marginal_poses}: best pose only)")
+    parser.add_argument("--dynamic-mask", action=argparse.BooleanOptionalAction, default=d.dynamic_mask,
+                        help="mask each half's next reference by a soft envelope of its own map "
+                             "(written as mask.mrc); --no-dynamic-mask keeps the sphere only "
+                             "(default: --dynamic-mask)")
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
                         help="use the CTF (default: --ctf)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
@@ -78,6 +82,7 @@ def config_from_args(args: argparse.Namespace):
                         finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
+                        dynamic_mask=args.dynamic_mask,
                         threads=args.threads, chunk_size=args.chunk_size, kernel=args.kernel)
 
 

@@ -29,6 +29,9 @@ class RefineConfig:
     search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg``, after at least ``global_iterations + 1`` iterations.
+    ``dynamic_mask``: each half's next reference is masked by a soft envelope of its own
+    map (:func:`cryoalign.reconstruct.masks.dynamic_mask`) inside the sphere, which
+    removes the solvent noise around the particle; False keeps the sphere only.
     ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
     on a GPU when JAX has one; same scores within float32 rounding).
     """
@@ -47,6 +50,7 @@ class RefineConfig:
     converge_resolution_fraction: float = 0.01
     converge_change_deg: float = 1.0
     marginal_poses: int = 1
+    dynamic_mask: bool = True
     kernel: str = "numpy"
     apply_ctf: bool = True
     chunk_size: int = 128

@@ -56,6 +56,8 @@ def _write_iteration(folder: Path, state: RefineState, maps, particles, pixel: f
     write_map(folder / "map.mrc", maps.full, pixel)
     write_map(folder / "half1.mrc", maps.half1, pixel)
     write_map(folder / "half2.mrc", maps.half2, pixel)
+    if maps.solvent_mask is not None:
+        write_map(folder / "mask.mrc", maps.solvent_mask, pixel)
     write_fsc_csv(folder / "fsc.csv", {"half maps": maps.half_fsc})
     write_particles(folder / "particles.star", refined_particles(particles, state))
 

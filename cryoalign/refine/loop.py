@@ -23,6 +23,7 @@ from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_fr
 from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
 from cryoalign.reconstruct.backproject import combine, reconstruct_map
+from cryoalign.reconstruct.masks import dynamic_mask
 from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
@@ -60,6 +61,7 @@ class IterationMaps:
     half2: np.ndarray
     half_fsc: FSCCurve
     coverage: np.ndarray
+    solvent_mask: np.ndarray | None = None     # union of the halves' dynamic masks
 
 
 def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarray:
@@ -182,7 +184,11 @@ def iterate(state: RefineState, model, config: RefineConfig,
     half_fsc = fsc(raw[0], raw[1], pixel, mask)
     resolution = half_fsc.resolution_angstrom(0.143)
     half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
-    refs = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
+    filtered = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
+    refs, solvent = filtered, None
+    if config.dynamic_mask:      # each half masked by its own map's envelope: halves stay apart
+        masks = np.stack([dynamic_mask(r, pixel) * mask for r in filtered])
+        refs, solvent = (filtered * masks).astype(np.float32), masks.max(axis=0)
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if model.uses_coverage else np.zeros(0, bool))
     both = combine(*halves)
@@ -203,7 +209,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
                       inv_sigma2=state.inv_sigma2, reference_coverage=coverage,
                       history=state.history + [record])
-    return new, IterationMaps(full, refs[0], refs[1], half_fsc, both.summed()[1])
+    return new, IterationMaps(full, filtered[0], filtered[1], half_fsc, both.summed()[1],
+                              solvent)
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:

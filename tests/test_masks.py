@@ -1,0 +1,36 @@
+"""Dynamic solvent masks: core, dilation and soft edge against the distance to a ball."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cryoalign.reconstruct.masks import dynamic_mask
+
+
+def _ball(box: int, centre, radius: float, value: float = 1.0) -> np.ndarray:
+    z, y, x = np.indices((box,) * 3)
+    return value * (np.sqrt((x - centre[0]) ** 2 + (y - centre[1]) ** 2 + (z - centre[2]) ** 2) <= radius)
+
+
+def test_the_mask_is_one_over_the_density_and_falls_off_as_a_cosine_of_the_distance():
+    box, pixel = 48, 2.0
+    volume = _ball(box, (24, 24, 24), 8.0)
+    mask = dynamic_mask(volume, pixel, lowpass_angstrom=2 * pixel, threshold=0.5,
+                        dilate_angstrom=4.0, edge_angstrom=8.0)
+    z, y, x = np.indices((box,) * 3)
+    r = np.sqrt((x - 24) ** 2 + (y - 24) ** 2 + (z - 24) ** 2)
+    assert np.all(mask[volume > 0] == 1.0)
+    # beyond the ball's surface (8 px = 16 Å): 1 up to +4 Å, a raised cosine over 8 Å, then 0
+    outside = (r - 8.0) * pixel
+    expected = 0.5 * (1 + np.cos(np.pi * np.clip((outside - 4.0) / 8.0, 0, 1)))
+    shell = (outside > 2.0) & (outside < 14.0)
+    assert np.abs(mask[shell] - expected[shell]).max() < 0.25      # one voxel of distance
+    assert np.all(mask[outside > 14.0] == 0.0)
+
+
+def test_small_noise_blobs_are_left_out():
+    box, pixel = 48, 2.0
+    volume = _ball(box, (20, 24, 24), 7.0) + _ball(box, (40, 40, 8), 1.5, 0.9)
+    mask = dynamic_mask(volume, pixel, lowpass_angstrom=2 * pixel, threshold=0.5, dilate_angstrom=2.0,
+                        edge_angstrom=2.0)
+    assert mask[24, 24, 20] == 1.0 and mask[8, 40, 40] == 0.0
