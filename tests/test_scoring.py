@@ -154,3 +154,42 @@ def test_best_origin_scores_is_the_max_of_the_full_score_tensor(rng):
         value, arg = best_origin_scores(terms, shifted, block)
         np.testing.assert_array_equal(arg, np.argmax(full, axis=2))
         np.testing.assert_allclose(value, full.max(axis=2), rtol=1e-6)
+
+
+def test_local_search_prior_ranks_by_likelihood_minus_the_vmf_penalty(phantom_48):
+    """With a prior, the chosen candidate maximises ``s^2/2 - kappa (1 - cos theta)``
+    computed here from the scores of every candidate and scipy's angles; a flat prior
+    (kappa 0) changes nothing, a very tight one keeps the prior mean."""
+    from cryoalign.align.scoring import score_per_particle, shift_phases
+    from cryoalign.fourier.slicing import extract_slices
+    from cryoalign.geometry.rotations import random_rotations
+    d = phantom_48.shape[0]
+    transform = prepare_transform(phantom_48, 2)
+    rng = np.random.default_rng(8)
+    truth = random_rotations(6, rng)
+    spectra = extract_slices(transform, truth) + 3.0 * (rng.standard_normal((6, d, d // 2 + 1))
+                                                        + 1j * rng.standard_normal((6, d, d // 2 + 1)))
+    freqs = frequency_set(d, 12)
+    terms = particle_terms(spectra, None, np.full(d, 1e-3), freqs)
+    offsets = local_grid(np.eye(3), 9.0, 3.0)
+    start = truth @ Rotation.from_rotvec(np.radians(4.0) * rng.normal(size=(6, 3)) / np.sqrt(3)).as_matrix()
+    mean = start @ offsets[5]                        # the prior is centred on one candidate
+    origins = np.zeros((6, 2))
+    args = (terms, transform, freqs, start, origins, offsets, np.zeros((1, 2)))
+    plain = local_search(*args)
+    flat = local_search(*args, prior=(mean, 0.0))
+    np.testing.assert_array_equal(plain.rotations, flat.rotations)
+    candidates = np.einsum("bij,kjl->bkil", start, offsets)
+    s = score_per_particle(terms, shift_phases(freqs, origins), project_set(
+        transform, candidates.reshape(-1, 3, 3), freqs).reshape(6, len(offsets), -1))[:, 0, :]
+    theta = np.array([[Rotation.from_matrix(c @ m.T).magnitude() for c in cs] for cs, m in zip(candidates, mean)])
+    for width_deg in (2.0, 5.0):
+        kappa = 1.0 / np.radians(width_deg) ** 2
+        est = local_search(*args, prior=(mean, kappa))
+        best = np.argmax(0.5 * np.maximum(s, 0) ** 2 - kappa * (1 - np.cos(theta)), axis=1)
+        np.testing.assert_allclose(est.rotations, candidates[np.arange(6), best], atol=1e-12)
+        np.testing.assert_allclose(est.scores, s[np.arange(6), best], rtol=1e-5)
+        if width_deg == 2.0:                         # this prior moves some choices
+            assert np.any(geodesic_distance_deg(est.rotations, plain.rotations) > 1.0)
+    tight = local_search(*args, prior=(mean, 1e9))
+    np.testing.assert_allclose(tight.rotations, mean, atol=1e-9)

@@ -100,7 +100,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                  centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
                  origin_offsets_px: np.ndarray, keep: int = 1,
                  coverage: PaddedTransform | None = None,
-                 max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS) -> PoseEstimate:
+                 max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
+                 prior: tuple[np.ndarray, float] | None = None) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
@@ -112,6 +113,11 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     score to where the rotated reference is measured. Particles are scored in blocks of
     at most ``max_coefficients`` projected coefficients (``block x K x P``), so memory
     stays bounded for 3D searches.
+
+    ``prior = (mean rotations (B, 3, 3), kappa)`` ranks the candidates by the log-posterior
+    ``s^2/2 - kappa (1 - cos theta)``, ``theta`` the angle from the particle's prior mean:
+    a von Mises-Fisher-like prior on SO(3), Gaussian of width ``1/sqrt(kappa)`` radians for
+    small angles. The scores returned stay the likelihood scores ``s``.
     """
     b = len(centers)
     k = len(rotation_offsets)
@@ -131,7 +137,12 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
         blocks.append(score_per_particle(centred, phases, refs, seen))
     scores = np.concatenate(blocks)
     flat = scores.reshape(b, -1)
-    order = np.argsort(-flat, axis=1, kind="stable")[:, :keep]
+    rank = flat
+    if prior is not None:
+        mean, kappa = prior
+        cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
+        rank = (0.5 * np.maximum(scores, 0.0) ** 2 - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
+    order = np.argsort(-rank, axis=1, kind="stable")[:, :keep]
     s, m = np.divmod(order, k)
     idx = np.arange(b)[:, None]
     est = PoseEstimate(rotations[idx, m], center_origins_px[:, None, :] + origin_offsets_px[s],

@@ -52,6 +52,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--marginal-poses", type=int, default=d.marginal_poses,
                         help="poses per particle in the M-step, posterior-weighted "
                              f"({d.marginal_poses}: best pose only)")
+    parser.add_argument("--prior-width", type=float, default=d.prior_width_deg, metavar="DEG",
+                        help="local-only iterations weigh each candidate by a prior of this width "
+                             "around the previous pose (0: none)")
     parser.add_argument("--dynamic-mask", action=argparse.BooleanOptionalAction, default=d.dynamic_mask,
                         help="mask each half's next reference by a soft envelope of its own map "
                              "(written as mask.mrc); --no-dynamic-mask keeps the sphere only "
@@ -82,7 +85,7 @@ def config_from_args(args: argparse.Namespace):
                         finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
-                        dynamic_mask=args.dynamic_mask,
+                        dynamic_mask=args.dynamic_mask, prior_width_deg=args.prior_width,
                         threads=args.threads, chunk_size=args.chunk_size, kernel=args.kernel)
 
 

@@ -9,7 +9,8 @@ import numpy as np
 
 _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
-             "max_shift_px": ">= 0", "global_iterations": ">= 0", "top_k": ">= 1", "marginal_poses": ">= 1",
+             "max_shift_px": ">= 0", "global_iterations": ">= 0", "prior_width_deg": ">= 0 (0: none)",
+             "top_k": ">= 1", "marginal_poses": ">= 1",
              "chunk_size": ">= 1", "threads": ">= 1"}
 
 
@@ -32,6 +33,8 @@ class RefineConfig:
     ``dynamic_mask``: each half's next reference is masked by a soft envelope of its own
     map (:func:`cryoalign.reconstruct.masks.dynamic_mask`) inside the sphere, which
     removes the solvent noise around the particle; False keeps the sphere only.
+    ``prior_width_deg``: local-only iterations rank candidates with a von Mises-Fisher-like
+    prior of this width around the previous pose (0: a flat prior over the search ball).
     ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
     on a GPU when JAX has one; same scores within float32 rounding).
     """
@@ -51,6 +54,7 @@ class RefineConfig:
     converge_change_deg: float = 1.0
     marginal_poses: int = 1
     dynamic_mask: bool = True
+    prior_width_deg: float = 0.0
     kernel: str = "numpy"
     apply_ctf: bool = True
     chunk_size: int = 128
@@ -66,6 +70,7 @@ class RefineConfig:
             "finest_step_deg": 0 < self.finest_step_deg <= self.global_step_deg,
             "max_shift_px": self.max_shift_px >= 0,
             "global_iterations": self.global_iterations >= 0,
+            "prior_width_deg": self.prior_width_deg >= 0,
             "shift_step_px": self.shift_step_px > 0,
             "top_k": self.top_k >= 1,
             "marginal_poses": self.marginal_poses >= 1,

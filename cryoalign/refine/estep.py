@@ -48,25 +48,29 @@ class SearchPlan:
     global_shift_step_px: float
     top_k: int
     local_passes: tuple[LocalPass, ...]
+    prior_width_deg: float = 0.0
 
     def describe(self) -> str:
         """One line for the log."""
         g = (f"global HEALPix order {self.global_order} (r {self.global_radius_shells:.0f}, "
              f"top {self.top_k}) + " if self.global_order is not None else "")
         steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
-        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells"
+        prior = f", prior width {self.prior_width_deg:g} deg" if self.prior_width_deg > 0 else ""
+        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}"
 
 
 def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size: int,
                    pixel_size_angstrom: float, global_step_deg: float, finest_step_deg: float,
                    max_shift_px: float, shift_step_px: float, top_k: int,
-                   margin_shells: int, diameter_angstrom: float) -> SearchPlan:
+                   margin_shells: int, diameter_angstrom: float,
+                   prior_width_deg: float = 0.0) -> SearchPlan:
     """The search of an iteration from the current resolution (frequency marching).
 
     The scoring radius is the resolution's shell plus ``margin_shells`` (at most
     Nyquist - 1). The global pass runs on RELION's HEALPix grid for ``global_step_deg`` at
     the radius that step can use (RELION's coarse-size rule, resolution =
-    ``step/360 * pi * diameter / 1.2``), at least 8 shells.
+    ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
+    their candidates with a prior of ``prior_width_deg`` around the previous pose (0: none).
     """
     nyquist = box_size // 2 - 1
     radius = float(min(nyquist, box_size * pixel_size_angstrom / resolution_angstrom + margin_shells))
@@ -84,7 +88,8 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
         passes.append(LocalPass(s, 1.8 * s, shift, 1.5 * shift))
         s, shift = s / 2, max(shift / 2, 0.05)
     return SearchPlan(radius, order if global_search_now else None, global_radius, max_shift_px,
-                      shift_step_px, top_k, tuple(passes))
+                      shift_step_px, top_k, tuple(passes),
+                      0.0 if global_search_now else prior_width_deg)
 
 
 @dataclass
@@ -227,9 +232,13 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
             raise ValueError("a local-only search needs previous poses")
         rot, org, score = previous
         remaining = offsets
+    prior = None
+    if grid is None and plan.prior_width_deg > 0:       # around the previous iteration's pose
+        prior = (np.array(rot), 1.0 / np.radians(plan.prior_width_deg) ** 2)
     for i, (rot_off, shift_off) in enumerate(remaining):
         keep = marginal_poses if i == len(remaining) - 1 else 1
-        est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage)
+        est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage,
+                           prior=prior)
         if keep > 1:
             candidates.rotations[:] = est.rotations
             candidates.origins_px[:] = est.origins_px

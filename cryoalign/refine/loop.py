@@ -131,7 +131,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
     plan = plan_iteration(it <= config.global_iterations, state.resolution_angstrom, d, pixel,
                           config.global_step_deg, config.finest_step_deg, config.max_shift_px,
                           config.shift_step_px, config.top_k, config.resolution_margin_shells,
-                          config.diameter_angstrom)
+                          config.diameter_angstrom, config.prior_width_deg)
     t0 = time.perf_counter()
     backend = SerialBackend() if backend is None else backend
     serial = isinstance(backend, SerialBackend)
