@@ -57,6 +57,13 @@ def test_simulate_without_snr_adds_no_noise(tmp_path, phantom_48):
     expected = project(phantom_48, euler_to_matrix(p.euler_deg))
     np.testing.assert_allclose(mrcfile.read(tmp_path / "a" / "particles.mrcs"), expected,
                                atol=1e-4 * np.abs(expected).max())
+    # the dataset is not overwritten unless asked
+    again = ["simulate", "spa", "--map", str(tmp_path / "m.mrc"), "--out", str(tmp_path / "a"),
+             "--n", "2", "--no-ctf"]
+    assert cli(again) == 2
+    assert len(read_particles(tmp_path / "a" / "particles.star")) == 3
+    assert cli(again + ["--force"]) == 0
+    assert len(read_particles(tmp_path / "a" / "particles.star")) == 2
 
 
 def test_simulate_from_atomic_model(tmp_path):

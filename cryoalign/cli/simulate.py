@@ -24,6 +24,8 @@ from cryoalign.cli.common import add_density_args, number_pair
 def _common(p: argparse.ArgumentParser, n_default: int, shift_default: float) -> None:
     add_density_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true",
+                   help="replace a dataset already in --out (refused otherwise)")
     p.add_argument("--n", type=int, default=n_default, help=f"number of particles ({n_default})")
     p.add_argument("--snr", type=float, default=None,
                    help="signal-to-noise ratio (signal variance over the box / noise variance); "
@@ -73,6 +75,10 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.simulate.particles2d import SPAConfig
     from cryoalign.simulate.subtomograms import SubtomoConfig
     from cryoalign.types import TiltGeometry
+    from cryoalign.io.errors import InputError
+    if (args.out / "particles.star").exists() and not args.force:
+        raise InputError(f"{args.out}: already holds a dataset (particles.star); expected a new "
+                         "folder, or --force to replace it")
     volume, pixel, source = load_density(args)
     optics = dict(voltage_kv=args.voltage_kv, cs_mm=args.cs_mm,
                   amplitude_contrast=args.amplitude_contrast)
