@@ -68,6 +68,23 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                       metavar="MIN,MAX", help="defocus range in Å for --ctf3d (20000,40000)")
 
 
+#: Simulation settings and the options that set them (for error messages).
+_FLAGS = {"n_particles": "--n", "snr": "--snr", "max_shift_px": "--max-shift-px"}
+
+
+def _config(make, **settings):
+    """``make(**settings)``, with a refused setting reported by its command-line option."""
+    from cryoalign.io.errors import InputError
+    try:
+        return make(**settings)
+    except ValueError as err:
+        text = str(err)
+        for name, flag in _FLAGS.items():
+            if text.startswith(name + " "):
+                text = flag + text[len(name):]
+        raise InputError(text) from err
+
+
 def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import load_density
     from cryoalign.io.relion import read_particles
@@ -84,19 +101,19 @@ def main(args: argparse.Namespace) -> int:
                   amplitude_contrast=args.amplitude_contrast)
     if args.kind == "spa":
         given = read_particles(args.poses) if args.poses is not None else None
-        config = SPAConfig(n_particles=len(given) if given is not None else args.n,
-                           snr=args.snr, max_shift_px=args.max_shift_px,
-                           defocus_range_angstrom=args.defocus_range,
-                           astigmatism_angstrom=args.astigmatism, bfactor_angstrom2=args.bfactor,
-                           apply_ctf=not args.no_ctf, seed=args.seed, **optics)
+        config = _config(SPAConfig, n_particles=len(given) if given is not None else args.n,
+                         snr=args.snr, max_shift_px=args.max_shift_px,
+                         defocus_range_angstrom=args.defocus_range,
+                         astigmatism_angstrom=args.astigmatism, bfactor_angstrom2=args.bfactor,
+                         apply_ctf=not args.no_ctf, seed=args.seed, **optics)
         record = write_spa_dataset(args.out, volume, pixel, config, given, source)
     else:
         ranges = args.tilt_range or [(-60.0, 60.0), (-45.0, 65.0)]
         tilts = tuple(TiltGeometry(lo, hi, args.tilt_axis_deg, args.tilt_step if args.ctf3d else 0.0)
                       for lo, hi in ranges)
-        config = SubtomoConfig(n_particles=args.n, snr=args.snr, max_shift_px=args.max_shift_px,
-                               tomograms=tilts, ctf_3d=args.ctf3d,
-                               defocus_range_angstrom=args.defocus_range, seed=args.seed, **optics)
+        config = _config(SubtomoConfig, n_particles=args.n, snr=args.snr,
+                         max_shift_px=args.max_shift_px, tomograms=tilts, ctf_3d=args.ctf3d,
+                         defocus_range_angstrom=args.defocus_range, seed=args.seed, **optics)
         record = write_subtomo_dataset(args.out, volume, pixel, config, source)
     print(f"wrote {record['n_particles']} {args.kind} particles ({record['box_size']} px, "
           f"{pixel:g} Å/px, SNR {record['snr']}, seed {record['seed']}) to {args.out}/")
