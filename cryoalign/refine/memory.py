@@ -27,7 +27,12 @@ from cryoalign.refine.models import INSERT_BYTES
 
 #: Resident size of the interpreter with numpy, scipy, numba (its compiled kernels loaded),
 #: mrcfile and matplotlib, and the particles' table read (measured: 212-233 MiB at 64 px).
-RUNTIME_BYTES = 260 * 2 ** 20
+RUNTIME_BYTES = 300 * 2 ** 20          # 260 MiB measured + 40 MiB margin
+
+#: Measured over counted bytes per particle (``benchmarks/bench_memory.py``): 64-px images
+#: 0.31 MiB measured, 0.44 counted (kept: 1); 32-px subtomograms 5.3 MiB measured, 1.98
+#: counted (their weight volumes, coverage energies and FFT temporaries: x 3).
+PER_PARTICLE_CALIBRATION = {2: 1.0, 3: 3.0}
 
 #: Orientations scored per block in the global search (its ``block`` argument).
 GLOBAL_BLOCK = 1024
@@ -94,8 +99,8 @@ def bytes_per_particle(config: RefineConfig, box_size: int, pixel_size_angstrom:
     """What one more particle in an E-step chunk adds to the peak (bytes): its data
     (image or volume and masked copy, float32; spectrum, complex128, and its complex64
     copy; Fourier weights), its score factors at the full radius for each kept global
-    candidate, and the global pass's shifted rows and one block of cross terms
-    (measured at 64 px: 0.31 MiB; this counts 0.50)."""
+    candidate, and the global pass's shifted rows and one block of cross terms, times
+    ``PER_PARTICLE_CALIBRATION``."""
     d = box_size
     voxels = d ** ndim
     half = d ** (ndim - 1) * (d // 2 + 1)
@@ -103,7 +108,7 @@ def bytes_per_particle(config: RefineConfig, box_size: int, pixel_size_angstrom:
     _, origins, g_coefficients = _global_grid(config, box_size, pixel_size_angstrom, ndim)
     terms = _coefficients(d // 2 - 1, ndim) * 16 * (1 + config.top_k)
     global_pass = origins * 2 * g_coefficients * 4 + GLOBAL_BLOCK * origins * 4
-    return data + terms + global_pass
+    return PER_PARTICLE_CALIBRATION[ndim] * (data + terms + global_pass)
 
 
 def chunk_size_for_budget(budget_bytes: float, config: RefineConfig, box_size: int,
