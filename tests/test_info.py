@@ -91,3 +91,13 @@ def test_quiet_and_verbose(tmp_path, capsys, monkeypatch):
     assert cli(["info", str(tmp_path / "m.mrc")]) == 0
     logging.getLogger("cryoalign.refine").info("not shown")
     assert "not shown" not in capsys.readouterr().err
+
+
+def test_quiet_is_accepted_after_a_sub_sub_command(tmp_path):
+    from cryoalign.cli import common
+    write_map(tmp_path / "m.mrc", np.ones((16, 16, 16), np.float32), 2.0)
+    assert cli(["simulate", "spa", "--map", str(tmp_path / "m.mrc"), "--out", str(tmp_path / "s"),
+                "--n", "2", "--no-ctf", "--quiet"]) == 0
+    assert common.QUIET
+    assert cli(["info", str(tmp_path / "m.mrc")]) == 0
+    assert not common.QUIET

@@ -23,6 +23,12 @@ def _add_output_options(parser: argparse.ArgumentParser, default=None) -> None:
                    help="log lines (a run's run.log among them) to stderr as they are written")
 
 
+def _nested_parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The sub-sub-command parsers of ``parser`` (``simulate spa``, ``workflow run``)."""
+    return [q for a in parser._actions if isinstance(a, argparse._SubParsersAction)
+            for q in a.choices.values()]
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every sub-command registered."""
     parser = argparse.ArgumentParser(prog="cryoalign", description=__doc__.split("\n")[0])
@@ -34,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=doc.split("\n")[0], description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_args(p)
-        _add_output_options(p, default=argparse.SUPPRESS)
+        for q in [p] + _nested_parsers(p):
+            _add_output_options(q, default=argparse.SUPPRESS)
         p.set_defaults(func=module.main)
     return parser
 
