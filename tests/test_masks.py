@@ -34,3 +34,8 @@ def test_small_noise_blobs_are_left_out():
     mask = dynamic_mask(volume, pixel, lowpass_angstrom=2 * pixel, threshold=0.5, dilate_angstrom=2.0,
                         edge_angstrom=2.0)
     assert mask[24, 24, 20] == 1.0 and mask[8, 40, 40] == 0.0
+
+
+def test_a_flat_map_is_not_masked():
+    for volume in (np.zeros((16, 16, 16)), np.ones((16, 16, 16))):
+        assert np.all(dynamic_mask(volume, 2.0) == 1.0)

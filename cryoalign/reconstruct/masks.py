@@ -16,10 +16,13 @@ def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstro
 
     The map is low-passed to ``lowpass_angstrom`` and thresholded at ``threshold`` x its
     maximum; the largest connected region is kept (noise blobs are not), dilated by
-    ``dilate_angstrom`` and given a raised-cosine edge ``edge_angstrom`` wide.
+    ``dilate_angstrom`` and given a raised-cosine edge ``edge_angstrom`` wide. A flat map
+    (nothing or everything above the threshold) gets a mask of ones.
     """
     smooth = lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom)
     inside = smooth > threshold * smooth.max()
+    if not inside.any() or inside.all():          # a flat map has no envelope: mask nothing
+        return np.ones(np.shape(volume), np.float32)
     labels, n = ndimage.label(inside)
     if n > 1:
         sizes = ndimage.sum(inside, labels, index=np.arange(1, n + 1))
