@@ -129,3 +129,23 @@ def test_global_iterations_0_refines_the_stars_own_poses_locally(small_dataset, 
     args[2] = str(small_dataset / "sim" / "no_angles.star")
     assert cli(args + ["--out", str(tmp_path / "refused")]) == 2
     assert "rlnAngleRot/Tilt/Psi are missing" in capsys.readouterr().err
+
+
+def test_a_solvent_mask_from_the_user_replaces_the_dynamic_one(small_dataset, tmp_path, capsys):
+    from cryoalign.fourier.filters import soft_sphere_mask
+    from cryoalign.io.mrc import read_map
+    from cryoalign.reconstruct.masks import dynamic_mask
+    truth, pixel = read_map(small_dataset / "truth.mrc")
+    mask = dynamic_mask(truth, pixel, dilate_angstrom=12.0)
+    write_map(tmp_path / "mask.mrc", mask, pixel)
+    assert refine(small_dataset, tmp_path / "run", "--max-iter", "1", "--solvent-mask",
+                  str(tmp_path / "mask.mrc")) == 0
+    used, _ = read_map(tmp_path / "run" / "mask.mrc")
+    sphere = soft_sphere_mask(32, 0.5 * 170 / pixel, 3.0)
+    np.testing.assert_allclose(used, mask * sphere, atol=1e-6)
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["inputs"]["solvent_mask"]["sha256"]
+    write_map(tmp_path / "bad.mrc", 5 * mask, pixel)
+    assert refine(small_dataset, tmp_path / "bad", "--max-iter", "1", "--solvent-mask",
+                  str(tmp_path / "bad.mrc")) == 2
+    assert "bad.mrc: values" in capsys.readouterr().err

@@ -55,6 +55,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-width", type=float, default=d.prior_width_deg, metavar="DEG",
                         help="local-only iterations weigh each candidate by a prior of this width "
                              "around the previous pose (0: none)")
+    parser.add_argument("--solvent-mask", type=Path, default=None, metavar="MRC",
+                        help="mask the references with this map (values in [0, 1], e.g. from "
+                             "relion_mask_create) instead of the dynamic mask")
     parser.add_argument("--dynamic-mask", action=argparse.BooleanOptionalAction, default=d.dynamic_mask,
                         help="mask each half's next reference by a soft envelope of its own map "
                              "(written as mask.mrc); --no-dynamic-mask keeps the sphere only "
@@ -111,7 +114,7 @@ def run_from_args(args: argparse.Namespace, result: str, **options) -> int:
         budget = None if args.memory_budget is None else args.memory_budget * 2 ** 30
         state = run_refinement(args.particles, args.reference, args.out, config_from_args(args),
                                args.resume, bars, backend=backend, memory_budget_bytes=budget,
-                               **options)
+                               solvent_mask_path=args.solvent_mask, **options)
     finally:
         if backend is not None:
             backend.close()

@@ -111,6 +111,18 @@ def _read_reference_weight(path, box_size: int) -> np.ndarray | None:
     return weight
 
 
+def _read_solvent_mask(path, box_size: int) -> np.ndarray | None:
+    if path is None:
+        return None
+    mask, _ = read_map(path)
+    if mask.shape != (box_size,) * 3:
+        raise InputError(f"{path}: box {mask.shape}: expected the particles' {box_size}^3 (a solvent mask)")
+    if not np.all(np.isfinite(mask)) or mask.min() < -1e-3 or mask.max() > 1 + 1e-3 or mask.max() <= 0:
+        raise InputError(f"{path}: values {mask.min():g}..{mask.max():g}: expected a solvent mask "
+                         "with values in [0, 1], not all zero")
+    return np.clip(mask, 0.0, 1.0)
+
+
 def _describe_tilts(tilts, source: str):
     """The run identity's record of where the wedges come from."""
     if tilts is None:
@@ -146,7 +158,8 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                    dimensionality: int = 2, wedge_aware: bool = True,
                    tilts: dict[str, TiltGeometry] | TiltGeometry | None = None,
                    tilts_source: str = "", reference_weight_path: str | Path | None = None,
-                   backend=None, memory_budget_bytes: float | None = None) -> RefineState:
+                   backend=None, memory_budget_bytes: float | None = None,
+                   solvent_mask_path: str | Path | None = None) -> RefineState:
     """Refine until converged (or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
@@ -159,7 +172,8 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
     chunks and M-step insertions; it is not part of the run's identity, so a run may be
     continued on another number of workers. ``memory_budget_bytes`` replaces
     ``config.chunk_size`` by the largest chunk that keeps the peak under it
-    (:mod:`cryoalign.refine.memory`)."""
+    (:mod:`cryoalign.refine.memory`). ``solvent_mask_path`` (an MRC with values in [0, 1])
+    masks every iteration's references in place of the dynamic mask."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
     particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
     if memory_budget_bytes is not None:
@@ -168,12 +182,15 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         config = replace(config, chunk_size=chunk)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     reference_weight = _read_reference_weight(reference_weight_path, particles.box_size)
+    solvent_mask = _read_solvent_mask(solvent_mask_path, particles.box_size)
     run = _LoggedRun(out_dir)             # run.log lines also to the logger (--verbose)
     identity = {"inputs": {"particles": file_identity(particles_star),
                            "reference": file_identity(reference_path),
                            "wedges": _describe_tilts(tilts, tilts_source),
                            "reference_weight": None if reference_weight_path is None
-                           else file_identity(Path(reference_weight_path))},
+                           else file_identity(Path(reference_weight_path)),
+                           "solvent_mask": None if solvent_mask_path is None
+                           else file_identity(Path(solvent_mask_path))},
                 "config": dict(config.to_dict(), wedge_aware=wedge_aware), "seed": config.seed,
                 "cryoalign_version": __version__, "command": sys.argv}
     model = data_model(particles, config, wedge_aware, per_particle)    # refuses before run.json
@@ -194,7 +211,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         run.log(f"E-step and M-step on {backend.describe()}")
     while not converged(state, config):
         t = time.perf_counter()
-        state, maps = iterate(state, model, config, progress, backend)
+        state, maps = iterate(state, model, config, progress, backend, solvent_mask)
         # particles.star names its stacks relative to its own folder: written at each level
         run.commit_iteration(state.iteration,
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel),

@@ -61,7 +61,7 @@ class IterationMaps:
     half2: np.ndarray
     half_fsc: FSCCurve
     coverage: np.ndarray
-    solvent_mask: np.ndarray | None = None     # union of the halves' dynamic masks
+    solvent_mask: np.ndarray | None = None     # the references' masks (union of the halves')
 
 
 def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarray:
@@ -120,11 +120,12 @@ def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
 
 
 def iterate(state: RefineState, model, config: RefineConfig,
-            progress: ProgressFactory | None = None, backend=None
-            ) -> tuple[RefineState, IterationMaps]:
+            progress: ProgressFactory | None = None, backend=None,
+            solvent_mask: np.ndarray | None = None) -> tuple[RefineState, IterationMaps]:
     """Run iteration ``state.iteration + 1`` on the data ``model``; return the new state
     and its maps. ``backend`` (:mod:`cryoalign.refine.backend`; ``None``: in process)
-    runs the E-step chunks and the M-step insertions."""
+    runs the E-step chunks and the M-step insertions. ``solvent_mask`` ``(D, D, D)`` in
+    [0, 1] masks both next references in place of ``config.dynamic_mask``."""
     particles = model.particles
     it = state.iteration + 1
     d, pixel = particles.box_size, particles.pixel_size_angstrom
@@ -186,8 +187,10 @@ def iterate(state: RefineState, model, config: RefineConfig,
     half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
     filtered = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
     refs, solvent = filtered, None
-    if config.dynamic_mask:      # each half masked by its own map's envelope: halves stay apart
-        masks = np.stack([dynamic_mask(r, pixel) * mask for r in filtered])
+    if solvent_mask is not None or config.dynamic_mask:
+        # each half masked by its own map's envelope (the halves stay apart), or by the user's
+        masks = np.stack([(dynamic_mask(r, pixel) if solvent_mask is None else solvent_mask) * mask
+                          for r in filtered])
         refs, solvent = (filtered * masks).astype(np.float32), masks.max(axis=0)
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if model.uses_coverage else np.zeros(0, bool))
