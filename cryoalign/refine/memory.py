@@ -23,6 +23,7 @@ import numpy as np
 
 from cryoalign.align.search import LOCAL_BLOCK_COEFFICIENTS, shift_grid
 from cryoalign.refine.config import RefineConfig
+from cryoalign.refine.estep import plan_iteration
 from cryoalign.refine.models import INSERT_BYTES
 
 #: Resident size of the interpreter with numpy, scipy, numba (its compiled kernels loaded),
@@ -48,16 +49,17 @@ def _coefficients(radius: float, ndim: int) -> float:
 
 def _global_grid(config: RefineConfig, box_size: int, pixel_size_angstrom: float,
                  ndim: int) -> tuple[int, int, float]:
-    """(orientations, origins, coefficients) of the global pass (its radius at most the
-    coarse-size rule's, as in :func:`cryoalign.refine.estep.plan_iteration`)."""
+    """(orientations, origins, coefficients) of the largest global pass: the plan of a
+    global iteration at Nyquist (:func:`cryoalign.refine.estep.plan_iteration`)."""
     if config.global_iterations == 0:
         return 0, 0, 0.0
-    order = int(np.clip(np.ceil(np.log2(60.0 / config.global_step_deg) - 1e-9), 0, 6))
-    step = 60.0 / 2 ** order
-    coarse = step / 360.0 * np.pi * config.diameter_angstrom / 1.2
-    radius = float(np.clip(box_size * pixel_size_angstrom / coarse, 8, box_size // 2 - 1))
+    plan = plan_iteration(True, 2 * pixel_size_angstrom, box_size, pixel_size_angstrom,
+                          config.global_step_deg, config.finest_step_deg, config.max_shift_px,
+                          config.shift_step_px, config.top_k, config.resolution_margin_shells,
+                          config.diameter_angstrom)
     origins = len(shift_grid(config.max_shift_px, config.shift_step_px, ndim))
-    return 72 * 8 ** order, origins, _coefficients(radius, ndim)     # HEALPix: 12 x 6 x 8^order
+    return (72 * 8 ** plan.global_order, origins,          # HEALPix: 12 x 6 x 8^order
+            _coefficients(plan.global_radius_shells, ndim))
 
 
 def _setups_bytes(config: RefineConfig, box_size: int, pixel_size_angstrom: float, ndim: int) -> float:
