@@ -116,19 +116,26 @@ def test_local_search_in_blocks_equals_one_block(phantom_48):
     np.testing.assert_allclose(whole.scores, blocked.scores, rtol=1e-6)
 
 
+def _random_terms_and_references(rng, d: int, b: int, m: int, radius: float):
+    """Score factors of ``b`` random ``d``-px spectra with random CTFs and ``m`` random
+    reference projections, at the coefficients within ``radius`` shells."""
+    freqs = frequency_set(d, radius)
+    grid = (b, d, d // 2 + 1)
+    spectra = (rng.standard_normal(grid) + 1j * rng.standard_normal(grid)).astype(np.complex64)
+    terms = particle_terms(spectra, rng.random(grid).astype(np.float32), np.ones(d), freqs)
+    p = len(freqs.flat_index)
+    y = (rng.standard_normal((m, p)) + 1j * rng.standard_normal((m, p))).astype(np.complex64)
+    return freqs, terms, y
+
+
 @pytest.mark.parametrize("with_coverage", [False, True])
 def test_jax_kernel_equals_the_numpy_kernel(rng, with_coverage):
     """The XLA kernel (padded to shape buckets) must give the BLAS kernel's best scores
     and origins; shapes are deliberately off the buckets."""
     from cryoalign.align.jax_scoring import best_origin_scores_jax
     from cryoalign.align.scoring import best_origin_scores
-    d, b, m = 32, 5, 37
-    freqs = frequency_set(d, 9)
-    p = len(freqs.flat_index)
-    grid = (b, d, d // 2 + 1)
-    spectra = (rng.standard_normal(grid) + 1j * rng.standard_normal(grid)).astype(np.complex64)
-    terms = particle_terms(spectra, rng.random(grid).astype(np.float32), np.ones(d), freqs)
-    y = (rng.standard_normal((m, p)) + 1j * rng.standard_normal((m, p))).astype(np.complex64)
+    freqs, terms, y = _random_terms_and_references(rng, 32, 5, 37, 9)
+    m, p = y.shape
     cover = (rng.random((m, p)) > 0.3).astype(np.float32) if with_coverage else None
     shifted = shifted_particles(terms, shift_phases(freqs, shift_grid(1.5, 1.0)))
     block = reference_block(y, cover)
@@ -140,13 +147,8 @@ def test_jax_kernel_equals_the_numpy_kernel(rng, with_coverage):
 
 def test_best_origin_scores_is_the_max_of_the_full_score_tensor(rng):
     from cryoalign.align.scoring import best_origin_scores
-    d, b, m = 32, 4, 9
-    freqs = frequency_set(d, 8)
-    p = len(freqs.flat_index)
-    grid = (b, d, d // 2 + 1)
-    spectra = (rng.standard_normal(grid) + 1j * rng.standard_normal(grid)).astype(np.complex64)
-    terms = particle_terms(spectra, rng.random(grid).astype(np.float32), np.ones(d), freqs)
-    y = (rng.standard_normal((m, p)) + 1j * rng.standard_normal((m, p))).astype(np.complex64)
+    freqs, terms, y = _random_terms_and_references(rng, 32, 4, 9, 8)
+    m, p = y.shape
     for cover in (None, (rng.random((m, p)) > 0.3).astype(np.float32)):
         block = reference_block(y, cover)
         shifted = shifted_particles(terms, shift_phases(freqs, shift_grid(2.0, 1.0)))
