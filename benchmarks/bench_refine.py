@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cryoalign.density.phantom import load_phantom  # noqa: E402
+from cryoalign.refine.loop import gold_standard_resolution  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
@@ -97,7 +98,7 @@ def main() -> None:
     metrics = json.loads((work / "ours" / "metrics.json").read_text())["iterations"]
     rows.append(summarise("cryoalign refine", wall, rss, work / "ours" / "particles.star",
                           work / "ours" / "map.mrc", truth, volume, pixel,
-                          metrics[-1]["resolution_angstrom"]))
+                          gold_standard_resolution(metrics)))
     if args.relion_simulated:
         rows.append(refine_relion_project_particles(work, cli, env, args, truth, volume, pixel))
     if not args.skip_relion:
@@ -152,7 +153,7 @@ def refine_relion_project_particles(work: Path, cli, env, args, truth, volume, p
     return summarise("cryoalign on relion_project", wall, rss,
                      work / "ours_relion_data" / "particles.star",
                      work / "ours_relion_data" / "map.mrc", truth, volume, pixel,
-                     metrics[-1]["resolution_angstrom"])
+                     gold_standard_resolution(metrics))
 
 
 def relion_unfinished(folder: Path, wall: float, truth, volume, pixel) -> dict:

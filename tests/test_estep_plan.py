@@ -31,6 +31,17 @@ def test_global_pass_then_halving_local_steps_down_to_the_finest():
     assert local.local_passes[0].shift_radius_px > local.local_passes[1].shift_radius_px
 
 
+def test_posterior_mean_widens_only_the_last_pass():
+    usual = plan(False, 8.0)
+    mean = plan_iteration(False, 8.0, 64, 3.0, 15.0, 0.94, 4.0, 1.0, 3, 4, 160.0, posterior_mean=True)
+    assert mean.posterior_mean and not usual.posterior_mean
+    assert mean.local_passes[:-1] == usual.local_passes[:-1]
+    last, before = mean.local_passes[-1], usual.local_passes[-1]
+    assert last.step_deg == before.step_deg and last.half_width_deg == 3 * last.step_deg
+    assert last.shift_step_px == before.shift_step_px and last.shift_radius_px == 3 * last.shift_step_px
+    assert "posterior-mean" in mean.describe()
+
+
 def test_perturbation_angle_bounded_and_reproducible():
     a = perturbation(np.random.default_rng([1, 2, 3]), 0.5)
     b = perturbation(np.random.default_rng([1, 2, 3]), 0.5)

@@ -149,3 +149,58 @@ def test_a_solvent_mask_from_the_user_replaces_the_dynamic_one(small_dataset, tm
     assert refine(small_dataset, tmp_path / "bad", "--max-iter", "1", "--solvent-mask",
                   str(tmp_path / "bad.mrc")) == 2
     assert "bad.mrc: values" in capsys.readouterr().err
+
+
+def _history(*records):
+    """Iteration records with the fields the stop rule reads."""
+    return [dict(iteration=i + 1, resolution_angstrom=res, median_angular_change_deg=change,
+                 joined_halves=joined) for i, (res, change, joined) in enumerate(records)]
+
+
+def test_stop_rule_then_one_joined_iteration_then_finished():
+    from types import SimpleNamespace
+    from cryoalign.refine.config import RefineConfig
+    from cryoalign.refine.loop import converged, finished, gold_standard_resolution
+    config = RefineConfig(global_iterations=2, max_iter=10)
+    steady = [(20.0, None, False), (12.0, 30.0, False), (10.0, 3.0, False), (9.99, 0.5, False)]
+    state = SimpleNamespace(iteration=4, history=_history(*steady))
+    assert converged(state, config) and not finished(state, config)      # a joined one is due
+    from dataclasses import replace
+    assert finished(state, replace(config, final_join=False))
+    joined = SimpleNamespace(iteration=5, history=_history(*steady, (9.5, 0.3, True)))
+    assert finished(joined, config)
+    assert gold_standard_resolution(joined.history) == 9.99              # not the joined 9.5
+    moving = SimpleNamespace(iteration=4, history=_history(*steady[:3], (9.0, 2.0, False)))
+    assert not converged(moving, config) and not finished(moving, config)
+    assert finished(moving, replace(config, max_iter=4))                  # max_iter: no join
+    assert gold_standard_resolution([]) is None
+
+
+def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small_dataset, tmp_path):
+    """After the stop rule holds, one more iteration searches both halves against the
+    previous iteration's combined map (its map.mrc times its mask.mrc) and gives
+    posterior-mean poses no worse than the last independent ones; the reported resolution
+    is the last independent iteration's. ``--no-final-join`` stops at the stop rule."""
+    from cryoalign.geometry.rotations import align_rotation_sets, euler_to_matrix, geodesic_distance_deg
+    from cryoalign.io.mrc import read_map
+    out = tmp_path / "run"
+    assert refine(small_dataset, out, "--max-iter", "10") == 0
+    history = json.loads((out / "metrics.json").read_text())["iterations"]
+    n = len(history)
+    assert n < 10 and history[-1]["joined_halves"] and not any(h["joined_halves"] for h in history[:-1])
+    assert "posterior-mean" in history[-1]["search"] and "combined map" in history[-1]["search"]
+    before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
+    combined = read_map(out / "iterations" / f"it_{n - 1:03d}" / "map.mrc")[0] * \
+        read_map(out / "iterations" / f"it_{n - 1:03d}" / "mask.mrc")[0]
+    np.testing.assert_allclose(before.joined_reference, combined, atol=1e-5 * np.abs(combined).max())
+    truth = euler_to_matrix(read_particles(small_dataset / "sim" / "particles.star").euler_deg)
+
+    def median_error(rotations):
+        return np.median(geodesic_distance_deg(align_rotation_sets(rotations, truth)[2], truth))
+
+    final = load_state(out / "iterations" / f"it_{n:03d}" / "state.npz")
+    assert median_error(final.rotations) <= median_error(before.rotations) + 0.05
+    assert f"gold-standard resolution {history[-2]['resolution_angstrom']:.2f}" in (out / "run.log").read_text()
+    assert refine(small_dataset, tmp_path / "apart", "--max-iter", "10", "--no-final-join") == 0
+    apart = json.loads((tmp_path / "apart" / "metrics.json").read_text())["iterations"]
+    assert len(apart) == n - 1 and not any(h["joined_halves"] for h in apart)

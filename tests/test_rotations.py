@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from cryoalign.geometry.rotations import (HANDEDNESS_FLIP, align_rotation_sets, compose,
+from cryoalign.geometry.rotations import (HANDEDNESS_FLIP, align_rotation_sets, compose, mean_rotation,
                                           euler_to_matrix, geodesic_distance_deg,
                                           inverse, kabsch, matrix_to_euler,
                                           matrix_to_quaternion, matrix_to_rotvec,
@@ -299,6 +299,22 @@ def test_kabsch_exact_and_against_scipy():
     for D in Rotation.random(50, random_state=16).as_matrix():
         small = Rotation.from_matrix(D).as_rotvec() * 0.01
         assert cost(R) <= cost(Rotation.from_rotvec(small).as_matrix() @ R) + 1e-12
+
+
+@pytest.mark.parametrize("spread_deg", [3.0, 60.0])
+def test_mean_rotation_matches_scipy_weighted_mean(spread_deg):
+    """The weighted chordal mean of a batch of rotation sets equals scipy's
+    ``Rotation.mean`` (quaternion eigenvector method), for tight and wide sets."""
+    rng = np.random.default_rng(21)
+    centre = Rotation.random(4, random_state=22)
+    sets = np.stack([(c * Rotation.from_rotvec(np.radians(spread_deg) * rng.normal(size=(9, 3)))).as_matrix()
+                     for c in centre])                                   # (4, 9, 3, 3)
+    w = rng.uniform(0.0, 1.0, (4, 9))
+    got = mean_rotation(sets, w)
+    for g, r, wi in zip(got, sets, w):
+        np.testing.assert_allclose(g, Rotation.from_matrix(r).mean(weights=wi).as_matrix(), atol=1e-9)
+    one = mean_rotation(sets[:, :1], np.ones((4, 1)))                      # one rotation: itself
+    np.testing.assert_allclose(one, sets[:, 0], atol=1e-12)
 
 
 def test_kabsch_reflection_is_fixed():

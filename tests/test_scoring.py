@@ -195,3 +195,44 @@ def test_local_search_prior_ranks_by_likelihood_minus_the_vmf_penalty(phantom_48
             assert np.any(geodesic_distance_deg(est.rotations, plain.rotations) > 1.0)
     tight = local_search(*args, prior=(mean, 1e9))
     np.testing.assert_allclose(tight.rotations, mean, atol=1e-9)
+
+
+def test_local_search_posterior_mean_is_the_weighted_mean_of_the_candidates(phantom_48):
+    """``posterior_mean`` returns scipy's weighted rotation mean and the weighted mean
+    origin, with weights ``exp(s^2/2)`` (times the prior's ``exp(-kappa (1 - cos theta))``)
+    computed here from every candidate's score; ``keep > 1`` is refused."""
+    from cryoalign.align.scoring import score_per_particle, shift_phases
+    from cryoalign.fourier.slicing import extract_slices
+    from cryoalign.geometry.rotations import random_rotations
+    d = phantom_48.shape[0]
+    transform = prepare_transform(phantom_48, 2)
+    rng = np.random.default_rng(9)
+    truth = random_rotations(5, rng)
+    spectra = extract_slices(transform, truth) + 4.0 * (rng.standard_normal((5, d, d // 2 + 1))
+                                                        + 1j * rng.standard_normal((5, d, d // 2 + 1)))
+    freqs = frequency_set(d, 12)
+    terms = particle_terms(spectra, None, np.full(d, 1e-3), freqs)
+    rot_offsets, shift_offsets = local_grid(np.eye(3), 6.0, 2.0), shift_grid(0.6, 0.3)
+    start = truth @ Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=(5, 3))).as_matrix()
+    origins = rng.uniform(-0.5, 0.5, (5, 2))
+    args = (terms, transform, freqs, start, origins, rot_offsets, shift_offsets)
+    candidates = np.einsum("bij,kjl->bkil", start, rot_offsets)
+    centred = terms.recentred(shift_phases(freqs, origins))
+    s = score_per_particle(centred, shift_phases(freqs, shift_offsets), project_set(
+        transform, candidates.reshape(-1, 3, 3), freqs).reshape(5, len(rot_offsets), -1))   # (B, S, K)
+    theta = np.array([[Rotation.from_matrix(c @ m.T).magnitude() for c in cs] for cs, m in zip(candidates, start)])
+    for kappa in (None, 1.0 / np.radians(1.5) ** 2):
+        log_w = 0.5 * np.maximum(s, 0) ** 2 - (0.0 if kappa is None else kappa * (1 - np.cos(theta))[:, None, :])
+        w = np.exp(log_w - log_w.max(axis=(1, 2), keepdims=True))
+        w /= w.sum(axis=(1, 2), keepdims=True)
+        est = local_search(*args, prior=None if kappa is None else (start, kappa), posterior_mean=True)
+        for b in range(5):
+            expect = Rotation.from_matrix(candidates[b]).mean(weights=w[b].sum(axis=0)).as_matrix()
+            np.testing.assert_allclose(est.rotations[b], expect, atol=1e-6)
+        np.testing.assert_allclose(est.origins_px, origins + np.einsum("bs,sd->bd", w.sum(axis=2), shift_offsets),
+                                   atol=1e-6)
+        np.testing.assert_allclose(est.scores, s.reshape(5, -1).max(axis=1), rtol=1e-6)
+    best = local_search(*args)
+    assert np.all(geodesic_distance_deg(est.rotations, best.rotations) > 1e-3)   # not the argmax
+    with pytest.raises(ValueError, match="keep == 1"):
+        local_search(*args, keep=2, posterior_mean=True)

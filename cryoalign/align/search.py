@@ -19,6 +19,7 @@ from cryoalign.align.scoring import (FrequencySet, ParticleTerms, ReferenceBlock
                                      score_per_particle, shift_phases,
                                      shifted_particles)
 from cryoalign.fourier.slicing import PaddedTransform, sample_rotated
+from cryoalign.geometry.rotations import mean_rotation
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                  origin_offsets_px: np.ndarray, keep: int = 1,
                  coverage: PaddedTransform | None = None,
                  max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
-                 prior: tuple[np.ndarray, float] | None = None) -> PoseEstimate:
+                 prior: tuple[np.ndarray, float] | None = None,
+                 posterior_mean: bool = False) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
@@ -118,6 +120,11 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     ``s^2/2 - kappa (1 - cos theta)``, ``theta`` the angle from the particle's prior mean:
     a von Mises-Fisher-like prior on SO(3), Gaussian of width ``1/sqrt(kappa)`` radians for
     small angles. The scores returned stay the likelihood scores ``s``.
+
+    ``posterior_mean`` (with ``keep == 1``) returns the posterior-mean pose over the searched
+    candidates instead of the best one: weights ``exp(rank)`` (the log-posterior above, or
+    ``s^2/2`` without a prior), the weighted chordal mean of the rotations and the weighted
+    mean origin (an MMSE estimate; the score returned is still the best candidate's).
     """
     b = len(centers)
     k = len(rotation_offsets)
@@ -142,6 +149,15 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
         mean, kappa = prior
         cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
         rank = (0.5 * np.maximum(scores, 0.0) ** 2 - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
+    if posterior_mean:
+        if keep != 1:
+            raise ValueError("posterior_mean gives one pose per particle: expected keep == 1")
+        if prior is None:
+            rank = 0.5 * np.maximum(flat, 0.0) ** 2
+        w = np.exp(rank - rank.max(axis=1, keepdims=True)).reshape(b, -1, k)
+        w /= w.sum(axis=(1, 2), keepdims=True)
+        origins = center_origins_px + np.einsum("bs,sd->bd", w.sum(axis=2), origin_offsets_px)
+        return PoseEstimate(mean_rotation(rotations, w.sum(axis=1)), origins, flat.max(axis=1))
     order = np.argsort(-rank, axis=1, kind="stable")[:, :keep]
     s, m = np.divmod(order, k)
     idx = np.arange(b)[:, None]

@@ -96,6 +96,7 @@ def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -
     from cryoalign.io.rundir import write_json
     from cryoalign.refine.config import RefineConfig
     from cryoalign.refine.driver import run_refinement
+    from cryoalign.refine.loop import gold_standard_resolution
     from cryoalign.validate.fsc import fsc
     from cryoalign.validate.poses import evaluate_poses
 
@@ -113,12 +114,12 @@ def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -
     bars.close()
     summary = evaluate_poses(read_particles(run / "particles.star"), truth).summary()
     summary["fsc_truth_0.5_angstrom"] = fsc(read_map(run / "map.mrc")[0], volume, pixel).resolution_angstrom(0.5)
-    summary["half_map_fsc_0.143_angstrom"] = state.resolution_angstrom
+    summary["half_map_fsc_0.143_angstrom"] = gold_standard_resolution(state.history)
     write_json(run / "evaluation.json", summary)
     print(f"  refinement ({state.iteration} iterations): median angular error "
           f"{summary['median_angular_error_deg']:.2f}° (90th percentile "
           f"{summary['p90_angular_error_deg']:.2f}°), median origin error "
           f"{summary['median_shift_error_angstrom']:.2f} Å, FSC vs truth 0.5 at "
           f"{summary['fsc_truth_0.5_angstrom']:.1f} Å, half maps 0.143 at "
-          f"{state.resolution_angstrom:.1f} Å")
+          f"{summary['half_map_fsc_0.143_angstrom']:.1f} Å")
     return ["start40.mrc", "refine/map.mrc", "refine/particles.star", "refine/evaluation.json"]

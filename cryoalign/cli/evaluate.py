@@ -59,7 +59,10 @@ def main(args: argparse.Namespace) -> int:
     if metrics.exists():
         history = json.loads(metrics.read_text()).get("iterations", [])
         if history:
-            summary["half_map_fsc_0.143_angstrom"] = history[-1]["resolution_angstrom"]
+            from cryoalign.refine.loop import gold_standard_resolution
+            summary["half_map_fsc_0.143_angstrom"] = gold_standard_resolution(history)
+            if history[-1].get("joined_halves"):
+                summary["joined_iteration_half_map_fsc_0.143_angstrom"] = history[-1]["resolution_angstrom"]
     write_json(args.run / "evaluation.json", summary)
     fig = Figure(figsize=(5, 3.2))
     ax = fig.add_subplot(1, 1, 1)

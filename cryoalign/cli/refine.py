@@ -62,6 +62,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="mask each half's next reference by a soft envelope of its own map "
                              "(written as mask.mrc); --no-dynamic-mask keeps the sphere only "
                              "(default: --dynamic-mask)")
+    parser.add_argument("--final-join", action=argparse.BooleanOptionalAction, default=d.final_join,
+                        help="once converged, run one last iteration aligning both halves against "
+                             "the combined map, as RELION auto-refine does (the gold-standard "
+                             "resolution stays the last independent iteration's; default: --final-join)")
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
                         help="use the CTF (default: --ctf)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
@@ -88,7 +92,8 @@ def config_from_args(args: argparse.Namespace):
                         finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
-                        dynamic_mask=args.dynamic_mask, prior_width_deg=args.prior_width,
+                        dynamic_mask=args.dynamic_mask, final_join=args.final_join,
+                        prior_width_deg=args.prior_width,
                         threads=args.threads, chunk_size=args.chunk_size, kernel=args.kernel)
 
 
@@ -119,8 +124,9 @@ def run_from_args(args: argparse.Namespace, result: str, **options) -> int:
         if backend is not None:
             backend.close()
     bars.close()
-    print(f"{args.out}: {state.iteration} iterations, half-map FSC 0.143 at "
-          f"{state.resolution_angstrom:.2f} Å; {result} in {args.out / 'map.mrc'}")
+    from cryoalign.refine.loop import gold_standard_resolution
+    print(f"{args.out}: {state.iteration} iterations, gold-standard half-map FSC 0.143 at "
+          f"{gold_standard_resolution(state.history):.2f} Å; {result} in {args.out / 'map.mrc'}")
     return 0
 
 

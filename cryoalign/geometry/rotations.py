@@ -352,6 +352,14 @@ def _project_to_so3(M: np.ndarray) -> np.ndarray:
     return np.matmul(U * D[..., None, :], Vt)
 
 
+def mean_rotation(rotations, weights) -> np.ndarray:
+    """Weighted chordal L2 mean of rotations ``(..., K, 3, 3)`` with weights ``(..., K)``:
+    the proper rotation nearest (Frobenius) to ``sum_k w_k R_k``, i.e. the minimiser of
+    ``sum_k w_k |R_k - M|_F^2`` (scipy's ``Rotation.mean``). Returns ``(..., 3, 3)``."""
+    return _project_to_so3(np.einsum("...k,...kij->...ij", np.asarray(weights, float),
+                                     np.asarray(rotations, float)))
+
+
 def kabsch(points_from, points_to, weights=None) -> np.ndarray:
     """Proper rotation best mapping one point set onto another (Kabsch).
 

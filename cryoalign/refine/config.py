@@ -29,7 +29,11 @@ class RefineConfig:
     the poses the particles came with). ``top_k``: candidates kept from the global
     search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
-    ``converge_change_deg``, after at least ``global_iterations + 1`` iterations.
+    ``converge_change_deg``, after at least ``global_iterations + 1`` iterations;
+    ``final_join`` then runs one more iteration in which both halves are aligned against
+    the combined map (RELION auto-refine's last iteration: better final poses and map; the
+    gold-standard resolution stays the last independent iteration's). A run stopped by
+    ``max_iter`` does not join.
     ``dynamic_mask``: each half's next reference is masked by a soft envelope of its own
     map (:func:`cryoalign.reconstruct.masks.dynamic_mask`) inside the sphere, which
     removes the solvent noise around the particle; False keeps the sphere only.
@@ -54,6 +58,7 @@ class RefineConfig:
     converge_change_deg: float = 1.0
     marginal_poses: int = 1
     dynamic_mask: bool = True
+    final_join: bool = True
     prior_width_deg: float = 0.0
     kernel: str = "numpy"
     apply_ctf: bool = True

@@ -27,7 +27,8 @@ from cryoalign.io.relion import (check_particle_files, load_fourier_weights, loa
 from cryoalign.io.tomograms import particle_tilts
 from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_json
 from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.loop import RefineState, converged, initial_state, iterate, with_poses
+from cryoalign.refine.loop import (RefineState, converged, finished, gold_standard_resolution,
+                                   initial_state, iterate, with_poses)
 from cryoalign.refine.memory import chunk_size_for_budget
 from cryoalign.refine.models import SingleParticleModel, SubtomogramModel
 from cryoalign.simulate.subtomograms import fourier_weights
@@ -160,7 +161,8 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                    tilts_source: str = "", reference_weight_path: str | Path | None = None,
                    backend=None, memory_budget_bytes: float | None = None,
                    solvent_mask_path: str | Path | None = None) -> RefineState:
-    """Refine until converged (or ``config.max_iter``); return the final state.
+    """Refine until :func:`~cryoalign.refine.loop.finished` (converged, then one joined
+    iteration, or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
     switches to the plain correlation, for comparison). Subtomograms take their missing
@@ -209,9 +211,13 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                 f"{config.chunk_size} particles")
     if backend is not None:
         run.log(f"E-step and M-step on {backend.describe()}")
-    while not converged(state, config):
+    while not finished(state, config):
         t = time.perf_counter()
-        state, maps = iterate(state, model, config, progress, backend, solvent_mask)
+        joined = converged(state, config)          # the stop rule holds: the final, joined iteration
+        if joined:
+            run.log(f"converged after iteration {state.iteration}: one last iteration aligns both "
+                    "halves against the combined map")
+        state, maps = iterate(state, model, config, progress, backend, solvent_mask, joined)
         # particles.star names its stacks relative to its own folder: written at each level
         run.commit_iteration(state.iteration,
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel),
@@ -222,7 +228,10 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                 f"{h['resolution_angstrom']:.2f} Å; median pose change "
                 f"{h['median_angular_change_deg']}; {time.perf_counter() - t:.1f} s")
         _plots(run, state, maps)                  # after the log line, which the report shows
-    run.log(f"finished after iteration {state.iteration}: {state.resolution_angstrom:.2f} Å")
+    gold = gold_standard_resolution(state.history)
+    final = (f"; the joined iteration's halves {state.resolution_angstrom:.2f} Å"
+             if state.history and state.history[-1].get("joined_halves") else "")
+    run.log(f"finished after iteration {state.iteration}: gold-standard resolution {gold:.2f} Å{final}")
     if (run.path / "report.html").exists():
         from cryoalign.report.html import write_report
         write_report(run.path)                    # its log tail now ends with "finished"

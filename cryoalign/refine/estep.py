@@ -49,6 +49,7 @@ class SearchPlan:
     top_k: int
     local_passes: tuple[LocalPass, ...]
     prior_width_deg: float = 0.0
+    posterior_mean: bool = False
 
     def describe(self) -> str:
         """One line for the log."""
@@ -56,14 +57,15 @@ class SearchPlan:
              f"top {self.top_k}) + " if self.global_order is not None else "")
         steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
         prior = f", prior width {self.prior_width_deg:g} deg" if self.prior_width_deg > 0 else ""
-        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}"
+        mean = ", posterior-mean poses" if self.posterior_mean else ""
+        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}"
 
 
 def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size: int,
                    pixel_size_angstrom: float, global_step_deg: float, finest_step_deg: float,
                    max_shift_px: float, shift_step_px: float, top_k: int,
                    margin_shells: int, diameter_angstrom: float,
-                   prior_width_deg: float = 0.0) -> SearchPlan:
+                   prior_width_deg: float = 0.0, posterior_mean: bool = False) -> SearchPlan:
     """The search of an iteration from the current resolution (frequency marching).
 
     The scoring radius is the resolution's shell plus ``margin_shells`` (at most
@@ -71,6 +73,9 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
     the radius that step can use (RELION's coarse-size rule, resolution =
     ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
     their candidates with a prior of ``prior_width_deg`` around the previous pose (0: none).
+    ``posterior_mean`` makes the last pass return the posterior-mean pose
+    (:func:`~cryoalign.align.search.local_search`) over a ball of 3 steps and 3 origin steps,
+    which holds the posterior's tails that the 1.8-step ball would cut off.
     """
     nyquist = box_size // 2 - 1
     radius = float(min(nyquist, box_size * pixel_size_angstrom / resolution_angstrom + margin_shells))
@@ -87,9 +92,12 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
     while s >= finest_step_deg * 0.99:
         passes.append(LocalPass(s, 1.8 * s, shift, 1.5 * shift))
         s, shift = s / 2, max(shift / 2, 0.05)
+    if posterior_mean:
+        last = passes[-1]
+        passes[-1] = LocalPass(last.step_deg, 3 * last.step_deg, last.shift_step_px, 3 * last.shift_step_px)
     return SearchPlan(radius, order if global_search_now else None, global_radius, max_shift_px,
                       shift_step_px, top_k, tuple(passes),
-                      0.0 if global_search_now else prior_width_deg)
+                      0.0 if global_search_now else prior_width_deg, posterior_mean)
 
 
 @dataclass
@@ -236,16 +244,17 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     if grid is None and plan.prior_width_deg > 0:       # around the previous iteration's pose
         prior = (np.array(rot), 1.0 / np.radians(plan.prior_width_deg) ** 2)
     for i, (rot_off, shift_off) in enumerate(remaining):
-        keep = marginal_poses if i == len(remaining) - 1 else 1
+        last = i == len(remaining) - 1
+        keep = marginal_poses if last and not plan.posterior_mean else 1
         est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage,
-                           prior=prior)
+                           prior=prior, posterior_mean=last and plan.posterior_mean)
         if keep > 1:
             candidates.rotations[:] = est.rotations
             candidates.origins_px[:] = est.origins_px
             candidates.weights[:] = posterior_weights(est.scores)
             est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
         rot, org, score = est.rotations, est.origins_px, est.scores
-    if marginal_poses > 1 and not remaining:       # no local pass left: the best pose only
+    if marginal_poses > 1 and (not remaining or plan.posterior_mean):   # one pose per particle
         candidates.rotations[:] = rot[:, None]
         candidates.origins_px[:] = org[:, None]
         candidates.weights[:] = np.eye(marginal_poses)[0]

@@ -5,8 +5,10 @@ Each iteration: E-step (pose search of each half against its own reference,
 and CTFs), control (masked half-map FSC at 0.143 sets the next resolution and so the next
 search radius; the halves, Wiener-filtered by their FSC and masked, are the next
 references). The halves are split once (``rlnRandomSubset`` if present, else seeded) and
-never see each other's particles; only the FSC between them is shared. The run stops at
-``max_iter`` or when :func:`converged` says so.
+never see each other's particles; only the FSC between them is shared. When the stop rule
+(:func:`converged`) is met, one last iteration aligns both halves against the combined map
+(RELION auto-refine's final iteration, ``config.final_join``); the gold-standard resolution
+is the last independent iteration's. :func:`finished` says when the run is over.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ class RefineState:
     inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell
     reference_coverage: np.ndarray  # (2, Dp, Dp, Dp//2+1) bool where each half reference is
     #                                 measured (constrained correlation); size 0: everywhere
+    joined_reference: np.ndarray   # (D, D, D) both halves' map, filtered and masked as the
+    #                                 references: the reference of a joined final iteration
     history: list = field(default_factory=list)
 
 
@@ -95,7 +99,8 @@ def initial_state(model, reference: np.ndarray, config: RefineConfig,
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.initial_lowpass_angstrom,
                        inv_sigma2=model.whitening(config.chunk_size),
-                       reference_coverage=_start_coverage(model, reference_weight, config.pad))
+                       reference_coverage=_start_coverage(model, reference_weight, config.pad),
+                       joined_reference=start.astype(np.float32))
 
 
 def _start_coverage(model, reference_weight: np.ndarray | None, pad: int) -> np.ndarray:
@@ -107,9 +112,13 @@ def _start_coverage(model, reference_weight: np.ndarray | None, pad: int) -> np.
     return np.stack([coverage_from_centered_volume(reference_weight, pad)] * 2)
 
 
-def _coverage(state: RefineState, half: int, pad: int) -> PaddedTransform | None:
+def _coverage(state: RefineState, half: int | None, pad: int) -> PaddedTransform | None:
+    """Where half ``half``'s reference is measured (``None``: the joined reference, measured
+    where either half is)."""
     cov = state.reference_coverage
-    return coverage_transform(cov[half - 1], pad) if cov.size else None
+    if not cov.size:
+        return None
+    return coverage_transform(cov[half - 1] if half else cov[0] | cov[1], pad)
 
 
 def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
@@ -121,18 +130,21 @@ def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
 
 def iterate(state: RefineState, model, config: RefineConfig,
             progress: ProgressFactory | None = None, backend=None,
-            solvent_mask: np.ndarray | None = None) -> tuple[RefineState, IterationMaps]:
+            solvent_mask: np.ndarray | None = None,
+            joined: bool = False) -> tuple[RefineState, IterationMaps]:
     """Run iteration ``state.iteration + 1`` on the data ``model``; return the new state
     and its maps. ``backend`` (:mod:`cryoalign.refine.backend`; ``None``: in process)
     runs the E-step chunks and the M-step insertions. ``solvent_mask`` ``(D, D, D)`` in
-    [0, 1] masks both next references in place of ``config.dynamic_mask``."""
+    [0, 1] masks both next references in place of ``config.dynamic_mask``. ``joined``
+    searches both halves against ``state.joined_reference`` and returns posterior-mean
+    poses (a final iteration; the halves are still reconstructed apart)."""
     particles = model.particles
     it = state.iteration + 1
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     plan = plan_iteration(it <= config.global_iterations, state.resolution_angstrom, d, pixel,
                           config.global_step_deg, config.finest_step_deg, config.max_shift_px,
                           config.shift_step_px, config.top_k, config.resolution_margin_shells,
-                          config.diameter_angstrom, config.prior_width_deg)
+                          config.diameter_angstrom, config.prior_width_deg, posterior_mean=joined)
     t0 = time.perf_counter()
     backend = SerialBackend() if backend is None else backend
     serial = isinstance(backend, SerialBackend)
@@ -142,11 +154,13 @@ def iterate(state: RefineState, model, config: RefineConfig,
     candidates = {}
     shared_model = backend.share(model)
     pending = []
+    shared = prepare_transform(state.joined_reference, config.pad) if joined else None
     for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
-        setup = prepare_search(model.ndim, d, prepare_transform(state.references[h - 1], config.pad),
+        transform = shared if joined else prepare_transform(state.references[h - 1], config.pad)
+        setup = prepare_search(model.ndim, d, transform,
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
-                               config.marginal_poses, _coverage(state, h, config.pad),
+                               config.marginal_poses, _coverage(state, None if joined else h, config.pad),
                                local_only_ok=has_previous,
                                kernel=config.kernel)
         slices = chunk_slices(len(idx), config.chunk_size)
@@ -186,21 +200,22 @@ def iterate(state: RefineState, model, config: RefineConfig,
     resolution = half_fsc.resolution_angstrom(0.143)
     half_ssnr = ssnr_from_half_fsc(half_fsc.values, full_map=False)
     filtered = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
-    refs, solvent = filtered, None
+    both = combine(*halves)
+    full = reconstruct_map(both, ssnr_from_half_fsc(half_fsc.values)) * mask
+    refs, solvent, joined_ref = filtered, None, full
     if solvent_mask is not None or config.dynamic_mask:
         # each half masked by its own map's envelope (the halves stay apart), or by the user's
         masks = np.stack([(dynamic_mask(r, pixel) if solvent_mask is None else solvent_mask) * mask
                           for r in filtered])
         refs, solvent = (filtered * masks).astype(np.float32), masks.max(axis=0)
+        joined_ref = full * solvent
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if model.uses_coverage else np.zeros(0, bool))
-    both = combine(*halves)
-    full = reconstruct_map(both, ssnr_from_half_fsc(half_fsc.values)) * mask
     t2 = time.perf_counter()
     change = (geodesic_distance_deg(rotations, state.rotations) if has_previous
               else np.full(len(rotations), np.nan))
-    record = {"iteration": it, "resolution_angstrom": resolution,
-              "search": plan.describe(), "radius_shells": plan.radius_shells,
+    record = {"iteration": it, "resolution_angstrom": resolution, "joined_halves": joined,
+              "search": plan.describe() + ("; both halves against the combined map" if joined else ""), "radius_shells": plan.radius_shells,
               "median_angular_change_deg": float(np.nanmedian(change)) if has_previous else None,
               "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if has_previous else None,
               "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
@@ -211,6 +226,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
                       inv_sigma2=state.inv_sigma2, reference_coverage=coverage,
+                      joined_reference=joined_ref.astype(np.float32),
                       history=state.history + [record])
     return new, IterationMaps(full, filtered[0], filtered[1], half_fsc, both.summed()[1],
                               solvent)
@@ -219,12 +235,27 @@ def iterate(state: RefineState, model, config: RefineConfig,
 def converged(state: RefineState, config: RefineConfig) -> bool:
     """Stop rule: past the global iterations, the resolution improved by less than
     ``converge_resolution_fraction`` and the median pose change is below
-    ``converge_change_deg`` (or ``max_iter`` reached)."""
-    if state.iteration >= config.max_iter:
-        return True
+    ``converge_change_deg``."""
     if state.iteration <= config.global_iterations or len(state.history) < 2:
         return False
     last, before = state.history[-1], state.history[-2]
     gain = (before["resolution_angstrom"] - last["resolution_angstrom"]) / before["resolution_angstrom"]
     change = last["median_angular_change_deg"]
     return gain < config.converge_resolution_fraction and change is not None and change < config.converge_change_deg
+
+
+def finished(state: RefineState, config: RefineConfig) -> bool:
+    """The run is over: after a joined final iteration, at ``max_iter``, or when
+    :func:`converged` holds and ``config.final_join`` is off. (Converged with
+    ``final_join``: one joined iteration remains.)"""
+    if state.history and state.history[-1].get("joined_halves"):
+        return True
+    return state.iteration >= config.max_iter or (converged(state, config) and not config.final_join)
+
+
+def gold_standard_resolution(history: list[dict]) -> float | None:
+    """The half-map FSC 0.143 resolution (Å) of the last iteration in ``history`` whose
+    halves were refined apart (a joined final iteration's halves shared a reference);
+    ``None`` before the first iteration."""
+    independent = [h for h in history if not h.get("joined_halves")]
+    return independent[-1]["resolution_angstrom"] if independent else None

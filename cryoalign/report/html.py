@@ -122,12 +122,12 @@ def render_report(run_dir: str | os.PathLike) -> str:
     the folder lacks is named as missing instead."""
     folder = Path(run_dir)
     run = _read_json(folder / "run.json")
+    from cryoalign.refine.loop import gold_standard_resolution
     metrics = _read_json(folder / "metrics.json")
     history = metrics.get("iterations") or []
-    last = history[-1] if history else {}
     title = f"cryoalign run {folder.resolve().name}"
-    summary = (f"{len(history)} iteration(s); half-map FSC 0.143 at "
-               f"{_fmt(last.get('resolution_angstrom'), 4)} Å" if history else "no iteration yet")
+    summary = (f"{len(history)} iteration(s); gold-standard half-map FSC 0.143 at "
+               f"{_fmt(gold_standard_resolution(history), 4)} Å" if history else "no iteration yet")
     out = ["<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
            f"<title>{_e(title)}</title>", f"<style>{_STYLE}</style>", "</head>", "<body>",
            f"<h1>{_e(title)}</h1>", f"<p>{_e(summary)}.</p>",
