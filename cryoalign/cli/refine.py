@@ -36,9 +36,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--angular-step", type=float, default=d.global_step_deg, metavar="DEG",
                         help=f"step of the global HEALPix search ({d.global_step_deg:g}: 4608 orientations)")
     parser.add_argument("--finest-step", type=float, default=d.finest_step_deg, metavar="DEG",
-                        help=f"finest local step ({d.finest_step_deg:g})")
+                        help="finest local step (%(default)g)")
     parser.add_argument("--shift-range", type=float, default=d.max_shift_px, metavar="PX",
-                        help=f"global origin search radius in pixels ({d.max_shift_px:g})")
+                        help="global origin search radius in pixels (%(default)g)")
     parser.add_argument("--shift-step", type=float, default=d.shift_step_px, metavar="PX",
                         help=f"global origin search step in pixels ({d.shift_step_px:g})")
     parser.add_argument("--global-iterations", type=int, default=d.global_iterations,
@@ -51,7 +51,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                              f"uses a GPU when JAX has one) ({d.kernel})")
     parser.add_argument("--marginal-poses", type=int, default=d.marginal_poses,
                         help="poses per particle in the M-step, posterior-weighted "
-                             f"({d.marginal_poses}: best pose only)")
+                             "(%(default)s; 1: the best pose only)")
     parser.add_argument("--prior-width", type=float, default=d.prior_width_deg, metavar="DEG",
                         help="local-only iterations weigh each candidate by a prior of this width "
                              "around the previous pose (0: none)")
@@ -67,7 +67,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                              "the combined map, as RELION auto-refine does (the gold-standard "
                              "resolution stays the last independent iteration's; default: --final-join)")
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
-                        help="use the CTF (default: --ctf)")
+                        help="use the CTF (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--chunk-size", type=int, default=d.chunk_size,

@@ -34,7 +34,7 @@ from cryoalign.cli.common import number_pair
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     refine.add_args(parser)
-    parser.set_defaults(shift_range=2.0, finest_step=1.875, ctf=False)
+    parser.set_defaults(shift_range=2.0, finest_step=1.875, ctf=False, marginal_poses=1)
     parser.add_argument("--plain-cc", action="store_true",
                         help="normalise the reference over all of Fourier space (not wedge-aware)")
     wedges = parser.add_mutually_exclusive_group()

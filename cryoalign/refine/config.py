@@ -34,6 +34,9 @@ class RefineConfig:
     the combined map (RELION auto-refine's last iteration: better final poses and map; the
     gold-standard resolution stays the last independent iteration's). A run stopped by
     ``max_iter`` does not join.
+    ``marginal_poses``: the M-step inserts each particle at its best ``marginal_poses``
+    candidates of the last local pass, weighted by their posterior ``exp(s^2/2)``
+    (RELION's marginalisation over the significant poses; 1: the best pose only).
     ``dynamic_mask``: each half's next reference is masked by a soft envelope of its own
     map (:func:`cryoalign.reconstruct.masks.dynamic_mask`) inside the sphere, which
     removes the solvent noise around the particle; False keeps the sphere only.
@@ -56,7 +59,7 @@ class RefineConfig:
     resolution_margin_shells: int = 4
     converge_resolution_fraction: float = 0.01
     converge_change_deg: float = 1.0
-    marginal_poses: int = 1
+    marginal_poses: int = 8
     dynamic_mask: bool = True
     final_join: bool = True
     prior_width_deg: float = 0.0
