@@ -174,6 +174,9 @@ def test_stop_rule_then_one_joined_iteration_then_finished():
     assert not converged(moving, config) and not finished(moving, config)
     assert finished(moving, replace(config, max_iter=4))                  # max_iter: no join
     assert gold_standard_resolution([]) is None
+    settling = SimpleNamespace(iteration=4, history=_history(*steady[:3], (9.99, 1.3, False)))
+    assert not converged(settling, config)                                # 1.3° > 1° and > 0.94°
+    assert converged(settling, replace(config, finest_step_deg=1.875))    # within one finest step
 
 
 def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small_dataset, tmp_path):

@@ -29,7 +29,7 @@ class RefineConfig:
     the poses the particles came with). ``top_k``: candidates kept from the global
     search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
-    ``converge_change_deg``, after at least ``global_iterations + 1`` iterations;
+    ``converge_change_deg`` (or ``finest_step_deg``, if larger), after at least ``global_iterations + 1`` iterations;
     ``final_join`` then runs one more iteration in which both halves are aligned against
     the combined map (RELION auto-refine's last iteration: better final poses and map; the
     gold-standard resolution stays the last independent iteration's). A run stopped by

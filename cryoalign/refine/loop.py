@@ -214,8 +214,9 @@ def iterate(state: RefineState, model, config: RefineConfig,
     t2 = time.perf_counter()
     change = (geodesic_distance_deg(rotations, state.rotations) if has_previous
               else np.full(len(rotations), np.nan))
+    search = plan.describe() + ("; both halves against the combined map" if joined else "")
     record = {"iteration": it, "resolution_angstrom": resolution, "joined_halves": joined,
-              "search": plan.describe() + ("; both halves against the combined map" if joined else ""), "radius_shells": plan.radius_shells,
+              "search": search, "radius_shells": plan.radius_shells,
               "median_angular_change_deg": float(np.nanmedian(change)) if has_previous else None,
               "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if has_previous else None,
               "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
@@ -235,13 +236,15 @@ def iterate(state: RefineState, model, config: RefineConfig,
 def converged(state: RefineState, config: RefineConfig) -> bool:
     """Stop rule: past the global iterations, the resolution improved by less than
     ``converge_resolution_fraction`` and the median pose change is below
-    ``converge_change_deg``."""
+    ``converge_change_deg`` or the finest local step, whichever is larger (the randomly
+    turned lattice moves a settled pose by up to about one finest step)."""
     if state.iteration <= config.global_iterations or len(state.history) < 2:
         return False
     last, before = state.history[-1], state.history[-2]
     gain = (before["resolution_angstrom"] - last["resolution_angstrom"]) / before["resolution_angstrom"]
     change = last["median_angular_change_deg"]
-    return gain < config.converge_resolution_fraction and change is not None and change < config.converge_change_deg
+    settled = max(config.converge_change_deg, config.finest_step_deg)
+    return gain < config.converge_resolution_fraction and change is not None and change < settled
 
 
 def finished(state: RefineState, config: RefineConfig) -> bool:
