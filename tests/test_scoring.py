@@ -158,21 +158,38 @@ def test_best_origin_scores_is_the_max_of_the_full_score_tensor(rng):
         np.testing.assert_allclose(value, full.max(axis=2), rtol=1e-6)
 
 
+def _noisy_sections(phantom, n: int, noise: float, seed: int):
+    """``n`` central sections of ``phantom`` at random poses plus complex white noise: the
+    transform, scoring frequencies, particle terms, true rotations and the generator."""
+    from cryoalign.fourier.slicing import extract_slices
+    from cryoalign.geometry.rotations import random_rotations
+    d = phantom.shape[0]
+    transform = prepare_transform(phantom, 2)
+    rng = np.random.default_rng(seed)
+    truth = random_rotations(n, rng)
+    spectra = extract_slices(transform, truth) + noise * (rng.standard_normal((n, d, d // 2 + 1))
+                                                          + 1j * rng.standard_normal((n, d, d // 2 + 1)))
+    freqs = frequency_set(d, 12)
+    return transform, freqs, particle_terms(spectra, None, np.full(d, 1e-3), freqs), truth, rng
+
+
+def _every_candidate(terms, transform, freqs, start, origins, rot_offsets, shift_offsets, prior_mean):
+    """Candidates ``(B, K, 3, 3)``, their scores ``(B, S, K)`` computed one by one, and each
+    candidate's angle from ``prior_mean`` ``(B, K)`` by scipy."""
+    from cryoalign.align.scoring import score_per_particle
+    candidates = np.einsum("bij,kjl->bkil", start, rot_offsets)
+    refs = project_set(transform, candidates.reshape(-1, 3, 3), freqs).reshape(len(start), len(rot_offsets), -1)
+    s = score_per_particle(terms.recentred(shift_phases(freqs, origins)), shift_phases(freqs, shift_offsets), refs)
+    theta = np.array([[Rotation.from_matrix(c @ m.T).magnitude() for c in cs]
+                      for cs, m in zip(candidates, prior_mean)])
+    return candidates, s, theta
+
+
 def test_local_search_prior_ranks_by_likelihood_minus_the_vmf_penalty(phantom_48):
     """With a prior, the chosen candidate maximises ``s^2/2 - kappa (1 - cos theta)``
     computed here from the scores of every candidate and scipy's angles; a flat prior
     (kappa 0) changes nothing, a very tight one keeps the prior mean."""
-    from cryoalign.align.scoring import score_per_particle, shift_phases
-    from cryoalign.fourier.slicing import extract_slices
-    from cryoalign.geometry.rotations import random_rotations
-    d = phantom_48.shape[0]
-    transform = prepare_transform(phantom_48, 2)
-    rng = np.random.default_rng(8)
-    truth = random_rotations(6, rng)
-    spectra = extract_slices(transform, truth) + 3.0 * (rng.standard_normal((6, d, d // 2 + 1))
-                                                        + 1j * rng.standard_normal((6, d, d // 2 + 1)))
-    freqs = frequency_set(d, 12)
-    terms = particle_terms(spectra, None, np.full(d, 1e-3), freqs)
+    transform, freqs, terms, truth, rng = _noisy_sections(phantom_48, 6, 3.0, 8)
     offsets = local_grid(np.eye(3), 9.0, 3.0)
     start = truth @ Rotation.from_rotvec(np.radians(4.0) * rng.normal(size=(6, 3)) / np.sqrt(3)).as_matrix()
     mean = start @ offsets[5]                        # the prior is centred on one candidate
@@ -181,10 +198,8 @@ def test_local_search_prior_ranks_by_likelihood_minus_the_vmf_penalty(phantom_48
     plain = local_search(*args)
     flat = local_search(*args, prior=(mean, 0.0))
     np.testing.assert_array_equal(plain.rotations, flat.rotations)
-    candidates = np.einsum("bij,kjl->bkil", start, offsets)
-    s = score_per_particle(terms, shift_phases(freqs, origins), project_set(
-        transform, candidates.reshape(-1, 3, 3), freqs).reshape(6, len(offsets), -1))[:, 0, :]
-    theta = np.array([[Rotation.from_matrix(c @ m.T).magnitude() for c in cs] for cs, m in zip(candidates, mean)])
+    candidates, s, theta = _every_candidate(*args, mean)
+    s = s[:, 0, :]                                   # one origin
     for width_deg in (2.0, 5.0):
         kappa = 1.0 / np.radians(width_deg) ** 2
         est = local_search(*args, prior=(mean, kappa))
@@ -201,26 +216,12 @@ def test_local_search_posterior_mean_is_the_weighted_mean_of_the_candidates(phan
     """``posterior_mean`` returns scipy's weighted rotation mean and the weighted mean
     origin, with weights ``exp(s^2/2)`` (times the prior's ``exp(-kappa (1 - cos theta))``)
     computed here from every candidate's score; ``keep > 1`` is refused."""
-    from cryoalign.align.scoring import score_per_particle, shift_phases
-    from cryoalign.fourier.slicing import extract_slices
-    from cryoalign.geometry.rotations import random_rotations
-    d = phantom_48.shape[0]
-    transform = prepare_transform(phantom_48, 2)
-    rng = np.random.default_rng(9)
-    truth = random_rotations(5, rng)
-    spectra = extract_slices(transform, truth) + 4.0 * (rng.standard_normal((5, d, d // 2 + 1))
-                                                        + 1j * rng.standard_normal((5, d, d // 2 + 1)))
-    freqs = frequency_set(d, 12)
-    terms = particle_terms(spectra, None, np.full(d, 1e-3), freqs)
+    transform, freqs, terms, truth, rng = _noisy_sections(phantom_48, 5, 4.0, 9)
     rot_offsets, shift_offsets = local_grid(np.eye(3), 6.0, 2.0), shift_grid(0.6, 0.3)
     start = truth @ Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=(5, 3))).as_matrix()
     origins = rng.uniform(-0.5, 0.5, (5, 2))
     args = (terms, transform, freqs, start, origins, rot_offsets, shift_offsets)
-    candidates = np.einsum("bij,kjl->bkil", start, rot_offsets)
-    centred = terms.recentred(shift_phases(freqs, origins))
-    s = score_per_particle(centred, shift_phases(freqs, shift_offsets), project_set(
-        transform, candidates.reshape(-1, 3, 3), freqs).reshape(5, len(rot_offsets), -1))   # (B, S, K)
-    theta = np.array([[Rotation.from_matrix(c @ m.T).magnitude() for c in cs] for cs, m in zip(candidates, start)])
+    candidates, s, theta = _every_candidate(*args, start)                 # s: (B, S, K)
     for kappa in (None, 1.0 / np.radians(1.5) ** 2):
         log_w = 0.5 * np.maximum(s, 0) ** 2 - (0.0 if kappa is None else kappa * (1 - np.cos(theta))[:, None, :])
         w = np.exp(log_w - log_w.max(axis=(1, 2), keepdims=True))

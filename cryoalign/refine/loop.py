@@ -154,13 +154,17 @@ def iterate(state: RefineState, model, config: RefineConfig,
     candidates = {}
     shared_model = backend.share(model)
     pending = []
-    shared = prepare_transform(state.joined_reference, config.pad) if joined else None
+    if joined:                      # one reference, and where it is measured, for both halves
+        transforms = [prepare_transform(state.joined_reference, config.pad)] * 2
+        coverages = [_coverage(state, None, config.pad)] * 2
+    else:
+        transforms = [prepare_transform(r, config.pad) for r in state.references]
+        coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
     for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
-        transform = shared if joined else prepare_transform(state.references[h - 1], config.pad)
-        setup = prepare_search(model.ndim, d, transform,
+        setup = prepare_search(model.ndim, d, transforms[h - 1],
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
-                               config.marginal_poses, _coverage(state, None if joined else h, config.pad),
+                               config.marginal_poses, coverages[h - 1],
                                local_only_ok=has_previous,
                                kernel=config.kernel)
         slices = chunk_slices(len(idx), config.chunk_size)
