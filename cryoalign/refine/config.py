@@ -42,6 +42,11 @@ class RefineConfig:
     removes the solvent noise around the particle; False keeps the sphere only.
     ``prior_width_deg``: local-only iterations rank candidates with a von Mises-Fisher-like
     prior of this width around the previous pose (0: a flat prior over the search ball).
+    ``noise_from_residuals``: after each iteration the noise per shell, which whitens the
+    next scores, is re-estimated from the particles' residuals against the new references
+    at the new poses (:func:`cryoalign.refine.models.residual_whitening`, as RELION updates
+    ``sigma2_noise``); False keeps the first estimate, the particles' mean power (which
+    counts the signal as noise and so under-weights the low frequencies).
     ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
     on a GPU when JAX has one; same scores within float32 rounding).
     """
@@ -63,6 +68,7 @@ class RefineConfig:
     dynamic_mask: bool = True
     final_join: bool = True
     prior_width_deg: float = 0.0
+    noise_from_residuals: bool = True
     kernel: str = "numpy"
     apply_ctf: bool = True
     chunk_size: int = 128

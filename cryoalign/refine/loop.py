@@ -30,6 +30,7 @@ from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, hal
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
 from cryoalign.refine.estep import chunk_slices, merge_chunks, plan_iteration, prepare_search
+from cryoalign.refine.models import residual_whitening
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
 
@@ -47,7 +48,7 @@ class RefineState:
     subsets: np.ndarray            # (N,) 1 or 2
     references: np.ndarray         # (2, D, D, D) the next iteration's half references
     resolution_angstrom: float     # half-map FSC 0.143 (the initial low-pass before iter 1)
-    inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell
+    inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell for the next iteration
     reference_coverage: np.ndarray  # (2, Dp, Dp, Dp//2+1) bool where each half reference is
     #                                 measured (constrained correlation); size 0: everywhere
     joined_reference: np.ndarray   # (D, D, D) both halves' map, filtered and masked as the
@@ -215,6 +216,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
         joined_ref = full * solvent
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if model.uses_coverage else np.zeros(0, bool))
+    inv_sigma2 = (residual_noise(model, state.subsets, refs, rotations, origins, config)
+                  if config.noise_from_residuals else state.inv_sigma2)
     t2 = time.perf_counter()
     change = (geodesic_distance_deg(rotations, state.rotations) if has_previous
               else np.full(len(rotations), np.nan))
@@ -230,11 +233,26 @@ def iterate(state: RefineState, model, config: RefineConfig,
               "scores_evaluated": evaluated, "estep_flop": flop}
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
-                      inv_sigma2=state.inv_sigma2, reference_coverage=coverage,
+                      inv_sigma2=inv_sigma2, reference_coverage=coverage,
                       joined_reference=joined_ref.astype(np.float32),
                       history=state.history + [record])
     return new, IterationMaps(full, filtered[0], filtered[1], half_fsc, both.summed()[1],
                               solvent)
+
+
+def residual_noise(model, subsets: np.ndarray, references: np.ndarray, rotations: np.ndarray,
+                   origins_px: np.ndarray, config: RefineConfig) -> np.ndarray:
+    """The next iteration's ``1/sigma^2`` per shell: the first ``model.noise_sample / 2``
+    particles of each half against that half's next reference ``references[h - 1]`` at
+    their new poses (:func:`~cryoalign.refine.models.residual_whitening`); the two halves'
+    noise powers are averaged (a pooled 1D spectrum, shared as the FSC is)."""
+    sigma2 = []
+    for h in (1, 2):
+        idx = np.nonzero(subsets == h)[0][:max(1, model.noise_sample // 2)]
+        transform = prepare_transform(references[h - 1], config.pad)
+        sigma2.append(1.0 / residual_whitening(model, idx, transform, rotations[idx],
+                                               origins_px[idx], config.chunk_size))
+    return 1.0 / np.mean(sigma2, axis=0)
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:

@@ -20,6 +20,8 @@ from typing import Callable
 import numpy as np
 
 from cryoalign.fourier.filters import shell_average, soft_sphere_mask
+from cryoalign.fourier.frequencies import shell_index
+from cryoalign.fourier.slicing import PaddedTransform, extract_slices, rotated_spectra
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.reconstruct.backproject import Accumulator, insert_volumes
@@ -46,11 +48,53 @@ def _whitening(model, indices: np.ndarray, chunk_size: int) -> np.ndarray:
     return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
 
 
+def residual_whitening(model, indices: np.ndarray, transform: PaddedTransform,
+                       rotations: np.ndarray, origins_px: np.ndarray, chunk_size: int) -> np.ndarray:
+    """``1/sigma^2`` per shell from the particles' residuals against a reference at their poses.
+
+    For the particles ``indices`` (poses ``rotations`` ``(n, 3, 3)``, RELION origins
+    ``origins_px`` ``(n, ndim)``), with ``X`` the re-centred spectrum, ``c`` the data weight
+    (CTF, wedge) and ``Y`` the reference seen at the pose, the noise power of shell ``s``
+    is the residual after the least-squares scale ``a_s`` of the prediction::
+
+        sigma^2_s = ( sum |X|^2 - (sum Re conj(X) c Y)^2 / sum |c Y|^2 ) / n_s
+
+    over the shell's ``n_s`` measured coefficients (RELION's ``sigma2_noise`` from the
+    difference between image and projection, with a per-shell scale so that a reference on
+    another scale, or Wiener-attenuated, is fitted rather than subtracted wrongly). Unlike
+    the mean power (:meth:`SingleParticleModel.whitening`), it does not count the signal
+    as noise, which at low frequencies is most of the power.
+    """
+    d, ndim = model.particles.box_size, model.ndim
+    shells = shell_index((d,) * ndim)
+    n_shells = d // 2 + 1
+    keep = shells < n_shells
+    sums = np.zeros((4, n_shells))              # sum |X|^2, sum Re conj(X) cY, sum |cY|^2, count
+    section = extract_slices if ndim == 2 else rotated_spectra
+    for start in range(0, len(indices), chunk_size):
+        sl = slice(start, start + chunk_size)
+        chunk = model.prepare(indices[sl])
+        x = phase_shift(chunk.spectra, origins_px[sl])
+        y = section(transform, rotations[sl])
+        weights = np.ones(x.shape[1:], np.float32) if chunk.weights is None else chunk.weights
+        measured = np.broadcast_to(weights != 0, x.shape)
+        cy = weights * y
+        for row, values in enumerate((np.abs(x) ** 2, (np.conj(x) * cy).real, np.abs(cy) ** 2,
+                                      measured)):
+            per_grid = (values * measured).sum(0)
+            sums[row] += np.bincount(shells[keep], per_grid[keep], minlength=n_shells)
+    xx, xy, yy, count = sums
+    fitted = np.divide(xy ** 2, yy, out=np.zeros(n_shells), where=yy > 0)
+    sigma2 = np.maximum(xx - fitted, 0.0) / np.maximum(count, 1)
+    return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
+
+
 class SingleParticleModel:
     """2D particle images with CTFs (see the module docstring)."""
 
     ndim = 2
     uses_coverage = False            # references are taken as measured everywhere
+    noise_sample = 1000              # particles that estimate the noise per shell
 
     def __init__(self, particles: ParticleSet, load_images: Loader, diameter_angstrom: float,
                  apply_ctf: bool = True):
@@ -64,8 +108,9 @@ class SingleParticleModel:
         ctf = ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom) if self.apply_ctf else None
         return PreparedChunk(spectra, ctf)
 
-    def whitening(self, chunk_size: int, n_sample: int = 1000) -> np.ndarray:
-        return _whitening(self, np.arange(min(n_sample, len(self.particles))), chunk_size)
+    def whitening(self, chunk_size: int) -> np.ndarray:
+        """The first noise model: the mean power of ``noise_sample`` particles."""
+        return _whitening(self, np.arange(min(self.noise_sample, len(self.particles))), chunk_size)
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:
@@ -84,6 +129,7 @@ class SubtomogramModel:
     """
 
     ndim = 3
+    noise_sample = 300
 
     def __init__(self, particles: ParticleSet, load_volumes: Loader, load_weights: Loader,
                  diameter_angstrom: float, wedge_aware: bool = True):
@@ -99,8 +145,9 @@ class SubtomogramModel:
         norm = None if self.wedge_aware else np.ones((1,) + weights.shape[1:], np.float32)
         return PreparedChunk(spectra, weights, norm)
 
-    def whitening(self, chunk_size: int, n_sample: int = 300) -> np.ndarray:
-        return _whitening(self, np.arange(min(n_sample, len(self.particles))), chunk_size)
+    def whitening(self, chunk_size: int) -> np.ndarray:
+        """The first noise model: the mean power of ``noise_sample`` particles."""
+        return _whitening(self, np.arange(min(self.noise_sample, len(self.particles))), chunk_size)
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:

@@ -1,0 +1,68 @@
+"""The E-step's noise model: residuals against the reference, against the known noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cryoalign.fourier.filters import fourier_crop, soft_sphere_mask
+from cryoalign.fourier.slicing import prepare_transform
+from cryoalign.geometry.rotations import euler_to_matrix
+from cryoalign.refine.models import SingleParticleModel, residual_whitening
+from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
+
+DIAMETER = 170.0
+
+
+@pytest.fixture(scope="module")
+def noisy_particles(cftr_map):
+    """600 CFTR images at 32 px (6 Å/px) with CTF, SNR 0.5, and the noise sigma used."""
+    volume, pixel = cftr_map
+    small = fourier_crop(volume, 32)
+    rng = np.random.default_rng(4)
+    particles = random_particle_set(SPAConfig(n_particles=600, snr=0.5, max_shift_px=2.0), 32,
+                                    2 * pixel, rng)
+    images, sigma = simulate_images(small, particles, 0.5, rng)
+    model = SingleParticleModel(particles, lambda idx: images[idx], DIAMETER)
+    return small, particles, model, sigma
+
+
+def expected_noise_power(model, sigma: float) -> float:
+    """White noise of std ``sigma`` times the soft disc, unnormalised 2D DFT: every
+    coefficient has mean power ``sigma^2 sum_pixels mask^2``."""
+    d, pixel = model.particles.box_size, model.particles.pixel_size_angstrom
+    disc = soft_sphere_mask(d, 0.5 * DIAMETER / pixel, 3.0, ndim=2)
+    return sigma ** 2 * float(np.sum(disc.astype(np.float64) ** 2))
+
+
+@pytest.mark.parametrize("reference_scale", [1.0, 3.7])
+def test_residual_noise_matches_the_simulated_noise_on_every_shell(noisy_particles, reference_scale):
+    volume, particles, model, sigma = noisy_particles
+    idx = np.arange(len(particles))
+    transform = prepare_transform(volume * reference_scale)
+    inv = residual_whitening(model, idx, transform, euler_to_matrix(particles.euler_deg),
+                             particles.origins_angstrom / particles.pixel_size_angstrom, 128)
+    ratio = (1.0 / inv[1:-1]) / expected_noise_power(model, sigma)   # shells 1 .. Nyquist - 1
+    assert np.all(np.abs(ratio - 1.0) < 0.08), ratio
+
+
+def test_the_mean_power_counts_the_low_frequency_signal_as_noise(noisy_particles):
+    """Why residuals: at SNR 0.5 the first estimate (the mean power) is several times the
+    noise at low frequencies, and close to it near Nyquist."""
+    _, _, model, sigma = noisy_particles
+    ratio = (1.0 / model.whitening(128)[1:-1]) / expected_noise_power(model, sigma)
+    assert ratio[:4].max() > 2.0
+    assert abs(ratio[-3:].mean() - 1.0) < 0.15
+
+
+def test_residuals_at_wrong_poses_count_the_unexplained_signal(noisy_particles):
+    """Poses turned by 90° leave the signal in the residual: the estimate exceeds the noise
+    where the signal is strong (the estimate is not a constant)."""
+    volume, particles, model, sigma = noisy_particles
+    idx = np.arange(len(particles))
+    turn = euler_to_matrix(np.array([[0.0, 90.0, 0.0]]))[0]
+    inv = residual_whitening(model, idx, prepare_transform(volume),
+                             euler_to_matrix(particles.euler_deg) @ turn,
+                             particles.origins_angstrom / particles.pixel_size_angstrom, 128)
+    ratio = (1.0 / inv[1:-1]) / expected_noise_power(model, sigma)
+    assert ratio[:4].max() > 1.5
