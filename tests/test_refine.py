@@ -207,3 +207,20 @@ def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small
     assert refine(small_dataset, tmp_path / "apart", "--max-iter", "10", "--no-final-join") == 0
     apart = json.loads((tmp_path / "apart" / "metrics.json").read_text())["iterations"]
     assert len(apart) == n - 1 and not any(h["joined_halves"] for h in apart)
+
+
+def test_the_noise_model_is_re_estimated_from_residuals_unless_switched_off(small_dataset, tmp_path):
+    """After an iteration the whitening matches the simulated noise (σ² times the disc's
+    energy, per coefficient) on every shell; with --no-noise-from-residuals it stays the
+    particles' mean power, which holds the signal too (low shells over the noise)."""
+    from cryoalign.fourier.filters import soft_sphere_mask
+    sim = json.loads((small_dataset / "sim" / "simulation.json").read_text())
+    disc = soft_sphere_mask(32, 0.5 * 170.0 / sim["pixel_size_angstrom"], 3.0, ndim=2)
+    noise = sim["noise_sigma"] ** 2 * float(np.sum(disc.astype(np.float64) ** 2))
+    ratios = {}
+    for name, extra in (("residuals", ()), ("first", ("--no-noise-from-residuals",))):
+        assert refine(small_dataset, tmp_path / name, "--max-iter", "3", *extra) == 0
+        state = load_state(tmp_path / name / "iterations" / "it_003" / "state.npz")
+        ratios[name] = 1.0 / state.inv_sigma2[1:-1] / noise            # shells 1 .. Nyquist - 1
+    assert np.all(np.abs(ratios["residuals"] - 1.0) < 0.1), ratios["residuals"]
+    assert ratios["first"][:4].max() > 1.5

@@ -66,6 +66,12 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="once converged, run one last iteration aligning both halves against "
                              "the combined map, as RELION auto-refine does (the gold-standard "
                              "resolution stays the last independent iteration's; default: --final-join)")
+    parser.add_argument("--noise-from-residuals", action=argparse.BooleanOptionalAction,
+                        default=d.noise_from_residuals,
+                        help="re-estimate the noise per shell after every iteration from the "
+                             "particles' residuals against the new references; "
+                             "--no-noise-from-residuals keeps the particles' mean power "
+                             "(default: --noise-from-residuals)")
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=True,
                         help="use the CTF (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
@@ -93,6 +99,7 @@ def config_from_args(args: argparse.Namespace):
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
                         dynamic_mask=args.dynamic_mask, final_join=args.final_join,
+                        noise_from_residuals=args.noise_from_residuals,
                         prior_width_deg=args.prior_width,
                         threads=args.threads, chunk_size=args.chunk_size, kernel=args.kernel)
 

@@ -212,8 +212,13 @@ def iterate(state: RefineState, model, config: RefineConfig,
         # each half masked by its own map's envelope (the halves stay apart), or by the user's
         masks = np.stack([(dynamic_mask(r, pixel) if solvent_mask is None else solvent_mask) * mask
                           for r in filtered])
-        refs, solvent = (filtered * masks).astype(np.float32), masks.max(axis=0)
-        joined_ref = full * solvent
+        solvent = masks.max(axis=0)
+        # a masked reference holds the noise of the mask's volume only: its Wiener filter
+        # takes the SNR from the FSC inside the mask (shared by both halves, as the FSC is)
+        inside = fsc(raw[0], raw[1], pixel, solvent).values
+        refs = np.stack([reconstruct_map(a, ssnr_from_half_fsc(inside, full_map=False)) * m
+                         for a, m in zip(halves, masks)]).astype(np.float32)
+        joined_ref = reconstruct_map(both, ssnr_from_half_fsc(inside)) * solvent
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if model.uses_coverage else np.zeros(0, bool))
     inv_sigma2 = (residual_noise(model, state.subsets, refs, rotations, origins, config)
