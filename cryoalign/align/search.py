@@ -103,7 +103,7 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                  coverage: PaddedTransform | None = None,
                  max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
                  prior: tuple[np.ndarray, float] | None = None,
-                 posterior_mean: bool = False) -> PoseEstimate:
+                 posterior_mean: bool = False, likelihood_scale: float = 1.0) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
@@ -117,13 +117,14 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     stays bounded for 3D searches.
 
     ``prior = (mean rotations (B, 3, 3), kappa)`` ranks the candidates by the log-posterior
-    ``s^2/2 - kappa (1 - cos theta)``, ``theta`` the angle from the particle's prior mean:
+    ``beta s^2/2 - kappa (1 - cos theta)`` (``beta``: ``likelihood_scale``, the
+    log-likelihood's scale, :mod:`cryoalign.refine.calibration`), ``theta`` the angle from the particle's prior mean:
     a von Mises-Fisher-like prior on SO(3), Gaussian of width ``1/sqrt(kappa)`` radians for
     small angles. The scores returned stay the likelihood scores ``s``.
 
     ``posterior_mean`` (with ``keep == 1``) returns the posterior-mean pose over the searched
     candidates instead of the best one: weights ``exp(rank)`` (the log-posterior above, or
-    ``s^2/2`` without a prior), the weighted chordal mean of the rotations and the weighted
+    ``beta s^2/2`` without a prior), the weighted chordal mean of the rotations and the weighted
     mean origin (an MMSE estimate; the score returned is still the best candidate's).
     """
     b = len(centers)
@@ -148,12 +149,12 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     if prior is not None:
         mean, kappa = prior
         cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
-        rank = (0.5 * np.maximum(scores, 0.0) ** 2 - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
+        rank = (0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2 - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
     if posterior_mean:
         if keep != 1:
             raise ValueError("posterior_mean gives one pose per particle: expected keep == 1")
         if prior is None:
-            rank = 0.5 * np.maximum(flat, 0.0) ** 2
+            rank = 0.5 * likelihood_scale * np.maximum(flat, 0.0) ** 2
         w = np.exp(rank - rank.max(axis=1, keepdims=True)).reshape(b, -1, k)
         w /= w.sum(axis=(1, 2), keepdims=True)
         origins = center_origins_px + np.einsum("bs,sd->bd", w.sum(axis=2), origin_offsets_px)

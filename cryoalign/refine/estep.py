@@ -113,10 +113,11 @@ class HalfResult:
     candidates: WeightedPoses | None = None
 
 
-def posterior_weights(scores: np.ndarray) -> np.ndarray:
-    """Normalised weights ``exp(s^2/2)`` of candidate scores ``(B, M)`` (``s`` clipped at 0):
-    ``s^2/2`` is the Gaussian log-likelihood maximised over the unknown amplitude."""
-    ll = 0.5 * np.maximum(scores, 0.0) ** 2
+def posterior_weights(scores: np.ndarray, likelihood_scale: float = 1.0) -> np.ndarray:
+    """Normalised weights ``exp(beta s^2/2)`` of candidate scores ``(B, M)`` (``s`` clipped
+    at 0): ``beta s^2/2`` is the Gaussian log-likelihood maximised over the unknown
+    amplitude, ``beta`` the ``likelihood_scale`` (:mod:`cryoalign.refine.calibration`)."""
+    ll = 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
     w = np.exp(ll - ll.max(axis=1, keepdims=True))
     return w / w.sum(axis=1, keepdims=True)
 
@@ -167,6 +168,7 @@ class SearchSetup:
     marginal_poses: int = 1
     coverage: PaddedTransform | None = None
     kernel: str = "numpy"
+    likelihood_scale: float = 1.0
 
 
 @dataclass
@@ -185,10 +187,11 @@ class ChunkResult:
 def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: SearchPlan,
                    inv_sigma2: np.ndarray, rng: np.random.Generator, marginal_poses: int = 1,
                    coverage: PaddedTransform | None = None, local_only_ok: bool = True,
-                   kernel: str = "numpy") -> SearchSetup:
+                   kernel: str = "numpy", likelihood_scale: float = 1.0) -> SearchSetup:
     """The shared part of one half's E-step (see :class:`SearchSetup`): the global grid's
     reference projections and one random lattice perturbation per local pass from ``rng``
-    (the only random draws of the E-step)."""
+    (the only random draws of the E-step). ``likelihood_scale`` multiplies ``s^2/2`` in the
+    posterior weights and posterior means (:mod:`cryoalign.refine.calibration`)."""
     freqs = frequency_set(box_size, plan.radius_shells, ndim)
     grid = None
     if plan.global_order is not None:
@@ -202,7 +205,7 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
     offsets = tuple((perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
                      shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes)
     return SearchSetup(ndim, transform, plan, freqs, grid, offsets, inv_sigma2, marginal_poses,
-                       coverage, kernel)
+                       coverage, kernel, likelihood_scale)
 
 
 def search_chunk(setup: SearchSetup, data: PreparedChunk,
@@ -247,11 +250,12 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
         last = i == len(remaining) - 1
         keep = marginal_poses if last and not plan.posterior_mean else 1
         est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage,
-                           prior=prior, posterior_mean=last and plan.posterior_mean)
+                           prior=prior, posterior_mean=last and plan.posterior_mean,
+                           likelihood_scale=setup.likelihood_scale)
         if keep > 1:
             candidates.rotations[:] = est.rotations
             candidates.origins_px[:] = est.origins_px
-            candidates.weights[:] = posterior_weights(est.scores)
+            candidates.weights[:] = posterior_weights(est.scores, setup.likelihood_scale)
             est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
         rot, org, score = est.rotations, est.origins_px, est.scores
     if marginal_poses > 1 and (not remaining or plan.posterior_mean):   # one pose per particle

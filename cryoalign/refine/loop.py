@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 
+from cryoalign.align.scoring import frequency_set
 from cryoalign.fourier.filters import lowpass, soft_sphere_mask
 from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_from_weights,
                                       coverage_transform)
@@ -30,6 +31,7 @@ from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, hal
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
 from cryoalign.refine.estep import chunk_slices, merge_chunks, plan_iteration, prepare_search
+from cryoalign.refine.calibration import likelihood_scale
 from cryoalign.refine.models import residual_whitening
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
@@ -161,13 +163,18 @@ def iterate(state: RefineState, model, config: RefineConfig,
     else:
         transforms = [prepare_transform(r, config.pad) for r in state.references]
         coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
+    scales = []
     for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
+        sample = idx[:model.noise_sample]
+        scales.append(likelihood_scale(model, transforms[h - 1], frequency_set(d, plan.radius_shells, model.ndim),
+                                       state.inv_sigma2, rotations[sample], sample,
+                                       np.random.default_rng([config.seed, it, h, 1]), coverages[h - 1]))
         setup = prepare_search(model.ndim, d, transforms[h - 1],
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
                                config.marginal_poses, coverages[h - 1],
                                local_only_ok=has_previous,
-                               kernel=config.kernel)
+                               kernel=config.kernel, likelihood_scale=scales[-1])
         slices = chunk_slices(len(idx), config.chunk_size)
         items = [(idx[sl], None if plan.global_order is not None
                   else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
@@ -233,7 +240,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
               "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if has_previous else None,
               "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
               if has_previous else None,
-              "mean_score": float(np.mean(scores)),
+              "mean_score": float(np.mean(scores)), "likelihood_scale": scales,
               "estep_seconds": t1 - t0, "mstep_seconds": t2 - t1,
               "scores_evaluated": evaluated, "estep_flop": flop}
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,

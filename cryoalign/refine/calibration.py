@@ -1,0 +1,66 @@
+"""The scale of the E-step's log-likelihood: how much of a score is noise.
+
+The score ``s`` (:mod:`cryoalign.align.scoring`) is the whitened correlation normalised by
+the prediction's norm. For a particle ``X = a T + noise`` the log-likelihood maximised over
+the amplitude ``a`` is ``s^2 / (2 v)``, where ``v`` is the variance of the score of pure
+noise. ``v`` would be 1 for white noise without a mask summed over the whole plane; the
+half-plane sums, the soft mask that correlates neighbouring Fourier coefficients and the CTF
+that spreads the prediction beyond the mask make it differ (about 0.77 for the benchmark's
+64-px images in a 160 Å disc). The posterior weights of the M-step and the posterior-mean
+poses use ``exp(beta s^2 / 2)`` with ``beta = 1 / v``, measured here by scoring noise.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from cryoalign.align.coverage import sample_coverage
+from cryoalign.align.scoring import FrequencySet, particle_terms, score_per_particle
+from cryoalign.align.search import project_set
+from cryoalign.fourier.frequencies import shell_index
+from cryoalign.fourier.slicing import PaddedTransform
+from cryoalign.fourier.transforms import irfft_centered, rfft_centered
+
+
+def noise_like_particles(box_size: int, ndim: int, mask: np.ndarray, inv_sigma2: np.ndarray,
+                         n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` real-space noise boxes ``(n, D[, D], D)`` whose power per shell, once multiplied
+    by ``mask``, is ``1 / inv_sigma2`` (the noise model the scores are whitened with)."""
+    shape = (box_size,) * ndim
+    shells = np.minimum(shell_index(shape), len(inv_sigma2) - 1)
+    # masking noise of power S per coefficient leaves S * sum(mask^2) / D^ndim, and
+    # unit-variance white pixels have power D^ndim: filter white noise by the square root
+    gain = 1.0 / np.sqrt(inv_sigma2[shells] * float(np.sum(np.asarray(mask, np.float64) ** 2)))
+    white = rng.standard_normal((n,) + shape).astype(np.float32)
+    return irfft_centered(rfft_centered(white, ndim) * gain, shape).astype(np.float32)
+
+
+def likelihood_scale(model, transform: PaddedTransform, freqs: FrequencySet, inv_sigma2: np.ndarray,
+                     rotations: np.ndarray, indices: np.ndarray, rng: np.random.Generator,
+                     coverage: PaddedTransform | None = None, chunk_size: int = 64) -> float:
+    """``beta = 1 / Var(s)`` for scores of pure noise against the reference ``transform``.
+
+    The noise boxes (:func:`noise_like_particles`) go through the model's own preparation
+    (its mask, and the data weights of the particles ``indices``: CTFs, wedges) and are
+    scored at the frequencies ``freqs`` against the reference at ``rotations`` ``(n, 3, 3)``
+    (one per noise box, e.g. the particles' current poses), with the reference's
+    ``coverage`` if it has one.
+    """
+    d, ndim = model.particles.box_size, model.ndim
+    noisy = copy.copy(model)
+    scores = []
+    zero = np.ones((1, len(freqs.flat_index)), np.complex64)           # the origin as it is
+    for start in range(0, len(indices), chunk_size):
+        chunk = indices[start:start + chunk_size]
+        boxes = noise_like_particles(d, ndim, model.mask, inv_sigma2, len(chunk), rng)
+        noisy.load = lambda idx, boxes=boxes: boxes          # prepare() loads the chunk once
+        data = noisy.prepare(chunk)
+        terms = particle_terms(data.spectra, data.weights, inv_sigma2, freqs, data.norm_weights)
+        rot = rotations[start:start + chunk_size]
+        refs = project_set(transform, rot, freqs)[:, None]
+        seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points)[:, None]
+        scores.append(score_per_particle(terms, zero, refs, seen).ravel())
+    variance = float(np.var(np.concatenate(scores)))
+    return 1.0 / max(variance, 1e-6)
