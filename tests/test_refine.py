@@ -210,12 +210,12 @@ def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small
 
 
 def test_the_noise_model_is_re_estimated_from_residuals_unless_switched_off(small_dataset, tmp_path):
-    """After an iteration the whitening matches the simulated noise (σ² times the disc's
-    energy, per coefficient) on every shell; with --no-noise-from-residuals it stays the
+    """After an iteration the whitening matches the simulated noise (σ² times the image
+    window's energy, per coefficient) on every shell; with --no-noise-from-residuals it stays the
     particles' mean power, which holds the signal too (low shells over the noise)."""
-    from cryoalign.fourier.filters import soft_sphere_mask
+    from cryoalign.refine.models import image_window
     sim = json.loads((small_dataset / "sim" / "simulation.json").read_text())
-    disc = soft_sphere_mask(32, 0.5 * 170.0 / sim["pixel_size_angstrom"], 3.0, ndim=2)
+    disc = image_window(32, sim["pixel_size_angstrom"])
     noise = sim["noise_sigma"] ** 2 * float(np.sum(disc.astype(np.float64) ** 2))
     ratios = {}
     for name, extra in (("residuals", ()), ("first", ("--no-noise-from-residuals",))):

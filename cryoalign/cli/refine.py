@@ -37,6 +37,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help=f"step of the global HEALPix search ({d.global_step_deg:g}: 4608 orientations)")
     parser.add_argument("--finest-step", type=float, default=d.finest_step_deg, metavar="DEG",
                         help="finest local step (%(default)g)")
+    parser.add_argument("--image-mask-diameter", type=float, default=None, metavar="ANGSTROM",
+                        help="window the particle images (not subtomograms) by a soft disc of "
+                             "this diameter before scoring "
+                             "(default: just inside the box, which keeps the signal the CTF "
+                             "spreads beyond the particle; set it to keep neighbours out)")
     parser.add_argument("--shift-range", type=float, default=d.max_shift_px, metavar="PX",
                         help="global origin search radius in pixels (%(default)g)")
     parser.add_argument("--shift-step", type=float, default=d.shift_step_px, metavar="PX",
@@ -94,6 +99,7 @@ def config_from_args(args: argparse.Namespace):
     """The :class:`~cryoalign.refine.config.RefineConfig` of parsed arguments."""
     from cryoalign.refine.config import RefineConfig
     return RefineConfig(diameter_angstrom=args.diameter, max_iter=args.max_iter, seed=args.seed,
+                        image_mask_diameter_angstrom=args.image_mask_diameter,
                         initial_lowpass_angstrom=args.ini_lowpass, global_step_deg=args.angular_step,
                         finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,

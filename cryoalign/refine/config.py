@@ -11,7 +11,8 @@ _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
              "max_shift_px": ">= 0", "global_iterations": ">= 0", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1",
-             "chunk_size": ">= 1", "threads": ">= 1"}
+             "chunk_size": ">= 1", "threads": ">= 1",
+             "image_mask_diameter_angstrom": "> 0 Å, or None (a window just inside the box)"}
 
 
 @dataclass(frozen=True)
@@ -19,7 +20,10 @@ class RefineConfig:
     """Projection-matching refinement options (units in the names).
 
     ``diameter_angstrom``: particle diameter for the soft spherical reference mask, the
-    soft particle disc and the angular-step rule. ``initial_lowpass_angstrom``: the
+    subtomograms' soft sphere and the angular-step rule. ``image_mask_diameter_angstrom``:
+    the disc that windows the images before scoring (``None``: just inside the box, which
+    keeps the signal the CTF spreads beyond the particle;
+    :func:`cryoalign.refine.models.image_window`). ``initial_lowpass_angstrom``: the
     reference is low-passed here before the first iteration and it is the first
     resolution estimate. ``global_step_deg``: step of the exhaustive orientation grid
     (RELION HEALPix, 60°/2^k). ``finest_step_deg``: local searches halve the step down to
@@ -52,6 +56,7 @@ class RefineConfig:
     """
 
     diameter_angstrom: float = 160.0
+    image_mask_diameter_angstrom: float | None = None
     max_iter: int = 10
     seed: int = 0
     initial_lowpass_angstrom: float = 40.0
@@ -78,6 +83,8 @@ class RefineConfig:
     def __post_init__(self) -> None:
         checks = {
             "diameter_angstrom": self.diameter_angstrom > 0,
+            "image_mask_diameter_angstrom": (self.image_mask_diameter_angstrom is None
+                                             or self.image_mask_diameter_angstrom > 0),
             "max_iter": self.max_iter >= 1,
             "initial_lowpass_angstrom": self.initial_lowpass_angstrom > 0,
             "global_step_deg": 0 < self.global_step_deg <= 60,
@@ -93,7 +100,8 @@ class RefineConfig:
         }
         if self.kernel not in ("numpy", "jax"):
             raise ValueError(f"refine option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
-        bad = [k for k, ok in checks.items() if not (ok and np.isfinite(getattr(self, k)))]
+        bad = [k for k, ok in checks.items()
+               if not (ok and (getattr(self, k) is None or np.isfinite(getattr(self, k))))]
         if bad:
             raise ValueError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range: "
                              f"expected {_EXPECTED.get(bad[0], 'a positive value')}")

@@ -151,7 +151,7 @@ def data_model(particles, config: RefineConfig, wedge_aware: bool = True,
         else:
             weights = lambda idx: load_fourier_weights(particles, idx)   # noqa: E731
         return SubtomogramModel(particles, load, weights, config.diameter_angstrom, wedge_aware)
-    return SingleParticleModel(particles, load, config.diameter_angstrom, config.apply_ctf)
+    return SingleParticleModel(particles, load, config.image_mask_diameter_angstrom, config.apply_ctf)
 
 
 def run_refinement(particles_star: str | Path, reference_path: str | Path, out_dir: str | Path,

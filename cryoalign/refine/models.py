@@ -89,6 +89,21 @@ def residual_whitening(model, indices: np.ndarray, transform: PaddedTransform,
     return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
 
 
+def image_window(box_size: int, pixel_size_angstrom: float,
+                 diameter_angstrom: float | None = None) -> np.ndarray:
+    """The soft disc ``(D, D)`` that multiplies the images before scoring (3-px cosine edge).
+
+    ``None`` (the default): the box's inscribed disc (1 within ``D/2`` px; only the corners
+    taper, to 0 at ``D/2 + 3``), not a particle-sized disc. The CTF spreads a particle's signal at
+    resolution ``d`` over a distance ``lambda defocus / d`` (about 100 Å at 3 µm and 6 Å,
+    300 kV), so a disc at the particle's diameter cuts the high-resolution signal that the
+    prediction ``c Y`` holds outside it. A diameter in Å restricts the window, e.g. to keep
+    neighbouring particles out of a crowded box."""
+    if diameter_angstrom is None:
+        return soft_sphere_mask(box_size, 0.5 * box_size, 3.0, ndim=2)
+    return soft_sphere_mask(box_size, 0.5 * diameter_angstrom / pixel_size_angstrom, 3.0, ndim=2)
+
+
 class SingleParticleModel:
     """2D particle images with CTFs (see the module docstring)."""
 
@@ -96,11 +111,11 @@ class SingleParticleModel:
     uses_coverage = False            # references are taken as measured everywhere
     noise_sample = 1000              # particles that estimate the noise per shell
 
-    def __init__(self, particles: ParticleSet, load_images: Loader, diameter_angstrom: float,
-                 apply_ctf: bool = True):
+    def __init__(self, particles: ParticleSet, load_images: Loader,
+                 mask_diameter_angstrom: float | None = None, apply_ctf: bool = True):
         self.particles, self.load, self.apply_ctf = particles, load_images, apply_ctf
         d, pixel = particles.box_size, particles.pixel_size_angstrom
-        self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=2)
+        self.mask = image_window(d, pixel, mask_diameter_angstrom)
 
     def prepare(self, chunk: np.ndarray) -> PreparedChunk:
         d, p = self.particles.box_size, self.particles
