@@ -37,7 +37,7 @@ def test_posterior_mean_widens_only_the_last_pass():
     assert mean.posterior_mean and not usual.posterior_mean
     assert mean.local_passes[:-1] == usual.local_passes[:-1]
     last, before = mean.local_passes[-1], usual.local_passes[-1]
-    assert last.step_deg == before.step_deg and last.half_width_deg == 3 * last.step_deg
+    assert last.step_deg == before.step_deg and last.half_width_deg == 4 * last.step_deg
     assert last.shift_step_px == before.shift_step_px and last.shift_radius_px == 3 * last.shift_step_px
     assert "posterior-mean" in mean.describe()
 

@@ -74,7 +74,7 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
     ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
     their candidates with a prior of ``prior_width_deg`` around the previous pose (0: none).
     ``posterior_mean`` makes the last pass return the posterior-mean pose
-    (:func:`~cryoalign.align.search.local_search`) over a ball of 3 steps and 3 origin steps,
+    (:func:`~cryoalign.align.search.local_search`) over a ball of 4 steps and 3 origin steps,
     which holds the posterior's tails that the 1.8-step ball would cut off.
     """
     nyquist = box_size // 2 - 1
@@ -94,7 +94,7 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
         s, shift = s / 2, max(shift / 2, 0.05)
     if posterior_mean:
         last = passes[-1]
-        passes[-1] = LocalPass(last.step_deg, 3 * last.step_deg, last.shift_step_px, 3 * last.shift_step_px)
+        passes[-1] = LocalPass(last.step_deg, 4 * last.step_deg, last.shift_step_px, 3 * last.shift_step_px)
     return SearchPlan(radius, order if global_search_now else None, global_radius, max_shift_px,
                       shift_step_px, top_k, tuple(passes),
                       0.0 if global_search_now else prior_width_deg, posterior_mean)
