@@ -52,6 +52,7 @@ MODULES = (
     "cryoalign.refine.loop",
     "cryoalign.refine.driver",
     "cryoalign.refine.models",
+    "cryoalign.refine.calibration",
     "cryoalign.refine.memory",
     "cryoalign.validate.poses",
     "cryoalign.io.rundir",

@@ -181,7 +181,7 @@ def test_stop_rule_then_one_joined_iteration_then_finished():
 
 def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small_dataset, tmp_path):
     """After the stop rule holds, one more iteration searches both halves against the
-    previous iteration's combined map (its map.mrc times its mask.mrc) and gives
+    previous iteration's combined map (inside its mask.mrc) and gives
     posterior-mean poses no worse than the last independent ones; the reported resolution
     is the last independent iteration's. ``--no-final-join`` stops at the stop rule."""
     from cryoalign.geometry.rotations import align_rotation_sets, euler_to_matrix, geodesic_distance_deg
@@ -193,9 +193,20 @@ def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small
     assert n < 10 and history[-1]["joined_halves"] and not any(h["joined_halves"] for h in history[:-1])
     assert "posterior-mean" in history[-1]["search"] and "combined map" in history[-1]["search"]
     before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
-    combined = read_map(out / "iterations" / f"it_{n - 1:03d}" / "map.mrc")[0] * \
-        read_map(out / "iterations" / f"it_{n - 1:03d}" / "mask.mrc")[0]
-    np.testing.assert_allclose(before.joined_reference, combined, atol=1e-5 * np.abs(combined).max())
+    mask = read_map(out / "iterations" / f"it_{n - 1:03d}" / "mask.mrc")[0]
+    combined = read_map(out / "iterations" / f"it_{n - 1:03d}" / "map.mrc")[0] * mask
+    # the same combined map, inside the same mask, Wiener-filtered with the FSC inside the
+    # mask (higher than the sphere's that filtered map.mrc): as much power in every shell
+    joined = before.joined_reference
+    assert np.all(joined[mask == 0] == 0)
+    from cryoalign.fourier.filters import shell_average
+    from cryoalign.fourier.transforms import rfft_centered
+    from cryoalign.validate.fsc import fsc
+    power = [shell_average(np.abs(rfft_centered(m, 3)) ** 2, m.shape) for m in (joined, combined)]
+    assert np.all(power[0][1:] >= 0.98 * power[1][1:])
+    assert np.max(power[0][1:] / power[1][1:]) > 1.2        # filtered less where the SNR is low
+    shells = int(32 * 6.0 / history[-2]["resolution_angstrom"])
+    assert np.all(fsc(joined, combined, 6.0).values[:shells] > 0.9)
     truth = euler_to_matrix(read_particles(small_dataset / "sim" / "particles.star").euler_deg)
 
     def median_error(rotations):
