@@ -118,8 +118,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
 
     ``prior = (mean rotations (B, 3, 3), kappa)`` ranks the candidates by the log-posterior
     ``beta s^2/2 - kappa (1 - cos theta)`` (``beta``: ``likelihood_scale``, the
-    log-likelihood's scale, :mod:`cryoalign.refine.calibration`), ``theta`` the angle from the particle's prior mean:
-    a von Mises-Fisher-like prior on SO(3), Gaussian of width ``1/sqrt(kappa)`` radians for
+    log-likelihood's scale, :mod:`cryoalign.refine.calibration`), ``theta`` the angle from
+    the particle's prior mean: a von Mises-Fisher-like prior on SO(3), Gaussian of width ``1/sqrt(kappa)`` radians for
     small angles. The scores returned stay the likelihood scores ``s``.
 
     ``posterior_mean`` (with ``keep == 1``) returns the posterior-mean pose over the searched
@@ -149,7 +149,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     if prior is not None:
         mean, kappa = prior
         cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
-        rank = (0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2 - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
+        log_likelihood = 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
+        rank = (log_likelihood - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
     if posterior_mean:
         if keep != 1:
             raise ValueError("posterior_mean gives one pose per particle: expected keep == 1")

@@ -167,8 +167,9 @@ def iterate(state: RefineState, model, config: RefineConfig,
     for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
         sample = idx[:model.noise_sample]
-        scales.append(likelihood_scale(model, transforms[h - 1], frequency_set(d, plan.radius_shells, model.ndim),
-                                       state.inv_sigma2, rotations[sample], sample,
+        scored = frequency_set(d, plan.radius_shells, model.ndim)
+        scales.append(likelihood_scale(model, transforms[h - 1], scored, state.inv_sigma2,
+                                       rotations[sample], sample,
                                        np.random.default_rng([config.seed, it, h, 1]), coverages[h - 1]))
         setup = prepare_search(model.ndim, d, transforms[h - 1],
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
