@@ -5,9 +5,10 @@ the prediction's norm. For a particle ``X = a T + noise`` the log-likelihood max
 the amplitude ``a`` is ``s^2 / (2 v)``, where ``v`` is the variance of the score of pure
 noise. ``v`` would be 1 for white noise without a mask summed over the whole plane; the
 half-plane sums, the soft mask that correlates neighbouring Fourier coefficients and the CTF
-that spreads the prediction beyond the mask make it differ (about 0.77 for the benchmark's
-64-px images in a 160 Å disc). The posterior weights of the M-step and the posterior-mean
-poses use ``exp(beta s^2 / 2)`` with ``beta = 1 / v``, measured here by scoring noise.
+that spreads the prediction beyond the mask make it differ (about 0.6 for the benchmark's
+64-px images in the box's inscribed disc, 0.77 in a 160 Å disc). The posterior weights of
+the M-step and the posterior-mean poses use ``exp(beta s^2 / 2)`` with ``beta = 1 / v``,
+measured here by scoring noise.
 """
 
 from __future__ import annotations
