@@ -50,7 +50,7 @@ from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg 
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid  # noqa: E402
 from cryoalign.io.relion import load_particle_images, read_particles  # noqa: E402
 from cryoalign.refine.estep import score_cost  # noqa: E402
-from cryoalign.refine.models import SingleParticleModel  # noqa: E402
+from cryoalign.refine.models import SingleParticleModel, mean_power_whitening  # noqa: E402
 from cryoalign.simulate.dataset import write_spa_dataset  # noqa: E402
 from cryoalign.simulate.particles2d import SPAConfig  # noqa: E402
 from measure import gemm_gflops  # noqa: E402
@@ -115,7 +115,7 @@ def main() -> None:
                                                      defocus_range_angstrom=(10000.0, 30000.0)))
     particles = read_particles(work / "particles.star")
     model = SingleParticleModel(particles, lambda i: load_particle_images(particles, i), 160.0)
-    inv_sigma2 = model.whitening(128)
+    inv_sigma2 = mean_power_whitening(model, 128)
     idx = np.arange(len(particles))
     truth = euler_to_matrix(particles.euler_deg)
     transform = prepare_transform(volume, 2)

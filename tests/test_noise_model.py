@@ -8,7 +8,7 @@ import pytest
 from cryoalign.fourier.filters import fourier_crop, soft_sphere_mask
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix
-from cryoalign.refine.models import SingleParticleModel, residual_whitening
+from cryoalign.refine.models import SingleParticleModel, mean_power_whitening, residual_whitening
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
 
 DIAMETER = 170.0
@@ -50,7 +50,7 @@ def test_the_mean_power_counts_the_low_frequency_signal_as_noise(noisy_particles
     """Why residuals: at SNR 0.5 the first estimate (the mean power) is several times the
     noise at low frequencies, and close to it near Nyquist."""
     _, _, model, sigma = noisy_particles
-    ratio = (1.0 / model.whitening(128)[1:-1]) / expected_noise_power(model, sigma)
+    ratio = (1.0 / mean_power_whitening(model, 128)[1:-1]) / expected_noise_power(model, sigma)
     assert ratio[:4].max() > 2.0
     assert abs(ratio[-3:].mean() - 1.0) < 0.15
 

@@ -12,7 +12,7 @@ _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "max_shift_px": ">= 0", "global_iterations": ">= 0", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1",
              "chunk_size": ">= 1", "threads": ">= 1",
-             "image_mask_diameter_angstrom": "> 0 Å, or None (a window just inside the box)"}
+             "image_mask_diameter_angstrom": "> 0 Å, or None (the box's inscribed disc)"}
 
 
 @dataclass(frozen=True)
@@ -21,7 +21,7 @@ class RefineConfig:
 
     ``diameter_angstrom``: particle diameter for the soft spherical reference mask, the
     subtomograms' soft sphere and the angular-step rule. ``image_mask_diameter_angstrom``:
-    the disc that windows the images before scoring (``None``: just inside the box, which
+    the disc that windows the images before scoring (``None``: the box's inscribed disc, which
     keeps the signal the CTF spreads beyond the particle;
     :func:`cryoalign.refine.models.image_window`). ``initial_lowpass_angstrom``: the
     reference is low-passed here before the first iteration and it is the first

@@ -187,11 +187,11 @@ class ChunkResult:
 def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: SearchPlan,
                    inv_sigma2: np.ndarray, rng: np.random.Generator, marginal_poses: int = 1,
                    coverage: PaddedTransform | None = None, local_only_ok: bool = True,
-                   kernel: str = "numpy", likelihood_scale: float = 1.0) -> SearchSetup:
+                   kernel: str = "numpy") -> SearchSetup:
     """The shared part of one half's E-step (see :class:`SearchSetup`): the global grid's
     reference projections and one random lattice perturbation per local pass from ``rng``
-    (the only random draws of the E-step). ``likelihood_scale`` multiplies ``s^2/2`` in the
-    posterior weights and posterior means (:mod:`cryoalign.refine.calibration`)."""
+    (the only random draws of the E-step). Its ``likelihood_scale`` is 1; the loop sets the
+    measured one (:mod:`cryoalign.refine.calibration`)."""
     freqs = frequency_set(box_size, plan.radius_shells, ndim)
     grid = None
     if plan.global_order is not None:
@@ -205,7 +205,7 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
     offsets = tuple((perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
                      shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes)
     return SearchSetup(ndim, transform, plan, freqs, grid, offsets, inv_sigma2, marginal_poses,
-                       coverage, kernel, likelihood_scale)
+                       coverage, kernel)
 
 
 def search_chunk(setup: SearchSetup, data: PreparedChunk,

@@ -14,12 +14,11 @@ is the last independent iteration's. :func:`finished` says when the run is over.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
-from cryoalign.align.scoring import frequency_set
 from cryoalign.fourier.filters import lowpass, soft_sphere_mask
 from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_from_weights,
                                       coverage_transform)
@@ -32,7 +31,7 @@ from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
 from cryoalign.refine.estep import chunk_slices, merge_chunks, plan_iteration, prepare_search
 from cryoalign.refine.calibration import likelihood_scale
-from cryoalign.refine.models import residual_whitening
+from cryoalign.refine.models import mean_power_whitening, residual_whitening
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
 
@@ -101,7 +100,7 @@ def initial_state(model, reference: np.ndarray, config: RefineConfig,
                        subsets=half_subsets(particles, config.seed),
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.initial_lowpass_angstrom,
-                       inv_sigma2=model.whitening(config.chunk_size),
+                       inv_sigma2=mean_power_whitening(model, config.chunk_size),
                        reference_coverage=_start_coverage(model, reference_weight, config.pad),
                        joined_reference=start.astype(np.float32))
 
@@ -166,16 +165,16 @@ def iterate(state: RefineState, model, config: RefineConfig,
     scales = []
     for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
-        sample = idx[:model.noise_sample]
-        scored = frequency_set(d, plan.radius_shells, model.ndim)
-        scales.append(likelihood_scale(model, transforms[h - 1], scored, state.inv_sigma2,
-                                       rotations[sample], sample,
-                                       np.random.default_rng([config.seed, it, h, 1]), coverages[h - 1]))
         setup = prepare_search(model.ndim, d, transforms[h - 1],
                                plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
                                config.marginal_poses, coverages[h - 1],
                                local_only_ok=has_previous,
-                               kernel=config.kernel, likelihood_scale=scales[-1])
+                               kernel=config.kernel)
+        sample = idx[:model.noise_sample]
+        scales.append(likelihood_scale(model, setup.transform, setup.freqs, state.inv_sigma2,
+                                       rotations[sample], sample,
+                                       np.random.default_rng([config.seed, it, h, 1]), setup.coverage))
+        setup = replace(setup, likelihood_scale=scales[-1])
         slices = chunk_slices(len(idx), config.chunk_size)
         items = [(idx[sl], None if plan.global_order is not None
                   else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))

@@ -32,9 +32,11 @@ from cryoalign.types import ParticleSet
 Loader = Callable[[np.ndarray], np.ndarray]
 
 
-def _whitening(model, indices: np.ndarray, chunk_size: int) -> np.ndarray:
-    """``1/sigma^2`` per shell from the mean power of the particles' measured coefficients
-    (at cryo-EM SNRs the particles' power is the noise power)."""
+def mean_power_whitening(model, chunk_size: int) -> np.ndarray:
+    """The first noise model: ``1/sigma^2`` per shell from the mean power of the measured
+    coefficients of the first ``model.noise_sample`` particles (at cryo-EM SNRs the
+    particles' power is mostly noise; :func:`residual_whitening` replaces it later)."""
+    indices = np.arange(min(model.noise_sample, len(model.particles)))
     d = model.particles.box_size
     shape = (d,) * model.ndim
     power = np.zeros(shape[:-1] + (d // 2 + 1,))
@@ -62,7 +64,7 @@ def residual_whitening(model, indices: np.ndarray, transform: PaddedTransform,
     over the shell's ``n_s`` measured coefficients (RELION's ``sigma2_noise`` from the
     difference between image and projection, with a per-shell scale so that a reference on
     another scale, or Wiener-attenuated, is fitted rather than subtracted wrongly). Unlike
-    the mean power (:meth:`SingleParticleModel.whitening`), it does not count the signal
+    the mean power (:func:`mean_power_whitening`), it does not count the signal
     as noise, which at low frequencies is most of the power.
     """
     d, ndim = model.particles.box_size, model.ndim
@@ -123,10 +125,6 @@ class SingleParticleModel:
         ctf = ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom) if self.apply_ctf else None
         return PreparedChunk(spectra, ctf)
 
-    def whitening(self, chunk_size: int) -> np.ndarray:
-        """The first noise model: the mean power of ``noise_sample`` particles."""
-        return _whitening(self, np.arange(min(self.noise_sample, len(self.particles))), chunk_size)
-
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:
         return accumulate_images(self.particles, self.load, indices, config, poses=poses)
@@ -159,10 +157,6 @@ class SubtomogramModel:
         weights = self.load_weights(chunk).astype(np.float32)
         norm = None if self.wedge_aware else np.ones((1,) + weights.shape[1:], np.float32)
         return PreparedChunk(spectra, weights, norm)
-
-    def whitening(self, chunk_size: int) -> np.ndarray:
-        """The first noise model: the mean power of ``noise_sample`` particles."""
-        return _whitening(self, np.arange(min(self.noise_sample, len(self.particles))), chunk_size)
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:
