@@ -12,9 +12,9 @@ def plan(global_now: bool, resolution: float):
     return plan_iteration(global_now, resolution, 64, 3.0, 15.0, 0.94, 4.0, 1.0, 3, 4, 160.0)
 
 
-def test_radius_follows_resolution_and_stops_below_nyquist():
+def test_radius_follows_resolution_and_stops_at_nyquist():
     assert plan(True, 40.0).radius_shells == pytest.approx(64 * 3 / 40 + 4)
-    assert plan(False, 6.0).radius_shells == 31                     # Nyquist 32 - 1
+    assert plan(False, 6.0).radius_shells == 32                     # Nyquist: 64 px / 2
     assert plan(False, 20.0).radius_shells < plan(False, 10.0).radius_shells
 
 

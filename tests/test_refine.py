@@ -151,10 +151,39 @@ def test_a_solvent_mask_from_the_user_replaces_the_dynamic_one(small_dataset, tm
     assert "bad.mrc: values" in capsys.readouterr().err
 
 
-def _history(*records):
-    """Iteration records with the fields the stop rule reads."""
+def _history(*records, global_count=2):
+    """Iteration records with the fields the stop rule reads (the first ``global_count``
+    searched globally)."""
     return [dict(iteration=i + 1, resolution_angstrom=res, median_angular_change_deg=change,
-                 joined_halves=joined) for i, (res, change, joined) in enumerate(records)]
+                 joined_halves=joined, global_search=i < global_count)
+            for i, (res, change, joined) in enumerate(records)]
+
+
+def test_global_search_goes_on_while_particles_still_move_far():
+    """Past ``global_iterations``, the exhaustive search continues while the last global
+    iteration moved more than ``global_settled_fraction`` of the particles by over two
+    global steps, up to ``max_global_iterations`` in all; never after a local iteration."""
+    from types import SimpleNamespace
+    from cryoalign.refine.config import RefineConfig
+    from cryoalign.refine.loop import converged, global_search_next
+    config = RefineConfig(global_iterations=2, max_global_iterations=4, global_settled_fraction=0.02)
+
+    def state(*far_fractions, global_count=None):
+        history = _history(*[(10.0, 1.0, False)] * len(far_fractions),
+                           global_count=len(far_fractions) if global_count is None else global_count)
+        for record, far in zip(history, far_fractions):
+            record["far_move_fraction"] = far
+        return SimpleNamespace(iteration=len(history), history=history)
+
+    assert global_search_next(state(), config) and global_search_next(state(None), config)
+    assert global_search_next(state(None, 0.30), config)                 # 30% moved far: again
+    assert not global_search_next(state(None, 0.01), config)             # settled
+    assert global_search_next(state(None, 0.30, 0.05), config)           # iteration 4 <= 4
+    assert not global_search_next(state(None, 0.30, 0.05, 0.05), config)  # the cap
+    assert not global_search_next(state(None, 0.30, 0.0, global_count=2), config)  # 3 was local
+    assert not global_search_next(state(None, 0.30), RefineConfig(global_iterations=2, max_global_iterations=2))
+    assert not converged(state(None, 0.30, 0.0), config)                 # still global: no stop
+    assert global_search_next(state(None, 0.30, 0.0), config) is False
 
 
 def test_stop_rule_then_one_joined_iteration_then_finished():

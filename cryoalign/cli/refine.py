@@ -49,6 +49,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--global-iterations", type=int, default=d.global_iterations,
                         help="iterations that start with the global search; 0 refines the poses "
                              f"already in the particles STAR locally ({d.global_iterations})")
+    parser.add_argument("--max-global-iterations", type=int, default=d.max_global_iterations,
+                        help="the global search goes on past --global-iterations, up to this many "
+                             "iterations in all, while more than --global-settled-fraction of the "
+                             f"particles moved by over two angular steps ({d.max_global_iterations})")
+    parser.add_argument("--global-settled-fraction", type=float, default=d.global_settled_fraction,
+                        metavar="FRACTION",
+                        help="fraction of particles moving by over two angular steps below which "
+                             f"the global search has settled ({d.global_settled_fraction:g})")
     parser.add_argument("--top-k", type=int, default=d.top_k,
                         help=f"global candidates refined locally ({d.top_k})")
     parser.add_argument("--kernel", choices=("numpy", "jax"), default=d.kernel,
@@ -103,6 +111,8 @@ def config_from_args(args: argparse.Namespace):
                         initial_lowpass_angstrom=args.ini_lowpass, global_step_deg=args.angular_step,
                         finest_step_deg=args.finest_step, max_shift_px=args.shift_range,
                         shift_step_px=args.shift_step, global_iterations=args.global_iterations,
+                        max_global_iterations=args.max_global_iterations,
+                        global_settled_fraction=args.global_settled_fraction,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
                         dynamic_mask=args.dynamic_mask, final_join=args.final_join,
                         noise_from_residuals=args.noise_from_residuals,

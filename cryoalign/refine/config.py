@@ -9,7 +9,8 @@ import numpy as np
 
 _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
-             "max_shift_px": ">= 0", "global_iterations": ">= 0", "prior_width_deg": ">= 0 (0: none)",
+             "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0",
+             "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1",
              "chunk_size": ">= 1", "threads": ">= 1",
              "image_mask_diameter_angstrom": "> 0 Å, or None (the box's inscribed disc)"}
@@ -30,10 +31,14 @@ class RefineConfig:
     this. ``max_shift_px`` / ``shift_step_px``: the global translation search.
     ``global_iterations``: iterations that start with the exhaustive search; later ones
     search locally around the previous pose (0: the first iteration already does, around
-    the poses the particles came with). ``top_k``: candidates kept from the global
+    the poses the particles came with). The exhaustive search goes on past them, up to
+    ``max_global_iterations`` in all, while more than ``global_settled_fraction`` of the
+    particles moved by more than two global steps in the last iteration (at low SNR the
+    global assignment needs several rounds of better references to settle;
+    :func:`cryoalign.refine.loop.global_search_next`). ``top_k``: candidates kept from the global
     search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
-    ``converge_change_deg`` (or ``finest_step_deg``, if larger), after at least ``global_iterations + 1`` iterations;
+    ``converge_change_deg`` (or ``finest_step_deg``, if larger), after a local-only iteration;
     ``final_join`` then runs one more iteration in which both halves are aligned against
     the combined map (RELION auto-refine's last iteration: better final poses and map; the
     gold-standard resolution stays the last independent iteration's). A run stopped by
@@ -65,6 +70,8 @@ class RefineConfig:
     max_shift_px: float = 4.0
     shift_step_px: float = 1.0
     global_iterations: int = 2
+    max_global_iterations: int = 6
+    global_settled_fraction: float = 0.02
     top_k: int = 3
     resolution_margin_shells: int = 4
     converge_resolution_fraction: float = 0.01
@@ -91,6 +98,8 @@ class RefineConfig:
             "finest_step_deg": 0 < self.finest_step_deg <= self.global_step_deg,
             "max_shift_px": self.max_shift_px >= 0,
             "global_iterations": self.global_iterations >= 0,
+            "max_global_iterations": self.max_global_iterations >= 0,
+            "global_settled_fraction": 0 <= self.global_settled_fraction <= 1,
             "prior_width_deg": self.prior_width_deg >= 0,
             "shift_step_px": self.shift_step_px > 0,
             "top_k": self.top_k >= 1,

@@ -61,6 +61,12 @@ class SearchPlan:
         return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}"
 
 
+def healpix_order(step_deg: float) -> int:
+    """The HEALPix order of RELION's grid for an angular step: ``60°/2^order <= step_deg``
+    (0 to 6)."""
+    return int(np.clip(np.ceil(np.log2(60.0 / step_deg) - 1e-9), 0, 6))
+
+
 def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size: int,
                    pixel_size_angstrom: float, global_step_deg: float, finest_step_deg: float,
                    max_shift_px: float, shift_step_px: float, top_k: int,
@@ -68,8 +74,9 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
                    prior_width_deg: float = 0.0, posterior_mean: bool = False) -> SearchPlan:
     """The search of an iteration from the current resolution (frequency marching).
 
-    The scoring radius is the resolution's shell plus ``margin_shells`` (at most
-    Nyquist - 1). The global pass runs on RELION's HEALPix grid for ``global_step_deg`` at
+    The scoring radius is the resolution's shell plus ``margin_shells``, at most Nyquist
+    (``D/2`` shells: RELION's full ``current_size``; the Nyquist planes themselves are left
+    out, :func:`~cryoalign.align.scoring.frequency_set`). The global pass runs on RELION's HEALPix grid for ``global_step_deg`` at
     the radius that step can use (RELION's coarse-size rule, resolution =
     ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
     their candidates with a prior of ``prior_width_deg`` around the previous pose (0: none).
@@ -77,9 +84,9 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
     (:func:`~cryoalign.align.search.local_search`) over a ball of 4 steps and 3 origin steps,
     which holds the posterior's tails that the 1.8-step ball would cut off.
     """
-    nyquist = box_size // 2 - 1
+    nyquist = box_size // 2
     radius = float(min(nyquist, box_size * pixel_size_angstrom / resolution_angstrom + margin_shells))
-    order = int(np.clip(np.ceil(np.log2(60.0 / global_step_deg) - 1e-9), 0, 6))
+    order = healpix_order(global_step_deg)
     step = 60.0 / 2 ** order
     coarse_res = step / 360.0 * np.pi * diameter_angstrom / 1.2
     global_radius = float(np.clip(box_size * pixel_size_angstrom / coarse_res, 8, radius))

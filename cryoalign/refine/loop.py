@@ -29,7 +29,8 @@ from cryoalign.reconstruct.masks import dynamic_mask
 from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
-from cryoalign.refine.estep import chunk_slices, merge_chunks, plan_iteration, prepare_search
+from cryoalign.refine.estep import (chunk_slices, healpix_order, merge_chunks, plan_iteration,
+                                    prepare_search)
 from cryoalign.refine.calibration import likelihood_scale
 from cryoalign.refine.models import mean_power_whitening, residual_whitening
 from cryoalign.types import ParticleSet
@@ -143,7 +144,8 @@ def iterate(state: RefineState, model, config: RefineConfig,
     particles = model.particles
     it = state.iteration + 1
     d, pixel = particles.box_size, particles.pixel_size_angstrom
-    plan = plan_iteration(it <= config.global_iterations, state.resolution_angstrom, d, pixel,
+    global_now = global_search_next(state, config)
+    plan = plan_iteration(global_now, state.resolution_angstrom, d, pixel,
                           config.global_step_deg, config.finest_step_deg, config.max_shift_px,
                           config.shift_step_px, config.top_k, config.resolution_margin_shells,
                           config.diameter_angstrom, config.prior_width_deg, posterior_mean=joined)
@@ -234,8 +236,10 @@ def iterate(state: RefineState, model, config: RefineConfig,
     change = (geodesic_distance_deg(rotations, state.rotations) if has_previous
               else np.full(len(rotations), np.nan))
     search = plan.describe() + ("; both halves against the combined map" if joined else "")
+    far = 2.0 * 60.0 / 2 ** healpix_order(config.global_step_deg)   # two global steps (deg)
     record = {"iteration": it, "resolution_angstrom": resolution, "joined_halves": joined,
-              "search": search, "radius_shells": plan.radius_shells,
+              "search": search, "global_search": global_now, "radius_shells": plan.radius_shells,
+              "far_move_fraction": float(np.mean(change > far)) if has_previous else None,
               "median_angular_change_deg": float(np.nanmedian(change)) if has_previous else None,
               "p90_angular_change_deg": float(np.nanpercentile(change, 90)) if has_previous else None,
               "median_shift_change_px": float(np.median(np.linalg.norm(origins - state.origins_px, axis=1)))
@@ -267,12 +271,27 @@ def residual_noise(model, subsets: np.ndarray, references: np.ndarray, rotations
     return 1.0 / np.mean(sigma2, axis=0)
 
 
+def global_search_next(state: RefineState, config: RefineConfig) -> bool:
+    """Whether the next iteration starts with the exhaustive search: within the first
+    ``config.global_iterations``, and after them, up to ``config.max_global_iterations`` in
+    all, while the last iteration was global and moved more than
+    ``config.global_settled_fraction`` of the particles by more than two global steps
+    (``far_move_fraction`` in its record: the global assignment has not settled)."""
+    it = state.iteration + 1
+    if it <= config.global_iterations:
+        return True
+    if it > config.max_global_iterations or not state.history:
+        return False
+    last = state.history[-1]
+    return bool(last.get("global_search")) and (last.get("far_move_fraction") or 0.0) > config.global_settled_fraction
+
+
 def converged(state: RefineState, config: RefineConfig) -> bool:
     """Stop rule: past the global iterations, the resolution improved by less than
     ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg`` or the finest local step, whichever is larger (the randomly
     turned lattice moves a settled pose by up to about one finest step)."""
-    if state.iteration <= config.global_iterations or len(state.history) < 2:
+    if len(state.history) < 2 or state.history[-1].get("global_search", True):
         return False
     last, before = state.history[-1], state.history[-2]
     gain = (before["resolution_angstrom"] - last["resolution_angstrom"]) / before["resolution_angstrom"]

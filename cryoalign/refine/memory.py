@@ -108,7 +108,7 @@ def bytes_per_particle(config: RefineConfig, box_size: int, pixel_size_angstrom:
     half = d ** (ndim - 1) * (d // 2 + 1)
     data = voxels * 4 * 2 + half * (16 + 8) + half * 4
     _, origins, g_coefficients = _global_grid(config, box_size, pixel_size_angstrom, ndim)
-    terms = _coefficients(d // 2 - 1, ndim) * 16 * (1 + config.top_k)
+    terms = _coefficients(d // 2, ndim) * 16 * (1 + config.top_k)
     global_pass = origins * 2 * g_coefficients * 4 + GLOBAL_BLOCK * origins * 4
     return PER_PARTICLE_CALIBRATION[ndim] * (data + terms + global_pass)
 
