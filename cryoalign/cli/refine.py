@@ -58,7 +58,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="fraction of particles moving by over two angular steps below which "
                              f"the global search has settled ({d.global_settled_fraction:g})")
     parser.add_argument("--top-k", type=int, default=d.top_k,
-                        help=f"global candidates refined locally ({d.top_k})")
+                        help=f"global candidates refined locally ({d.top_k}; 10 keeps more "
+                             "particles from landing far off on weak data, SNR 0.02, at about 30%% "
+                             "more time)")
     parser.add_argument("--kernel", choices=("numpy", "jax"), default=d.kernel,
                         help="scoring kernel of the global search: numpy (BLAS) or jax (XLA; "
                              f"uses a GPU when JAX has one) ({d.kernel})")
