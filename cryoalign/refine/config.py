@@ -71,7 +71,7 @@ class RefineConfig:
     shift_step_px: float = 1.0
     global_iterations: int = 2
     max_global_iterations: int = 6
-    global_settled_fraction: float = 0.02
+    global_settled_fraction: float = 0.05
     top_k: int = 3
     resolution_margin_shells: int = 4
     converge_resolution_fraction: float = 0.01
