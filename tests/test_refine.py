@@ -220,6 +220,11 @@ def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small
     history = json.loads((out / "metrics.json").read_text())["iterations"]
     n = len(history)
     assert n < 10 and history[-1]["joined_halves"] and not any(h["joined_halves"] for h in history[:-1])
+    # global searches: the first two, then only while the one before moved > 5% by > 30°
+    assert history[0]["global_search"] and history[1]["global_search"] and not history[-2]["global_search"]
+    for before, record in zip(history[1:], history[2:]):
+        if record["global_search"]:
+            assert before["global_search"] and before["far_move_fraction"] > 0.05
     assert "posterior-mean" in history[-1]["search"] and "combined map" in history[-1]["search"]
     before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
     mask = read_map(out / "iterations" / f"it_{n - 1:03d}" / "mask.mrc")[0]

@@ -35,8 +35,8 @@ class RefineConfig:
     ``max_global_iterations`` in all, while more than ``global_settled_fraction`` of the
     particles moved by more than two global steps in the last iteration (at low SNR the
     global assignment needs several rounds of better references to settle;
-    :func:`cryoalign.refine.loop.global_search_next`). ``top_k``: candidates kept from the global
-    search for local refinement. Convergence: stop when the half-map resolution improved
+    :func:`cryoalign.refine.loop.global_search_next`). ``top_k``: candidates kept from
+    the global search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg`` (or ``finest_step_deg``, if larger), after a local-only iteration;
     ``final_join`` then runs one more iteration in which both halves are aligned against

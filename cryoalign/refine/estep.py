@@ -76,9 +76,9 @@ def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size
 
     The scoring radius is the resolution's shell plus ``margin_shells``, at most Nyquist
     (``D/2`` shells: RELION's full ``current_size``; the Nyquist planes themselves are left
-    out, :func:`~cryoalign.align.scoring.frequency_set`). The global pass runs on RELION's HEALPix grid for ``global_step_deg`` at
-    the radius that step can use (RELION's coarse-size rule, resolution =
-    ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
+    out, :func:`~cryoalign.align.scoring.frequency_set`). The global pass runs on RELION's
+    HEALPix grid for ``global_step_deg`` at the radius that step can use (RELION's
+    coarse-size rule, resolution = ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
     their candidates with a prior of ``prior_width_deg`` around the previous pose (0: none).
     ``posterior_mean`` makes the last pass return the posterior-mean pose
     (:func:`~cryoalign.align.search.local_search`) over a ball of 4 steps and 3 origin steps,

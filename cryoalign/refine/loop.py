@@ -283,7 +283,8 @@ def global_search_next(state: RefineState, config: RefineConfig) -> bool:
     if it > config.max_global_iterations or not state.history:
         return False
     last = state.history[-1]
-    return bool(last.get("global_search")) and (last.get("far_move_fraction") or 0.0) > config.global_settled_fraction
+    far = last.get("far_move_fraction") or 0.0
+    return bool(last.get("global_search")) and far > config.global_settled_fraction
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:
