@@ -97,6 +97,13 @@ def score_kernel(name: str):
     raise ValueError(f"scoring kernel {name!r}: expected 'numpy' or 'jax'")
 
 
+def log_likelihood(scores: np.ndarray, likelihood_scale: float = 1.0) -> np.ndarray:
+    """``beta s^2/2`` of scores ``s`` (clipped at 0): the Gaussian log-likelihood maximised
+    over the unknown amplitude, ``beta`` the ``likelihood_scale``
+    (:mod:`cryoalign.refine.calibration`)."""
+    return 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
+
+
 def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
                  centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
                  origin_offsets_px: np.ndarray, keep: int = 1,
@@ -149,13 +156,13 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     if prior is not None:
         mean, kappa = prior
         cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
-        log_likelihood = 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
-        rank = (log_likelihood - kappa * (1.0 - cos)[:, None, :]).reshape(b, -1)
+        penalty = kappa * (1.0 - cos)[:, None, :]
+        rank = (log_likelihood(scores, likelihood_scale) - penalty).reshape(b, -1)
     if posterior_mean:
         if keep != 1:
             raise ValueError("posterior_mean gives one pose per particle: expected keep == 1")
         if prior is None:
-            rank = 0.5 * likelihood_scale * np.maximum(flat, 0.0) ** 2
+            rank = log_likelihood(flat, likelihood_scale)
         w = np.exp(rank - rank.max(axis=1, keepdims=True)).reshape(b, -1, k)
         w /= w.sum(axis=(1, 2), keepdims=True)
         origins = center_origins_px + np.einsum("bs,sd->bd", w.sum(axis=2), origin_offsets_px)

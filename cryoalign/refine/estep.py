@@ -18,8 +18,8 @@ import numpy as np
 from cryoalign.align.coverage import sample_coverage
 from cryoalign.align.scoring import (FrequencySet, ParticleTerms, frequency_set, particle_terms,
                                      reference_block)
-from cryoalign.align.search import (PoseEstimate, global_search, local_search, project_set,
-                                    shift_grid)
+from cryoalign.align.search import (PoseEstimate, global_search, local_search, log_likelihood,
+                                    project_set, shift_grid)
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.geometry.rotations import euler_to_matrix, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
@@ -121,10 +121,9 @@ class HalfResult:
 
 
 def posterior_weights(scores: np.ndarray, likelihood_scale: float = 1.0) -> np.ndarray:
-    """Normalised weights ``exp(beta s^2/2)`` of candidate scores ``(B, M)`` (``s`` clipped
-    at 0): ``beta s^2/2`` is the Gaussian log-likelihood maximised over the unknown
-    amplitude, ``beta`` the ``likelihood_scale`` (:mod:`cryoalign.refine.calibration`)."""
-    ll = 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
+    """Normalised weights ``exp(beta s^2/2)`` of candidate scores ``(B, M)``
+    (:func:`~cryoalign.align.search.log_likelihood`)."""
+    ll = log_likelihood(scores, likelihood_scale)
     w = np.exp(ll - ll.max(axis=1, keepdims=True))
     return w / w.sum(axis=1, keepdims=True)
 

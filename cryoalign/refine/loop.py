@@ -288,7 +288,7 @@ def global_search_next(state: RefineState, config: RefineConfig) -> bool:
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:
-    """Stop rule: past the global iterations, the resolution improved by less than
+    """Stop rule: after a local-only iteration, the resolution improved by less than
     ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg`` or the finest local step, whichever is larger (the randomly
     turned lattice moves a settled pose by up to about one finest step)."""

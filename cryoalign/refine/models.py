@@ -101,9 +101,8 @@ def image_window(box_size: int, pixel_size_angstrom: float,
     300 kV), so a disc at the particle's diameter cuts the high-resolution signal that the
     prediction ``c Y`` holds outside it. A diameter in Å restricts the window, e.g. to keep
     neighbouring particles out of a crowded box."""
-    if diameter_angstrom is None:
-        return soft_sphere_mask(box_size, 0.5 * box_size, 3.0, ndim=2)
-    return soft_sphere_mask(box_size, 0.5 * diameter_angstrom / pixel_size_angstrom, 3.0, ndim=2)
+    diameter_px = box_size if diameter_angstrom is None else diameter_angstrom / pixel_size_angstrom
+    return soft_sphere_mask(box_size, 0.5 * diameter_px, 3.0, ndim=2)
 
 
 class SingleParticleModel:
