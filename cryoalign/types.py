@@ -13,6 +13,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from cryoalign.errors import InputError
+
 
 @dataclass(frozen=True)
 class CTFParams:
@@ -72,11 +74,11 @@ class TiltGeometry:
 
     def __post_init__(self) -> None:
         if not (-90.0 <= self.min_tilt_deg < self.max_tilt_deg <= 90.0):
-            raise ValueError(
+            raise InputError(
                 f"tilt range [{self.min_tilt_deg}, {self.max_tilt_deg}] deg: expected "
                 "-90 <= min_tilt < max_tilt <= 90")
         if self.step_deg < 0:
-            raise ValueError(f"tilt step {self.step_deg} deg: expected >= 0")
+            raise InputError(f"tilt step {self.step_deg} deg: expected >= 0")
 
     def tilt_angles_deg(self) -> np.ndarray:
         """The sampled tilt angles (degrees); a single 0 entry for a continuous wedge."""

@@ -129,6 +129,23 @@ def noop(d):
     pass
 
 
+def keep_rows(n: int):
+    return lambda d: edit_star(d / "sim" / "particles.star", "particles",
+                               lambda df: df.iloc[:n])
+
+
+def add_column(block: str, column: str, value):
+    def edit(df):
+        df[column] = value
+        return df
+    return lambda d: edit_star(d / "sim" / "particles.star", block, edit)
+
+
+def drop_columns(*columns: str):
+    return lambda d: edit_star(d / "sim" / "particles.star", "particles",
+                               lambda df: df.drop(columns=list(columns)))
+
+
 # ------------------------------------------------------------------------ commands
 
 REFINE = ["refine", "--particles", "{d}/sim/particles.star", "--reference", "{d}/start.mrc",
@@ -232,6 +249,32 @@ CASES = {
                                             ["run", "already holds a run", "--continue"]),
     "output folder holds other files": (fake_run(None, ["notes.txt"]), REFINE, "run",
                                         ["run", "expected an empty or new folder"]),
+    "STAR without defocus (refine)": (drop_columns("rlnDefocusU", "rlnDefocusV"), REFINE, "run",
+                                      ["particles.star", "column rlnDefocusU",
+                                       "expected each particle's defocus", "--no-ctf"]),
+    "STAR without defocus (reconstruct)": (drop_columns("rlnDefocusU", "rlnDefocusV"),
+                                           RECONSTRUCT, "rec",
+                                           ["particles.star", "column rlnDefocusU", "--no-ctf"]),
+    "one particle": (keep_rows(1), REFINE, "run",
+                     ["particles.star", "particles", "expected at least 2 for two half sets"]),
+    "every rlnRandomSubset equal": (add_column("particles", "rlnRandomSubset", 2), REFINE, "run",
+                                    ["particles.star", "column rlnRandomSubset",
+                                     "both half sets 1 and 2", "none in half 1"]),
+    "rlnRandomSubset not 1 or 2": (add_column("particles", "rlnRandomSubset", 3), RECONSTRUCT,
+                                   "rec", ["particles.star", "column rlnRandomSubset",
+                                           "expected 1 or 2, got 3"]),
+    "negative pixel size": (set_cell("optics", "rlnImagePixelSize", 0, -3.0), REFINE, "run",
+                            ["particles.star", "column rlnImagePixelSize",
+                             "expected a pixel size > 0 Å", "-3.0", "row 1"]),
+    "zero voltage": (set_cell("optics", "rlnVoltage", 0, 0.0), RECONSTRUCT, "rec",
+                     ["particles.star", "column rlnVoltage", "voltage > 0 kV", "0.0"]),
+    "negative Cs": (set_cell("optics", "rlnSphericalAberration", 0, -2.7), REFINE, "run",
+                    ["particles.star", "column rlnSphericalAberration", ">= 0 mm", "-2.7"]),
+    "amplitude contrast 1": (set_cell("optics", "rlnAmplitudeContrast", 0, 1.0), REFINE, "run",
+                             ["particles.star", "column rlnAmplitudeContrast",
+                              "in [0, 1)", "1.0"]),
+    "zero box size": (set_cell("optics", "rlnImageSize", 0, 0), REFINE, "run",
+                      ["particles.star", "column rlnImageSize", "a box size > 0 pixels"]),
     "--continue without a run": (noop, REFINE + ["--continue"], "run",
                                  ["run", "no run to continue", "run.json missing"]),
 }

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from cryoalign.io import (InputError, load_particle_images, read_particles,
+from cryoalign.io import (InputError, load_particle_images, locate, read_particles,
                           resolve_image_path, write_map, write_particles)
 from cryoalign.types import CTFParams, ParticleSet
 
@@ -330,7 +330,7 @@ def test_write_read_round_trip(tmp_path_factory, n, dim, data):
     q = read_particles(star)
     assert len(q) == n and q.dimensionality == dim and q.box_size == p.box_size
     assert q.pixel_size_angstrom == pytest.approx(p.pixel_size_angstrom, rel=1e-11)
-    for i in range(n):  # names were rewritten relative to job001/, files are the same
+    for i in range(n):  # names were rewritten (absolute: outside the working directory)
         assert resolve_image_path(q, i) == resolve_image_path(p, i)
     close = dict(rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(q.euler_deg, p.euler_deg, **close)
@@ -344,13 +344,14 @@ def test_write_read_round_trip(tmp_path_factory, n, dim, data):
     if p.ctf_image_names is None:
         assert q.ctf_image_names is None
     else:
-        assert q.ctf_image_names == tuple(f"../Ctf/c{i}.mrc" for i in range(n))
+        assert [locate(q.root, a) for a in q.ctf_image_names] == [
+            str(root / "Ctf" / f"c{i}.mrc") for i in range(n)]
     assert set(q.extra) == set(p.extra)
     for key in p.extra:
         assert list(q.extra[key]) == list(p.extra[key])
 
 
-def test_write_relative_names_and_optics_groups(tmp_path):
+def test_write_relative_names_and_optics_groups(tmp_path, monkeypatch):
     n = 3
     ctf = CTFParams(**{**CTFParams.constant(n).__dict__,
                        "voltage_kv": np.array([300.0, 200.0, 300.0])})
@@ -359,10 +360,17 @@ def test_write_relative_names_and_optics_groups(tmp_path):
                     euler_deg=np.zeros((n, 3)), origins_angstrom=np.zeros((n, 2)), ctf=ctf,
                     pixel_size_angstrom=1.0, box_size=16, root=str(tmp_path / "proj"))
     os.makedirs(tmp_path / "proj" / "Refine3D")
+    os.makedirs(tmp_path / "proj" / "Extract")
+    (tmp_path / "proj" / "Extract" / "a.mrcs").touch()
     star = tmp_path / "proj" / "Refine3D" / "run.star"
+    monkeypatch.chdir(tmp_path / "proj")          # RELION's project folder
     write_particles(star, p)
     q = read_particles(star)
-    assert q.image_names[:2] == ("000001@../Extract/a.mrcs", "000002@../Extract/a.mrcs")
+    # relative to the project folder, as RELION's own jobs write them; outside it: absolute
+    assert q.image_names == ("000001@Extract/a.mrcs", "000002@Extract/a.mrcs", "/abs/b.mrcs")
+    assert resolve_image_path(q, 0) == (str(tmp_path / "proj" / "Extract" / "a.mrcs"), 0)
+    monkeypatch.chdir(tmp_path)                   # read from elsewhere: found above the STAR
+    assert resolve_image_path(q, 1) == (str(tmp_path / "proj" / "Extract" / "a.mrcs"), 1)
     assert resolve_image_path(q, 2) == ("/abs/b.mrcs", None)
     np.testing.assert_array_equal(q.optics_group, [1, 2, 1])
     text = star.read_text()
@@ -386,8 +394,9 @@ def test_unknown_columns_survive_rewrite(relion31, tmp_path):
 
 @pytest.mark.relion
 @pytest.mark.skipif(shutil.which("relion_star_printtable") is None, reason="needs RELION")
-def test_relion_reads_written_particles(relion31, tmp_path):
+def test_relion_reads_written_particles(relion31, tmp_path, monkeypatch):
     star, _ = relion31
+    monkeypatch.chdir(tmp_path)                   # the project folder: names stay as read
     p = read_particles(star)
     out = tmp_path / "written.star"
     write_particles(out, p)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.errors import InputError
+
 
 def number_pair(text: str) -> tuple[float, float]:
     """argparse type of ``MIN,MAX`` (a range; a value starting with ``-`` needs ``--opt=-60,60``)."""
@@ -32,14 +34,14 @@ def load_density(args: argparse.Namespace):
         from cryoalign.density.atomic import density_from_model
 
         if args.angpix is None:
-            raise ValueError("--model needs --angpix (pixel size in Å)")
+            raise InputError("--model needs --angpix (pixel size in Å)")
         volume = density_from_model(args.model, args.box, args.angpix)
         return volume, args.angpix, f"model {args.model} ({args.box} px, {args.angpix} Å/px)"
     from cryoalign.io.mrc import read_map
     volume, voxel = read_map(args.map)
     pixel = args.angpix if args.angpix is not None else voxel
     if not pixel > 0:
-        raise ValueError(f"{args.map}: header voxel size is 0; give the pixel size with --angpix")
+        raise InputError(f"{args.map}: header voxel size is 0; give the pixel size with --angpix")
     return volume, pixel, f"map {args.map}"
 
 

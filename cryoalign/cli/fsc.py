@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.errors import InputError
+
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("map1", type=Path)
@@ -33,12 +35,12 @@ def main(args: argparse.Namespace) -> int:
     a, pa = read_map(args.map1)
     b, pb = read_map(args.map2)
     if a.shape != b.shape:
-        raise ValueError(f"{args.map2}: box {b.shape} differs from {args.map1}'s {a.shape}")
+        raise InputError(f"{args.map2}: box {b.shape} differs from {args.map1}'s {a.shape}")
     pixel = args.angpix or pa
     if not pixel > 0:
-        raise ValueError(f"{args.map1}: header voxel size is 0; give --angpix")
+        raise InputError(f"{args.map1}: header voxel size is 0; give --angpix")
     if args.angpix is None and pb > 0 and abs(pa - pb) > 0.01 * pa:
-        raise ValueError(f"{args.map2}: pixel size {pb} Å differs from {args.map1}'s {pa} Å")
+        raise InputError(f"{args.map2}: pixel size {pb} Å differs from {args.map1}'s {pa} Å")
     mask = soft_sphere_mask(a.shape[0], 0.5 * args.mask_diameter / pixel) if args.mask_diameter else None
     curve = fsc(a, b, pixel, mask)
     print(f"FSC 0.5: {curve.resolution_angstrom(0.5):.2f} Å   "

@@ -47,16 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` and run the sub-command; bad input exits with status 2 and a message."""
+    """Parse ``argv`` and run the sub-command. Bad input (:class:`~cryoalign.errors.InputError`,
+    or an argument argparse refuses) exits with status 2 and a message; any other exception
+    is a bug and propagates with its traceback (exit status 1)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.quiet and args.verbose:
         parser.error("--quiet and --verbose exclude each other")
     from cryoalign.cli.common import configure_output
     configure_output(args.quiet, args.verbose)
+    from cryoalign.errors import InputError
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as err:     # InputError is a ValueError
+    except InputError as err:        # the user's input; anything else is a bug: a traceback
         print(f"cryoalign {args.command}: error: {err}", file=sys.stderr)
         return 2
 

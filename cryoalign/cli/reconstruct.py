@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.errors import InputError
+
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--particles", type=Path, required=True, help="RELION particles STAR")
@@ -43,18 +45,24 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import progress_disabled, save_figure, sibling
     from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.io.mrc import atomic_target, read_map, write_map
-    from cryoalign.io.relion import check_particle_files, load_particle_images, read_particles
+    from cryoalign.io.relion import (
+        check_particle_files,
+        load_particle_images,
+        read_particles,
+    )
     from cryoalign.plotting.fsc import fsc_figure
-    from cryoalign.reconstruct.pipeline import ReconstructConfig, reconstruct_particles
+    from cryoalign.reconstruct.pipeline import (ReconstructConfig, check_usable,
+                                                reconstruct_particles)
     from cryoalign.validate.fsc import fsc
 
     particles = read_particles(args.particles)
+    check_usable(particles, args.seed, args.ctf, str(args.particles))
     check_particle_files(particles)           # before any insertion
     truth = None
     if args.truth is not None:
         truth, _ = read_map(args.truth)
         if truth.shape[0] != particles.box_size:
-            raise ValueError(f"{args.truth}: box {truth.shape[0]} differs from the particles' "
+            raise InputError(f"{args.truth}: box {truth.shape[0]} differs from the particles' "
                              f"{particles.box_size} ({args.particles})")
     config = ReconstructConfig(apply_ctf=args.ctf, threads=args.threads,
                                chunk_size=args.chunk_size, wiener=args.wiener,

@@ -45,7 +45,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                          description="Single-particle images: projection, CTF, shift, noise.")
     _common(spa, 1000, 3.0)
     spa.add_argument("--poses", type=Path, default=None,
-                     help="RELION particles STAR: use its poses, origins and CTFs (--n ignored)")
+                     help="RELION STAR: use its poses, origins and CTFs, one image per row, as "
+                          "relion_project --ang does (no rlnImageName needed; --n ignored)")
     spa.add_argument("--defocus-range", type=number_pair, default=(10000.0, 30000.0),
                      metavar="MIN,MAX", help="mean defocus range in Å (10000,30000)")
     spa.add_argument("--astigmatism", type=float, default=500.0,
@@ -87,7 +88,7 @@ def _config(make, **settings):
 
 def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import load_density
-    from cryoalign.io.relion import read_particles
+    from cryoalign.io.relion import read_poses
     from cryoalign.simulate.dataset import write_spa_dataset, write_subtomo_dataset
     from cryoalign.simulate.particles2d import SPAConfig
     from cryoalign.simulate.subtomograms import SubtomoConfig
@@ -100,7 +101,8 @@ def main(args: argparse.Namespace) -> int:
     optics = dict(voltage_kv=args.voltage_kv, cs_mm=args.cs_mm,
                   amplitude_contrast=args.amplitude_contrast)
     if args.kind == "spa":
-        given = read_particles(args.poses) if args.poses is not None else None
+        given = (read_poses(args.poses, pixel, volume.shape[0]) if args.poses is not None
+                 else None)
         config = _config(SPAConfig, n_particles=len(given) if given is not None else args.n,
                          snr=args.snr, max_shift_px=args.max_shift_px,
                          defocus_range_angstrom=args.defocus_range,

@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.errors import InputError
+
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -41,7 +43,7 @@ def main(args: argparse.Namespace) -> int:
                   " ".join(workflow.arguments(case, "refine")))
         return 0
     if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers {args.workers}: expected at least 1")
+        raise InputError(f"--workers {args.workers}: expected at least 1")
     from cryoalign.cli.common import ProgressBars
     from cryoalign.workflow.runner import run_workflow
     out = args.out or Path(workflow.name)

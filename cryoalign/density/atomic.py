@@ -14,15 +14,17 @@ import gemmi
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from cryoalign.errors import InputError
+
 
 def _atoms(path: str | Path) -> tuple[np.ndarray, np.ndarray, gemmi.Structure]:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: atomic model not found")
+        raise InputError(f"{path}: atomic model not found")
     try:
         st = gemmi.read_structure(str(path))
     except (RuntimeError, ValueError) as err:
-        raise ValueError(f"{path}: not a readable PDB/mmCIF model ({err})") from err
+        raise InputError(f"{path}: not a readable PDB/mmCIF model ({err})") from err
     st.remove_hydrogens()
     st.remove_ligands_and_waters()
     xyz, z = [], []
@@ -32,7 +34,7 @@ def _atoms(path: str | Path) -> tuple[np.ndarray, np.ndarray, gemmi.Structure]:
                 xyz.append(atom.pos.tolist())
                 z.append(atom.element.atomic_number)
     if not xyz:
-        raise ValueError(f"{path}: model 1 holds no atoms")
+        raise InputError(f"{path}: model 1 holds no atoms")
     return np.asarray(xyz), np.asarray(z, dtype=np.float64), st
 
 
@@ -44,7 +46,7 @@ def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: flo
     Parameters
     ----------
     path : PDB or mmCIF file (model 1 is used; hydrogens, waters and ligands dropped).
-    box_size, pixel_size_angstrom : the output grid; atoms outside it raise ValueError.
+    box_size, pixel_size_angstrom : the output grid; atoms outside it raise InputError.
     method : ``"electron"`` (electron scattering factors) or ``"gaussian"``.
     blur_angstrom2 : extra B-factor added to every atom for ``electron`` (Å^2).
     sigma_angstrom : Gaussian width for ``gaussian`` (Å).
@@ -55,7 +57,7 @@ def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: flo
     extent = box_size * pixel_size_angstrom
     if shifted.min() < 0 or shifted.max() >= extent:
         radius = np.linalg.norm(xyz - xyz.mean(axis=0), axis=1).max()
-        raise ValueError(f"{path}: model radius {radius:.1f} Å does not fit a box of "
+        raise InputError(f"{path}: model radius {radius:.1f} Å does not fit a box of "
                          f"{box_size} px x {pixel_size_angstrom} Å = {extent:.1f} Å")
     if method == "gaussian":
         return _gaussian_map(shifted, znum, box_size, pixel_size_angstrom, sigma_angstrom)

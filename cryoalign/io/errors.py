@@ -1,23 +1,5 @@
-"""The one exception type of the I/O layer."""
+"""Bad-input errors for the I/O layer: :class:`cryoalign.errors.InputError`, re-exported."""
 
-from __future__ import annotations
+from cryoalign.errors import InputError
 
-import os
-
-
-class InputError(ValueError):
-    """Bad input data. The message names the file, the field and what was expected.
-
-    Example: ``particles.star: column rlnDefocusU: expected a number, got 'abc' (row 3)``.
-    """
-
-    @classmethod
-    def at(cls, path: str | os.PathLike, field: str, expected: str, got: object = None,
-           where: str | None = None) -> "InputError":
-        """Build ``"{path}: {field}: expected {expected}[, got {got!r}][ ({where})]"``."""
-        msg = f"{os.fspath(path)}: {field}: expected {expected}"
-        if got is not None:
-            msg += f", got {got!r}"
-        if where:
-            msg += f" ({where})"
-        return cls(msg)
+__all__ = ["InputError"]

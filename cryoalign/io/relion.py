@@ -1,13 +1,18 @@
 """RELION particle tables (STAR 3.0 and 3.1+) <-> :class:`~cryoalign.types.ParticleSet`.
 
-Image names resolve relative to the STAR file's folder (``ParticleSet.root``). A particle
-without ``rlnDefocusU`` gets defocus 0: callers treat defocus 0 as "no CTF information".
-Only one pixel size per data set is supported for now.
+Image names are found as RELION and cryoalign write them (:func:`locate`): against the STAR
+file's folder (``ParticleSet.root``), else the working directory (RELION's project folder),
+else each folder above the STAR file's. Written names are relative to the working directory
+(the project folder RELION runs in) for files inside it, absolute for files outside it. A
+particle without ``rlnDefocusU`` gets defocus 0: callers treat defocus 0 as "no CTF
+information". Only one pixel size per data set is supported for now.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import re
 from functools import cached_property
 
 import numpy as np
@@ -28,6 +33,14 @@ _CTF_COLUMNS = {"defocus_angle_deg": ("rlnDefocusAngle", 0.0),
 # Used only when a file has no defocus at all (then the CTF is unused anyway).
 _OPTICS_DEFAULTS = {"rlnVoltage": 300.0, "rlnSphericalAberration": 2.7,
                     "rlnAmplitudeContrast": 0.1}
+# Optics values cryoalign refuses outside their physical range (expected, test).
+_OPTICS_RANGES = {
+    "rlnVoltage": ("an acceleration voltage > 0 kV", lambda x: x > 0),
+    "rlnSphericalAberration": ("a spherical aberration >= 0 mm", lambda x: x >= 0),
+    "rlnAmplitudeContrast": ("an amplitude contrast in [0, 1)", lambda x: (x >= 0) & (x < 1))}
+# RELION 3.1 columns that change the model but are not used here, with their neutral value.
+_IGNORED_OPTICS = {"rlnBeamTiltX": 0.0, "rlnBeamTiltY": 0.0, "rlnMagMat00": 1.0,
+                   "rlnMagMat01": 0.0, "rlnMagMat10": 0.0, "rlnMagMat11": 1.0}
 _ANGLES = (("rlnAngleRot", -360.0, 360.0), ("rlnAngleTilt", 0.0, 180.0),
            ("rlnAnglePsi", -360.0, 360.0))
 _AXES = "XYZ"
@@ -114,6 +127,21 @@ class _Table:
         return tuple(out)
 
 
+def _nonzero_list(text) -> bool:
+    """Whether a RELION list value such as ``[0.1,-0.2]`` holds a nonzero number."""
+    numbers = re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", str(text))
+    return any(float(x) != 0.0 for x in numbers)
+
+
+def _check_range(path: str, col: str, values: np.ndarray, expected: str, ok) -> None:
+    """InputError naming ``col`` and the first row whose value fails ``ok``."""
+    bad = np.flatnonzero(~ok(values))
+    if bad.size:
+        r = int(bad[0])
+        raise InputError.at(path, f"column {col}", expected, got=float(values[r]),
+                            where=f"row {r + 1}")
+
+
 def _one_value(path: str, col: str, values: np.ndarray, why: str) -> float:
     """The single value of ``values`` (relative spread <= 1e-6), else InputError."""
     uniq = np.unique(values)
@@ -126,7 +154,7 @@ def _one_value(path: str, col: str, values: np.ndarray, why: str) -> float:
 class _Reader:
     """Holds the parsed tables of one STAR file while a ParticleSet is assembled."""
 
-    def __init__(self, star_path: PathLike):
+    def __init__(self, star_path: PathLike, need_images: bool = True):
         self.path = os.fspath(star_path)
         self.root = os.path.dirname(os.path.abspath(self.path))
         blocks = read_star(self.path)
@@ -136,12 +164,13 @@ class _Reader:
         else:
             self.parts = _Table(self.path, self._legacy_block(blocks))
             self.optics = None
-        if "rlnImageName" not in self.parts:
+        if "rlnImageName" not in self.parts and need_images:
             raise InputError.at(self.path, "column rlnImageName",
                                 "a column of image names (required)", where="missing")
         if len(self.parts.df) == 0:
             raise InputError.at(self.path, "particles", "at least one particle row")
-        self.names = self.parts.texts("rlnImageName")
+        self.names = (self.parts.texts("rlnImageName") if "rlnImageName" in self.parts
+                      else tuple(f"{i + 1:06d}@particles.mrcs" for i in range(len(self.parts.df))))
         self.optics_row = self._optics_rows() if self.optics else None
 
     def _legacy_block(self, blocks: dict) -> pd.DataFrame:
@@ -190,7 +219,7 @@ class _Reader:
         except ValueError:
             raise InputError.at(self.path, "column rlnImageName", "'N@path' with N >= 1 or a "
                                 "plain path", got=self.names[0], where=self.parts.where(0))
-        f = os.path.normpath(os.path.join(self.root, _file_part(rel)))
+        f = locate(self.root, rel)
         try:
             shape, voxel = header_info(f)
         except InputError as err:                 # say which STAR row named the file
@@ -199,18 +228,24 @@ class _Reader:
                              "dimensionality the STAR file does not give)") from err
         return f, shape, voxel
 
-    def pixel_size(self) -> float:
+    def pixel_size(self, from_header: bool = True) -> float | None:
+        """The data set's pixel size (Å) from the STAR columns, else (``from_header``) the
+        first image's header; ``None`` without either."""
         why = "one pixel size per data set is supported for now"
         for col in ("rlnImagePixelSize", "rlnPixelSize"):
             v = self.column(col)
             if v is not None:
+                _check_range(self.path, col, v, "a pixel size > 0 Å", lambda x: x > 0)
                 return _one_value(self.path, col, v, why)
         det, mag = self.column("rlnDetectorPixelSize"), self.column("rlnMagnification")
         if det is not None and mag is not None:
-            if np.any(mag <= 0):
-                raise InputError.at(self.path, "column rlnMagnification", "a number > 0")
+            _check_range(self.path, "rlnMagnification", mag, "a number > 0", lambda x: x > 0)
+            _check_range(self.path, "rlnDetectorPixelSize", det, "a pixel size > 0 µm",
+                         lambda x: x > 0)
             return _one_value(self.path, "rlnDetectorPixelSize*1e4/rlnMagnification",
                               det * 1e4 / mag, why)
+        if not from_header:
+            return None
         f, _, voxel = self.first_header
         if voxel <= 0:
             raise InputError.at(self.path, "pixel size", "rlnImagePixelSize, rlnPixelSize, "
@@ -236,6 +271,8 @@ class _Reader:
     def box_size(self) -> int:
         v = self.column("rlnImageSize")
         if v is not None:
+            _check_range(self.path, "rlnImageSize", v, "a box size > 0 pixels",
+                         lambda x: (x > 0) & (x == np.round(x)))
             return int(_one_value(self.path, "rlnImageSize", v, "one box size per data set"))
         return int(self.first_header[1][2])
 
@@ -291,9 +328,32 @@ class _Reader:
                                     "rlnDefocusU), in data_optics or per particle",
                                     where="missing")
             fields[key] = np.full(n, _OPTICS_DEFAULTS[col]) if v is None else v
+        for col, (expected, ok) in _OPTICS_RANGES.items():
+            v = self.column(col)
+            if v is not None:
+                _check_range(self.path, col, v, expected, ok)
         return CTFParams(**fields)
 
+    def warn_ignored(self) -> None:
+        """Log a warning naming the RELION 3.1 optics columns present with values that would
+        change the result but that cryoalign does not model."""
+        found = []
+        for col, neutral in _IGNORED_OPTICS.items():
+            v = self.column(col)
+            if v is not None and np.any(np.abs(v - neutral) > 1e-9):
+                found.append(col)
+        for col in ("rlnOddZernike", "rlnEvenZernike"):
+            table = self.optics if self.optics is not None and col in self.optics else self.parts
+            if col in table and any(_nonzero_list(x) for x in table.df[col]):
+                found.append(col)
+        if found:
+            logging.getLogger("cryoalign.io").warning(
+                "%s: %s present but not modelled by cryoalign (beam tilt, aberrations and "
+                "anisotropic magnification are ignored; correct them in RELION first, e.g. "
+                "relion_ctf_refine, or expect a lower resolution)", self.path, ", ".join(found))
+
     def particles(self) -> ParticleSet:
+        self.warn_ignored()
         dim = self.dimensionality()
         self.validate_names(dim)
         pixel = self.pixel_size()
@@ -325,11 +385,55 @@ def read_particles(star_path: PathLike) -> ParticleSet:
     return _Reader(star_path).particles()
 
 
-def _relocate(name: str, root: str, star_dir: str) -> str:
-    """Re-express an image name (relative to ``root``) relative to ``star_dir``."""
+def read_poses(star_path: PathLike, pixel_size_angstrom: float, box_size: int) -> ParticleSet:
+    """The poses, origins and CTFs of a 2D particle STAR file that need not name any image
+    (what ``relion_project --ang`` takes), for projecting a map of ``pixel_size_angstrom``
+    and ``box_size``. Image names are ``NNNNNN@particles.mrcs`` in row order (the images
+    to be written); a STAR file's own pixel size converts RELION 3.0 pixel origins, the
+    map's otherwise. Raises :class:`InputError` as :func:`read_particles` does."""
+    reader = _Reader(star_path, need_images=False)
+    reader.warn_ignored()
+    star_pixel = reader.pixel_size(from_header=False)
+    return ParticleSet(
+        image_names=tuple(f"{i + 1:06d}@particles.mrcs" for i in range(len(reader.names))),
+        euler_deg=reader.angles(),
+        origins_angstrom=reader.origins(2, star_pixel or pixel_size_angstrom), ctf=reader.ctf(),
+        pixel_size_angstrom=pixel_size_angstrom, box_size=box_size, dimensionality=2,
+        root=reader.root, extra={})
+
+
+def locate(root: str, name: str) -> str:
+    """The absolute file a STAR file's ``name`` (no ``N@`` part) denotes.
+
+    Tried in order: the STAR file's folder ``root`` (cryoalign's own layout); the working
+    directory (RELION's: names relative to the project folder its jobs run in, as in
+    ``Refine3D/job010/run_data.star`` naming ``Extract/job005/a.mrcs``); each folder above
+    ``root`` (the same project read from elsewhere). The first that exists wins; if none
+    does, the reading against ``root``, for the error message."""
+    rel = _file_part(name)
+    here = os.path.normpath(os.path.join(os.path.abspath(root), rel))
+    if os.path.isabs(rel) or os.path.exists(here):
+        return here
+    tried = [os.path.abspath(rel)]
+    parent = os.path.dirname(os.path.abspath(root))
+    while True:
+        tried.append(os.path.normpath(os.path.join(parent, rel)))
+        if os.path.dirname(parent) == parent:
+            break
+        parent = os.path.dirname(parent)
+    return next((f for f in tried if os.path.exists(f)), here)
+
+
+def written_name(name: str, root: str, project: str | None = None) -> str:
+    """``name`` (read against ``root``) as a STAR file written now names it: relative to
+    ``project`` (default: the working directory, where RELION runs) for a file inside it,
+    absolute otherwise; the ``N@`` part and a ``:mrcs`` type suffix are kept."""
     index, rel = split_image_name(name)
-    full = os.path.normpath(os.path.join(root, rel))
-    new = os.path.relpath(full, star_dir).replace(os.sep, "/")
+    suffix = rel[len(_file_part(rel)):]
+    full = locate(root, rel)
+    base = os.path.abspath(os.getcwd() if project is None else project)
+    inside = os.path.commonpath([full, base]) == base
+    new = (os.path.relpath(full, base) if inside else full).replace(os.sep, "/") + suffix
     return new if index is None else f"{name.split('@', 1)[0]}@{new}"
 
 
@@ -352,19 +456,20 @@ def _check_shapes(path: str, p: ParticleSet) -> None:
 
 
 def write_particles(star_path: PathLike, particles: ParticleSet,
-                    optics_group_name: str = "opticsGroup1") -> None:
+                    optics_group_name: str = "opticsGroup1", project: PathLike | None = None) -> None:
     """Atomically write ``particles`` as a RELION 3.1 STAR file (optics + particles).
 
     One optics group per unique (voltage, Cs, Q0) triple, numbered in order of first
     appearance; group 1 is named ``optics_group_name``, group k ``<name minus trailing
-    digits>k``. Image names are rewritten relative to the STAR file's folder. ``extra``
-    columns are appended unchanged.
+    digits>k``. Image and ``rlnCtfImage`` names are rewritten as RELION's jobs write them:
+    relative to ``project`` (default: the working directory, the folder RELION runs in)
+    for files inside it, absolute otherwise (:func:`written_name`); every cryoalign command
+    finds them again (:func:`locate`). ``extra`` columns are appended unchanged.
     """
     path = os.fspath(star_path)
     p = particles
     _check_shapes(path, p)
     n, dim = len(p), p.dimensionality
-    star_dir = os.path.dirname(os.path.abspath(path))
     triples = np.stack([p.ctf.voltage_kv, p.ctf.cs_mm, p.ctf.amplitude_contrast], axis=1)
     first: dict[tuple, int] = {}
     group = np.array([first.setdefault(tuple(t), len(first) + 1) for t in triples.tolist()],
@@ -380,7 +485,7 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
         "rlnImagePixelSize": float(p.pixel_size_angstrom),
         "rlnImageSize": int(p.box_size), "rlnImageDimensionality": int(dim)})
     cols: dict[str, object] = {
-        "rlnImageName": [_relocate(s, p.root, star_dir) for s in p.image_names]}
+        "rlnImageName": [written_name(s, p.root, project) for s in p.image_names]}
     euler = np.asarray(p.euler_deg, dtype=np.float64)
     origins = np.asarray(p.origins_angstrom, dtype=np.float64)
     for k, (col, _, _) in enumerate(_ANGLES):
@@ -394,7 +499,7 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
     if p.random_subset is not None:
         cols["rlnRandomSubset"] = np.asarray(p.random_subset).astype(np.int64)
     if p.ctf_image_names is not None:
-        cols["rlnCtfImage"] = [_relocate(s, p.root, star_dir) for s in p.ctf_image_names]
+        cols["rlnCtfImage"] = [written_name(s, p.root, project) for s in p.ctf_image_names]
     for key, value in p.extra.items():
         if key in cols:
             raise InputError.at(path, f"extra column {key}",
@@ -407,21 +512,10 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
 
 def resolve_image_path(particles: ParticleSet, i: int) -> tuple[str, int | None]:
     """``(absolute file, zero-based image index)`` of particle ``i``; index None for a
-    whole-file particle (a 3D subtomogram or a single-image file).
-
-    Names are resolved against the STAR file's folder; a name found only against the
-    working directory (RELION's convention: paths relative to the project folder, as in
-    ``Refine3D/job010/run_data.star``) is taken from there."""
+    whole-file particle (a 3D subtomogram or a single-image file). The file is found as
+    :func:`locate` says."""
     index, rel = split_image_name(particles.image_names[i])
-    return _resolve(particles.root, rel), None if index is None else index - 1
-
-
-def _resolve(root: str, name: str) -> str:
-    """A file name from a STAR file: against its folder, else (RELION) the working folder."""
-    full = os.path.normpath(os.path.join(os.path.abspath(root), _file_part(name)))
-    if not os.path.exists(full) and os.path.exists(_file_part(name)):
-        full = os.path.abspath(_file_part(name))
-    return full
+    return locate(particles.root, rel), None if index is None else index - 1
 
 
 def _check_header(f: str, particles: ParticleSet, shape: tuple, voxel: float) -> None:
@@ -526,7 +620,7 @@ def check_particle_files(particles: ParticleSet, scan_values: bool = True,
             _check_finite(f, images, [(int(ks[m]), items[m][0]) for m in sel], particles)
     if particles.ctf_image_names is not None:
         for name in dict.fromkeys(particles.ctf_image_names):
-            path = _resolve(particles.root, name)
+            path = locate(particles.root, name)
             volume, voxel = read_map(path)
             _check_header(path, particles, volume.shape, voxel)
 
@@ -544,7 +638,7 @@ def load_fourier_weights(particles: ParticleSet, indices) -> np.ndarray:
     for i in np.asarray(indices):
         name = particles.ctf_image_names[i]
         if name not in cache:
-            path = _resolve(particles.root, name)
+            path = locate(particles.root, name)
             volume, voxel = read_map(path)
             _check_header(path, particles, volume.shape, voxel)
             cache[name] = centered_full_to_rfft(volume).astype(np.float32)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from cryoalign.errors import InputError
+
 
 def noise_sigma_for_snr(clean: np.ndarray, snr: float) -> float:
     """Noise standard deviation giving ``snr`` for the particles ``clean`` ``(N, ...)``."""
     if not np.isfinite(snr) or snr <= 0:
-        raise ValueError(f"snr {snr}: expected a positive finite number")
+        raise InputError(f"snr {snr}: expected a positive finite number")
     signal_var = float(np.mean(np.var(clean.reshape(len(clean), -1), axis=1)))
     return float(np.sqrt(signal_var / snr))
 

@@ -2,8 +2,8 @@
 
 Particles are streamed in chunks through a loader (``indices -> images``), so peak memory
 is the accumulators plus one chunk, whatever the number of particles. The half sets come
-from ``rlnRandomSubset`` when the STAR file has it, otherwise from a seeded random split
-by micrograph / tomogram (``rlnMicrographName``) or, without one, by particle.
+from ``rlnRandomSubset`` when the STAR file has it, otherwise from a seeded split
+that shares every micrograph / tomogram (``rlnMicrographName``) between the halves.
 """
 
 from __future__ import annotations
@@ -13,12 +13,17 @@ from typing import Callable
 
 import numpy as np
 
+from cryoalign.errors import InputError
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
-from cryoalign.reconstruct.backproject import (Accumulator, combine, insert_images,
-                                               reconstruct_map)
+from cryoalign.reconstruct.backproject import (
+    Accumulator,
+    combine,
+    insert_images,
+    reconstruct_map,
+)
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
 
@@ -56,23 +61,57 @@ class Reconstruction:
 
 
 def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
-    """``(N,)`` half-set labels 1/2: ``rlnRandomSubset`` if set, else a seeded split that
-    keeps each micrograph (or tomogram) in one half."""
+    """``(N,)`` half-set labels 1/2: ``rlnRandomSubset`` if set, else a seeded split of
+    every micrograph (or tomogram, ``rlnMicrographName``) between the halves.
+
+    The seeded split shuffles the particles within each micrograph, puts the micrographs
+    in a seeded order and deals the particles out alternately, so the halves differ by at
+    most one particle overall and in each micrograph: both halves see every micrograph's
+    defocus and every tomogram's wedge (a split keeping micrographs whole leaves two
+    tomograms in one half each, and 28/1/1 particles as 29 against 1). Raises
+    :class:`~cryoalign.errors.InputError` for a set that has no two halves: fewer than two
+    particles, or ``rlnRandomSubset`` values other than 1 and 2, or one of them missing."""
+    n = len(particles)
     if particles.random_subset is not None:
         subsets = np.asarray(particles.random_subset, dtype=np.int64)
         bad = ~np.isin(subsets, (1, 2))
         if bad.any():
-            raise ValueError(f"rlnRandomSubset: expected 1 or 2, got {subsets[bad][0]} "
+            raise InputError(f"column rlnRandomSubset: expected 1 or 2, got {subsets[bad][0]} "
                              f"(particle {np.nonzero(bad)[0][0] + 1})")
+        missing = [h for h in (1, 2) if not np.any(subsets == h)]
+        if missing:
+            raise InputError(f"column rlnRandomSubset: expected particles in both half sets 1 "
+                             f"and 2, got none in half {missing[0]} ({n} particles; drop the "
+                             "column for a seeded split)")
         return subsets
+    if n < 2:
+        raise InputError(f"particles: expected at least 2 for two half sets, got {n}")
     rng = np.random.default_rng(seed)
     groups = particles.extra.get("rlnMicrographName")
     if groups is None:
-        return rng.permutation(np.arange(len(particles)) % 2) + 1
-    names, inverse = np.unique(np.asarray(groups), return_inverse=True)
-    if len(names) < 2:
-        return rng.permutation(np.arange(len(particles)) % 2) + 1
-    return (rng.permutation(np.arange(len(names)) % 2) + 1)[inverse]
+        return rng.permutation(np.arange(n) % 2) + 1
+    labels = np.unique(np.asarray(groups).astype(str), return_inverse=True)[1].reshape(-1)
+    order = rng.permutation(n)                              # shuffled within each group
+    group_rank = rng.permutation(labels.max() + 1)          # groups in a seeded order
+    order = order[np.argsort(group_rank[labels[order]], kind="stable")]
+    subsets = np.empty(n, dtype=np.int64)
+    subsets[order] = (np.arange(n) + rng.integers(2)) % 2 + 1
+    return subsets
+
+
+def check_usable(particles: ParticleSet, seed: int, apply_ctf: bool, source: str = "") -> None:
+    """Refuse, before any work, a particle set that cannot be reconstructed as asked: 2D
+    images without defocus while ``apply_ctf``, or a set with no two half sets
+    (:func:`half_subsets`). The :class:`~cryoalign.errors.InputError` starts with
+    ``source`` (the STAR file), when given."""
+    prefix = f"{source}: " if source else ""
+    if particles.dimensionality == 2 and apply_ctf and not np.any(particles.ctf.defocus_u_angstrom):
+        raise InputError(f"{prefix}column rlnDefocusU: expected each particle's defocus (missing "
+                         "or all 0: no CTF to correct); use --no-ctf for images without a CTF")
+    try:
+        half_subsets(particles, seed)
+    except InputError as err:
+        raise InputError(f"{prefix}{err}") from None
 
 
 @dataclass(frozen=True)
@@ -115,10 +154,9 @@ def reconstruct_particles(particles: ParticleSet, load_images: ImageLoader,
                           progress: Callable[[int], None] | None = None) -> Reconstruction:
     """Half maps, their FSC and the combined map of 2D particles with known poses."""
     if particles.dimensionality != 2:
-        raise ValueError("reconstruct_particles: 2D particles expected; subtomogram averaging "
-                         "from known poses is `cryoalign sta` (not available yet)")
-    if config.apply_ctf and np.all(particles.ctf.defocus_u_angstrom == 0):
-        raise ValueError("the particles carry no CTF (rlnDefocusU missing or 0): use --no-ctf")
+        raise InputError("particles: expected 2D images for reconstruct_particles; "
+                         "subtomograms are averaged by `cryoalign sta`")
+    check_usable(particles, config.seed, config.apply_ctf)
     subsets = half_subsets(particles, config.seed)
     halves = [accumulate_images(particles, load_images, np.nonzero(subsets == h)[0], config,
                                 progress) for h in (1, 2)]

@@ -28,6 +28,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from cryoalign.errors import InputError
 from cryoalign.reconstruct.backproject import Accumulator
 
 #: Environment of LocalCluster workers: one thread each for BLAS, OpenMP and numba
@@ -126,7 +127,7 @@ class DaskBackend:
         """A LocalCluster of ``workers`` processes, one thread each (no dashboard)."""
         from dask.distributed import Client, LocalCluster
         if workers < 1:
-            raise ValueError(f"--workers {workers}: expected >= 1")
+            raise InputError(f"--workers {workers}: expected >= 1")
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None, env=dict(WORKER_ENV))
         return cls(Client(cluster), cluster, mstep_group)
@@ -198,7 +199,7 @@ def make_backend(workers: int | None = None, scheduler: str | None = None):
     """The backend of ``--workers`` / ``--scheduler`` (neither: ``None``, in process as
     without a backend)."""
     if workers is not None and scheduler is not None:
-        raise ValueError("--workers and --scheduler: give one of them")
+        raise InputError("--workers and --scheduler: give one of them")
     if scheduler is not None:
         return DaskBackend.connect(scheduler)
     if workers is not None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from cryoalign.align.search import LOCAL_BLOCK_COEFFICIENTS, shift_grid
+from cryoalign.errors import InputError
 from cryoalign.refine.config import RefineConfig
 from cryoalign.refine.estep import plan_iteration
 from cryoalign.refine.models import INSERT_BYTES
@@ -125,7 +126,7 @@ def chunk_size_for_budget(budget_bytes: float, config: RefineConfig, box_size: i
     chunk = int((budget_bytes - base) // each)
     if chunk < 1 or budget_bytes < mstep:
         need = max(mstep, base + each)
-        raise ValueError(f"memory budget {budget_bytes / 2 ** 30:.2f} GiB is too small for a "
+        raise InputError(f"memory budget {budget_bytes / 2 ** 30:.2f} GiB is too small for a "
                          f"{box_size}-px {'image' if ndim == 2 else 'subtomogram'} refinement: "
                          f"expected at least {need / 2 ** 30:.2f} GiB")
     return min(chunk, MAX_CHUNK)

@@ -1,7 +1,9 @@
 """Write simulated datasets to disk: MRC stacks, a RELION 3.1 STAR file and a record.
 
 The record ``simulation.json`` holds everything needed to reproduce the dataset (seed,
-SNR and the noise sigma it gave, configuration, map source) and the SNR definition.
+SNR and the noise sigma it gave, configuration, map source) and the SNR definition. A
+dataset is self-contained: its STAR file names its images relative to its own folder, so
+the folder can be moved or copied whole (RELION reads it run from inside that folder).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size
                                       pixel_size_angstrom=pixel_size_angstrom, box_size=d)
     images, sigma = simulate_images(volume, particles, config.snr, rng, config.apply_ctf)
     write_stack(out / "particles.mrcs", images, pixel_size_angstrom)
-    write_particles(out / "particles.star", particles.replace(root=str(out)))
+    write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
     record = {"kind": "spa", "cryoalign_version": __version__, "seed": config.seed,
               "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
               "n_particles": len(particles), "box_size": d,
@@ -90,7 +92,7 @@ def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
             write_map(out / weight_name, full[i], pixel_size_angstrom)
         ctf_names.append(weight_name)
     particles = particles.replace(ctf_image_names=tuple(ctf_names), root=str(out))
-    write_particles(out / "particles.star", particles)
+    write_particles(out / "particles.star", particles, project=out)
     write_tomogram_table(out / "tomograms.star",
                          {f"tomo{t + 1}": g for t, g in enumerate(config.tomograms)})
     record = {"kind": "subtomo", "cryoalign_version": __version__, "seed": config.seed,

@@ -11,13 +11,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cryoalign.errors import InputError
 from cryoalign.fourier.slicing import extract_slices, prepare_transform
 from cryoalign.fourier.transforms import irfft_centered, phase_shift
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.optics.noise import add_noise_at_snr, noise_sigma_for_snr
-from cryoalign.simulate.poses import (check_dataset_size_and_snr, random_ctf, random_euler_deg,
-                                      random_origins_angstrom)
+from cryoalign.simulate.poses import (
+    check_dataset_size_and_snr,
+    random_ctf,
+    random_euler_deg,
+    random_origins_angstrom,
+)
 from cryoalign.types import ParticleSet
 
 
@@ -40,7 +45,7 @@ class SPAConfig:
     def __post_init__(self) -> None:
         check_dataset_size_and_snr(self.n_particles, self.snr)
         if self.max_shift_px < 0:
-            raise ValueError(f"max_shift_px {self.max_shift_px}: expected >= 0")
+            raise InputError(f"max_shift_px {self.max_shift_px}: expected >= 0")
 
 
 def random_particle_set(config: SPAConfig, box_size: int, pixel_size_angstrom: float,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cryoalign.errors import InputError
 from cryoalign.geometry.rotations import matrix_to_euler, random_rotations
 from cryoalign.types import CTFParams
 
@@ -26,7 +27,7 @@ def random_ctf(n: int, rng: np.random.Generator, defocus_range_angstrom: tuple[f
     ``[0, astigmatism_angstrom]``, astigmatism angle uniform in ``[0, 180)`` degrees."""
     lo, hi = defocus_range_angstrom
     if not 0 <= lo <= hi:
-        raise ValueError(f"defocus range {defocus_range_angstrom} Å: expected 0 <= min <= max")
+        raise InputError(f"defocus range {defocus_range_angstrom} Å: expected 0 <= min <= max")
     mean = rng.uniform(lo, hi, n)
     delta = rng.uniform(0.0, astigmatism_angstrom, n)
     base = CTFParams.constant(n, voltage_kv=voltage_kv, cs_mm=cs_mm,
@@ -40,6 +41,6 @@ def random_ctf(n: int, rng: np.random.Generator, defocus_range_angstrom: tuple[f
 def check_dataset_size_and_snr(n_particles: int, snr: float | None) -> None:
     """Refuse a dataset of no particles or a non-positive SNR (``None``: no noise)."""
     if n_particles < 1:
-        raise ValueError(f"n_particles {n_particles}: expected >= 1")
+        raise InputError(f"n_particles {n_particles}: expected >= 1")
     if snr is not None and not (np.isfinite(snr) and snr > 0):
-        raise ValueError(f"snr {snr}: expected a positive number (or None for no noise)")
+        raise InputError(f"snr {snr}: expected a positive number (or None for no noise)")

@@ -13,14 +13,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cryoalign.errors import InputError
 from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.slicing import prepare_transform, rotated_spectra
 from cryoalign.fourier.transforms import irfft_centered, phase_shift, rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.noise import noise_sigma_for_snr
 from cryoalign.optics.wedge import ctf_3d, wedge_mask
-from cryoalign.simulate.poses import (check_dataset_size_and_snr, random_ctf, random_euler_deg,
-                                      random_origins_angstrom)
+from cryoalign.simulate.poses import (
+    check_dataset_size_and_snr,
+    random_ctf,
+    random_euler_deg,
+    random_origins_angstrom,
+)
 from cryoalign.types import ParticleSet, TiltGeometry
 
 
@@ -44,7 +49,7 @@ class SubtomoConfig:
     def __post_init__(self) -> None:
         check_dataset_size_and_snr(self.n_particles, self.snr)
         if not self.tomograms:
-            raise ValueError("tomograms: expected at least one tilt geometry")
+            raise InputError("tomograms: expected at least one tilt geometry")
 
 
 def random_subtomo_set(config: SubtomoConfig, box_size: int, pixel_size_angstrom: float,

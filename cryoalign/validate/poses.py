@@ -12,7 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cryoalign.geometry.rotations import align_rotation_sets, euler_to_matrix, geodesic_distance_deg
+from cryoalign.errors import InputError
+from cryoalign.geometry.rotations import (
+    align_rotation_sets,
+    euler_to_matrix,
+    geodesic_distance_deg,
+)
 from cryoalign.types import ParticleSet
 
 
@@ -44,7 +49,7 @@ class PoseEvaluation:
 def evaluate_poses(estimated: ParticleSet, truth: ParticleSet, allow_flip: bool = False) -> PoseEvaluation:
     """Errors of ``estimated`` poses and origins against ``truth`` (same particles, same order)."""
     if len(estimated) != len(truth):
-        raise ValueError(f"{len(estimated)} estimated poses but {len(truth)} true ones: "
+        raise InputError(f"{len(estimated)} estimated poses but {len(truth)} true ones: "
                          "expected the same particles in the same order")
     est, true = euler_to_matrix(estimated.euler_deg), euler_to_matrix(truth.euler_deg)
     g, flipped, aligned = align_rotation_sets(est, true, allow_flip=allow_flip)
