@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from cryoalign.fourier.slicing import prepare_transform, extract_slices, rotated_spectra
@@ -66,14 +67,34 @@ def test_full_coverage_subtomograms_reconstruct_the_map(phantom_48):
     assert np.corrcoef(rec[m], vol[m])[0, 1] > 0.99
 
 
-def test_half_subsets_follow_star_then_micrographs():
+def test_half_subsets_follow_star_then_share_every_micrograph():
     config = SPAConfig(n_particles=40)
     p = random_particle_set(config, 16, 1.0, np.random.default_rng(0))
     given = p.replace(random_subset=np.arange(40) % 2 + 1)
     np.testing.assert_array_equal(half_subsets(given, 0), np.arange(40) % 2 + 1)
-    mics = np.array([f"mic{i // 5}" for i in range(40)])
-    grouped = half_subsets(p.replace(extra={"rlnMicrographName": mics}), 3)
-    for m in np.unique(mics):
-        assert len(set(grouped[mics == m])) == 1            # no micrograph straddles halves
-    assert set(grouped) == {1, 2}
-    np.testing.assert_array_equal(grouped, half_subsets(p.replace(extra={"rlnMicrographName": mics}), 3))
+    # the cases of issue 16: 28/1/1 particles per micrograph, and two tomograms of 150
+    for sizes in ((28, 1, 1), (150, 150), (5,) * 8, (7, 3, 1, 1, 1)):
+        mics = np.repeat([f"mic{k}" for k in range(len(sizes))], sizes)
+        n = len(mics)
+        q = random_particle_set(SPAConfig(n_particles=n), 16, 1.0, np.random.default_rng(1))
+        split = half_subsets(q.replace(extra={"rlnMicrographName": mics}), 3)
+        counts = np.bincount(split, minlength=3)[1:]
+        assert abs(counts[0] - counts[1]) <= 1, (sizes, counts)
+        for m in np.unique(mics):                  # every micrograph in both halves
+            per = np.bincount(split[mics == m], minlength=3)[1:]
+            assert abs(per[0] - per[1]) <= 1, (sizes, m, per)
+        again = half_subsets(q.replace(extra={"rlnMicrographName": mics}), 3)
+        np.testing.assert_array_equal(split, again)                    # seeded
+        other = half_subsets(q.replace(extra={"rlnMicrographName": mics}), 4)
+        assert n < 4 or not np.array_equal(split, other)
+
+
+@pytest.mark.parametrize("subset, words", [(np.full(6, 1), "none in half 2"),
+                                           (np.array([1, 2, 1, 0, 2, 1]), "expected 1 or 2")])
+def test_half_subsets_refuse_what_cannot_be_split(subset, words):
+    from cryoalign.errors import InputError
+    p = random_particle_set(SPAConfig(n_particles=6), 16, 1.0, np.random.default_rng(0))
+    with pytest.raises(InputError, match=words):
+        half_subsets(p.replace(random_subset=subset), 0)
+    with pytest.raises(InputError, match="at least 2"):
+        half_subsets(p.take(slice(0, 1)), 0)

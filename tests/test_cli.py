@@ -100,6 +100,18 @@ def test_bad_input_exits_2_with_a_message(tmp_path, monkeypatch, capsys, argv, w
     assert not (tmp_path / "x").exists()                         # nothing written
 
 
+@pytest.mark.parametrize("error", [ValueError("an internal shape mismatch"), KeyError("x")])
+def test_a_bug_is_not_reported_as_bad_input(tmp_path, monkeypatch, error):
+    """Only InputError means "your input": any other exception keeps its traceback."""
+    import cryoalign.cli.fsc as fsc_command
+
+    def broken(args):
+        raise error
+    monkeypatch.setattr(fsc_command, "main", broken)
+    with pytest.raises(type(error)):
+        cli(["fsc", str(tmp_path / "a.mrc"), str(tmp_path / "b.mrc")])
+
+
 def test_negative_snr_is_refused_before_any_work(tmp_path, phantom_48, capsys):
     write_map(tmp_path / "m.mrc", phantom_48.astype(np.float32), 2.0)
     assert cli(["simulate", "spa", "--map", str(tmp_path / "m.mrc"), "--out",

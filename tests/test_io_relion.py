@@ -429,3 +429,25 @@ def test_names_relative_to_the_working_directory_are_found(tmp_path, monkeypatch
     monkeypatch.chdir(tmp_path)
     p = read_particles(tmp_path / "Refine3D" / "run_data.star")
     np.testing.assert_array_equal(load_particle_images(p, np.array([0, 1])), stack[::-1])
+
+
+@pytest.mark.parametrize("column, value, warned", [
+    ("rlnBeamTiltX", "0.35", True), ("rlnBeamTiltX", "0.0", False),
+    ("rlnOddZernike", "[0.0,0.12]", True), ("rlnOddZernike", "[0.0,-0.0]", False),
+    ("rlnMagMat01", "0.01", True), ("rlnMagMat00", "1.0", False)])
+def test_ignored_optics_columns_are_named_in_a_warning(tmp_path, caplog, column, value, warned):
+    """Beam tilt, odd Zernikes and a magnification matrix would change the model; cryoalign
+    does not model them, so reading a file that sets them says so (and still reads it)."""
+    text = OPTICS_31.format(px2="1.770000").replace(
+        "_rlnImageDimensionality #9\n", f"_rlnImageDimensionality #9\n_{column} #10\n")
+    rows = [line for line in text.split("\n") if line.startswith("opticsGroup")]
+    for row in rows:
+        text = text.replace(row, f"{row} {value}")
+    star = tmp_path / "p.star"
+    star.write_text(text + PARTICLES_31.format(tilt="170.000000", rot="-350.000000"))
+    for k in ("mic1", "mic2"):
+        _stack(str(tmp_path / f"Extract/job007/{k}.mrcs"), 3, seed=1)
+    with caplog.at_level("WARNING", logger="cryoalign"):
+        read_particles(star)
+    named = [r.getMessage() for r in caplog.records if column in r.getMessage()]
+    assert bool(named) == warned, caplog.text
