@@ -93,7 +93,8 @@ class ParticleSet:
     """Metadata of N particles (2D images or 3D subtomograms), as in a RELION STAR file.
 
     ``image_names`` are RELION ``rlnImageName`` strings (``000001@stack.mrcs`` or a plain
-    path), resolved relative to ``root`` (the STAR file's folder). ``origins_angstrom`` is
+    path), relative to the folder ``root`` (:func:`cryoalign.io.relion.names_root`: the STAR
+    file's or, for a RELION project, the project's). ``origins_angstrom`` is
     ``(N, 2)`` for images and ``(N, 3)`` for subtomograms, in RELION's sign convention.
     ``extra`` holds any other particle columns, read or to be written, unchanged.
     """

@@ -119,6 +119,7 @@ def test_relion30_project_star_without_image_size_is_read_from_anywhere(project,
         assert p.image_names == tuple(names)
         from cryoalign.io.relion import resolve_image_path
         assert resolve_image_path(p, 0) == (str(proj / STACK), 0)
+        assert p.root == str(proj)        # fixed at reading: dask workers elsewhere agree
 
 
 def test_simulate_takes_a_poses_star_without_image_names(project, tmp_path):

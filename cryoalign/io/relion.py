@@ -172,6 +172,8 @@ class _Reader:
         self.names = (self.parts.texts("rlnImageName") if "rlnImageName" in self.parts
                       else tuple(f"{i + 1:06d}@particles.mrcs" for i in range(len(self.parts.df))))
         self.optics_row = self._optics_rows() if self.optics else None
+        if "rlnImageName" in self.parts:     # the folder the names are relative to, fixed now
+            self.root = names_root(self.root, split_image_name_or_raw(self.names[0]))
 
     def _legacy_block(self, blocks: dict) -> pd.DataFrame:
         if "particles" in blocks:
@@ -400,6 +402,26 @@ def read_poses(star_path: PathLike, pixel_size_angstrom: float, box_size: int) -
         origins_angstrom=reader.origins(2, star_pixel or pixel_size_angstrom), ctf=reader.ctf(),
         pixel_size_angstrom=pixel_size_angstrom, box_size=box_size, dimensionality=2,
         root=reader.root, extra={})
+
+
+def split_image_name_or_raw(name: str) -> str:
+    """The path part of an image name (the whole name if it does not parse)."""
+    try:
+        return split_image_name(name)[1]
+    except ValueError:
+        return name
+
+
+def names_root(star_dir: str, name: str) -> str:
+    """The absolute folder a STAR file's names are relative to: the folder (of those
+    :func:`locate` tries, in its order) where ``name`` exists; ``star_dir`` if none.
+    Fixed when the file is read, so a dask worker in another working directory finds the
+    same files."""
+    found = locate(star_dir, name)
+    rel = _file_part(name)
+    if os.path.isabs(rel) or not found.endswith(os.sep + os.path.normpath(rel)):
+        return os.path.abspath(star_dir)
+    return found[: -len(os.path.normpath(rel))].rstrip(os.sep) or os.sep
 
 
 def locate(root: str, name: str) -> str:
