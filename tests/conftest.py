@@ -2,21 +2,87 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+from typing import Callable
 
 import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
+#: Every RELION binary the ``relion``-marked tests call; without them (and without a reason
+#: to expect them, below) those tests are skipped.
+RELION_BINARIES = ("relion_project", "relion_reconstruct", "relion_image_handler",
+                   "relion_star_printtable")
+#: Set (to anything but "" or "0") by ``.ci/run`` after it installed RELION.
+REQUIRE_RELION_ENV = "CRYOALIGN_REQUIRE_RELION"
+
+
+def dpkg_says_installed(dpkg_status: str) -> bool:
+    """Whether ``dpkg -s PACKAGE``'s output says the package is installed."""
+    for line in dpkg_status.splitlines():
+        if line.startswith("Status:"):
+            return line.split()[1:] == ["install", "ok", "installed"]
+    return False
+
+
+def debian_relion_installed() -> bool:
+    """Whether Debian's ``relion`` package is installed (``False`` without dpkg)."""
+    try:
+        out = subprocess.run(["dpkg", "-s", "relion"], capture_output=True, text=True,
+                             timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return out.returncode == 0 and dpkg_says_installed(out.stdout)
+
+
+def relion_decision(which: Callable[[str], str | None], required: bool,
+                    package_installed: bool) -> tuple[str, str]:
+    """``("run", "")``, ``("skip", reason)`` or ``("fail", reason)`` for the ``relion`` tests.
+
+    ``which`` finds a binary on PATH (``shutil.which``). Where RELION is expected
+    (``required``: :data:`REQUIRE_RELION_ENV` set, as in CI; or ``package_installed``:
+    Debian's package says it is installed) a missing binary is a failure naming it, not a
+    skip; elsewhere the tests are skipped when :data:`RELION_BINARIES` are not found."""
+    if required or package_installed:
+        missing = [b for b in RELION_BINARIES if which(b) is None]
+        if not missing:
+            return "run", ""
+        why = (f"{REQUIRE_RELION_ENV} is set" if required else
+               "the Debian package relion is installed (dpkg -s relion)")
+        return "fail", (f"RELION is expected ({why}) but {', '.join(missing)} "
+                        f"{'is' if len(missing) == 1 else 'are'} not on PATH "
+                        f"({os.environ.get('PATH', '')})")
+    missing = [b for b in RELION_BINARIES if which(b) is None]
+    if missing:
+        return "skip", f"RELION binaries ({', '.join(missing)}) not on PATH"
+    return "run", ""
+
+
+_RELION_FAILURE = pytest.StashKey[str]()
+
 
 def pytest_collection_modifyitems(config, items):
-    """Skip ``relion``-marked tests when RELION's binaries are not on PATH."""
-    if shutil.which("relion_project") and shutil.which("relion_reconstruct"):
+    """Skip ``relion``-marked tests when RELION's binaries are not on PATH, or make them
+    fail where RELION is expected (:func:`relion_decision`)."""
+    relion_items = [item for item in items if item.get_closest_marker("relion")]
+    if not relion_items:
         return
-    skip = pytest.mark.skip(reason="RELION binaries (relion_project, relion_reconstruct) not on PATH")
-    for item in items:
-        if "relion" in item.keywords:
-            item.add_marker(skip)
+    required = os.environ.get(REQUIRE_RELION_ENV, "") not in ("", "0")
+    decision, reason = relion_decision(shutil.which, required,
+                                       package_installed=debian_relion_installed())
+    if decision == "skip":
+        for item in relion_items:
+            item.add_marker(pytest.mark.skip(reason=reason))
+    elif decision == "fail":
+        config.stash[_RELION_FAILURE] = reason
+
+
+def pytest_runtest_setup(item):
+    reason = item.config.stash.get(_RELION_FAILURE, None)
+    if reason is not None and item.get_closest_marker("relion"):
+        pytest.fail(reason, pytrace=False)
 
 
 @pytest.fixture

@@ -40,7 +40,8 @@ def test_model_too_big_for_box_is_refused():
 
 
 def test_missing_model_file():
-    with pytest.raises(FileNotFoundError, match="nope.pdb"):
+    from cryoalign.errors import InputError
+    with pytest.raises(InputError, match="nope.pdb: atomic model not found"):
         density_from_model("nope.pdb", 64, 3.0)
 
 

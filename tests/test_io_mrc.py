@@ -1,7 +1,6 @@
 """MRC maps and stacks: round trips, headers, atomic writes and every input error."""
 
 import os
-import shutil
 import subprocess
 
 import mrcfile
@@ -152,7 +151,6 @@ def test_contiguous_runs_cover_exactly(values):
 
 
 @pytest.mark.relion
-@pytest.mark.skipif(shutil.which("relion_image_handler") is None, reason="needs RELION")
 def test_relion_reads_our_stack(tmp_path):
     stack = np.random.default_rng(2).standard_normal((3, 8, 8)).astype(np.float32)
     write_stack(tmp_path / "in.mrcs", stack, 1.3)

@@ -1,7 +1,6 @@
 """RELION particle tables <-> ParticleSet; STAR text is written by hand as RELION does."""
 
 import os
-import shutil
 import subprocess
 
 import mrcfile
@@ -393,7 +392,6 @@ def test_unknown_columns_survive_rewrite(relion31, tmp_path):
 
 
 @pytest.mark.relion
-@pytest.mark.skipif(shutil.which("relion_star_printtable") is None, reason="needs RELION")
 def test_relion_reads_written_particles(relion31, tmp_path, monkeypatch):
     star, _ = relion31
     monkeypatch.chdir(tmp_path)                   # the project folder: names stay as read

@@ -1,6 +1,5 @@
 """STAR wrappers: round trips, RELION 3.1 layout, string columns and errors."""
 
-import shutil
 import subprocess
 
 import numpy as np
@@ -74,7 +73,6 @@ def test_errors_name_file(tmp_path, text):
 
 
 @pytest.mark.relion
-@pytest.mark.skipif(shutil.which("relion_star_printtable") is None, reason="needs RELION")
 def test_relion_reads_write_star(tmp_path):
     df = pd.DataFrame({"rlnImageName": ["1@a.mrcs", "2@a.mrcs"], "rlnAngleRot": [12.5, -3.0]})
     write_star(tmp_path / "t.star", {"particles": df})

@@ -27,18 +27,48 @@ from cryoalign.io.rundir import RunDirectory, load_state
 from cryoalign.io.star import read_star
 
 ROOT = Path(__file__).resolve().parents[1]
-N, BOX = 200, 32
+N, BOX = 100, 32
 ITERATION_FILES = ("state.npz", "map.mrc", "half1.mrc", "half2.mrc", "mask.mrc", "fsc.csv",
                    "particles.star")
 RESULT_FILES = ("map.mrc", "half1.mrc", "half2.mrc", "mask.mrc", "fsc.csv", "particles.star")
 POSE_COLUMNS = ("rlnAngleRot", "rlnAngleTilt", "rlnAnglePsi", "rlnOriginXAngst",
                 "rlnOriginYAngst", "rlnCryoalignScore")
 
+#: ``python -c`` this, MARKER, then ``cryoalign`` arguments: the real command line, except
+#: that the E-step of iteration 2 reports its first finished chunk by writing MARKER and
+#: then waits, so that the test's SIGKILL lands in the middle of that iteration whatever
+#: the machine's speed or load (iteration 1 runs untouched; nothing of iteration 2 is
+#: committed yet). It waits for the kill rather than killing itself: the signal comes from
+#: outside, as a user's or a scheduler's would.
+STOP_IN_ITERATION_2 = r"""
+import sys, time
+from pathlib import Path
+import cryoalign.refine.driver as driver
+marker, real_iterate = Path(sys.argv[1]), driver.iterate
 
-def cryoalign(*args: str, **kw) -> subprocess.Popen:
+def iterate(state, model, config, progress=None, *args, **kwargs):
+    if state.iteration == 1:                                   # running iteration 2
+        def bars(label, total):
+            def update(n):
+                marker.write_text(label)
+                time.sleep(600)                                # SIGKILLed here
+            return update
+        progress = bars
+    return real_iterate(state, model, config, progress, *args, **kwargs)
+
+driver.iterate = iterate
+from cryoalign.cli.main import main
+sys.argv = ["cryoalign", *sys.argv[2:]]
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def cryoalign(*args: str, stderr=subprocess.PIPE, code: str | None = None) -> subprocess.Popen:
+    """``python -m cryoalign.cli.main ARGS`` (or ``python -c CODE ARGS``)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.Popen([sys.executable, "-m", "cryoalign.cli.main", *args], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw)
+    head = ["-m", "cryoalign.cli.main"] if code is None else ["-c", code]
+    return subprocess.Popen([sys.executable, *head, *args], env=env, stdout=subprocess.DEVNULL,
+                            stderr=stderr, text=True)
 
 
 def run_ok(*args: str) -> None:
@@ -49,7 +79,7 @@ def run_ok(*args: str) -> None:
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory, cftr_map):
-    """200 CFTR particles at 32 px (6 Å/px), SNR 0.5, and a 40-Å start."""
+    """100 CFTR particles at 32 px (6 Å/px), SNR 0.5, and a 40-Å start."""
     from cryoalign.fourier.filters import fourier_crop, lowpass
     folder = tmp_path_factory.mktemp("resume")
     small = fourier_crop(cftr_map[0], BOX)
@@ -61,18 +91,50 @@ def data(tmp_path_factory, cftr_map):
 
 
 def refine_args(data: Path, out: Path, threads: int = 1, *extra: str) -> list[str]:
+    """Three iterations: the kill lands in the 2nd, and the resumed run goes on past the
+    iteration it redid (two iterations would save ~25% of this file's time, but a kill in
+    the last iteration would leave that unchecked). Two E-step chunks per half (chunks of
+    32, ~50 particles a half)."""
     return ["refine", "--particles", str(data / "sim" / "particles.star"), "--reference",
             str(data / "start.mrc"), "--out", str(out), "--diameter", "170", "--shift-range",
-            "2", "--chunk-size", "64", "--max-iter", "3", "--seed", "4", "--threads",
+            "2", "--chunk-size", "32", "--max-iter", "3", "--seed", "4", "--threads",
             str(threads), *extra]
 
 
+class Uninterrupted:
+    """The uninterrupted runs the tests compare with, started together in the background
+    (each is mostly one core's work; the machine's other core would sit idle otherwise):
+    ``straight`` (seed 4, one thread), ``again`` (the same) and ``two_threads``."""
+
+    RUNS = {"straight": 1, "again": 1, "two_threads": 2}
+
+    def __init__(self, data: Path):
+        self.data, self.procs, self.done = data, {}, {}
+        for name, threads in self.RUNS.items():
+            with open(data / f"{name}.stderr", "w") as err:     # a file: a pipe could fill up
+                self.procs[name] = cryoalign(*refine_args(data, data / name, threads), stderr=err)
+
+    def __getitem__(self, name: str) -> Path:
+        """The run folder of ``name``, once it finished (it must succeed)."""
+        if name not in self.done:
+            p = self.procs[name]
+            p.wait(timeout=300)
+            assert p.returncode == 0, (self.data / f"{name}.stderr").read_text()
+            self.done[name] = self.data / name
+        return self.done[name]
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+
+
 @pytest.fixture(scope="module")
-def straight(data):
-    """An uninterrupted run (seed 4, one thread)."""
-    out = data / "straight"
-    run_ok(*refine_args(data, out))
-    return out
+def runs(data):
+    runs = Uninterrupted(data)
+    yield runs
+    runs.stop()
 
 
 def assert_iteration_complete(folder: Path, n: int = N, box: int = BOX) -> None:
@@ -110,26 +172,27 @@ def without_timings(history: list[dict]) -> list[dict]:
 # ---------------------------------------------------------------------------- tests
 
 
-@pytest.mark.slow
-def test_sigkill_mid_iteration_then_continue_matches_an_uninterrupted_run(data, straight):
-    out = data / "killed"
-    p = cryoalign(*refine_args(data, out))
+def test_sigkill_mid_iteration_then_continue_matches_an_uninterrupted_run(data, runs):
+    out, marker = data / "killed", data / "killed.in_iteration_2"
+    p = cryoalign(str(marker), *refine_args(data, out), code=STOP_IN_ITERATION_2)
     deadline = time.monotonic() + 240
-    log = out / "run.log"
-    while not (log.exists() and "iteration 1:" in log.read_text()):
-        assert p.poll() is None, p.stderr.read()
-        assert time.monotonic() < deadline, "iteration 1 never finished"
+    while not marker.exists():
+        assert p.poll() is None, f"ended before iteration 2's E-step: {p.stderr.read()}"
+        assert time.monotonic() < deadline, "iteration 2's E-step never started"
         time.sleep(0.05)
-    time.sleep(1.0)                                   # well into iteration 2 (~4 s here)
-    p.send_signal(signal.SIGKILL)
-    p.wait(timeout=30)
-    assert p.returncode == -signal.SIGKILL
+    p.send_signal(signal.SIGKILL)                    # after a chunk of iteration 2's E-step
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == -signal.SIGKILL, err
+    assert marker.read_text().startswith("iteration 2 E-step"), marker.read_text()
+    log = out / "run.log"
+    assert "iteration 1:" in log.read_text() and "iteration 2:" not in log.read_text()
     assert (out / "latest").read_text().strip() == "1"
-    assert not (out / "iterations" / "it_002").exists(), "killed too late: iteration 2 done"
+    assert sorted(f.name for f in (out / "iterations").iterdir()) == ["it_001"]
     assert_iteration_complete(out / "iterations" / "it_001")
 
     run_ok(*refine_args(data, out, 1, "--continue"))
     assert "continuing after iteration 1" in log.read_text()
+    straight = runs["straight"]
     d = differences(straight, out)
     assert d["differing_files"] == [], d             # identical bytes, not just close
     assert all(v == 0.0 for k, v in d.items() if k != "differing_files"), d
@@ -146,10 +209,8 @@ def test_sigkill_mid_iteration_then_continue_matches_an_uninterrupted_run(data, 
         json.loads((straight / "metrics.json").read_text())["iterations"])
 
 
-@pytest.mark.slow
-def test_same_seed_and_threads_give_identical_files(data, straight):
-    again = data / "again"
-    run_ok(*refine_args(data, again))
+def test_same_seed_and_threads_give_identical_files(runs):
+    straight, again = runs["straight"], runs["again"]
     assert differences(straight, again)["differing_files"] == []
     for it in (1, 2, 3):
         for name in ITERATION_FILES[1:]:
@@ -159,15 +220,13 @@ def test_same_seed_and_threads_give_identical_files(data, straight):
     assert without_timings(m1["iterations"]) == without_timings(m2["iterations"])
 
 
-@pytest.mark.slow
-def test_one_and_two_threads_agree(data, straight):
+def test_one_and_two_threads_agree(runs):
     """Measured on this dataset: identical poses, scores and maps (max abs difference 0).
     The two insertion threads sum into separate float64 accumulators that are added at the
     end, so the order of the additions differs from one thread's; the maps are float32
     and the difference did not survive the rounding here. The tolerance below allows a
     last-bit difference of the map without allowing a changed pose."""
-    two = data / "two_threads"
-    run_ok(*refine_args(data, two, 2))
+    straight, two = runs["straight"], runs["two_threads"]
     d = differences(straight, two)
     print("threads 1 vs 2:", d)
     peak = float(np.abs(mrcfile.read(straight / "map.mrc")).max())

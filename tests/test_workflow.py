@@ -11,7 +11,11 @@ import sys
 import time
 from pathlib import Path
 
+import mrcfile
+import numpy as np
 import pytest
+import starfile
+from scipy.spatial.transform import Rotation
 
 from cryoalign.cli.main import main as cli
 from cryoalign.io.errors import InputError
@@ -101,13 +105,79 @@ def test_sweep_resumes_after_a_kill_and_summarises(tmp_path):
     assert all(p.stat().st_mtime_ns == t for p, t in finished.items())   # not re-run
     rows = list(csv.DictReader(open(out / "summary.csv")))
     assert len(rows) == 6
-    for r in rows:                    # the evaluation against the truth is in every row
-        assert 0 <= float(r["median_angular_error_deg"]) < 180
-        assert float(r["fsc_truth_0.5_angstrom"]) >= 12.0          # 2 x 6 Å/px at best
     import matplotlib.image as mpimg
     for name in ("summary_snr.png", "summary_n.png"):
         assert mpimg.imread(out / name).shape[0] > 100
-    high = [r for r in rows if r["simulate.snr"] == "1.0"]
-    low = [r for r in rows if r["simulate.snr"] == "0.1"]
-    assert (min(float(r["median_angular_error_deg"]) for r in high)
-            < max(float(r["median_angular_error_deg"]) for r in low))  # more signal, better poses
+
+    # What the sweep found, measured here from its files (true and refined STAR files,
+    # truth.mrc, start.mrc, map.mrc) without the package's evaluation code. Each case: 40
+    # or 60 particles of the 32-px CFTR phantom (6 Å/px), one iteration of a 30-deg global
+    # search plus local refinement from the truth low-passed to 40 Å. Values measured at
+    # commit 5498585 (SNR 0.1 / 0.3 / 1.0): median error 116 / 13.0 / 7.1 deg (n 40) and
+    # 30.5 / 12.5 / 5.8 deg (n 60); FSC-vs-truth 0.5 at 31.8 / 25.5 / 19.1 Å and
+    # 29.2 / 24.6 / 16.2 Å; the start's own 34.5 Å.
+    with mrcfile.open(out / "truth.mrc") as m:
+        truth, pixel = m.data.astype(np.float64), float(m.voxel_size.x)
+    assert pixel == pytest.approx(6.0)                  # the 3-Å, 64-px phantom at 32 px
+    start_res = fsc_05_angstrom(mrcfile.read(out / "start.mrc"), truth, pixel)
+    median, res = {}, {}
+    for r in rows:
+        case = out / "cases" / r["case"]
+        snr, n = float(r["simulate.snr"]), int(r["simulate.n"])
+        assert int(r["n_particles"]) == n and r["handedness_flipped"] == "False"
+        error = angular_errors_deg(case / "sim" / "particles.star", case / "run" / "particles.star")
+        median[snr, n] = float(np.median(error))
+        res[snr, n] = fsc_05_angstrom(mrcfile.read(case / "run" / "map.mrc"), truth, pixel)
+        # the summary says the same: its median is after the best global rotation G, which
+        # moves every error, so their median, by at most G's angle (triangle inequality)
+        assert abs(float(r["median_angular_error_deg"]) - median[snr, n]) <= (
+            float(r["global_rotation_deg"]) + 1e-6), (r, median[snr, n])
+        assert float(r["fsc_truth_0.5_angstrom"]) == pytest.approx(res[snr, n], rel=1e-3), r
+        assert np.isfinite(res[snr, n]), r       # inf: below 0.5 from the first shell on
+    print("median angular error (deg):", median, "FSC vs truth 0.5 (Å):", res, "start:", start_res)
+    for n in (40, 60):
+        # SNR 1: under 15 deg, half the global step (only the local passes get there),
+        # 2x the measured 6-7 deg; SNR 0.3: under the step (measured 12.5-13 deg). Random
+        # poses give 132 deg (the angle has density (1 - cos t) / pi: t - sin t = pi / 2).
+        assert median[1.0, n] < 15.0 and median[0.3, n] < 30.0, median
+        # the refined map holds detail the start lacks: finer than the start's resolution
+        # at SNR >= 0.3 (measured 74% of it at most), by 25% at SNR 1 (measured 47-55%)
+        assert res[0.3, n] < start_res and res[1.0, n] < 0.75 * start_res, (res, start_res)
+        # more signal does at least as well (measured gaps of 2x in error, 5 Å in FSC)
+        assert median[1.0, n] <= median[0.3, n] <= median[0.1, n], median
+        assert res[1.0, n] <= res[0.3, n] <= res[0.1, n], res
+
+
+def angular_errors_deg(truth_star: Path, refined_star: Path) -> np.ndarray:
+    """Geodesic angle (deg) between each particle's true and refined pose, from RELION's
+    ZYZ Euler angles (``starfile`` and ``scipy``, not the package's readers or rotations).
+    RELION's matrix for (rot, tilt, psi) is the transpose of scipy's intrinsic "ZYZ" one;
+    the angle of A^T B does not depend on that transposition."""
+    a, b = (starfile.read(f, always_dict=True)["particles"] for f in (truth_star, refined_star))
+    def images(df):                      # "N@path", the path relative to the STAR file
+        return [(i, Path(f).name) for i, f in (name.split("@") for name in df["rlnImageName"])]
+    assert images(a) == images(b)        # the same particles, in the same order
+    angles = ["rlnAngleRot", "rlnAngleTilt", "rlnAnglePsi"]
+    ra, rb = (Rotation.from_euler("ZYZ", df[angles].to_numpy(float), degrees=True) for df in (a, b))
+    return np.degrees((ra.inv() * rb).magnitude())
+
+
+def fsc_05_angstrom(map1: np.ndarray, map2: np.ndarray, pixel: float) -> float:
+    """Resolution (Å) where the FSC of two maps (shells of rounded radius) first drops
+    below 0.5, interpolated linearly between shells; ``inf`` if shell 1 is already below."""
+    f1, f2 = np.fft.fftn(map1.astype(np.float64)), np.fft.fftn(map2.astype(np.float64))
+    d = map1.shape[0]
+    k = np.fft.fftfreq(d) * d
+    shell = np.rint(np.sqrt(k[:, None, None] ** 2 + k[None, :, None] ** 2
+                            + k[None, None, :] ** 2)).astype(int).ravel()
+    sums = [np.bincount(shell, w.ravel())[: d // 2 + 1]
+            for w in ((f1 * f2.conj()).real, np.abs(f1) ** 2, np.abs(f2) ** 2)]
+    curve = sums[0] / np.sqrt(sums[1] * sums[2])
+    below = np.nonzero(curve[1:] < 0.5)[0]
+    if not below.size:
+        return d * pixel / (d // 2)
+    i = below[0] + 1
+    if i == 1:
+        return float("inf")
+    t = (curve[i - 1] - 0.5) / (curve[i - 1] - curve[i])
+    return d * pixel / (i - 1 + t)
