@@ -33,6 +33,7 @@ MODULES = (
     "cryoalign.io.mrc",
     "cryoalign.io.star",
     "cryoalign.io.relion",
+    "cryoalign.errors",
     "cryoalign.io.errors",
     "cryoalign.io.fsc_table",
     "cryoalign.io.tomograms",

@@ -155,8 +155,8 @@ def _history(*records, global_count=2):
     """Iteration records with the fields the stop rule reads (the first ``global_count``
     searched globally)."""
     return [dict(iteration=i + 1, resolution_angstrom=res, median_angular_change_deg=change,
-                 joined_halves=joined, global_search=i < global_count)
-            for i, (res, change, joined) in enumerate(records)]
+                 final_iteration=final, global_search=i < global_count)
+            for i, (res, change, final) in enumerate(records)]
 
 
 def test_global_search_goes_on_while_particles_still_move_far():
@@ -186,72 +186,109 @@ def test_global_search_goes_on_while_particles_still_move_far():
     assert global_search_next(state(None, 0.30, 0.0), config) is False
 
 
-def test_stop_rule_then_one_joined_iteration_then_finished():
+def test_stop_rule_then_one_final_iteration_then_finished():
     from types import SimpleNamespace
     from cryoalign.refine.config import RefineConfig
     from cryoalign.refine.loop import converged, finished, gold_standard_resolution
     config = RefineConfig(global_iterations=2, max_iter=10)
     steady = [(20.0, None, False), (12.0, 30.0, False), (10.0, 3.0, False), (9.99, 0.5, False)]
     state = SimpleNamespace(iteration=4, history=_history(*steady))
-    assert converged(state, config) and not finished(state, config)      # a joined one is due
+    assert converged(state, config) and not finished(state, config)      # the final one is due
+    assert gold_standard_resolution(state.history) == 9.99
     from dataclasses import replace
-    assert finished(state, replace(config, final_join=False))
-    joined = SimpleNamespace(iteration=5, history=_history(*steady, (9.5, 0.3, True)))
-    assert finished(joined, config)
-    assert gold_standard_resolution(joined.history) == 9.99              # not the joined 9.5
+    assert finished(state, replace(config, final_iteration=False))
+    final = SimpleNamespace(iteration=5, history=_history(*steady, (9.5, 0.3, True)))
+    assert finished(final, config)
+    assert gold_standard_resolution(final.history) == 9.5                # its halves are apart too
     moving = SimpleNamespace(iteration=4, history=_history(*steady[:3], (9.0, 2.0, False)))
     assert not converged(moving, config) and not finished(moving, config)
-    assert finished(moving, replace(config, max_iter=4))                  # max_iter: no join
+    assert finished(moving, replace(config, max_iter=4))                  # max_iter: no final one
     assert gold_standard_resolution([]) is None
     settling = SimpleNamespace(iteration=4, history=_history(*steady[:3], (9.99, 1.3, False)))
     assert not converged(settling, config)                                # 1.3° > 1° and > 0.94°
     assert converged(settling, replace(config, finest_step_deg=1.875))    # within one finest step
 
 
-def test_a_converged_run_ends_with_both_halves_aligned_to_the_combined_map(small_dataset, tmp_path):
-    """After the stop rule holds, one more iteration searches both halves against the
-    previous iteration's combined map (inside its mask.mrc) and gives
-    posterior-mean poses no worse than the last independent ones; the reported resolution
-    is the last independent iteration's. ``--no-final-join`` stops at the stop rule."""
+def test_a_converged_run_ends_with_a_final_iteration_whose_halves_stay_apart(small_dataset, tmp_path):
+    """After the stop rule holds, one more iteration searches each half against its own
+    reference (as RELION auto-refine's last iteration does) and gives posterior-mean poses
+    no worse than the iteration before; the delivered half maps, FSC and reported
+    resolution are that final iteration's. ``--no-final-iteration`` stops at the stop rule."""
     from cryoalign.geometry.rotations import align_rotation_sets, euler_to_matrix, geodesic_distance_deg
-    from cryoalign.io.mrc import read_map
     out = tmp_path / "run"
     assert refine(small_dataset, out, "--max-iter", "10") == 0
     history = json.loads((out / "metrics.json").read_text())["iterations"]
     n = len(history)
-    assert n < 10 and history[-1]["joined_halves"] and not any(h["joined_halves"] for h in history[:-1])
+    assert n < 10 and history[-1]["final_iteration"] and not any(h["final_iteration"] for h in history[:-1])
     # global searches: the first two, then only while the one before moved > 5% by > 30°
     assert history[0]["global_search"] and history[1]["global_search"] and not history[-2]["global_search"]
     for before, record in zip(history[1:], history[2:]):
         if record["global_search"]:
             assert before["global_search"] and before["far_move_fraction"] > 0.05
-    assert "posterior-mean" in history[-1]["search"] and "combined map" in history[-1]["search"]
-    before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
-    mask = read_map(out / "iterations" / f"it_{n - 1:03d}" / "mask.mrc")[0]
-    combined = read_map(out / "iterations" / f"it_{n - 1:03d}" / "map.mrc")[0] * mask
-    # the same combined map, inside the same mask, Wiener-filtered with the FSC inside the
-    # mask (higher than the sphere's that filtered map.mrc): as much power in every shell
-    joined = before.joined_reference
-    assert np.all(joined[mask == 0] == 0)
-    from cryoalign.fourier.filters import shell_average
-    from cryoalign.fourier.transforms import rfft_centered
-    from cryoalign.validate.fsc import fsc
-    power = [shell_average(np.abs(rfft_centered(m, 3)) ** 2, m.shape) for m in (joined, combined)]
-    assert np.all(power[0][1:] >= 0.98 * power[1][1:])
-    assert np.max(power[0][1:] / power[1][1:]) > 1.2        # filtered less where the SNR is low
-    shells = int(32 * 6.0 / history[-2]["resolution_angstrom"])
-    assert np.all(fsc(joined, combined, 6.0).values[:shells] > 0.9)
+    assert "posterior-mean" in history[-1]["search"] and "final iteration" in history[-1]["search"]
+    # the delivered half maps and FSC are the final iteration's
+    last = out / "iterations" / f"it_{n:03d}"
+    for name in ("half1.mrc", "half2.mrc", "map.mrc", "fsc.csv"):
+        assert (out / name).read_bytes() == (last / name).read_bytes(), name
+    assert history[-1]["resolution_angstrom"] != history[-2]["resolution_angstrom"]
+    table = np.genfromtxt(out / "fsc.csv", delimiter=",", names=True)
+    below = np.nonzero(table["fsc_half_maps"][1:] < 0.143)[0]
+    crossing = table["resolution_angstrom"][1:][below[0] - 1 : below[0] + 1] if below.size else []
+    assert len(crossing) == 2 and crossing[1] <= history[-1]["resolution_angstrom"] <= crossing[0]
     truth = euler_to_matrix(read_particles(small_dataset / "sim" / "particles.star").euler_deg)
 
     def median_error(rotations):
         return np.median(geodesic_distance_deg(align_rotation_sets(rotations, truth)[2], truth))
 
-    final = load_state(out / "iterations" / f"it_{n:03d}" / "state.npz")
+    before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
+    final = load_state(last / "state.npz")
     assert median_error(final.rotations) <= median_error(before.rotations) + 0.05
-    assert f"gold-standard resolution {history[-2]['resolution_angstrom']:.2f}" in (out / "run.log").read_text()
-    assert refine(small_dataset, tmp_path / "apart", "--max-iter", "10", "--no-final-join") == 0
+    assert f"gold-standard resolution {history[-1]['resolution_angstrom']:.2f}" in (out / "run.log").read_text()
+    assert refine(small_dataset, tmp_path / "apart", "--max-iter", "10", "--no-final-iteration") == 0
     apart = json.loads((tmp_path / "apart" / "metrics.json").read_text())["iterations"]
-    assert len(apart) == n - 1 and not any(h["joined_halves"] for h in apart)
+    assert len(apart) == n - 1 and not any(h["final_iteration"] for h in apart)
+    _check_final_iteration_keeps_the_halves_apart(small_dataset, out, before, final)
+
+
+def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):
+    """The final iteration, rerun from the converged state, gives the run's poses and
+    half 1 bit for bit. With half 2's reference replaced (by the truth), half 2's poses
+    change and half 1's poses, origins and scores do not: each half is searched against its
+    own reference only (not a combined map). With half 2's images mirrored, half 1's do not
+    change either: half 2's data do not reach half 1."""
+    from dataclasses import replace
+    from cryoalign.io.mrc import read_map
+    from cryoalign.refine.config import RefineConfig
+    from cryoalign.refine.driver import data_model
+    from cryoalign.refine.loop import iterate
+    config = RefineConfig(**json.loads((out / "metrics.json").read_text())["config"])
+    model = data_model(read_particles(folder / "sim" / "particles.star"), config)
+    again, maps = iterate(before, model, config, final=True)
+    for name in ("rotations", "origins_px", "scores"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(final, name))
+    np.testing.assert_array_equal(maps.half1, read_map(out / "half1.mrc")[0])
+    one, two = before.subsets == 1, before.subsets == 2
+
+    def same_half1(state):
+        for name in ("rotations", "origins_px", "scores"):
+            np.testing.assert_array_equal(getattr(state, name)[one], getattr(final, name)[one])
+
+    truth = read_map(folder / "truth.mrc")[0] * (before.references[1] != 0)
+    other_reference, _ = iterate(replace(before, references=np.stack([before.references[0], truth])
+                                         .astype(np.float32)), model, config, final=True)
+    same_half1(other_reference)
+    assert np.mean(np.any(other_reference.rotations[two] != final.rotations[two], axis=(1, 2))) > 0.9
+    load = model.load
+
+    def mirrored_half2(idx):
+        images = np.array(load(idx))
+        images[two[idx]] = images[two[idx]][:, ::-1, :]
+        return images
+
+    model.load = mirrored_half2
+    other_data, _ = iterate(before, model, config, final=True)
+    same_half1(other_data)
+    assert np.mean(np.any(other_data.rotations[two] != final.rotations[two], axis=(1, 2))) > 0.9
 
 
 def test_the_noise_model_is_re_estimated_from_residuals_unless_switched_off(small_dataset, tmp_path):

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.errors import InputError
+
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", type=Path, required=True, help="run folder of cryoalign refine")
@@ -45,7 +47,7 @@ def main(args: argparse.Namespace) -> int:
         refined, pixel = read_map(args.run / "map.mrc")
         true_map, _ = read_map(args.truth_map)
         if true_map.shape != refined.shape:
-            raise ValueError(f"{args.truth_map}: box {true_map.shape} differs from {args.run / 'map.mrc'}")
+            raise InputError(f"{args.truth_map}: box {true_map.shape} differs from {args.run / 'map.mrc'}")
         curve = fsc(refined, true_map, estimated.pixel_size_angstrom)
         summary["fsc_truth_0.5_angstrom"] = curve.resolution_angstrom(0.5)
         if estimated.dimensionality == 3:       # anisotropy: along the beam (z) vs across (x)
@@ -61,8 +63,6 @@ def main(args: argparse.Namespace) -> int:
         if history:
             from cryoalign.refine.loop import gold_standard_resolution
             summary["half_map_fsc_0.143_angstrom"] = gold_standard_resolution(history)
-            if history[-1].get("joined_halves"):
-                summary["joined_iteration_half_map_fsc_0.143_angstrom"] = history[-1]["resolution_angstrom"]
     write_json(args.run / "evaluation.json", summary)
     fig = Figure(figsize=(5, 3.2))
     ax = fig.add_subplot(1, 1, 1)

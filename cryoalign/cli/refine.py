@@ -77,10 +77,12 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="mask each half's next reference by a soft envelope of its own map "
                              "(written as mask.mrc); --no-dynamic-mask keeps the sphere only "
                              "(default: --dynamic-mask)")
-    parser.add_argument("--final-join", action=argparse.BooleanOptionalAction, default=d.final_join,
-                        help="once converged, run one last iteration aligning both halves against "
-                             "the combined map, as RELION auto-refine does (the gold-standard "
-                             "resolution stays the last independent iteration's; default: --final-join)")
+    parser.add_argument("--final-iteration", action=argparse.BooleanOptionalAction,
+                        default=d.final_iteration,
+                        help="once converged, run one last iteration with posterior-mean poses, "
+                             "each half still aligned against its own reference as in RELION "
+                             "auto-refine's last iteration (its half maps and FSC, gold-standard, "
+                             "are the ones delivered; default: --final-iteration)")
     parser.add_argument("--noise-from-residuals", action=argparse.BooleanOptionalAction,
                         default=d.noise_from_residuals,
                         help="re-estimate the noise per shell after every iteration from the "
@@ -116,7 +118,7 @@ def config_from_args(args: argparse.Namespace):
                         max_global_iterations=args.max_global_iterations,
                         global_settled_fraction=args.global_settled_fraction,
                         top_k=args.top_k, marginal_poses=args.marginal_poses, apply_ctf=args.ctf,
-                        dynamic_mask=args.dynamic_mask, final_join=args.final_join,
+                        dynamic_mask=args.dynamic_mask, final_iteration=args.final_iteration,
                         noise_from_residuals=args.noise_from_residuals,
                         prior_width_deg=args.prior_width,
                         threads=args.threads, chunk_size=args.chunk_size, kernel=args.kernel)

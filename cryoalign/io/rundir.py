@@ -154,7 +154,7 @@ class RunDirectory:
 
 
 STATE_ARRAYS = ("rotations", "origins_px", "scores", "subsets", "references", "inv_sigma2",
-                "reference_coverage", "joined_reference")
+                "reference_coverage")
 
 
 def save_state(path: Path, state) -> None:

@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from cryoalign.errors import InputError
+
 
 _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
@@ -39,10 +41,11 @@ class RefineConfig:
     the global search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg`` (or ``finest_step_deg``, if larger), after a local-only iteration;
-    ``final_join`` then runs one more iteration in which both halves are aligned against
-    the combined map (RELION auto-refine's last iteration: better final poses and map; the
-    gold-standard resolution stays the last independent iteration's). A run stopped by
-    ``max_iter`` does not join.
+    ``final_iteration`` then runs one more iteration whose last local pass returns each
+    particle's posterior-mean pose; as in every iteration (and as in RELION auto-refine's
+    last one), each half is aligned against its own reference and reconstructed from its
+    own particles, so its half maps, FSC and resolution are gold-standard. A run stopped by
+    ``max_iter`` has no final iteration.
     ``marginal_poses``: the M-step inserts each particle at its best ``marginal_poses``
     candidates of the last local pass, weighted by their posterior ``exp(s^2/2)``
     (RELION's marginalisation over the significant poses; 1: the best pose only).
@@ -78,7 +81,7 @@ class RefineConfig:
     converge_change_deg: float = 1.0
     marginal_poses: int = 8
     dynamic_mask: bool = True
-    final_join: bool = True
+    final_iteration: bool = True
     prior_width_deg: float = 0.0
     noise_from_residuals: bool = True
     kernel: str = "numpy"
@@ -108,11 +111,11 @@ class RefineConfig:
             "threads": self.threads >= 1,
         }
         if self.kernel not in ("numpy", "jax"):
-            raise ValueError(f"refine option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
+            raise InputError(f"refine option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
         bad = [k for k, ok in checks.items()
                if not (ok and (getattr(self, k) is None or np.isfinite(getattr(self, k))))]
         if bad:
-            raise ValueError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range: "
+            raise InputError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range: "
                              f"expected {_EXPECTED.get(bad[0], 'a positive value')}")
 
     def to_dict(self) -> dict:

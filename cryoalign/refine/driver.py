@@ -25,22 +25,29 @@ from cryoalign.io.mrc import read_map, write_map
 from cryoalign.io.relion import (check_particle_files, load_fourier_weights, load_particle_images,
                                  read_particles, write_particles)
 from cryoalign.io.tomograms import particle_tilts
+from cryoalign.reconstruct.pipeline import check_usable
 from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_json
 from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.loop import (RefineState, converged, finished, gold_standard_resolution,
-                                   initial_state, iterate, with_poses)
+from cryoalign.refine.loop import (RefineState, check_start_poses, converged, finished,
+                                   gold_standard_resolution, initial_state, iterate, with_poses)
 from cryoalign.refine.memory import chunk_size_for_budget
 from cryoalign.refine.models import SingleParticleModel, SubtomogramModel
 from cryoalign.simulate.subtomograms import fourier_weights
 from cryoalign.types import TiltGeometry
 
 
-def _check_inputs(particles_star: Path, reference_path: Path, dimensionality: int):
+def _check_inputs(particles_star: Path, reference_path: Path, dimensionality: int,
+                  config: RefineConfig):
     particles = read_particles(particles_star)
     if particles.dimensionality != dimensionality:
         other = "`cryoalign sta`" if particles.dimensionality == 3 else "`cryoalign refine`"
         raise InputError(f"{particles_star}: rlnImageDimensionality {particles.dimensionality}: "
                          f"expected {dimensionality} (these particles are for {other})")
+    check_usable(particles, config.seed, config.apply_ctf, str(particles_star))
+    try:
+        check_start_poses(particles, config)
+    except InputError as err:
+        raise InputError(f"{particles_star}: {err}") from None
     reference, voxel = read_map(reference_path)
     if reference.shape[0] != particles.box_size:
         raise InputError(f"{reference_path}: box {reference.shape[0]} px: expected the particles' "
@@ -161,7 +168,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                    tilts_source: str = "", reference_weight_path: str | Path | None = None,
                    backend=None, memory_budget_bytes: float | None = None,
                    solvent_mask_path: str | Path | None = None) -> RefineState:
-    """Refine until :func:`~cryoalign.refine.loop.finished` (converged, then one joined
+    """Refine until :func:`~cryoalign.refine.loop.finished` (converged, then the final
     iteration, or ``config.max_iter``); return the final state.
 
     ``dimensionality`` 2 refines particle images, 3 subtomograms (``wedge_aware=False``
@@ -177,7 +184,8 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
     (:mod:`cryoalign.refine.memory`). ``solvent_mask_path`` (an MRC with values in [0, 1])
     masks every iteration's references in place of the dynamic mask."""
     particles_star, reference_path = Path(particles_star), Path(reference_path)
-    particles, reference = _check_inputs(particles_star, reference_path, dimensionality)
+    particles, reference = _check_inputs(particles_star, reference_path, dimensionality,
+                                         config)
     if memory_budget_bytes is not None:
         chunk = chunk_size_for_budget(memory_budget_bytes, config, particles.box_size,
                                       particles.pixel_size_angstrom, dimensionality)
@@ -213,11 +221,11 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
         run.log(f"E-step and M-step on {backend.describe()}")
     while not finished(state, config):
         t = time.perf_counter()
-        joined = converged(state, config)          # the stop rule holds: the final, joined iteration
-        if joined:
-            run.log(f"converged after iteration {state.iteration}: one last iteration aligns both "
-                    "halves against the combined map")
-        state, maps = iterate(state, model, config, progress, backend, solvent_mask, joined)
+        last = converged(state, config)            # the stop rule holds: the final iteration
+        if last:
+            run.log(f"converged after iteration {state.iteration}: a final iteration with "
+                    "posterior-mean poses, each half against its own reference")
+        state, maps = iterate(state, model, config, progress, backend, solvent_mask, last)
         # particles.star names its stacks relative to its own folder: written at each level
         run.commit_iteration(state.iteration,
                              lambda folder: _write_iteration(folder, state, maps, particles, pixel),
@@ -229,9 +237,7 @@ def run_refinement(particles_star: str | Path, reference_path: str | Path, out_d
                 f"{h['median_angular_change_deg']}; {time.perf_counter() - t:.1f} s")
         _plots(run, state, maps)                  # after the log line, which the report shows
     gold = gold_standard_resolution(state.history)
-    final = (f"; the joined iteration's halves {state.resolution_angstrom:.2f} Å"
-             if state.history and state.history[-1].get("joined_halves") else "")
-    run.log(f"finished after iteration {state.iteration}: gold-standard resolution {gold:.2f} Å{final}")
+    run.log(f"finished after iteration {state.iteration}: gold-standard resolution {gold:.2f} Å")
     if (run.path / "report.html").exists():
         from cryoalign.report.html import write_report
         write_report(run.path)                    # its log tail now ends with "finished"

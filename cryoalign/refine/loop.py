@@ -5,10 +5,12 @@ Each iteration: E-step (pose search of each half against its own reference,
 and CTFs), control (masked half-map FSC at 0.143 sets the next resolution and so the next
 search radius; the halves, Wiener-filtered by their FSC and masked, are the next
 references). The halves are split once (``rlnRandomSubset`` if present, else seeded) and
-never see each other's particles; only the FSC between them is shared. When the stop rule
-(:func:`converged`) is met, one last iteration aligns both halves against the combined map
-(RELION auto-refine's final iteration, ``config.final_join``); the gold-standard resolution
-is the last independent iteration's. :func:`finished` says when the run is over.
+never see each other's particles; only the FSC between them (and the noise spectrum) is
+shared. When the stop rule (:func:`converged`) is met, one final iteration
+(``config.final_iteration``, as RELION auto-refine's last one) still aligns each half
+against its own reference, with posterior-mean poses; its halves are as independent as
+every other iteration's, so its half-map FSC is the run's gold-standard resolution.
+:func:`finished` says when the run is over.
 """
 
 from __future__ import annotations
@@ -19,19 +21,36 @@ from typing import Callable
 
 import numpy as np
 
+from cryoalign.align.coverage import (
+    coverage_from_centered_volume,
+    coverage_from_weights,
+    coverage_transform,
+)
+from cryoalign.errors import InputError
 from cryoalign.fourier.filters import lowpass, soft_sphere_mask
-from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_from_weights,
-                                      coverage_transform)
 from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
-from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
+from cryoalign.geometry.rotations import (
+    euler_to_matrix,
+    geodesic_distance_deg,
+    matrix_to_euler,
+)
 from cryoalign.reconstruct.backproject import combine, reconstruct_map
 from cryoalign.reconstruct.masks import dynamic_mask
-from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, half_subsets
-from cryoalign.refine.config import RefineConfig
+from cryoalign.reconstruct.pipeline import (
+    ReconstructConfig,
+    WeightedPoses,
+    half_subsets,
+)
 from cryoalign.refine.backend import SerialBackend, estep_task, groups, mstep_task
-from cryoalign.refine.estep import (chunk_slices, healpix_order, merge_chunks, plan_iteration,
-                                    prepare_search)
 from cryoalign.refine.calibration import likelihood_scale
+from cryoalign.refine.config import RefineConfig
+from cryoalign.refine.estep import (
+    chunk_slices,
+    healpix_order,
+    merge_chunks,
+    plan_iteration,
+    prepare_search,
+)
 from cryoalign.refine.models import mean_power_whitening, residual_whitening
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
@@ -53,8 +72,6 @@ class RefineState:
     inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell for the next iteration
     reference_coverage: np.ndarray  # (2, Dp, Dp, Dp//2+1) bool where each half reference is
     #                                 measured (constrained correlation); size 0: everywhere
-    joined_reference: np.ndarray   # (D, D, D) both halves' map, filtered and masked as the
-    #                                 references: the reference of a joined final iteration
     history: list = field(default_factory=list)
 
 
@@ -91,10 +108,8 @@ def initial_state(model, reference: np.ndarray, config: RefineConfig,
     start = lowpass(reference, config.initial_lowpass_angstrom, pixel) * particle_mask(d, pixel, config)
     n = len(particles)
     rotations, origins = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, model.ndim))
+    check_start_poses(particles, config)
     if config.global_iterations == 0:             # local refinement of the input poses
-        if not np.any(particles.euler_deg):
-            raise ValueError("global_iterations=0 refines the particles' own poses locally, but "
-                             "their rlnAngleRot/Tilt/Psi are missing (all zero); use >= 1")
         rotations = euler_to_matrix(particles.euler_deg)
         origins = np.asarray(particles.origins_angstrom, dtype=np.float64) / pixel
     return RefineState(iteration=0, rotations=rotations, origins_px=origins, scores=np.zeros(n),
@@ -102,8 +117,15 @@ def initial_state(model, reference: np.ndarray, config: RefineConfig,
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.initial_lowpass_angstrom,
                        inv_sigma2=mean_power_whitening(model, config.chunk_size),
-                       reference_coverage=_start_coverage(model, reference_weight, config.pad),
-                       joined_reference=start.astype(np.float32))
+                       reference_coverage=_start_coverage(model, reference_weight, config.pad))
+
+
+def check_start_poses(particles: ParticleSet, config: RefineConfig) -> None:
+    """Refuse ``global_iterations=0`` (a local refinement of the particles' own poses) for
+    particles that carry no poses (:class:`~cryoalign.errors.InputError`)."""
+    if config.global_iterations == 0 and not np.any(particles.euler_deg):
+        raise InputError("global_iterations=0 refines the particles' own poses locally, but "
+                         "their rlnAngleRot/Tilt/Psi are missing (all zero); use >= 1")
 
 
 def _start_coverage(model, reference_weight: np.ndarray | None, pad: int) -> np.ndarray:
@@ -115,13 +137,12 @@ def _start_coverage(model, reference_weight: np.ndarray | None, pad: int) -> np.
     return np.stack([coverage_from_centered_volume(reference_weight, pad)] * 2)
 
 
-def _coverage(state: RefineState, half: int | None, pad: int) -> PaddedTransform | None:
-    """Where half ``half``'s reference is measured (``None``: the joined reference, measured
-    where either half is)."""
+def _coverage(state: RefineState, half: int, pad: int) -> PaddedTransform | None:
+    """Where half ``half``'s reference is measured (``None``: everywhere)."""
     cov = state.reference_coverage
     if not cov.size:
         return None
-    return coverage_transform(cov[half - 1] if half else cov[0] | cov[1], pad)
+    return coverage_transform(cov[half - 1], pad)
 
 
 def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
@@ -134,13 +155,14 @@ def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
 def iterate(state: RefineState, model, config: RefineConfig,
             progress: ProgressFactory | None = None, backend=None,
             solvent_mask: np.ndarray | None = None,
-            joined: bool = False) -> tuple[RefineState, IterationMaps]:
+            final: bool = False) -> tuple[RefineState, IterationMaps]:
     """Run iteration ``state.iteration + 1`` on the data ``model``; return the new state
     and its maps. ``backend`` (:mod:`cryoalign.refine.backend`; ``None``: in process)
     runs the E-step chunks and the M-step insertions. ``solvent_mask`` ``(D, D, D)`` in
-    [0, 1] masks both next references in place of ``config.dynamic_mask``. ``joined``
-    searches both halves against ``state.joined_reference`` and returns posterior-mean
-    poses (a final iteration; the halves are still reconstructed apart)."""
+    [0, 1] masks both next references in place of ``config.dynamic_mask``. ``final``
+    makes it the run's final iteration: each half is still searched against its own
+    reference and reconstructed from its own particles, and the last local pass returns
+    posterior-mean poses (RELION auto-refine's last iteration keeps its halves apart too)."""
     particles = model.particles
     it = state.iteration + 1
     d, pixel = particles.box_size, particles.pixel_size_angstrom
@@ -148,7 +170,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
     plan = plan_iteration(global_now, state.resolution_angstrom, d, pixel,
                           config.global_step_deg, config.finest_step_deg, config.max_shift_px,
                           config.shift_step_px, config.top_k, config.resolution_margin_shells,
-                          config.diameter_angstrom, config.prior_width_deg, posterior_mean=joined)
+                          config.diameter_angstrom, config.prior_width_deg, posterior_mean=final)
     t0 = time.perf_counter()
     backend = SerialBackend() if backend is None else backend
     serial = isinstance(backend, SerialBackend)
@@ -158,12 +180,9 @@ def iterate(state: RefineState, model, config: RefineConfig,
     candidates = {}
     shared_model = backend.share(model)
     pending = []
-    if joined:                      # one reference, and where it is measured, for both halves
-        transforms = [prepare_transform(state.joined_reference, config.pad)] * 2
-        coverages = [_coverage(state, None, config.pad)] * 2
-    else:
-        transforms = [prepare_transform(r, config.pad) for r in state.references]
-        coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
+    # each half against its own reference, where that reference is measured (final too)
+    transforms = [prepare_transform(r, config.pad) for r in state.references]
+    coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
     scales = []
     for h in (1, 2):                # both halves' chunks are queued before any is gathered
         idx = np.nonzero(state.subsets == h)[0]
@@ -216,7 +235,7 @@ def iterate(state: RefineState, model, config: RefineConfig,
     filtered = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
     both = combine(*halves)
     full = reconstruct_map(both, ssnr_from_half_fsc(half_fsc.values)) * mask
-    refs, solvent, joined_ref = filtered, None, full
+    refs, solvent = filtered, None
     if solvent_mask is not None or config.dynamic_mask:
         # each half masked by its own map's envelope (the halves stay apart), or by the user's
         masks = np.stack([(dynamic_mask(r, pixel) if solvent_mask is None else solvent_mask) * mask
@@ -227,7 +246,6 @@ def iterate(state: RefineState, model, config: RefineConfig,
         inside = fsc(raw[0], raw[1], pixel, solvent).values
         refs = np.stack([reconstruct_map(a, ssnr_from_half_fsc(inside, full_map=False)) * m
                          for a, m in zip(halves, masks)]).astype(np.float32)
-        joined_ref = reconstruct_map(both, ssnr_from_half_fsc(inside)) * solvent
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if model.uses_coverage else np.zeros(0, bool))
     inv_sigma2 = (residual_noise(model, state.subsets, refs, rotations, origins, config)
@@ -235,9 +253,9 @@ def iterate(state: RefineState, model, config: RefineConfig,
     t2 = time.perf_counter()
     change = (geodesic_distance_deg(rotations, state.rotations) if has_previous
               else np.full(len(rotations), np.nan))
-    search = plan.describe() + ("; both halves against the combined map" if joined else "")
+    search = plan.describe() + ("; final iteration" if final else "")
     far = 2.0 * 60.0 / 2 ** healpix_order(config.global_step_deg)   # two global steps (deg)
-    record = {"iteration": it, "resolution_angstrom": resolution, "joined_halves": joined,
+    record = {"iteration": it, "resolution_angstrom": resolution, "final_iteration": final,
               "search": search, "global_search": global_now, "radius_shells": plan.radius_shells,
               "far_move_fraction": float(np.mean(change > far)) if has_previous else None,
               "median_angular_change_deg": float(np.nanmedian(change)) if has_previous else None,
@@ -250,7 +268,6 @@ def iterate(state: RefineState, model, config: RefineConfig,
     new = RefineState(iteration=it, rotations=rotations, origins_px=origins, scores=scores,
                       subsets=state.subsets, references=refs, resolution_angstrom=resolution,
                       inv_sigma2=inv_sigma2, reference_coverage=coverage,
-                      joined_reference=joined_ref.astype(np.float32),
                       history=state.history + [record])
     return new, IterationMaps(full, filtered[0], filtered[1], half_fsc, both.summed()[1],
                               solvent)
@@ -302,17 +319,16 @@ def converged(state: RefineState, config: RefineConfig) -> bool:
 
 
 def finished(state: RefineState, config: RefineConfig) -> bool:
-    """The run is over: after a joined final iteration, at ``max_iter``, or when
-    :func:`converged` holds and ``config.final_join`` is off. (Converged with
-    ``final_join``: one joined iteration remains.)"""
-    if state.history and state.history[-1].get("joined_halves"):
+    """The run is over: after the final iteration, at ``max_iter``, or when
+    :func:`converged` holds and ``config.final_iteration`` is off. (Converged with
+    ``final_iteration``: the final iteration remains.)"""
+    if state.history and state.history[-1].get("final_iteration"):
         return True
-    return state.iteration >= config.max_iter or (converged(state, config) and not config.final_join)
+    return state.iteration >= config.max_iter or (converged(state, config) and not config.final_iteration)
 
 
 def gold_standard_resolution(history: list[dict]) -> float | None:
-    """The half-map FSC 0.143 resolution (Å) of the last iteration in ``history`` whose
-    halves were refined apart (a joined final iteration's halves shared a reference);
-    ``None`` before the first iteration."""
-    independent = [h for h in history if not h.get("joined_halves")]
-    return independent[-1]["resolution_angstrom"] if independent else None
+    """The half-map FSC 0.143 resolution (Å) of the last iteration in ``history``, the one
+    whose half maps the run delivers: every iteration, the final one included, refines its
+    halves apart, so it is a gold-standard figure. ``None`` before the first iteration."""
+    return history[-1]["resolution_angstrom"] if history else None
