@@ -106,6 +106,9 @@ def test_refine_output_in_a_relion_project_is_read_by_relion_and_cryoalign(proje
     ours = mrcfile.read(elsewhere / "ours.mrc")
     agree = fsc(theirs, ours, PIXEL).values
     shells = int(0.9 * BOX / 2)                   # to 0.9 Nyquist, as the C1 interop test
+    print(f"FSC(relion_reconstruct, cryoalign reconstruct) to 0.9 Nyquist: min "
+          f"{agree[1:shells + 1].min():.4f}; ours vs truth 0.5 at "
+          f"{fsc(ours, volume, PIXEL).resolution_angstrom(0.5):.2f} Å")
     assert agree[1:shells + 1].min() >= 0.9, agree
     assert fsc(ours, volume, PIXEL).resolution_angstrom(0.5) < 4 * PIXEL
 
