@@ -87,6 +87,9 @@ def test_half_subsets_follow_star_then_share_every_micrograph():
         np.testing.assert_array_equal(split, again)                    # seeded
         other = half_subsets(q.replace(extra={"rlnMicrographName": mics}), 4)
         assert n < 4 or not np.array_equal(split, other)
+        both = {"rlnTomoName": mics, "rlnMicrographName": mics[::-1]}
+        tomo = half_subsets(q.replace(extra=both), 3)
+        np.testing.assert_array_equal(tomo, split)               # rlnTomoName first
 
 
 @pytest.mark.parametrize("subset, words", [(np.full(6, 1), "none in half 2"),

@@ -62,7 +62,7 @@ class Reconstruction:
 
 def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
     """``(N,)`` half-set labels 1/2: ``rlnRandomSubset`` if set, else a seeded split of
-    every micrograph (or tomogram, ``rlnMicrographName``) between the halves.
+    every tomogram (``rlnTomoName``) or micrograph (``rlnMicrographName``) between the halves.
 
     The seeded split shuffles the particles within each micrograph, puts the micrographs
     in a seeded order and deals the particles out alternately, so the halves differ by at
@@ -87,7 +87,8 @@ def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
     if n < 2:
         raise InputError(f"particles: expected at least 2 for two half sets, got {n}")
     rng = np.random.default_rng(seed)
-    groups = particles.extra.get("rlnMicrographName")
+    groups = next((particles.extra[c] for c in ("rlnTomoName", "rlnMicrographName")
+                   if c in particles.extra), None)
     if groups is None:
         return rng.permutation(np.arange(n) % 2) + 1
     labels = np.unique(np.asarray(groups).astype(str), return_inverse=True)[1].reshape(-1)
