@@ -371,6 +371,13 @@ def test_write_relative_names_and_optics_groups(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)                   # read from elsewhere: found above the STAR
     assert resolve_image_path(q, 1) == (str(tmp_path / "proj" / "Extract" / "a.mrcs"), 1)
     assert resolve_image_path(q, 2) == ("/abs/b.mrcs", None)
+    monkeypatch.chdir(tmp_path / "proj")          # a STAR written outside the project folder
+    os.makedirs(tmp_path / "elsewhere")
+    write_particles(tmp_path / "elsewhere" / "run.star", p)
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    r = read_particles(tmp_path / "elsewhere" / "run.star")
+    assert r.image_names[0] == f"000001@{tmp_path / 'proj' / 'Extract' / 'a.mrcs'}"
+    assert resolve_image_path(r, 0) == (str(tmp_path / "proj" / "Extract" / "a.mrcs"), 0)
     np.testing.assert_array_equal(q.optics_group, [1, 2, 1])
     text = star.read_text()
     assert text.startswith("# version 30001\n")

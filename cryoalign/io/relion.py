@@ -3,7 +3,8 @@
 Image names are found as RELION and cryoalign write them (:func:`locate`): against the STAR
 file's folder (``ParticleSet.root``), else the working directory (RELION's project folder),
 else each folder above the STAR file's. Written names are relative to the working directory
-(the project folder RELION runs in) for files inside it, absolute for files outside it. A
+(the project folder RELION runs in) when the file and the STAR file are inside it, absolute
+otherwise. A
 particle without ``rlnDefocusU`` gets defocus 0: callers treat defocus 0 as "no CTF
 information". Only one pixel size per data set is supported for now.
 """
@@ -446,15 +447,17 @@ def locate(root: str, name: str) -> str:
     return next((f for f in tried if os.path.exists(f)), here)
 
 
-def written_name(name: str, root: str, project: str | None = None) -> str:
-    """``name`` (read against ``root``) as a STAR file written now names it: relative to
-    ``project`` (default: the working directory, where RELION runs) for a file inside it,
-    absolute otherwise; the ``N@`` part and a ``:mrcs`` type suffix are kept."""
+def written_name(name: str, root: str, star_path: str, project: str | None = None) -> str:
+    """``name`` (read against ``root``) as the STAR file ``star_path`` written now names it:
+    relative to ``project`` (default: the working directory, where RELION runs) when both
+    the file and ``star_path`` are inside it, absolute otherwise (a STAR file outside the
+    project is then read from anywhere); the ``N@`` part and a ``:mrcs`` suffix are kept."""
     index, rel = split_image_name(name)
     suffix = rel[len(_file_part(rel)):]
     full = locate(root, rel)
     base = os.path.abspath(os.getcwd() if project is None else project)
-    inside = os.path.commonpath([full, base]) == base
+    inside = all(os.path.commonpath([f, base]) == base
+                 for f in (full, os.path.abspath(star_path)))
     new = (os.path.relpath(full, base) if inside else full).replace(os.sep, "/") + suffix
     return new if index is None else f"{name.split('@', 1)[0]}@{new}"
 
@@ -485,8 +488,9 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
     appearance; group 1 is named ``optics_group_name``, group k ``<name minus trailing
     digits>k``. Image and ``rlnCtfImage`` names are rewritten as RELION's jobs write them:
     relative to ``project`` (default: the working directory, the folder RELION runs in)
-    for files inside it, absolute otherwise (:func:`written_name`); every cryoalign command
-    finds them again (:func:`locate`). ``extra`` columns are appended unchanged.
+    when the file and this STAR file are inside it, absolute otherwise
+    (:func:`written_name`); every cryoalign command finds them again (:func:`locate`).
+    ``extra`` columns are appended unchanged.
     """
     path = os.fspath(star_path)
     p = particles
@@ -507,7 +511,7 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
         "rlnImagePixelSize": float(p.pixel_size_angstrom),
         "rlnImageSize": int(p.box_size), "rlnImageDimensionality": int(dim)})
     cols: dict[str, object] = {
-        "rlnImageName": [written_name(s, p.root, project) for s in p.image_names]}
+        "rlnImageName": [written_name(s, p.root, path, project) for s in p.image_names]}
     euler = np.asarray(p.euler_deg, dtype=np.float64)
     origins = np.asarray(p.origins_angstrom, dtype=np.float64)
     for k, (col, _, _) in enumerate(_ANGLES):
@@ -521,7 +525,7 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
     if p.random_subset is not None:
         cols["rlnRandomSubset"] = np.asarray(p.random_subset).astype(np.int64)
     if p.ctf_image_names is not None:
-        cols["rlnCtfImage"] = [written_name(s, p.root, project) for s in p.ctf_image_names]
+        cols["rlnCtfImage"] = [written_name(s, p.root, path, project) for s in p.ctf_image_names]
     for key, value in p.extra.items():
         if key in cols:
             raise InputError.at(path, f"extra column {key}",
