@@ -46,6 +46,7 @@ MODULES = (
     "cryoalign.align.scoring",
     "cryoalign.align.search",
     "cryoalign.align.coverage",
+    "cryoalign.align.map_alignment",
     "cryoalign.align.jax_scoring",
     "cryoalign.refine.config",
     "cryoalign.refine.estep",

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cryoalign.errors import InputError
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -25,22 +24,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from cryoalign.cli.common import save_figure
+    from cryoalign.cli.common import load_map_pair, save_figure
     from cryoalign.fourier.filters import soft_sphere_mask
     from cryoalign.io.fsc_table import write_fsc_csv
-    from cryoalign.io.mrc import read_map
     from cryoalign.plotting.fsc import fsc_figure
     from cryoalign.validate.fsc import fsc
 
-    a, pa = read_map(args.map1)
-    b, pb = read_map(args.map2)
-    if a.shape != b.shape:
-        raise InputError(f"{args.map2}: box {b.shape} differs from {args.map1}'s {a.shape}")
-    pixel = args.angpix or pa
-    if not pixel > 0:
-        raise InputError(f"{args.map1}: header voxel size is 0; give --angpix")
-    if args.angpix is None and pb > 0 and abs(pa - pb) > 0.01 * pa:
-        raise InputError(f"{args.map2}: pixel size {pb} Å differs from {args.map1}'s {pa} Å")
+    a, b, pixel = load_map_pair(args.map1, args.map2, args.angpix)
     mask = soft_sphere_mask(a.shape[0], 0.5 * args.mask_diameter / pixel) if args.mask_diameter else None
     curve = fsc(a, b, pixel, mask)
     print(f"FSC 0.5: {curve.resolution_angstrom(0.5):.2f} Å   "
