@@ -4,9 +4,8 @@ Image names are found as RELION and cryoalign write them (:func:`locate`): again
 file's folder (``ParticleSet.root``), else the working directory (RELION's project folder),
 else each folder above the STAR file's. Written names are relative to the working directory
 (the project folder RELION runs in) when the file and the STAR file are inside it, absolute
-otherwise. A
-particle without ``rlnDefocusU`` gets defocus 0: callers treat defocus 0 as "no CTF
-information". Only one pixel size per data set is supported for now.
+otherwise. A particle without ``rlnDefocusU`` gets defocus 0: callers treat defocus 0 as "no
+CTF information". Only one pixel size per data set is supported for now.
 """
 
 from __future__ import annotations
@@ -174,7 +173,7 @@ class _Reader:
                       else tuple(f"{i + 1:06d}@particles.mrcs" for i in range(len(self.parts.df))))
         self.optics_row = self._optics_rows() if self.optics else None
         if "rlnImageName" in self.parts:     # the folder the names are relative to, fixed now
-            self.root = names_root(self.root, split_image_name_or_raw(self.names[0]))
+            self.root = names_root(self.root, _path_part(self.names[0]))
 
     def _legacy_block(self, blocks: dict) -> pd.DataFrame:
         if "particles" in blocks:
@@ -405,7 +404,7 @@ def read_poses(star_path: PathLike, pixel_size_angstrom: float, box_size: int) -
         root=reader.root, extra={})
 
 
-def split_image_name_or_raw(name: str) -> str:
+def _path_part(name: str) -> str:
     """The path part of an image name (the whole name if it does not parse)."""
     try:
         return split_image_name(name)[1]
