@@ -45,11 +45,7 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import progress_disabled, save_figure, sibling
     from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.io.mrc import atomic_target, read_map, write_map
-    from cryoalign.io.relion import (
-        check_particle_files,
-        load_particle_images,
-        read_particles,
-    )
+    from cryoalign.io.relion import check_particle_files, load_particle_images, read_particles
     from cryoalign.plotting.fsc import fsc_figure
     from cryoalign.reconstruct.pipeline import (ReconstructConfig, check_usable,
                                                 reconstruct_particles)

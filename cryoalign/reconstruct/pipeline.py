@@ -3,7 +3,8 @@
 Particles are streamed in chunks through a loader (``indices -> images``), so peak memory
 is the accumulators plus one chunk, whatever the number of particles. The half sets come
 from ``rlnRandomSubset`` when the STAR file has it, otherwise from a seeded split
-that shares every micrograph / tomogram (``rlnMicrographName``) between the halves.
+that shares every tomogram / micrograph (``rlnTomoName``, else ``rlnMicrographName``)
+between the halves.
 """
 
 from __future__ import annotations
@@ -18,12 +19,8 @@ from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
-from cryoalign.reconstruct.backproject import (
-    Accumulator,
-    combine,
-    insert_images,
-    reconstruct_map,
-)
+from cryoalign.reconstruct.backproject import (Accumulator, combine, insert_images,
+                                               reconstruct_map)
 from cryoalign.types import ParticleSet
 from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
 
@@ -100,17 +97,18 @@ def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
     return subsets
 
 
-def check_usable(particles: ParticleSet, seed: int, apply_ctf: bool, source: str = "") -> None:
+def check_usable(particles: ParticleSet, seed: int, apply_ctf: bool,
+                 source: str = "") -> np.ndarray:
     """Refuse, before any work, a particle set that cannot be reconstructed as asked: 2D
-    images without defocus while ``apply_ctf``, or a set with no two half sets
-    (:func:`half_subsets`). The :class:`~cryoalign.errors.InputError` starts with
-    ``source`` (the STAR file), when given."""
+    images without defocus while ``apply_ctf``, or a set with no two half sets; return its
+    half split (:func:`half_subsets`). The :class:`~cryoalign.errors.InputError` starts
+    with ``source`` (the STAR file), when given."""
     prefix = f"{source}: " if source else ""
     if particles.dimensionality == 2 and apply_ctf and not np.any(particles.ctf.defocus_u_angstrom):
         raise InputError(f"{prefix}column rlnDefocusU: expected each particle's defocus (missing "
                          "or all 0: no CTF to correct); use --no-ctf for images without a CTF")
     try:
-        half_subsets(particles, seed)
+        return half_subsets(particles, seed)
     except InputError as err:
         raise InputError(f"{prefix}{err}") from None
 
@@ -157,8 +155,7 @@ def reconstruct_particles(particles: ParticleSet, load_images: ImageLoader,
     if particles.dimensionality != 2:
         raise InputError("particles: expected 2D images for reconstruct_particles; "
                          "subtomograms are averaged by `cryoalign sta`")
-    check_usable(particles, config.seed, config.apply_ctf)
-    subsets = half_subsets(particles, config.seed)
+    subsets = check_usable(particles, config.seed, config.apply_ctf)
     halves = [accumulate_images(particles, load_images, np.nonzero(subsets == h)[0], config,
                                 progress) for h in (1, 2)]
     d, pixel = particles.box_size, particles.pixel_size_angstrom
