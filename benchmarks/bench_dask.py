@@ -32,9 +32,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from measure import LAST_CPU_SECONDS, run_measured, simulate_spa, spa_workspace  # noqa: E402
+
 from cryoalign.io.mrc import read_map  # noqa: E402
 from cryoalign.io.rundir import load_state  # noqa: E402
-from measure import LAST_CPU_SECONDS, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 
 class TreeRSS:

@@ -28,9 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cryoalign.refine.config import RefineConfig  # noqa: E402
-from cryoalign.refine.memory import bytes_per_particle, estep_base_bytes, mstep_bytes  # noqa: E402
 from measure import run_measured, simulate_spa, spa_workspace  # noqa: E402
+
+from cryoalign.refinement.config import RefineConfig  # noqa: E402
+from cryoalign.refinement.memory import bytes_per_particle, estep_base_bytes, mstep_bytes  # noqa: E402
 
 MIB = 2 ** 20
 
@@ -43,7 +44,8 @@ def smallest_budget(config: RefineConfig, box: int, pixel: float, ndim: int) -> 
 
 def predicted_peak(config: RefineConfig, box: int, pixel: float, ndim: int, chunk: int) -> float:
     return max(mstep_bytes(config, box, pixel, ndim),
-               estep_base_bytes(config, box, pixel, ndim) + chunk * bytes_per_particle(config, box, pixel, ndim))
+               estep_base_bytes(config, box, pixel, ndim)
+               + chunk * bytes_per_particle(config, box, pixel, ndim))
 
 
 def main() -> None:
@@ -72,7 +74,8 @@ def main() -> None:
     for command, folder, start, box, pix, ndim, config in cases:
         low = smallest_budget(config, box, pix, ndim)
         for label, extra in [("chunk 8", ["--chunk-size", "8"])] + [
-                (f"{f:.2f}x", ["--memory-budget", f"{np.ceil(f * low / 2 ** 30 * 1e4) / 1e4:.4f}"]) for f in (1.0, 1.25, 1.5, 2.0)]:
+                (f"{f:.2f}x", ["--memory-budget", f"{np.ceil(f * low / 2 ** 30 * 1e4) / 1e4:.4f}"])
+                for f in (1.0, 1.25, 1.5, 2.0)]:
             out = work / f"{command}_{label.replace(' ', '')}"
             shutil.rmtree(out, ignore_errors=True)
             wall, rss = run_measured(cli + [command, "--particles", f"{folder}/particles.star",

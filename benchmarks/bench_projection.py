@@ -28,12 +28,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+
 from cryoalign.density.atomic import density_from_model  # noqa: E402
 from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.io.relion import write_particles  # noqa: E402
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set  # noqa: E402
-from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
-
 
 KERNEL_SCRIPT = """
 import sys, time, numpy as np

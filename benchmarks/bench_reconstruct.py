@@ -28,10 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+
 from cryoalign.density.phantom import load_phantom  # noqa: E402
 from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
-from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 
 def main() -> None:

@@ -36,12 +36,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from measure import LAST_CPU_SECONDS, gemm_gflops, run_measured, simulate_spa, spa_workspace  # noqa: E402
+
 from cryoalign.density.phantom import load_phantom  # noqa: E402
-from cryoalign.refine.loop import gold_standard_resolution  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
+from cryoalign.io.rundir import read_metrics  # noqa: E402
+from cryoalign.refinement.schedule import gold_standard_resolution  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
-from measure import LAST_CPU_SECONDS, gemm_gflops, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 
 def relion_command(diameter: float) -> list[str]:
@@ -95,7 +97,7 @@ def main() -> None:
     wall, rss = run_measured(cli + ["refine", "--particles", "sim/particles.star", "--reference",
                                     "start40.mrc", "--out", "ours", "--diameter", str(args.diameter)]
                              + args.refine_args.split(), work, env)
-    metrics = json.loads((work / "ours" / "metrics.json").read_text())["iterations"]
+    metrics = read_metrics(work / "ours" / "metrics.json")[1]
     rows.append(summarise("cryoalign refine", wall, rss, work / "ours" / "particles.star",
                           work / "ours" / "map.mrc", truth, volume, pixel,
                           gold_standard_resolution(metrics)))
@@ -125,12 +127,12 @@ def main() -> None:
     relion = [r for r in rows if r["run"].startswith("RELION")]
     if relion:
         print(f"speed-up cryoalign vs RELION (wall): {relion[0]['wall_s'] / ours['wall_s']:.2f}x")
-    scores = sum(h.get("scores_evaluated", 0) for h in metrics)
-    estep = sum(h["estep_seconds"] for h in metrics)
+    scores = sum(h.scores_evaluated for h in metrics)
+    estep = sum(h.estep_seconds for h in metrics)
+    gflops = sum(h.estep_flop for h in metrics) / estep / 1e9
     peak = gemm_gflops()
     print(f"cryoalign E-step: {scores:.3g} particle x orientation x shift scores in {estep:.1f} s = "
-          f"{scores / estep:.3g} scores/s; {sum(h.get('estep_flop', 0) for h in metrics) / estep / 1e9:.2f} "
-          f"GFLOP/s in GEMMs = {100 * sum(h.get('estep_flop', 0) for h in metrics) / estep / 1e9 / peak:.0f}% "
+          f"{scores / estep:.3g} scores/s; {gflops:.2f} GFLOP/s in GEMMs = {100 * gflops / peak:.0f}% "
           f"of this machine's sgemm {peak:.1f} GFLOP/s")
     (work / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
     print(f"runs kept in {work}")
@@ -149,7 +151,7 @@ def refine_relion_project_particles(work: Path, cli, env, args, truth, volume, p
     wall, rss = run_measured(cli + ["refine", "--particles", "relion_sim/proj.star", "--reference",
                                     "start40.mrc", "--out", "ours_relion_data", "--diameter",
                                     str(args.diameter)] + args.refine_args.split(), work, env)
-    metrics = json.loads((work / "ours_relion_data" / "metrics.json").read_text())["iterations"]
+    metrics = read_metrics(work / "ours_relion_data" / "metrics.json")[1]
     return summarise("cryoalign on relion_project", wall, rss,
                      work / "ours_relion_data" / "particles.star",
                      work / "ours_relion_data" / "map.mrc", truth, volume, pixel,

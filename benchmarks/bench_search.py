@@ -42,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from measure import gemm_gflops  # noqa: E402
+
 from cryoalign.align.scoring import frequency_set, particle_terms, reference_block  # noqa: E402
 from cryoalign.align.search import global_search, local_search, project_set, shift_grid  # noqa: E402
 from cryoalign.density.phantom import load_phantom  # noqa: E402
@@ -49,11 +51,11 @@ from cryoalign.fourier.slicing import prepare_transform  # noqa: E402
 from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg  # noqa: E402
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid  # noqa: E402
 from cryoalign.io.relion import load_particle_images, read_particles  # noqa: E402
-from cryoalign.refine.estep import score_cost  # noqa: E402
-from cryoalign.refine.models import SingleParticleModel, mean_power_whitening  # noqa: E402
-from cryoalign.simulate.dataset import write_spa_dataset  # noqa: E402
+from cryoalign.refinement.estep import score_cost  # noqa: E402
+from cryoalign.refinement.noise import mean_power_whitening  # noqa: E402
+from cryoalign.refinement.particle_data import SingleParticleData  # noqa: E402
+from cryoalign.runs.datasets import write_spa_dataset  # noqa: E402
 from cryoalign.simulate.particles2d import SPAConfig  # noqa: E402
-from measure import gemm_gflops  # noqa: E402
 
 
 def exhaustive(terms, transform, freqs, order: int, origins, block: int = 16384,
@@ -114,7 +116,7 @@ def main() -> None:
                                                      max_shift_px=3.0, seed=7,
                                                      defocus_range_angstrom=(10000.0, 30000.0)))
     particles = read_particles(work / "particles.star")
-    model = SingleParticleModel(particles, lambda i: load_particle_images(particles, i), 160.0)
+    model = SingleParticleData(particles, lambda i: load_particle_images(particles, i), 160.0)
     inv_sigma2 = mean_power_whitening(model, 128)
     idx = np.arange(len(particles))
     truth = euler_to_matrix(particles.euler_deg)

@@ -43,19 +43,22 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+
 from cryoalign.density.phantom import load_phantom  # noqa: E402
 from cryoalign.fourier.filters import fourier_crop, lowpass  # noqa: E402
-from cryoalign.fourier.frequencies import centered_frequencies  # noqa: E402
+from cryoalign.fourier.frequencies import (
+    centered_frequencies,  # noqa: E402
+    rfft_frequencies,  # noqa: E402
+)
 from cryoalign.fourier.transforms import irfft_centered, rfft_centered  # noqa: E402
 from cryoalign.geometry.rotations import euler_to_matrix  # noqa: E402
 from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
 from cryoalign.optics.wedge import wedge_mask  # noqa: E402
-from cryoalign.fourier.frequencies import rfft_frequencies  # noqa: E402
 from cryoalign.types import TiltGeometry  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
-from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 BOX = 32
 

@@ -132,3 +132,35 @@ class ParticleSet:
     def replace(self, **changes) -> "ParticleSet":
         """A copy with the given fields changed."""
         return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class WeightedPoses:
+    """``M`` candidate poses per particle with weights summing to 1: rotations
+    ``(N, M, 3, 3)``, RELION origins ``(N, M, 2)`` in pixels, weights ``(N, M)``."""
+
+    rotations: np.ndarray
+    origins_px: np.ndarray
+    weights: np.ndarray
+
+
+@dataclass(frozen=True)
+class FSCCurve:
+    """FSC per shell: ``values[i]`` at ``frequency_per_angstrom[i]`` (shell ``i``)."""
+
+    values: np.ndarray
+    frequency_per_angstrom: np.ndarray
+    pixel_size_angstrom: float
+
+    def resolution_angstrom(self, threshold: float) -> float:
+        """Resolution (Å) where the FSC first drops below ``threshold`` (linear interpolation
+        between shells; Nyquist if it never does; ``inf`` if already below at shell 1)."""
+        v, f = self.values, self.frequency_per_angstrom
+        below = np.nonzero(v[1:] < threshold)[0]
+        if below.size == 0:
+            return 1.0 / f[-1]
+        i = below[0] + 1                          # first shell below, i >= 1
+        if i == 1:
+            return float("inf")
+        t = (v[i - 1] - threshold) / (v[i - 1] - v[i])
+        return float(1.0 / (f[i - 1] + t * (f[i] - f[i - 1])))

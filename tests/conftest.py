@@ -114,3 +114,54 @@ def phantom_48() -> np.ndarray:
 def cftr_map():
     from cryoalign.density.phantom import load_phantom
     return load_phantom()
+
+
+@pytest.fixture(scope="session")
+def small_spa_dataset(tmp_path_factory, cftr_map):
+    """A factory of small simulated single-particle datasets of the CFTR phantom, each made
+    once a session (cached by its arguments):
+
+    ``small_spa_dataset(n=..., snr=..., seed=..., max_shift_px=..., box=32,
+    start_lowpass_angstrom=40.0, private="")`` -> a folder holding ``truth.mrc`` (the phantom
+    Fourier-cropped to ``box``: 6 Å/px at 32 px), ``start.mrc`` (the truth low-passed to
+    ``start_lowpass_angstrom``, or the truth itself for ``None``) and ``sim/``
+    (``particles.mrcs``, ``particles.star``, ``simulation.json``: what
+    ``cryoalign simulate spa --map truth.mrc --n N --snr SNR --max-shift-px S --seed SEED``
+    writes, with the CTF and the command's other defaults).
+
+    The folders are shared by every module asking for the same arguments: tests must not
+    write into them. A module that does (runs written inside it, extra STAR files, files
+    moved) asks for a copy of its own with ``private="its name"``."""
+    from cryoalign.fourier.filters import fourier_crop, lowpass
+    from cryoalign.io.mrc import write_map
+    from cryoalign.runs.datasets import write_spa_dataset
+    from cryoalign.simulate.particles2d import SPAConfig
+    made: dict[tuple, object] = {}
+
+    def make(*, n: int, snr: float | None, seed: int, max_shift_px: float, box: int = 32,
+             start_lowpass_angstrom: float | None = 40.0, private: str = ""):
+        key = (n, snr, seed, max_shift_px, box, start_lowpass_angstrom, private)
+        if key not in made:
+            volume, pixel = cftr_map
+            small, pixel = fourier_crop(volume, box), pixel * volume.shape[0] / box
+            folder = tmp_path_factory.mktemp(f"spa_n{n}_seed{seed}_{private}")
+            write_map(folder / "truth.mrc", small, pixel)
+            start = small if start_lowpass_angstrom is None else lowpass(small, start_lowpass_angstrom, pixel)
+            write_map(folder / "start.mrc", start, pixel)
+            config = SPAConfig(n_particles=n, snr=None if snr is None else float(snr),
+                               max_shift_px=float(max_shift_px), seed=seed)
+            write_spa_dataset(folder / "sim", small, pixel, config,
+                              map_source=f"map {folder / 'truth.mrc'}")
+            made[key] = folder
+        return made[key]
+    return make
+
+
+@pytest.fixture(scope="session")
+def cftr_refine_dataset(small_spa_dataset):
+    """The refinement tests' recipe (test_refine, test_dask_backend, test_resume):
+    ``cftr_refine_dataset(n, private="")`` -> :func:`small_spa_dataset` of ``n`` particles at
+    32 px (6 Å/px), SNR 0.5, CTF, shifts ±1.5 px, seed 8, and a 40-Å start."""
+    def make(n: int, private: str = ""):
+        return small_spa_dataset(n=n, snr=0.5, seed=8, max_shift_px=1.5, private=private)
+    return make

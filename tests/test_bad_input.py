@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 from cryoalign.cli.main import main as cli
-from cryoalign.io.mrc import write_map
 from cryoalign.io.star import read_star, write_star
 
 BOX, PIXEL = 32, 6.0
@@ -27,15 +26,11 @@ pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")   # mrcfile on
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory, cftr_map):
-    """A valid dataset: sim/particles.star + sim/particles.mrcs (6 particles), start.mrc."""
-    from cryoalign.fourier.filters import fourier_crop
-    folder = tmp_path_factory.mktemp("valid")
-    small = fourier_crop(cftr_map[0], BOX)
-    write_map(folder / "start.mrc", small, PIXEL)
-    assert cli(["simulate", "spa", "--map", str(folder / "start.mrc"), "--out",
-                str(folder / "sim"), "--n", "6", "--snr", "1", "--seed", "3"]) == 0
-    return folder
+def base(small_spa_dataset):
+    """A valid dataset: sim/particles.star + sim/particles.mrcs (6 particles), start.mrc (the
+    map they were simulated from; the tests corrupt copies of the folder)."""
+    return small_spa_dataset(n=6, snr=1.0, seed=3, max_shift_px=3.0, box=BOX,
+                             start_lowpass_angstrom=None)
 
 
 # ------------------------------------------------------------------------ corruptions
@@ -294,9 +289,9 @@ def tripwires(monkeypatch):
     def tripwire(*args, **kwargs):
         raise AssertionError("heavy work started before the input was checked")
     import cryoalign.reconstruct.pipeline as pipeline
-    import cryoalign.refine.driver as driver
-    import cryoalign.simulate.dataset as dataset
-    for module, name in ((driver, "initial_state"), (driver, "iterate"),
+    import cryoalign.runs.refine_run as driver
+    import cryoalign.runs.datasets as dataset
+    for module, name in ((driver, "initial_state"), (driver, "run_iterations"),
                          (pipeline, "reconstruct_particles"), (dataset, "simulate_images"),
                          (dataset, "simulate_subtomograms")):
         monkeypatch.setattr(module, name, tripwire)

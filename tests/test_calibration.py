@@ -11,8 +11,8 @@ from cryoalign.fourier.frequencies import shell_index
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.fourier.transforms import rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
-from cryoalign.refine.calibration import likelihood_scale, noise_like_particles
-from cryoalign.refine.models import SingleParticleModel
+from cryoalign.refinement.calibration import likelihood_scale, noise_like_particles
+from cryoalign.refinement.particle_data import SingleParticleData
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
 from cryoalign.simulate.poses import random_euler_deg
 from conftest import blob_phantom
@@ -30,9 +30,9 @@ def test_masked_noise_boxes_have_the_noise_models_power(rng):
     np.testing.assert_allclose(measured, 1.0 / inv_sigma2[2:D // 2], rtol=0.08)
 
 
-def _model(diameter: float, rng) -> SingleParticleModel:
+def _model(diameter: float, rng) -> SingleParticleData:
     particles = random_particle_set(SPAConfig(n_particles=800, snr=1.0, apply_ctf=False), D, PIXEL, rng)
-    return SingleParticleModel(particles, lambda idx: None, diameter, apply_ctf=False)
+    return SingleParticleData(particles, lambda idx: None, diameter, apply_ctf=False)
 
 
 @pytest.mark.parametrize("diameter", [10_000.0, 100.0])

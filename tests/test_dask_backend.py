@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from cryoalign.cli.main import main as cli
-from cryoalign.fourier.filters import fourier_crop, lowpass
-from cryoalign.io.mrc import read_map, write_map
+from cryoalign.io.mrc import read_map
 from cryoalign.io.relion import read_particles
 from cryoalign.io.rundir import load_state
 
@@ -23,16 +22,9 @@ MAP_RTOL = 1e-5          # the stated tolerance of maps across worker counts (ma
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory, cftr_map):
+def dataset(cftr_refine_dataset):
     """300 particles of CFTR at 32 px (6 Å/px), SNR 0.5, and a 40 Å start."""
-    volume, pixel = cftr_map
-    small = fourier_crop(volume, 32)
-    folder = tmp_path_factory.mktemp("dask")
-    write_map(folder / "truth.mrc", small, 2 * pixel)
-    write_map(folder / "start.mrc", lowpass(small, 40.0, 2 * pixel), 2 * pixel)
-    assert cli(["simulate", "spa", "--map", str(folder / "truth.mrc"), "--out", str(folder / "sim"),
-                "--n", "300", "--snr", "0.5", "--max-shift-px", "1.5", "--seed", "8"]) == 0
-    return folder
+    return cftr_refine_dataset(300)
 
 
 def refine(folder, out, *extra):
@@ -67,13 +59,14 @@ def test_two_dask_workers_give_the_in_process_poses_and_maps(dataset, tmp_path):
 
 
 def test_grouped_m_step_sums_differ_from_one_pass_by_rounding_only(dataset):
-    from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses
-    from cryoalign.refine.backend import SerialBackend, add_accumulators, groups, mstep_task, tree_sum
-    from cryoalign.refine.config import RefineConfig
-    from cryoalign.refine.driver import data_model
+    from cryoalign.reconstruct.pipeline import ReconstructConfig
+    from cryoalign.types import WeightedPoses
+    from cryoalign.refinement.backend import SerialBackend, add_accumulators, groups, mstep_task, tree_sum
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.runs.refine_run import particle_data
     from cryoalign.geometry.rotations import euler_to_matrix
     particles = read_particles(dataset / "sim" / "particles.star")
-    model = data_model(particles, RefineConfig(diameter_angstrom=170))
+    model = particle_data(particles, RefineConfig(diameter_angstrom=170))
     idx = np.arange(150)
     poses = WeightedPoses(euler_to_matrix(particles.euler_deg[idx])[:, None],
                           particles.origins_angstrom[idx, None] / particles.pixel_size_angstrom,

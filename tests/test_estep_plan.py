@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cryoalign.refine.estep import perturbation, plan_iteration, posterior_weights
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.estep import perturbation, posterior_weights
+from cryoalign.refinement.plan import plan_iteration
 
 
 def plan(global_now: bool, resolution: float):
-    return plan_iteration(global_now, resolution, 64, 3.0, 15.0, 0.94, 4.0, 1.0, 3, 4, 160.0)
+    return plan_iteration(RefineConfig(), global_now, resolution, 64, 3.0)
 
 
 def test_radius_follows_resolution_and_stops_at_nyquist():
@@ -33,7 +35,7 @@ def test_global_pass_then_halving_local_steps_down_to_the_finest():
 
 def test_posterior_mean_widens_only_the_last_pass():
     usual = plan(False, 8.0)
-    mean = plan_iteration(False, 8.0, 64, 3.0, 15.0, 0.94, 4.0, 1.0, 3, 4, 160.0, posterior_mean=True)
+    mean = plan_iteration(RefineConfig(), False, 8.0, 64, 3.0, posterior_mean=True)
     assert mean.posterior_mean and not usual.posterior_mean
     assert mean.local_passes[:-1] == usual.local_passes[:-1]
     last, before = mean.local_passes[-1], usual.local_passes[-1]

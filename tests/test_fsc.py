@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
+from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
+from cryoalign.types import FSCCurve
 
 
 def brute_force_fsc(a, b):

@@ -84,12 +84,12 @@ def test_quiet_and_verbose(tmp_path, capsys, monkeypatch):
     assert common.QUIET and common.progress_disabled() is True
     assert cli(["info", str(tmp_path / "m.mrc"), "--verbose"]) == 0      # after the command too
     assert not common.QUIET and common.progress_disabled() is None
-    logging.getLogger("cryoalign.refine").info("a run.log line")
+    logging.getLogger("cryoalign.refinement").info("a run.log line")
     assert "cryoalign: a run.log line" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli(["--quiet", "--verbose", "info", str(tmp_path / "m.mrc")])
     assert cli(["info", str(tmp_path / "m.mrc")]) == 0
-    logging.getLogger("cryoalign.refine").info("not shown")
+    logging.getLogger("cryoalign.refinement").info("not shown")
     assert "not shown" not in capsys.readouterr().err
 
 

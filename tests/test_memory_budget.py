@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.memory import (MAX_CHUNK, bytes_per_particle, chunk_size_for_budget,
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.memory import (MAX_CHUNK, bytes_per_particle, chunk_size_for_budget,
                                      estep_base_bytes, mstep_bytes)
 
 GIB = 2 ** 30

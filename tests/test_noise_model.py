@@ -8,7 +8,8 @@ import pytest
 from cryoalign.fourier.filters import fourier_crop, soft_sphere_mask
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix
-from cryoalign.refine.models import SingleParticleModel, mean_power_whitening, residual_whitening
+from cryoalign.refinement.noise import mean_power_whitening, residual_whitening
+from cryoalign.refinement.particle_data import SingleParticleData
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
 
 DIAMETER = 170.0
@@ -23,7 +24,7 @@ def noisy_particles(cftr_map):
     particles = random_particle_set(SPAConfig(n_particles=600, snr=0.5, max_shift_px=2.0), 32,
                                     2 * pixel, rng)
     images, sigma = simulate_images(small, particles, 0.5, rng)
-    model = SingleParticleModel(particles, lambda idx: images[idx], DIAMETER)
+    model = SingleParticleData(particles, lambda idx: images[idx], DIAMETER)
     return small, particles, model, sigma
 
 

@@ -59,14 +59,12 @@ def relion30_star(particles, names: list[str]) -> str:
 
 
 @pytest.fixture(scope="module")
-def project(tmp_path_factory, cftr_map):
+def project(small_spa_dataset, cftr_map):
     """``proj/``: Extract/job005/Movies/a.mrcs, Refine3D/job010/run_data.star (RELION 3.0,
     names relative to proj/), start.mrc; simulated by cryoalign in another folder."""
-    root = tmp_path_factory.mktemp("layout")
+    root = small_spa_dataset(n=N, snr=0.5, seed=5, max_shift_px=3.0, box=BOX,
+                             private="layout")      # its own: the stack is moved out of sim/
     volume = fourier_crop(cftr_map[0], BOX)
-    write_map(root / "truth.mrc", volume, PIXEL)
-    cryoalign("simulate", "spa", "--map", "truth.mrc", "--out", "sim", "--n", str(N),
-              "--snr", "0.5", "--seed", "5", cwd=root)
     proj = root / "proj"
     (proj / "Extract/job005/Movies").mkdir(parents=True)
     (proj / "Refine3D/job010").mkdir(parents=True)

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from cryoalign.cli.main import main as cli
-from cryoalign.fourier.filters import fourier_crop, lowpass
 from cryoalign.io.mrc import write_map
 from cryoalign.io.relion import read_particles
 from cryoalign.io.rundir import load_state
@@ -18,16 +17,10 @@ ARGS = ["--diameter", "170", "--shift-range", "2", "--threads", "2", "--chunk-si
 
 
 @pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory, cftr_map):
-    """400 particles of CFTR at 32 px (6 Å/px), SNR 0.5, and a 40 Å start."""
-    volume, pixel = cftr_map
-    small = fourier_crop(volume, 32)
-    folder = tmp_path_factory.mktemp("refine")
-    write_map(folder / "truth.mrc", small, 2 * pixel)
-    write_map(folder / "start.mrc", lowpass(small, 40.0, 2 * pixel), 2 * pixel)
-    assert cli(["simulate", "spa", "--map", str(folder / "truth.mrc"), "--out", str(folder / "sim"),
-                "--n", "400", "--snr", "0.5", "--max-shift-px", "1.5", "--seed", "8"]) == 0
-    return folder
+def small_dataset(cftr_refine_dataset):
+    """400 particles of CFTR at 32 px (6 Å/px), SNR 0.5, and a 40 Å start (a copy of its
+    own: a test writes STAR files into sim/)."""
+    return cftr_refine_dataset(400, private="refine")
 
 
 def refine(folder, out, *extra):
@@ -151,12 +144,18 @@ def test_a_solvent_mask_from_the_user_replaces_the_dynamic_one(small_dataset, tm
     assert "bad.mrc: values" in capsys.readouterr().err
 
 
-def _history(*records, global_count=2):
-    """Iteration records with the fields the stop rule reads (the first ``global_count``
-    searched globally)."""
-    return [dict(iteration=i + 1, resolution_angstrom=res, median_angular_change_deg=change,
-                 final_iteration=final, global_search=i < global_count)
-            for i, (res, change, final) in enumerate(records)]
+def _history(*records, global_count=2, far=()):
+    """Iteration records with the fields the stop rule reads set (the first
+    ``global_count`` searched globally; ``far``: their far-move fractions)."""
+    from cryoalign.refinement.state import IterationRecord
+    far = tuple(far) + (None,) * (len(records) - len(far))
+    return [IterationRecord(iteration=i + 1, resolution_angstrom=res, final_iteration=final, search="",
+                            global_search=i < global_count, radius_shells=0.0,
+                            far_move_fraction=f, median_angular_change_deg=change,
+                            p90_angular_change_deg=None, median_shift_change_px=None, mean_score=0.0,
+                            likelihood_scale=(1.0, 1.0), estep_seconds=0.0, mstep_seconds=0.0,
+                            scores_evaluated=0.0, estep_flop=0.0)
+            for i, ((res, change, final), f) in enumerate(zip(records, far))]
 
 
 def test_global_search_goes_on_while_particles_still_move_far():
@@ -164,15 +163,14 @@ def test_global_search_goes_on_while_particles_still_move_far():
     iteration moved more than ``global_settled_fraction`` of the particles by over two
     global steps, up to ``max_global_iterations`` in all; never after a local iteration."""
     from types import SimpleNamespace
-    from cryoalign.refine.config import RefineConfig
-    from cryoalign.refine.loop import converged, global_search_next
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.refinement.schedule import converged, global_search_next
     config = RefineConfig(global_iterations=2, max_global_iterations=4, global_settled_fraction=0.02)
 
     def state(*far_fractions, global_count=None):
         history = _history(*[(10.0, 1.0, False)] * len(far_fractions),
-                           global_count=len(far_fractions) if global_count is None else global_count)
-        for record, far in zip(history, far_fractions):
-            record["far_move_fraction"] = far
+                           global_count=len(far_fractions) if global_count is None else global_count,
+                           far=far_fractions)
         return SimpleNamespace(iteration=len(history), history=history)
 
     assert global_search_next(state(), config) and global_search_next(state(None), config)
@@ -188,8 +186,8 @@ def test_global_search_goes_on_while_particles_still_move_far():
 
 def test_stop_rule_then_one_final_iteration_then_finished():
     from types import SimpleNamespace
-    from cryoalign.refine.config import RefineConfig
-    from cryoalign.refine.loop import converged, finished, gold_standard_resolution
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.refinement.schedule import converged, finished, gold_standard_resolution
     config = RefineConfig(global_iterations=2, max_iter=10)
     steady = [(20.0, None, False), (12.0, 30.0, False), (10.0, 3.0, False), (9.99, 0.5, False)]
     state = SimpleNamespace(iteration=4, history=_history(*steady))
@@ -258,12 +256,14 @@ def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):
     change either: half 2's data do not reach half 1."""
     from dataclasses import replace
     from cryoalign.io.mrc import read_map
-    from cryoalign.refine.config import RefineConfig
-    from cryoalign.refine.driver import data_model
-    from cryoalign.refine.loop import iterate
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.refinement.iteration import iterate
+    from cryoalign.refinement.schedule import global_search_next
+    from cryoalign.runs.refine_run import particle_data
     config = RefineConfig(**json.loads((out / "metrics.json").read_text())["config"])
-    model = data_model(read_particles(folder / "sim" / "particles.star"), config)
-    again, maps = iterate(before, model, config, final=True)
+    model = particle_data(read_particles(folder / "sim" / "particles.star"), config)
+    global_now = global_search_next(before, config)
+    again, maps = iterate(before, model, config, global_now, final=True)
     for name in ("rotations", "origins_px", "scores"):
         np.testing.assert_array_equal(getattr(again, name), getattr(final, name))
     np.testing.assert_array_equal(maps.half1, read_map(out / "half1.mrc")[0])
@@ -275,7 +275,7 @@ def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):
 
     truth = read_map(folder / "truth.mrc")[0] * (before.references[1] != 0)
     other_reference, _ = iterate(replace(before, references=np.stack([before.references[0], truth])
-                                         .astype(np.float32)), model, config, final=True)
+                                         .astype(np.float32)), model, config, global_now, final=True)
     same_half1(other_reference)
     assert np.mean(np.any(other_reference.rotations[two] != final.rotations[two], axis=(1, 2))) > 0.9
     load = model.load
@@ -286,7 +286,7 @@ def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):
         return images
 
     model.load = mirrored_half2
-    other_data, _ = iterate(before, model, config, final=True)
+    other_data, _ = iterate(before, model, config, global_now, final=True)
     same_half1(other_data)
     assert np.mean(np.any(other_data.rotations[two] != final.rotations[two], axis=(1, 2))) > 0.9
 
@@ -295,7 +295,7 @@ def test_the_noise_model_is_re_estimated_from_residuals_unless_switched_off(smal
     """After an iteration the whitening matches the simulated noise (σ² times the image
     window's energy, per coefficient) on every shell; with --no-noise-from-residuals it stays the
     particles' mean power, which holds the signal too (low shells over the noise)."""
-    from cryoalign.refine.models import image_window
+    from cryoalign.refinement.particle_data import image_window
     sim = json.loads((small_dataset / "sim" / "simulation.json").read_text())
     disc = image_window(32, sim["pixel_size_angstrom"])
     noise = sim["noise_sigma"] ** 2 * float(np.sum(disc.astype(np.float64) ** 2))

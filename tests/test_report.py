@@ -14,13 +14,9 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from cryoalign.fourier.filters import fourier_crop, lowpass
-from cryoalign.io.mrc import write_map
-from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.driver import run_refinement
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.runs.refine_run import refine
 from cryoalign.report.html import FIGURES, render_report
-from cryoalign.simulate.dataset import write_spa_dataset
-from cryoalign.simulate.particles2d import SPAConfig
 
 
 class _Images(html.parser.HTMLParser):
@@ -40,19 +36,14 @@ def image_sources(text: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def run_folder(tmp_path_factory, cftr_map):
+def run_folder(tmp_path_factory, small_spa_dataset):
     """A 2-iteration refinement of 150 particles at 32 px (coarse search: quick)."""
-    volume, pixel = cftr_map
-    small, pixel = fourier_crop(volume, 32), 2 * pixel
-    work = tmp_path_factory.mktemp("report")
-    write_spa_dataset(work / "sim", small, pixel, SPAConfig(n_particles=150, snr=0.5,
-                                                            max_shift_px=1.0, seed=3))
-    write_map(work / "start.mrc", lowpass(small, 40.0, pixel), pixel)
-    run_refinement(work / "sim" / "particles.star", work / "start.mrc", work / "run",
-                   RefineConfig(diameter_angstrom=170, max_iter=2, max_shift_px=1.0, seed=11,
-                                global_step_deg=30.0, finest_step_deg=3.75, threads=2,
-                                chunk_size=150))
-    return work / "run"
+    work = small_spa_dataset(n=150, snr=0.5, seed=3, max_shift_px=1.0)
+    run = tmp_path_factory.mktemp("report") / "run"
+    refine(work / "sim" / "particles.star", work / "start.mrc", run,
+           config=RefineConfig(diameter_angstrom=170, max_iter=2, max_shift_px=1.0, seed=11,
+                               global_step_deg=30.0, finest_step_deg=3.75, threads=2, chunk_size=150))
+    return run
 
 
 def test_report_is_written_with_settings_table_and_figures(run_folder):

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from cryoalign.io.errors import InputError
-from cryoalign.io.mrc import read_map, write_map
+from cryoalign.io.mrc import read_map
 from cryoalign.io.relion import read_particles
 from cryoalign.io.rundir import RunDirectory, load_state
 from cryoalign.io.star import read_star
@@ -43,10 +43,10 @@ POSE_COLUMNS = ("rlnAngleRot", "rlnAngleTilt", "rlnAnglePsi", "rlnOriginXAngst",
 STOP_IN_ITERATION_2 = r"""
 import sys, time
 from pathlib import Path
-import cryoalign.refine.driver as driver
-marker, real_iterate = Path(sys.argv[1]), driver.iterate
+import cryoalign.refinement.schedule as schedule
+marker, real_iterate = Path(sys.argv[1]), schedule.iterate
 
-def iterate(state, model, config, progress=None, *args, **kwargs):
+def iterate(state, data, config, global_now, progress=None, *args, **kwargs):
     if state.iteration == 1:                                   # running iteration 2
         def bars(label, total):
             def update(n):
@@ -54,9 +54,9 @@ def iterate(state, model, config, progress=None, *args, **kwargs):
                 time.sleep(600)                                # SIGKILLed here
             return update
         progress = bars
-    return real_iterate(state, model, config, progress, *args, **kwargs)
+    return real_iterate(state, data, config, global_now, progress, *args, **kwargs)
 
-driver.iterate = iterate
+schedule.iterate = iterate
 from cryoalign.cli.main import main
 sys.argv = ["cryoalign", *sys.argv[2:]]
 sys.exit(main(sys.argv[1:]))
@@ -78,16 +78,10 @@ def run_ok(*args: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory, cftr_map):
-    """100 CFTR particles at 32 px (6 Å/px), SNR 0.5, and a 40-Å start."""
-    from cryoalign.fourier.filters import fourier_crop, lowpass
-    folder = tmp_path_factory.mktemp("resume")
-    small = fourier_crop(cftr_map[0], BOX)
-    write_map(folder / "truth.mrc", small, 6.0)
-    write_map(folder / "start.mrc", lowpass(small, 40.0, 6.0), 6.0)
-    run_ok("simulate", "spa", "--map", str(folder / "truth.mrc"), "--out", str(folder / "sim"),
-           "--n", str(N), "--snr", "0.5", "--max-shift-px", "1.5", "--seed", "8")
-    return folder
+def data(cftr_refine_dataset):
+    """100 CFTR particles at 32 px (6 Å/px), SNR 0.5, and a 40-Å start (a copy of its own:
+    the runs are written into it)."""
+    return cftr_refine_dataset(N, private="resume")
 
 
 def refine_args(data: Path, out: Path, threads: int = 1, *extra: str) -> list[str]:

@@ -68,7 +68,10 @@ def best_origin_scores_jax(terms: ParticleTerms, shifted: np.ndarray, references
     power = _padded(references.power, (mp, pp))
     ctf2 = _padded(terms.ctf2, (bp, pp))
     with_coverage = references.coverage is not None
-    coverage = _padded(references.coverage, (mp, pp)) if with_coverage else np.zeros((1, 1), np.float32)
-    energy = _padded(terms.energy, (bp, pp)) if with_coverage else np.zeros((1, 1), np.float32)
+    if references.coverage is not None:
+        assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
+        coverage, energy = _padded(references.coverage, (mp, pp)), _padded(terms.energy, (bp, pp))
+    else:
+        coverage, energy = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.float32)
     value, arg = _kernel(with_coverage)(stacked, power, rows, ctf2, coverage, energy, n_origins=s)
     return np.asarray(value)[:m, :b], np.asarray(arg)[:m, :b]

@@ -31,8 +31,7 @@ from scipy import fft as sfft
 from scipy.ndimage import map_coordinates
 
 from cryoalign.fourier.filters import fourier_crop, lowpass, soft_sphere_mask
-from cryoalign.geometry.rotations import (euler_to_matrix, geodesic_distance_deg,
-                                          matrix_to_euler)
+from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
 
 __all__ = ["MIRROR", "mirror_z", "rotate_map", "masked_ncc", "AlignmentResult", "align_maps",
@@ -205,12 +204,14 @@ def align_maps(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: f
     # local refinement in a finer box
     box, mov, rf = stage(max(box, min(fine_box_max, _even(d / 2))))
     ms = max_shift_px * box / d
-    best_rot, best_score = None, -np.inf
+    best_rot: np.ndarray | None = None
+    best_score = -np.inf
     for c in candidates:
         rots = local_grid(c, step, step / 3)
         sc, _ = _score_rotations(mov, rf, rots, ms)
         if sc.max() > best_score:
             best_score, best_rot = float(sc.max()), rots[int(np.argmax(sc))]
+    assert best_rot is not None, "no finite score in the local search (NaN maps?)"
     for half in (step / 3, step / 9):
         rots = local_grid(best_rot, half, half / 3)
         sc, _ = _score_rotations(mov, rf, rots, ms)

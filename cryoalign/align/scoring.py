@@ -106,8 +106,8 @@ class ParticleTerms:
 
     def repeat(self, k: int) -> "ParticleTerms":
         """Each particle's terms ``k`` times in a row (for ``k`` candidates each)."""
-        return ParticleTerms(*(None if a is None else np.repeat(a, k, 0)
-                               for a in (self.data, self.ctf2, self.energy)))
+        return ParticleTerms(np.repeat(self.data, k, 0), np.repeat(self.ctf2, k, 0),
+                             None if self.energy is None else np.repeat(self.energy, k, 0))
 
     def recentred(self, phases: np.ndarray) -> "ParticleTerms":
         """The terms of the particles multiplied by per-particle phases ``(B, P)``."""
@@ -184,6 +184,7 @@ def score_against_set(terms: ParticleTerms, shifted: np.ndarray, references: Ref
     scores = cross.reshape(len(references), b, -1) / np.sqrt(np.maximum(norms, 1e-30))[:, :, None]
     if references.coverage is None:
         return scores
+    assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
     return _over_region(scores, terms.energy.sum(1)[None], references.coverage @ terms.energy.T)
 
 
@@ -200,6 +201,7 @@ def best_origin_scores(terms: ParticleTerms, shifted: np.ndarray, references: Re
     norms = references.power @ terms.ctf2.T                             # (M, B)
     scale = 1.0 / np.sqrt(np.maximum(norms, 1e-30))
     if references.coverage is not None:
+        assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
         seen = references.coverage @ terms.energy.T
         scale = scale * np.sqrt(terms.energy.sum(1)[None] / np.maximum(seen, 1e-30))
     return _max_over_last(cross.reshape(len(references), b, -1), scale.astype(np.float32))
@@ -237,5 +239,6 @@ def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.
     scores = cross / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
     if coverage is None:
         return scores
+    assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
     seen = np.einsum("bp,bkp->bk", terms.energy, coverage)
     return np.swapaxes(_over_region(np.swapaxes(scores, 1, 2), terms.energy.sum(1)[:, None], seen), 1, 2)

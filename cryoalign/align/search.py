@@ -14,10 +14,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
-from cryoalign.align.scoring import (FrequencySet, ParticleTerms, ReferenceBlock,
-                                     best_origin_scores,
-                                     score_per_particle, shift_phases,
-                                     shifted_particles)
+from cryoalign.align.scoring import (
+    FrequencySet,
+    ParticleTerms,
+    ReferenceBlock,
+    best_origin_scores,
+    score_per_particle,
+    shift_phases,
+    shifted_particles,
+)
 from cryoalign.fourier.slicing import PaddedTransform, sample_rotated
 from cryoalign.geometry.rotations import mean_rotation
 
@@ -100,7 +105,7 @@ def score_kernel(name: str):
 def log_likelihood(scores: np.ndarray, likelihood_scale: float = 1.0) -> np.ndarray:
     """``beta s^2/2`` of scores ``s`` (clipped at 0): the Gaussian log-likelihood maximised
     over the unknown amplitude, ``beta`` the ``likelihood_scale``
-    (:mod:`cryoalign.refine.calibration`)."""
+    (:mod:`cryoalign.refinement.calibration`)."""
     return 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
 
 
@@ -125,9 +130,9 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
 
     ``prior = (mean rotations (B, 3, 3), kappa)`` ranks the candidates by the log-posterior
     ``beta s^2/2 - kappa (1 - cos theta)`` (``beta``: ``likelihood_scale``, the
-    log-likelihood's scale, :mod:`cryoalign.refine.calibration`), ``theta`` the angle from
-    the particle's prior mean: a von Mises-Fisher-like prior on SO(3), Gaussian of width ``1/sqrt(kappa)`` radians for
-    small angles. The scores returned stay the likelihood scores ``s``.
+    log-likelihood's scale, :mod:`cryoalign.refinement.calibration`), ``theta`` the angle
+    from the particle's prior mean: a von Mises-Fisher-like prior on SO(3), Gaussian of width
+    ``1/sqrt(kappa)`` radians for small angles. The scores returned stay the likelihood scores ``s``.
 
     ``posterior_mean`` (with ``keep == 1``) returns the posterior-mean pose over the searched
     candidates instead of the best one: weights ``exp(rank)`` (the log-posterior above, or
@@ -146,8 +151,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
         rot = rotations[sl].reshape(-1, 3, 3)
         refs = project_set(transform, rot, freqs).reshape(-1, k, p)
         seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points).reshape(-1, k, p)
-        part = ParticleTerms(*(None if a is None else a[sl]
-                               for a in (terms.data, terms.ctf2, terms.energy)))
+        part = ParticleTerms(terms.data[sl], terms.ctf2[sl],
+                             None if terms.energy is None else terms.energy[sl])
         centred = part.recentred(shift_phases(freqs, center_origins_px[sl]))
         blocks.append(score_per_particle(centred, phases, refs, seen))
     scores = np.concatenate(blocks)

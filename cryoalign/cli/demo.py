@@ -19,8 +19,6 @@ import argparse
 from pathlib import Path
 
 
-
-
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("cryoalign-demo"),
                         help="output folder (./cryoalign-demo)")
@@ -35,17 +33,17 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     import numpy as np
-    
+
     from cryoalign.cli.common import ProgressBars, save_figure
     from cryoalign.density.phantom import load_phantom
-    from cryoalign.io.mrc import write_map
-    from cryoalign.io.relion import read_particles, load_particle_images
-    from cryoalign.plotting.gallery import image_gallery
-    from cryoalign.simulate.dataset import write_spa_dataset
-    from cryoalign.simulate.particles2d import SPAConfig, clean_images
     from cryoalign.io.fsc_table import write_fsc_csv
+    from cryoalign.io.mrc import write_map
+    from cryoalign.io.relion import load_particle_images, read_particles
     from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.plotting.gallery import image_gallery
     from cryoalign.reconstruct.pipeline import reconstruct_particles
+    from cryoalign.runs.datasets import write_spa_dataset
+    from cryoalign.simulate.particles2d import SPAConfig, clean_images
     from cryoalign.validate.fsc import fsc
     volume, pixel = load_phantom()
     config = SPAConfig(n_particles=args.n, snr=args.snr, seed=args.seed)
@@ -89,18 +87,14 @@ def main(args: argparse.Namespace) -> int:
 
 def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -> list[str]:
     """Refine the demo particles from the 40-Å-filtered truth; print and save the errors."""
+    import shutil
+
     from cryoalign.cli.common import ProgressBars
     from cryoalign.fourier.filters import lowpass
-    from cryoalign.io.mrc import read_map, write_map
-    from cryoalign.io.relion import read_particles
+    from cryoalign.io.mrc import write_map
     from cryoalign.io.rundir import write_json
-    from cryoalign.refine.config import RefineConfig
-    from cryoalign.refine.driver import run_refinement
-    from cryoalign.refine.loop import gold_standard_resolution
-    from cryoalign.validate.fsc import fsc
-    from cryoalign.validate.poses import evaluate_poses
-
-    import shutil
+    from cryoalign.runs.evaluation import evaluate_run
+    from cryoalign.runs.refine_run import refine
 
     write_map(args.out / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
     run = args.out / "refine"
@@ -108,15 +102,12 @@ def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -
         print(f"  replacing the previous demo refinement in {run}")
         shutil.rmtree(run)
     bars = ProgressBars()
-    state = run_refinement(args.out / "particles.star", args.out / "start40.mrc", run,
-                           RefineConfig(max_iter=args.max_iter, seed=args.seed, threads=args.threads),
-                           progress=bars)
+    result = refine(args.out / "particles.star", args.out / "start40.mrc", run, max_iter=args.max_iter,
+                    seed=args.seed, threads=args.threads, progress=bars)
     bars.close()
-    summary = evaluate_poses(read_particles(run / "particles.star"), truth).summary()
-    summary["fsc_truth_0.5_angstrom"] = fsc(read_map(run / "map.mrc")[0], volume, pixel).resolution_angstrom(0.5)
-    summary["half_map_fsc_0.143_angstrom"] = gold_standard_resolution(state.history)
+    summary = evaluate_run(result, truth, volume).summary
     write_json(run / "evaluation.json", summary)
-    print(f"  refinement ({state.iteration} iterations): median angular error "
+    print(f"  refinement ({result.iterations} iterations): median angular error "
           f"{summary['median_angular_error_deg']:.2f}° (90th percentile "
           f"{summary['p90_angular_error_deg']:.2f}°), median origin error "
           f"{summary['median_shift_error_angstrom']:.2f} Å, FSC vs truth 0.5 at "

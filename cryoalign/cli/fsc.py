@@ -11,7 +11,6 @@ import argparse
 from pathlib import Path
 
 
-
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("map1", type=Path)
     parser.add_argument("map2", type=Path)

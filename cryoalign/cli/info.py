@@ -61,8 +61,8 @@ def mrc_summary(path: Path) -> dict:
                "voxel_size_angstrom": voxel, "origin_angstrom": origin,
                "space_group": int(h.ispg), "axis_order_mapc_mapr_maps": order,
                "extended_header_bytes": int(h.nsymbt),
-               "labels": [bytes(l).decode("ascii", "replace").rstrip("\x00 ")
-                          for l in h.label[:int(h.nlabl)]]}
+               "labels": [bytes(label).decode("ascii", "replace").rstrip("\x00 ")
+                          for label in h.label[:int(h.nlabl)]]}
         if int(h.ispg) == 0 and int(h.nz) > 1:
             out["layout"] = f"image stack of {int(h.nz)} images"
         elif int(h.ispg) == 0:

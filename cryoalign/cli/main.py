@@ -6,8 +6,7 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import (demo, evaluate, fsc, hand, info, reconstruct, refine, simulate,
-                           sta, workflow)
+from cryoalign.cli import demo, evaluate, fsc, hand, info, reconstruct, refine, simulate, sta, workflow
 
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "sta": sta,
             "evaluate": evaluate, "fsc": fsc, "hand": hand, "info": info, "workflow": workflow,

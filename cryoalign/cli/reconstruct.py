@@ -47,8 +47,7 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.io.mrc import atomic_target, read_map, write_map
     from cryoalign.io.relion import check_particle_files, load_particle_images, read_particles
     from cryoalign.plotting.fsc import fsc_figure
-    from cryoalign.reconstruct.pipeline import (ReconstructConfig, check_usable,
-                                                reconstruct_particles)
+    from cryoalign.reconstruct.pipeline import ReconstructConfig, check_usable, reconstruct_particles
     from cryoalign.validate.fsc import fsc
 
     particles = read_particles(args.particles)

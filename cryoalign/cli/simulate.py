@@ -20,7 +20,6 @@ from pathlib import Path
 from cryoalign.cli.common import add_density_args, number_pair
 
 
-
 def _common(p: argparse.ArgumentParser, n_default: int, shift_default: float) -> None:
     add_density_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -86,14 +85,16 @@ def _config(make, **settings):
         raise InputError(text) from err
 
 
-def main(args: argparse.Namespace) -> int:
+def dataset_from_args(args: argparse.Namespace) -> dict:
+    """Write the dataset the parsed ``simulate`` arguments ask for; return its record
+    (``simulation.json``'s contents)."""
     from cryoalign.cli.common import load_density
+    from cryoalign.io.errors import InputError
     from cryoalign.io.relion import read_poses
-    from cryoalign.simulate.dataset import write_spa_dataset, write_subtomo_dataset
+    from cryoalign.runs.datasets import write_spa_dataset, write_subtomo_dataset
     from cryoalign.simulate.particles2d import SPAConfig
     from cryoalign.simulate.subtomograms import SubtomoConfig
     from cryoalign.types import TiltGeometry
-    from cryoalign.io.errors import InputError
     if (args.out / "particles.star").exists() and not args.force:
         raise InputError(f"{args.out}: already holds a dataset (particles.star); expected a new "
                          "folder, or --force to replace it")
@@ -117,6 +118,12 @@ def main(args: argparse.Namespace) -> int:
                          max_shift_px=args.max_shift_px, tomograms=tilts, ctf_3d=args.ctf3d,
                          defocus_range_angstrom=args.defocus_range, seed=args.seed, **optics)
         record = write_subtomo_dataset(args.out, volume, pixel, config, source)
+    return record
+
+
+def main(args: argparse.Namespace) -> int:
+    record = dataset_from_args(args)
+    pixel = record["pixel_size_angstrom"]
     print(f"wrote {record['n_particles']} {args.kind} particles ({record['box_size']} px, "
           f"{pixel:g} Å/px, SNR {record['snr']}, seed {record['seed']}) to {args.out}/")
     return 0

@@ -3,7 +3,8 @@
 Example usage:
   cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta1 --diameter 150
   cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta_plain --plain-cc
-  cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta2 --tomograms tomo/tomograms.star
+  cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta2 \\
+      --tomograms tomo/tomograms.star
   cryoalign sta --particles p.star --reference start.mrc --out sta3 --tilt-range=-60,60 --tilt-axis 0
 
 Reads RELION 3.1 subtomogram STAR files: rlnImageName names one 3D MRC per particle,
@@ -17,15 +18,15 @@ Scoring is the constrained (wedge-aware) Fourier cross-correlation over the coef
 measured in both the particle and the rotated reference (the reference's coverage: its
 summed insertion weights, or --reference-weight for the starting map), each side
 normalised over that region (Förster et al. 2008, in the Fourier form of Xu, Beck & Alber
-2012); --plain-cc normalises over the whole of Fourier space instead, for comparison. The average divides the summed, back-rotated, weighted subtomograms by the
-summed back-rotated squared weights (Wiener-regularised from the half-map FSC). Options
+2012); --plain-cc normalises over the whole of Fourier space instead, for comparison. The
+average divides the summed, back-rotated, weighted subtomograms by the summed back-rotated
+squared weights (Wiener-regularised from the half-map FSC). Options
 and outputs are those of `cryoalign refine` (3D origins in particles.star).
 """
 
 from __future__ import annotations
 
 import argparse
-
 from pathlib import Path
 
 from cryoalign.cli import refine
@@ -33,8 +34,8 @@ from cryoalign.cli.common import number_pair
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    refine.add_args(parser)
-    parser.set_defaults(shift_range=2.0, finest_step=1.875, ctf=False, marginal_poses=1)
+    from cryoalign.refinement.config import RefineConfig
+    refine.add_args(parser, RefineConfig.for_subtomograms())
     parser.add_argument("--plain-cc", action="store_true",
                         help="normalise the reference over all of Fourier space (not wedge-aware)")
     wedges = parser.add_mutually_exclusive_group()
@@ -49,7 +50,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="tilt axis angle from y in the x-y plane with --tilt-range (0)")
 
 
-def _tilts(args: argparse.Namespace):
+def tilts_from_args(args: argparse.Namespace):
     """The wedges asked for on the command line (``None``: the rlnCtfImage volumes)."""
     from cryoalign.io.errors import InputError
     from cryoalign.io.tomograms import read_tomogram_table
@@ -65,7 +66,8 @@ def _tilts(args: argparse.Namespace):
 
 
 def main(args: argparse.Namespace) -> int:
-    return refine.run_from_args(args, "average", dimensionality=3, wedge_aware=not args.plain_cc,
-                                tilts=_tilts(args),
+    from cryoalign.runs.refine_run import sta
+    return refine.run_from_args(args, sta, "average", wedge_aware=not args.plain_cc,
+                                tilts=tilts_from_args(args),
                                 tilts_source=str(args.tomograms or "--tilt-range"),
-                                reference_weight_path=args.reference_weight)
+                                reference_weight=args.reference_weight)

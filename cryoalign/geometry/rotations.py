@@ -423,13 +423,14 @@ def align_rotation_sets(estimated, truth, allow_flip: bool = False
     if allow_flip:
         J = HANDEDNESS_FLIP
         candidates.append((True, J @ E @ J))
-    best = None
+    best: tuple[float, np.ndarray, bool, np.ndarray] | None = None
     for flipped, Ec in candidates:
         M = np.mean(np.matmul(np.swapaxes(Ec, -1, -2), T), axis=0)
         G = _project_to_so3(M)
         score = float(np.sum(G * M))  # tr(G^T M): larger = smaller residual
         if best is None or score > best[0]:
             best = (score, G, flipped, Ec)
+    assert best is not None                 # candidates is never empty
     _, G, flipped, Ec = best
     return G, bool(flipped), np.matmul(Ec, G)
 

@@ -18,8 +18,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rotations import (compose, euler_to_matrix, matrix_to_quaternion,
-                        quaternion_to_matrix, random_rotations, rotvec_to_matrix)
+from .rotations import (
+    compose,
+    euler_to_matrix,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    random_rotations,
+    rotvec_to_matrix,
+)
 
 __all__ = [
     "healpix_grid",
@@ -59,7 +65,7 @@ def healpix_grid(order: int) -> tuple[np.ndarray, float]:
     """
     order = _check_order(order)
     nside = 2 ** order
-    import healpy as hp                      # imported on use: ~1 s to import
+    import healpy as hp  # imported on use: ~1 s to import
     theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside), nest=True)
     n_psi = 6 * nside
     step = 360.0 / n_psi

@@ -7,7 +7,7 @@ import os
 import numpy as np
 
 from cryoalign.io.mrc import atomic_target
-from cryoalign.validate.fsc import FSCCurve
+from cryoalign.types import FSCCurve
 
 
 def write_fsc_csv(path: str | os.PathLike, curves: dict[str, FSCCurve]) -> None:
@@ -21,3 +21,22 @@ def write_fsc_csv(path: str | os.PathLike, curves: dict[str, FSCCurve]) -> None:
     with atomic_target(path) as tmp:
         np.savetxt(tmp, rows, delimiter=",", header=",".join(columns), comments="",
                    fmt=["%d"] + ["%.6g"] * (rows.shape[1] - 1))
+
+
+def read_fsc_csv(path: str | os.PathLike) -> dict[str, FSCCurve]:
+    """Read the curves of :func:`write_fsc_csv` (labels with ``_`` for spaces, as written:
+    ``"half maps"``); the pixel size is the Nyquist shell's resolution over 2."""
+    from cryoalign.errors import InputError
+    try:
+        with open(path) as f:
+            columns = f.readline().strip().split(",")
+        rows = np.atleast_2d(np.loadtxt(path, delimiter=",", skiprows=1))
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: not a readable FSC table ({err})") from err
+    if columns[:3] != ["shell", "frequency_per_angstrom", "resolution_angstrom"]:
+        raise InputError(f"{path}: header {columns[:3]}: expected shell, frequency_per_angstrom, "
+                         "resolution_angstrom")
+    frequency = rows[:, 1]
+    pixel = 0.5 / frequency[-1]
+    return {name[4:].replace("_", " "): FSCCurve(rows[:, i], frequency, pixel)
+            for i, name in enumerate(columns) if name.startswith("fsc_")}

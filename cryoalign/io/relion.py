@@ -220,7 +220,7 @@ class _Reader:
             _, rel = split_image_name(self.names[0])
         except ValueError:
             raise InputError.at(self.path, "column rlnImageName", "'N@path' with N >= 1 or a "
-                                "plain path", got=self.names[0], where=self.parts.where(0))
+                                "plain path", got=self.names[0], where=self.parts.where(0)) from None
         f = locate(self.root, rel)
         try:
             shape, voxel = header_info(f)
@@ -284,7 +284,7 @@ class _Reader:
                 index, _ = split_image_name(name)
             except ValueError:
                 raise InputError.at(self.path, "column rlnImageName", "'N@path' with N >= 1 "
-                                    "or a plain path", got=name, where=self.parts.where(r))
+                                    "or a plain path", got=name, where=self.parts.where(r)) from None
             if dimensionality == 3 and index is not None:
                 raise InputError.at(self.path, "column rlnImageName", "a plain path per 3D "
                                     "subtomogram (no 'N@')", got=name,

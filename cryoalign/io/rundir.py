@@ -153,27 +153,37 @@ class RunDirectory:
             f.write(line.rstrip("\n") + "\n")
 
 
-STATE_ARRAYS = ("rotations", "origins_px", "scores", "subsets", "references", "inv_sigma2",
-                "reference_coverage")
+def write_metrics(path: Path, seed: int, config: dict, history) -> None:
+    """Write ``metrics.json`` (atomically): the seed, the options and the per-iteration
+    history (:class:`~cryoalign.refinement.state.IterationRecord` s)."""
+    from cryoalign.refinement.state import history_to_json
+    write_json(path, {"seed": seed, "config": config, "iterations": history_to_json(tuple(history))})
+
+
+def read_metrics(path: Path) -> tuple[dict, tuple]:
+    """Read ``metrics.json``: (its seed and options, the history as
+    :class:`~cryoalign.refinement.state.IterationRecord` s)."""
+    from cryoalign.refinement.state import history_from_json
+    try:
+        metrics = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: not a readable metrics.json ({err})") from err
+    return ({k: v for k, v in metrics.items() if k != "iterations"},
+            history_from_json(metrics.get("iterations", []), str(path)))
 
 
 def save_state(path: Path, state) -> None:
-    """Write a :class:`~cryoalign.refine.loop.RefineState` as ``.npz`` (atomically)."""
+    """Write a :class:`~cryoalign.refinement.state.RefineState` as ``.npz`` (atomically)."""
     with atomic_target(path) as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, iteration=state.iteration, resolution_angstrom=state.resolution_angstrom,
-                     history_json=json.dumps(state.history, default=_jsonable),
-                     **{k: getattr(state, k) for k in STATE_ARRAYS})
+            np.savez(f, **state.to_arrays())
 
 
 def load_state(path: Path):
     """Read a state written by :func:`save_state`."""
-    from cryoalign.refine.loop import RefineState
+    from cryoalign.refinement.state import RefineState
     try:
         with np.load(path) as z:
-            return RefineState(iteration=int(z["iteration"]),
-                               resolution_angstrom=float(z["resolution_angstrom"]),
-                               history=json.loads(str(z["history_json"])),
-                               **{k: z[k] for k in STATE_ARRAYS})
+            return RefineState.from_arrays(z, str(path))
     except (OSError, KeyError, ValueError) as err:
         raise InputError(f"{path}: not a readable refinement checkpoint ({err})") from err

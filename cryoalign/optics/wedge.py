@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from cryoalign.optics.ctf import ctf_values
-from cryoalign.types import CTFParams, TiltGeometry
+from cryoalign.types import CTFParams, ParticleSet, TiltGeometry
 
 
 def _tilt_frame(frequencies: tuple[np.ndarray, np.ndarray, np.ndarray], tilt: TiltGeometry):
@@ -67,3 +67,16 @@ def ctf_3d(frequencies: tuple[np.ndarray, np.ndarray, np.ndarray], tilt: TiltGeo
     in_plane_u = u * np.cos(t) - w * np.sin(t)          # k . R_a(theta) x-hat
     values = ctf_values(in_plane_u / pixel_size_angstrom, v / pixel_size_angstrom, ctf)[0]
     return (values * wedge_mask(frequencies, tilt)).astype(np.float32)
+
+
+def fourier_weights(frequencies: tuple[np.ndarray, ...], particles: ParticleSet,
+                    tilts: list[TiltGeometry], with_ctf: bool) -> np.ndarray:
+    """Per-particle Fourier weights ``(N, *grid)``: wedge masks or tilt-sampled 3D CTFs."""
+    kz, ky, kx = frequencies                        # a 3D grid
+    grid = (kz, ky, kx)
+    if with_ctf:
+        return np.stack([ctf_3d(grid, tilt, particles.ctf.take(slice(i, i + 1)),
+                                particles.pixel_size_angstrom)
+                         for i, tilt in enumerate(tilts)])
+    masks = {tilt: wedge_mask(grid, tilt) for tilt in set(tilts)}
+    return np.stack([masks[tilt] for tilt in tilts])

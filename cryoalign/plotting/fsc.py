@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from matplotlib.figure import Figure
 
-from cryoalign.validate.fsc import FSCCurve
+from cryoalign.types import FSCCurve
 
 
 def fsc_figure(curves: dict[str, FSCCurve], title: str = "") -> Figure:

@@ -1,5 +1,5 @@
-"""Figures of 3D maps: central slices, projections, power spectrum, FSC of two maps,
-viewing directions on a sphere and the Fourier coverage of a set of orientations.
+"""Figures of 3D maps: central slices (also saved as a PNG), projections, power spectrum,
+FSC of two maps and viewing directions on a sphere.
 
 Arrays are ``[z, y, x]`` with the centre at ``D//2`` (the package's convention); images
 are drawn with y up (``origin="lower"``).
@@ -7,9 +7,12 @@ are drawn with y up (``origin="lower"``).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from matplotlib.figure import Figure
 
+from cryoalign.geometry.directions import viewing_directions
 from cryoalign.plotting.gallery import central_slices, image_gallery
 
 SLICE_NAMES = ("xy (z = D/2)", "xz (y = D/2)", "yz (x = D/2)")
@@ -34,6 +37,14 @@ def map_slices_figure(volume: np.ndarray, title: str = "") -> Figure:
     return fig
 
 
+def central_slices_png(volume: np.ndarray, path: str | os.PathLike, title: str = "") -> None:
+    """Save :func:`map_slices_figure` of a ``(D, D, D)`` map as a PNG at ``path`` (120 dpi),
+    atomically (a temporary file renamed into place)."""
+    from cryoalign.io.mrc import atomic_target
+    with atomic_target(path) as tmp:
+        map_slices_figure(volume, title).savefig(tmp, dpi=120, format="png", bbox_inches="tight")
+
+
 def projections_figure(volume: np.ndarray, euler_deg: np.ndarray | None = None,
                        n_columns: int = 4, title: str = "") -> Figure:
     """Projections of a map (:func:`cryoalign.fourier.slicing.project`) at RELION ZYZ
@@ -50,21 +61,12 @@ def projections_figure(volume: np.ndarray, euler_deg: np.ndarray | None = None,
     return image_gallery(images, titles, n_columns=min(n_columns, len(images)), suptitle=title)
 
 
-def power_spectrum(volume: np.ndarray) -> np.ndarray:
-    """Rotationally averaged power ``|F|^2`` per integer Fourier shell ``0 .. D//2`` of a
-    cubic map (2D or 3D), each rfft coefficient counted with its Hermitian multiplicity."""
-    from cryoalign.fourier.filters import shell_average
-    from cryoalign.fourier.frequencies import hermitian_weights
-    from cryoalign.fourier.transforms import rfft_centered
-    volume = np.asarray(volume, dtype=np.float64)
-    spectrum = rfft_centered(volume, volume.ndim)
-    return shell_average(np.abs(spectrum) ** 2, volume.shape, hermitian_weights(volume.shape))
-
-
 def power_spectrum_figure(maps: dict[str, np.ndarray], pixel_size_angstrom: float,
                           title: str = "") -> Figure:
-    """``log10`` rotationally averaged power spectra (:func:`power_spectrum`) of each
-    labelled map against spatial frequency (1/Å)."""
+    """``log10`` rotationally averaged power spectra
+    (:func:`cryoalign.fourier.spectra.power_spectrum`) of each labelled map against
+    spatial frequency (1/Å)."""
+    from cryoalign.fourier.spectra import power_spectrum
     fig = Figure(figsize=(6.0, 4.0))
     ax = fig.add_subplot(1, 1, 1)
     for label, volume in maps.items():
@@ -88,15 +90,10 @@ def map_fsc_figure(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: floa
     return fsc_figure({label: fsc(map1, map2, pixel_size_angstrom)}, title=title)
 
 
-def viewing_directions(rotations: np.ndarray) -> np.ndarray:
-    """``(N, 3)`` unit viewing directions ``(x, y, z)`` in map coordinates: the third rows
-    of the poses ``A`` (``(sin tilt cos rot, sin tilt sin rot, cos tilt)``)."""
-    return np.asarray(rotations)[:, 2, :]
-
-
 def orientation_sphere_figure(rotations: np.ndarray, title: str = "") -> Figure:
-    """Viewing directions (:func:`viewing_directions`) as points on the unit sphere, seen
-    from two opposite sides, over a wire-frame sphere."""
+    """Viewing directions (:func:`cryoalign.geometry.directions.viewing_directions`) of the
+    poses ``(N, 3, 3)`` as points on the unit sphere, seen from two opposite sides, over a
+    wire-frame sphere."""
     v = viewing_directions(rotations)
     fig = Figure(figsize=(8.0, 4.0))
     u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 25), np.linspace(0, np.pi, 13))
@@ -116,18 +113,3 @@ def orientation_sphere_figure(rotations: np.ndarray, title: str = "") -> Figure:
         ax.set_zlim(-1, 1)
     fig.suptitle(title or f"viewing directions of {len(v)} particles", fontsize=9)
     return fig
-
-
-def fourier_coverage(rotations: np.ndarray, box_size: int, r_max: float = 0.5) -> np.ndarray:
-    """Summed weights of unit-weight central sections at the poses ``rotations`` ``(N, 3, 3)``
-    on the unpadded Hermitian half grid ``(D, D, D//2 + 1)`` (zero frequency at ``D//2`` on
-    z and y), inserted as the reconstruction does (:mod:`cryoalign.reconstruct.backproject`);
-    the layout :func:`cryoalign.plotting.refine.coverage_figure` draws."""
-    from cryoalign.reconstruct.backproject import Accumulator, insert_spectra, slice_multiplicity
-    from cryoalign.fourier.slicing import central_section_points
-    acc = Accumulator.empty(box_size, pad=1)
-    rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
-    mult = np.broadcast_to(slice_multiplicity(box_size)[None], (len(rotations), box_size * (box_size // 2 + 1)))
-    insert_spectra(acc, rotations, central_section_points(box_size),
-                   np.zeros(mult.shape, np.complex64), mult, r_max)
-    return acc.summed()[1]

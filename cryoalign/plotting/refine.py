@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from cryoalign.geometry.directions import viewing_directions
+from cryoalign.refinement.state import IterationRecord
+
 
 def angular_distribution_figure(rotations: np.ndarray, title: str = "") -> Figure:
-    """Mollweide histogram of the viewing directions (third rows of the poses ``A``:
-    ``(sin tilt cos rot, sin tilt sin rot, cos tilt)``) in map coordinates."""
-    view = rotations[:, 2, :]
+    """Mollweide histogram of the viewing directions
+    (:func:`cryoalign.geometry.directions.viewing_directions`) of the poses ``(N, 3, 3)``."""
+    view = viewing_directions(rotations)
     lon = np.arctan2(view[:, 1], view[:, 0])                   # = rot
     lat = np.arcsin(np.clip(view[:, 2], -1, 1))                # = 90° - tilt
     fig = Figure(figsize=(7.0, 4.0))
@@ -27,24 +32,24 @@ def angular_distribution_figure(rotations: np.ndarray, title: str = "") -> Figur
     return fig
 
 
-def progress_figure(history: list[dict]) -> Figure:
+def progress_figure(history: Sequence[IterationRecord]) -> Figure:
     """Resolution and pose change (median, 90th percentile) against iteration."""
-    it = [h["iteration"] for h in history]
+    it = [h.iteration for h in history]
     fig = Figure(figsize=(7.0, 3.2))
     ax1 = fig.add_subplot(1, 2, 1)
-    ax1.plot(it, [h["resolution_angstrom"] for h in history], "o-")
+    ax1.plot(it, [h.resolution_angstrom for h in history], "o-")
     ax1.set_xlabel("iteration")
     ax1.set_ylabel("half-map FSC 0.143 (Å)")
     ax2 = fig.add_subplot(1, 2, 2)
     for key, label in (("median_angular_change_deg", "median"), ("p90_angular_change_deg", "90th pct")):
-        pts = [(h["iteration"], h[key]) for h in history if h.get(key) is not None]
+        pts = [(h.iteration, getattr(h, key)) for h in history if getattr(h, key) is not None]
         if pts:
             ax2.plot(*zip(*pts), "o-", label=label)
     ax2.set_xlabel("iteration")
     ax2.set_ylabel("pose change from previous (deg)")
     for ax in (ax1, ax2):
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    if any(h.get("median_angular_change_deg") is not None for h in history):
+    if any(h.median_angular_change_deg is not None for h in history):
         ax2.set_yscale("log")
         ax2.legend(fontsize=8)
     fig.tight_layout()

@@ -19,10 +19,9 @@ from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
-from cryoalign.reconstruct.backproject import (Accumulator, combine, insert_images,
-                                               reconstruct_map)
-from cryoalign.types import ParticleSet
-from cryoalign.validate.fsc import FSCCurve, fsc, ssnr_from_half_fsc
+from cryoalign.reconstruct.backproject import Accumulator, combine, insert_images, reconstruct_map
+from cryoalign.types import FSCCurve, ParticleSet, WeightedPoses
+from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
 
 ImageLoader = Callable[[np.ndarray], np.ndarray]
 
@@ -111,16 +110,6 @@ def check_usable(particles: ParticleSet, seed: int, apply_ctf: bool,
         return half_subsets(particles, seed)
     except InputError as err:
         raise InputError(f"{prefix}{err}") from None
-
-
-@dataclass(frozen=True)
-class WeightedPoses:
-    """``M`` candidate poses per particle with weights summing to 1: rotations
-    ``(N, M, 3, 3)``, RELION origins ``(N, M, 2)`` in pixels, weights ``(N, M)``."""
-
-    rotations: np.ndarray
-    origins_px: np.ndarray
-    weights: np.ndarray
 
 
 def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices: np.ndarray,

@@ -13,6 +13,11 @@ import html
 import json
 import os
 from pathlib import Path
+from typing import Sequence
+
+from cryoalign.io.rundir import read_metrics
+from cryoalign.refinement.schedule import gold_standard_resolution
+from cryoalign.refinement.state import IterationRecord
 
 #: The figures of a run folder, in page order: ``(file, heading, caption)``.
 FIGURES = (
@@ -93,7 +98,7 @@ _COLUMNS = (("iteration", "iteration", 0), ("search", "search", None),
             ("estep_seconds", "E-step (s)", 3), ("mstep_seconds", "M-step (s)", 3))
 
 
-def _iteration_table(history: list[dict]) -> list[str]:
+def _iteration_table(history: Sequence[IterationRecord]) -> list[str]:
     if not history:
         return ["<p>No iteration has finished yet.</p>"]
     out = ["<table>", "<tr>" + "".join(f"<th>{_e(title)}</th>" for _, title, _ in _COLUMNS)
@@ -101,17 +106,16 @@ def _iteration_table(history: list[dict]) -> list[str]:
     for h in history:
         cells = []
         for key, _, digits in _COLUMNS:
-            v = h.get(key)
+            v = getattr(h, key)
             cells.append(_e(_fmt(v, digits) if digits else _fmt(v)))
-        total = sum(h.get(k) or 0.0 for k in ("estep_seconds", "mstep_seconds"))
-        out.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + f"<td>{total:.3g}</td></tr>")
+        out.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + f"<td>{h.seconds:.3g}</td></tr>")
     return out + ["</table>"]
 
 
-def _timings(history: list[dict]) -> list[str]:
-    e = sum(h.get("estep_seconds") or 0.0 for h in history)
-    m = sum(h.get("mstep_seconds") or 0.0 for h in history)
-    scores = sum(h.get("scores_evaluated") or 0.0 for h in history)
+def _timings(history: Sequence[IterationRecord]) -> list[str]:
+    e = sum(h.estep_seconds for h in history)
+    m = sum(h.mstep_seconds for h in history)
+    scores = sum(h.scores_evaluated for h in history)
     return [f"<p>E-step {e:.1f} s, M-step {m:.1f} s, together {e + m:.1f} s over "
             f"{len(history)} iteration(s); {scores:.3g} scores evaluated.</p>"]
 
@@ -122,9 +126,8 @@ def render_report(run_dir: str | os.PathLike) -> str:
     the folder lacks is named as missing instead."""
     folder = Path(run_dir)
     run = _read_json(folder / "run.json")
-    from cryoalign.refine.loop import gold_standard_resolution
-    metrics = _read_json(folder / "metrics.json")
-    history = metrics.get("iterations") or []
+    metrics, history = (read_metrics(folder / "metrics.json") if (folder / "metrics.json").exists()
+                        else ({}, ()))
     title = f"cryoalign run {folder.resolve().name}"
     summary = (f"{len(history)} iteration(s); gold-standard half-map FSC 0.143 at "
                f"{_fmt(gold_standard_resolution(history), 4)} Å" if history else "no iteration yet")
@@ -163,12 +166,3 @@ def write_report(run_dir: str | os.PathLike) -> Path:
     with atomic_target(path) as tmp:
         Path(tmp).write_text(text, encoding="utf-8")
     return path
-
-
-def central_slices_png(volume, path: str | os.PathLike, title: str = "") -> None:
-    """Save the central slices of a map (:func:`cryoalign.plotting.maps.map_slices_figure`)
-    as a PNG, atomically."""
-    from cryoalign.io.mrc import atomic_target
-    from cryoalign.plotting.maps import map_slices_figure
-    with atomic_target(path) as tmp:
-        map_slices_figure(volume, title).savefig(tmp, dpi=120, format="png", bbox_inches="tight")

@@ -19,7 +19,7 @@ from cryoalign.fourier.slicing import prepare_transform, rotated_spectra
 from cryoalign.fourier.transforms import irfft_centered, phase_shift, rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.noise import noise_sigma_for_snr
-from cryoalign.optics.wedge import ctf_3d, wedge_mask
+from cryoalign.optics.wedge import fourier_weights
 from cryoalign.simulate.poses import (
     check_dataset_size_and_snr,
     random_ctf,
@@ -68,17 +68,6 @@ def random_subtomo_set(config: SubtomoConfig, box_size: int, pixel_size_angstrom
                             extra={"rlnMicrographName": np.array(
                                 [f"tomo{t + 1}" for t in tomogram])})
     return particles, tomogram
-
-
-def fourier_weights(frequencies: tuple[np.ndarray, ...], particles: ParticleSet,
-                    tilts: list[TiltGeometry], with_ctf: bool) -> np.ndarray:
-    """Per-particle Fourier weights ``(N, *grid)``: wedge masks or tilt-sampled 3D CTFs."""
-    if with_ctf:
-        return np.stack([ctf_3d(frequencies, tilt, particles.ctf.take(slice(i, i + 1)),
-                                particles.pixel_size_angstrom)
-                         for i, tilt in enumerate(tilts)])
-    masks = {tilt: wedge_mask(frequencies, tilt) for tilt in set(tilts)}
-    return np.stack([masks[tilt] for tilt in tilts])
 
 
 def simulate_subtomograms(volume: np.ndarray, particles: ParticleSet, tilts: list[TiltGeometry],

@@ -8,34 +8,11 @@ Shells are integer ``round(|k| D)``, ``0 .. D//2`` (the one shell helper of
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from cryoalign.fourier.frequencies import hermitian_weights, rfft_frequencies, shell_index
 from cryoalign.fourier.transforms import rfft_centered
-
-
-@dataclass(frozen=True)
-class FSCCurve:
-    """FSC per shell: ``values[i]`` at ``frequency_per_angstrom[i]`` (shell ``i``)."""
-
-    values: np.ndarray
-    frequency_per_angstrom: np.ndarray
-    pixel_size_angstrom: float
-
-    def resolution_angstrom(self, threshold: float) -> float:
-        """Resolution (Å) where the FSC first drops below ``threshold`` (linear interpolation
-        between shells; Nyquist if it never does; ``inf`` if already below at shell 1)."""
-        v, f = self.values, self.frequency_per_angstrom
-        below = np.nonzero(v[1:] < threshold)[0]
-        if below.size == 0:
-            return 1.0 / f[-1]
-        i = below[0] + 1                          # first shell below, i >= 1
-        if i == 1:
-            return float("inf")
-        t = (v[i - 1] - threshold) / (v[i - 1] - v[i])
-        return float(1.0 / (f[i - 1] + t * (f[i] - f[i - 1])))
+from cryoalign.types import FSCCurve
 
 
 def fsc(map1: np.ndarray, map2: np.ndarray, pixel_size_angstrom: float,

@@ -15,6 +15,9 @@ simulation and continues its refinement from the last finished iteration.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
 import json
 import shutil
 import time
@@ -55,38 +58,69 @@ def prepare_inputs(workflow: Workflow, out: Path) -> tuple[Path, Path]:
     return truth, start
 
 
+def _parser(command: str) -> argparse.ArgumentParser:
+    """The argument parser of one sub-command (``simulate``, ``refine`` or ``sta``), as the
+    command line builds it; the workflow's options are written in its terms."""
+    from cryoalign.cli import refine, simulate, sta
+    module = {"simulate": simulate, "refine": refine, "sta": sta}[command]
+    parser = argparse.ArgumentParser(prog=f"cryoalign {command}", exit_on_error=False)
+    module.add_args(parser)
+    return parser
+
+
+def _parse(command: str, argv: list[str], workflow: Workflow, case: Case) -> argparse.Namespace:
+    """``argv`` parsed by the ``command``'s parser; a refused option is an
+    :class:`InputError` naming the case."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return _parser(command).parse_args(argv)
+    except (SystemExit, argparse.ArgumentError) as e:
+        lines = err.getvalue().strip().splitlines()
+        message = lines[-1] if lines else str(e)
+        raise InputError(f"{workflow.source}: case {case.case_id}: `cryoalign {command}` "
+                         f"rejects its options: {message}") from None
+
+
+def _simulate_argv(workflow: Workflow, case: Case, truth: Path, sim: Path) -> list[str]:
+    return [workflow.kind, "--map", str(truth), "--out", str(sim), *workflow.arguments(case, "simulate")]
+
+
+def _refine_argv(workflow: Workflow, case: Case, start: Path, sim: Path, run: Path) -> list[str]:
+    return ["--particles", str(sim / "particles.star"), "--reference", str(start), "--out", str(run),
+            *workflow.arguments(case, "refine")]
+
+
 def check_arguments(workflow: Workflow) -> None:
     """Parse every case's command lines with the commands' own parsers before any case
     runs; an unknown option or a bad value is an :class:`InputError` naming the case."""
-    import contextlib
-    import io
-
-    from cryoalign.cli.main import build_parser
-    parser = build_parser()
     for case in workflow.cases():
-        for argv in (["simulate", workflow.kind, "--map", "m.mrc", "--out", "o",
-                      *workflow.arguments(case, "simulate")],
-                     [workflow.refine_command, "--particles", "p.star", "--reference", "r.mrc",
-                      "--out", "o", *workflow.arguments(case, "refine")]):
-            err = io.StringIO()
-            try:
-                with contextlib.redirect_stderr(err):
-                    parser.parse_args(argv)
-            except SystemExit:
-                message = err.getvalue().strip().splitlines()[-1] if err.getvalue() else ""
-                raise InputError(f"{workflow.source}: case {case.case_id}: `cryoalign {argv[0]}` "
-                                 f"rejects its options: {message}") from None
+        _parse("simulate", _simulate_argv(workflow, case, Path("m.mrc"), Path("o")), workflow, case)
+        _parse(workflow.refine_command, _refine_argv(workflow, case, Path("r.mrc"), Path("o"), Path("o")),
+               workflow, case)
 
 
-def _cli(argv: list[str]) -> None:
-    from cryoalign.cli.main import main
-    rc = main(["--quiet", *argv])
-    if rc != 0:
-        raise RuntimeError(f"cryoalign {' '.join(argv)} exited with status {rc}")
+def _refine(workflow: Workflow, case: Case, start: Path, sim: Path, run: Path):
+    """The case's refinement (``cryoalign.refine`` or ``cryoalign.sta`` with its options),
+    continued if the run folder holds one."""
+    from cryoalign.cli.refine import config_from_args
+    from cryoalign.runs.refine_run import refine, sta
+    args = _parse(workflow.refine_command, _refine_argv(workflow, case, start, sim, run), workflow, case)
+    budget = None if args.memory_budget is None else args.memory_budget * 2 ** 30
+    options = dict(config=config_from_args(args), resume=(run / "run.json").exists(),
+                   memory_budget_bytes=budget, solvent_mask=args.solvent_mask)
+    if workflow.refine_command == "refine":
+        return refine(args.particles, args.reference, args.out, **options)
+    from cryoalign.cli.sta import tilts_from_args
+    return sta(args.particles, args.reference, args.out, wedge_aware=not args.plain_cc,
+               tilts=tilts_from_args(args), tilts_source=str(args.tomograms or "--tilt-range"),
+               reference_weight=args.reference_weight, **options)
 
 
 def run_case(workflow: Workflow, case: Case, out: Path, truth: Path, start: Path) -> dict:
     """Run one case to its ``case.json`` (or read it if the case already finished)."""
+    from cryoalign.cli.simulate import dataset_from_args
+    from cryoalign.runs.evaluation import evaluate_run, write_evaluation
     folder = out / "cases" / case.case_id
     done = folder / "case.json"
     if done.exists():
@@ -95,18 +129,13 @@ def run_case(workflow: Workflow, case: Case, out: Path, truth: Path, start: Path
     sim, run = folder / "sim", folder / "run"
     if not (sim / "simulation.json").exists():            # written last by the simulator
         shutil.rmtree(sim, ignore_errors=True)
-        _cli(["simulate", workflow.kind, "--map", str(truth), "--out", str(sim),
-              *workflow.arguments(case, "simulate")])
-    resume = ["--continue"] if (run / "run.json").exists() else []
-    _cli([workflow.refine_command, "--particles", str(sim / "particles.star"), "--reference",
-          str(start), "--out", str(run), *workflow.arguments(case, "refine"), *resume])
-    _cli(["evaluate", "--run", str(run), "--truth", str(sim / "particles.star"),
-          "--truth-map", str(truth)])
-    history = json.loads((run / "metrics.json").read_text())["iterations"]
-    record = {"case": case.case_id, **case.values,
-              **json.loads((run / "evaluation.json").read_text()),
-              "iterations": len(history),
-              "refine_seconds": sum(h["estep_seconds"] + h["mstep_seconds"] for h in history),
+        dataset_from_args(_parse("simulate", _simulate_argv(workflow, case, truth, sim), workflow, case))
+    result = _refine(workflow, case, start, sim, run)
+    evaluation = evaluate_run(result, sim / "particles.star", truth)
+    write_evaluation(run, evaluation)
+    record = {"case": case.case_id, **case.values, **evaluation.summary,
+              "iterations": result.iterations,
+              "refine_seconds": sum(h.seconds for h in result.history),
               "case_wall_seconds_this_session": time.perf_counter() - t0}
     write_json(done, record)
     return record

@@ -1,11 +1,9 @@
 """The E-step of one half set: coarse-to-fine pose search for every particle, chunk by chunk.
 
-A :class:`SearchPlan` says what one iteration does: an optional exhaustive pass over the
-HEALPix grid at a capped radius (keeping ``top_k`` candidates), then local passes whose
-angular step halves down to the finest step, each with a ball of half-width 1.8 steps
-(27 rotations: the previous pass's covering radius) and a 3 x 3 origin grid whose step
-halves with it. Every pass uses the Fourier coefficients inside the current resolution
-radius (frequency marching).
+What is searched comes from the iteration's :class:`~cryoalign.refinement.plan.SearchPlan`:
+:func:`prepare_search` makes what every chunk shares (the global grid's projections, the
+turned local lattices), :func:`search_chunk` searches one chunk (a pure function, so
+chunks can run anywhere), :func:`merge_chunks` joins them.
 """
 
 from __future__ import annotations
@@ -16,95 +14,26 @@ from typing import Callable
 import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
-from cryoalign.align.scoring import (FrequencySet, ParticleTerms, frequency_set, particle_terms,
-                                     reference_block)
-from cryoalign.align.search import (PoseEstimate, global_search, local_search, log_likelihood,
-                                    project_set, shift_grid)
+from cryoalign.align.scoring import (
+    FrequencySet,
+    ParticleTerms,
+    frequency_set,
+    particle_terms,
+    reference_block,
+)
+from cryoalign.align.search import (
+    PoseEstimate,
+    global_search,
+    local_search,
+    log_likelihood,
+    project_set,
+    shift_grid,
+)
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.geometry.rotations import euler_to_matrix, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
-from cryoalign.reconstruct.pipeline import WeightedPoses
-
-
-@dataclass(frozen=True)
-class LocalPass:
-    """One local pass: angular step (deg), ball half-width (deg), origin step (px) and
-    origin search radius (px)."""
-
-    step_deg: float
-    half_width_deg: float
-    shift_step_px: float
-    shift_radius_px: float
-
-
-@dataclass(frozen=True)
-class SearchPlan:
-    """What one iteration's E-step does (see the module docstring)."""
-
-    radius_shells: float
-    global_order: int | None
-    global_radius_shells: float
-    global_max_shift_px: float
-    global_shift_step_px: float
-    top_k: int
-    local_passes: tuple[LocalPass, ...]
-    prior_width_deg: float = 0.0
-    posterior_mean: bool = False
-
-    def describe(self) -> str:
-        """One line for the log."""
-        g = (f"global HEALPix order {self.global_order} (r {self.global_radius_shells:.0f}, "
-             f"top {self.top_k}) + " if self.global_order is not None else "")
-        steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
-        prior = f", prior width {self.prior_width_deg:g} deg" if self.prior_width_deg > 0 else ""
-        mean = ", posterior-mean poses" if self.posterior_mean else ""
-        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}"
-
-
-def healpix_order(step_deg: float) -> int:
-    """The HEALPix order of RELION's grid for an angular step: ``60°/2^order <= step_deg``
-    (0 to 6)."""
-    return int(np.clip(np.ceil(np.log2(60.0 / step_deg) - 1e-9), 0, 6))
-
-
-def plan_iteration(global_search_now: bool, resolution_angstrom: float, box_size: int,
-                   pixel_size_angstrom: float, global_step_deg: float, finest_step_deg: float,
-                   max_shift_px: float, shift_step_px: float, top_k: int,
-                   margin_shells: int, diameter_angstrom: float,
-                   prior_width_deg: float = 0.0, posterior_mean: bool = False) -> SearchPlan:
-    """The search of an iteration from the current resolution (frequency marching).
-
-    The scoring radius is the resolution's shell plus ``margin_shells``, at most Nyquist
-    (``D/2`` shells: RELION's full ``current_size``; the Nyquist planes themselves are left
-    out, :func:`~cryoalign.align.scoring.frequency_set`). The global pass runs on RELION's
-    HEALPix grid for ``global_step_deg`` at the radius that step can use (RELION's
-    coarse-size rule, resolution = ``step/360 * pi * diameter / 1.2``), at least 8 shells. Local-only iterations rank
-    their candidates with a prior of ``prior_width_deg`` around the previous pose (0: none).
-    ``posterior_mean`` makes the last pass return the posterior-mean pose
-    (:func:`~cryoalign.align.search.local_search`) over a ball of 4 steps and 3 origin steps,
-    which holds the posterior's tails that the 1.8-step ball would cut off.
-    """
-    nyquist = box_size // 2
-    radius = float(min(nyquist, box_size * pixel_size_angstrom / resolution_angstrom + margin_shells))
-    order = healpix_order(global_step_deg)
-    step = 60.0 / 2 ** order
-    coarse_res = step / 360.0 * np.pi * diameter_angstrom / 1.2
-    global_radius = float(np.clip(box_size * pixel_size_angstrom / coarse_res, 8, radius))
-    passes = []
-    s = step / 2 if global_search_now else min(step / 2, 4 * finest_step_deg)
-    shift = shift_step_px / 2
-    if not global_search_now:                 # local-only iterations re-open the origin search
-        passes.append(LocalPass(s, 1.8 * s, shift, 3 * shift))
-        s, shift = s / 2, shift / 2
-    while s >= finest_step_deg * 0.99:
-        passes.append(LocalPass(s, 1.8 * s, shift, 1.5 * shift))
-        s, shift = s / 2, max(shift / 2, 0.05)
-    if posterior_mean:
-        last = passes[-1]
-        passes[-1] = LocalPass(last.step_deg, 4 * last.step_deg, last.shift_step_px, 3 * last.shift_step_px)
-    return SearchPlan(radius, order if global_search_now else None, global_radius, max_shift_px,
-                      shift_step_px, top_k, tuple(passes),
-                      0.0 if global_search_now else prior_width_deg, posterior_mean)
+from cryoalign.refinement.plan import SearchPlan
+from cryoalign.types import WeightedPoses
 
 
 @dataclass
@@ -162,7 +91,7 @@ class SearchSetup:
 
     A chunk's poses are a pure function of this setup and the chunk's data: the random
     draws are made once, before any chunk, so the poses do not depend on which worker
-    searches which chunk or on the number of workers (:mod:`cryoalign.refine.backend`)."""
+    searches which chunk or on the number of workers (:mod:`cryoalign.refinement.backend`)."""
 
     ndim: int
     transform: PaddedTransform
@@ -197,7 +126,7 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
     """The shared part of one half's E-step (see :class:`SearchSetup`): the global grid's
     reference projections and one random lattice perturbation per local pass from ``rng``
     (the only random draws of the E-step). Its ``likelihood_scale`` is 1; the loop sets the
-    measured one (:mod:`cryoalign.refine.calibration`)."""
+    measured one (:mod:`cryoalign.refinement.calibration`)."""
     freqs = frequency_set(box_size, plan.radius_shells, ndim)
     grid = None
     if plan.global_order is not None:
@@ -208,7 +137,8 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
                 shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
     elif not local_only_ok:
         raise ValueError("a local-only search needs previous poses")
-    offsets = tuple((perturbation(rng, 0.5 * p.step_deg) @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
+    offsets = tuple((perturbation(rng, 0.5 * p.step_deg)
+                     @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
                      shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes)
     return SearchSetup(ndim, transform, plan, freqs, grid, offsets, inv_sigma2, marginal_poses,
                        coverage, kernel)
@@ -259,12 +189,13 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
                            prior=prior, posterior_mean=last and plan.posterior_mean,
                            likelihood_scale=setup.likelihood_scale)
         if keep > 1:
+            assert candidates is not None            # keep > 1 only with marginal_poses > 1
             candidates.rotations[:] = est.rotations
             candidates.origins_px[:] = est.origins_px
             candidates.weights[:] = posterior_weights(est.scores, setup.likelihood_scale)
             est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
         rot, org, score = est.rotations, est.origins_px, est.scores
-    if marginal_poses > 1 and (not remaining or plan.posterior_mean):   # one pose per particle
+    if candidates is not None and (not remaining or plan.posterior_mean):   # one pose per particle
         candidates.rotations[:] = rot[:, None]
         candidates.origins_px[:] = org[:, None]
         candidates.weights[:] = np.eye(marginal_poses)[0]
@@ -286,17 +217,19 @@ def merge_chunks(results: list[ChunkResult], ndim: int, marginal_poses: int = 1)
     """One half's :class:`HalfResult` from its chunks' results, in chunk order."""
     n = sum(len(r.scores) for r in results)
     out = HalfResult(np.empty((n, 3, 3)), np.empty((n, ndim)), np.empty(n))
+    joined = None
     if marginal_poses > 1:
-        out.candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
-                                       np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
+        joined = out.candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
+                                                np.empty((n, marginal_poses, ndim)),
+                                                np.empty((n, marginal_poses)))
     start = 0
     for r in results:
         sl = slice(start, start + len(r.scores))
         out.rotations[sl], out.origins_px[sl], out.scores[sl] = r.rotations, r.origins_px, r.scores
-        if marginal_poses > 1:
-            out.candidates.rotations[sl] = r.candidates.rotations
-            out.candidates.origins_px[sl] = r.candidates.origins_px
-            out.candidates.weights[sl] = r.candidates.weights
+        if joined is not None and r.candidates is not None:
+            joined.rotations[sl] = r.candidates.rotations
+            joined.origins_px[sl] = r.candidates.origins_px
+            joined.weights[sl] = r.candidates.weights
         out.scores_evaluated += r.scores_evaluated
         out.gemm_flop += r.gemm_flop
         start = sl.stop
@@ -321,7 +254,7 @@ def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_siz
     the rotated reference are measured.
 
     In process, chunk after chunk: :func:`prepare_search` once, then :func:`search_chunk`
-    per chunk (:mod:`cryoalign.refine.backend` spreads the chunks over workers)."""
+    per chunk (:mod:`cryoalign.refinement.backend` spreads the chunks over workers)."""
     setup = prepare_search(ndim, box_size, transform, plan, inv_sigma2, rng, marginal_poses,
                            coverage, local_only_ok=previous is not None)
     results = []

@@ -6,7 +6,7 @@ holds, whatever the number of particles (they are streamed from memory-mapped st
 - fixed: the interpreter with its libraries (``RUNTIME_BYTES``, measured), both halves'
   references and search setups (padded transforms, global grid projections), and the
   larger of the M-step's accumulators and map reconstruction (subtomograms are inserted
-  in blocks of at most :data:`cryoalign.refine.models.INSERT_BYTES`) and the E-step's
+  in blocks of at most :data:`cryoalign.refinement.particle_data.INSERT_BYTES`) and the E-step's
   transform preparation;
 - per particle of an E-step chunk: its image or volume, spectrum and Fourier weights, its
   score factors (one copy per kept global candidate), and the larger of the global pass
@@ -23,9 +23,9 @@ import numpy as np
 
 from cryoalign.align.search import LOCAL_BLOCK_COEFFICIENTS, shift_grid
 from cryoalign.errors import InputError
-from cryoalign.refine.config import RefineConfig
-from cryoalign.refine.estep import plan_iteration
-from cryoalign.refine.models import INSERT_BYTES
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.particle_data import INSERT_BYTES
+from cryoalign.refinement.plan import plan_iteration
 
 #: Resident size of the interpreter with numpy, scipy, numba (its compiled kernels loaded),
 #: mrcfile and matplotlib, and the particles' table read (measured: 212-233 MiB at 64 px).
@@ -51,14 +51,12 @@ def _coefficients(radius: float, ndim: int) -> float:
 def _global_grid(config: RefineConfig, box_size: int, pixel_size_angstrom: float,
                  ndim: int) -> tuple[int, int, float]:
     """(orientations, origins, coefficients) of the largest global pass: the plan of a
-    global iteration at Nyquist (:func:`cryoalign.refine.estep.plan_iteration`)."""
+    global iteration at Nyquist (:func:`cryoalign.refinement.plan.plan_iteration`)."""
     if config.global_iterations == 0:
         return 0, 0, 0.0
-    plan = plan_iteration(True, 2 * pixel_size_angstrom, box_size, pixel_size_angstrom,
-                          config.global_step_deg, config.finest_step_deg, config.max_shift_px,
-                          config.shift_step_px, config.top_k, config.resolution_margin_shells,
-                          config.diameter_angstrom)
+    plan = plan_iteration(config, True, 2 * pixel_size_angstrom, box_size, pixel_size_angstrom)
     origins = len(shift_grid(config.max_shift_px, config.shift_step_px, ndim))
+    assert plan.global_order is not None                   # a global plan has a grid
     return (72 * 8 ** plan.global_order, origins,          # HEALPix: 12 x 6 x 8^order
             _coefficients(plan.global_radius_shells, ndim))
 

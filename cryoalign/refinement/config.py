@@ -1,4 +1,6 @@
-"""Options of a refinement run, with defaults that work on ordinary data."""
+"""Options of a refinement run, with defaults that work on ordinary data: single particles
+(:class:`RefineConfig`'s own defaults) and subtomograms (:data:`SUBTOMOGRAM_DEFAULTS`,
+:meth:`RefineConfig.for_subtomograms`)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,6 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cryoalign.errors import InputError
-
 
 _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
@@ -26,7 +27,7 @@ class RefineConfig:
     subtomograms' soft sphere and the angular-step rule. ``image_mask_diameter_angstrom``:
     the disc that windows the images before scoring (``None``: the box's inscribed disc, which
     keeps the signal the CTF spreads beyond the particle;
-    :func:`cryoalign.refine.models.image_window`). ``initial_lowpass_angstrom``: the
+    :func:`cryoalign.refinement.particle_data.image_window`). ``initial_lowpass_angstrom``: the
     reference is low-passed here before the first iteration and it is the first
     resolution estimate. ``global_step_deg``: step of the exhaustive orientation grid
     (RELION HEALPix, 60°/2^k). ``finest_step_deg``: local searches halve the step down to
@@ -37,7 +38,7 @@ class RefineConfig:
     ``max_global_iterations`` in all, while more than ``global_settled_fraction`` of the
     particles moved by more than two global steps in the last iteration (at low SNR the
     global assignment needs several rounds of better references to settle;
-    :func:`cryoalign.refine.loop.global_search_next`). ``top_k``: candidates kept from
+    :func:`cryoalign.refinement.schedule.global_search_next`). ``top_k``: candidates kept from
     the global search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg`` (or ``finest_step_deg``, if larger), after a local-only iteration;
@@ -56,7 +57,7 @@ class RefineConfig:
     prior of this width around the previous pose (0: a flat prior over the search ball).
     ``noise_from_residuals``: after each iteration the noise per shell, which whitens the
     next scores, is re-estimated from the particles' residuals against the new references
-    at the new poses (:func:`cryoalign.refine.models.residual_whitening`, as RELION updates
+    at the new poses (:func:`cryoalign.refinement.particle_data.residual_whitening`, as RELION updates
     ``sigma2_noise``); False keeps the first estimate, the particles' mean power (which
     counts the signal as noise and so under-weights the low frequencies).
     ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
@@ -118,6 +119,18 @@ class RefineConfig:
             raise InputError(f"refine option {bad[0]}={getattr(self, bad[0])!r} is out of range: "
                              f"expected {_EXPECTED.get(bad[0], 'a positive value')}")
 
+    @classmethod
+    def for_subtomograms(cls, **changes) -> RefineConfig:
+        """The defaults for subtomograms (:data:`SUBTOMOGRAM_DEFAULTS`), with ``changes``."""
+        return cls(**{**SUBTOMOGRAM_DEFAULTS, **changes})
+
     def to_dict(self) -> dict:
         """Plain dict (JSON-serialisable)."""
         return asdict(self)
+
+
+#: Where subtomograms differ from the single-particle defaults (``cryoalign sta``'s since it
+#: was added; docs/refine.md): a +-2 px origin search, a 1.875 deg finest step, no 2D CTF
+#: (the Fourier weights carry the wedge and any 3D CTF), the best pose only in the M-step.
+SUBTOMOGRAM_DEFAULTS = {"max_shift_px": 2.0, "finest_step_deg": 1.875, "apply_ctf": False,
+                        "marginal_poses": 1}

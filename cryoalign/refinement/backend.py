@@ -1,9 +1,10 @@
 """Where a refinement's work runs: in this process, or on a dask.distributed cluster.
 
-Both backends have the same small interface, used by :func:`cryoalign.refine.loop.iterate`:
+Both backends meet one small interface, :class:`Backend`, used by
+:func:`cryoalign.refinement.iteration.iterate`:
 
 - ``share(obj)``: an object every task needs (the data model, one half's
-  :class:`~cryoalign.refine.estep.SearchSetup` with its reference) — sent once to every
+  :class:`~cryoalign.refinement.estep.SearchSetup` with its reference) — sent once to every
   worker (``client.scatter(broadcast=True)``), passed as it is in process;
 - ``map(fn, items, *shared)``: ``fn(item, *shared)`` for every item (E-step chunks:
   indices and the chunk's previous poses; M-step groups of particles), returning a handle;
@@ -13,7 +14,7 @@ Both backends have the same small interface, used by :func:`cryoalign.refine.loo
 
 What makes the result independent of the number of workers: tasks carry indices, never
 random state (the E-step's random lattice turns are drawn once per pass and half in
-:func:`~cryoalign.refine.estep.prepare_search` and shared); the E-step chunks are the
+:func:`~cryoalign.refinement.estep.prepare_search` and shared); the E-step chunks are the
 ``chunk_size`` chunks of the in-process loop; the M-step groups (``mstep_group``
 particles) and the reduction tree depend only on the data. So a run on 1 worker and on N
 workers does the same float operations in the same order (identical poses and maps).
@@ -24,7 +25,7 @@ existed); its maps differ from the grouped sums of a cluster only by float round
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -34,6 +35,32 @@ from cryoalign.reconstruct.backproject import Accumulator
 #: Environment of LocalCluster workers: one thread each for BLAS, OpenMP and numba
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "NUMBA_NUM_THREADS": "1"}
+
+
+class Backend(Protocol):
+    """Where the tasks of an iteration run (see the module docstring); a new backend
+    (e.g. a GPU queue or another scheduler) meets this interface."""
+
+    @property
+    def workers(self) -> int: ...
+
+    def describe(self) -> str: ...
+
+    def mstep_group_size(self, chunk_size: int) -> int | None: ...
+
+    def share(self, obj: Any) -> Any: ...
+
+    def forget(self, obj: Any) -> None: ...
+
+    def map(self, fn: Callable, items: Sequence, *shared: Any, progress: Callable[[int], None] | None = None,
+            sizes: Sequence[int] | None = None) -> list: ...
+
+    def results(self, handles: list, progress: Callable[[int], None] | None = None,
+                sizes: Sequence[int] | None = None) -> list: ...
+
+    def sum_accumulators(self, handles: list) -> Accumulator: ...
+
+    def close(self) -> None: ...
 
 
 def add_accumulators(a: Accumulator, b: Accumulator) -> Accumulator:
@@ -195,7 +222,7 @@ class DaskBackend:
         self.close()
 
 
-def make_backend(workers: int | None = None, scheduler: str | None = None):
+def make_backend(workers: int | None = None, scheduler: str | None = None) -> Backend | None:
     """The backend of ``--workers`` / ``--scheduler`` (neither: ``None``, in process as
     without a backend)."""
     if workers is not None and scheduler is not None:
@@ -211,7 +238,7 @@ def make_backend(workers: int | None = None, scheduler: str | None = None):
 
 def estep_task(item, model, setup):
     """One E-step chunk on a worker: ``item = (indices, previous poses or None)``."""
-    from cryoalign.refine.estep import search_chunk
+    from cryoalign.refinement.estep import search_chunk
     chunk, previous = item
     return search_chunk(setup, model.prepare(chunk), previous)
 

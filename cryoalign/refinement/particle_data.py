@@ -1,7 +1,7 @@
 """What differs between single particles and subtomograms in the one refinement loop.
 
-A data model prepares chunks of particles for scoring (spectra and weights), inserts them
-with poses for the M-step, and estimates the noise per shell. Single particles: 2D
+A kind of data (:class:`ParticleData`) prepares chunks of particles for scoring (spectra
+and weights) and inserts them with poses for the M-step. Single particles: 2D
 images masked by a soft disc, weighted by their CTFs, inserted as central sections.
 Subtomograms: 3D volumes masked by a soft sphere, weighted by their Fourier weights
 (binary wedge or tilt-sampled 3D CTF, from ``rlnCtfImage``), inserted as volumes. With
@@ -15,80 +15,39 @@ normalises it over the whole of Fourier space (the plain correlation, kept for c
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Protocol
 
 import numpy as np
 
-from cryoalign.fourier.filters import shell_average, soft_sphere_mask
-from cryoalign.fourier.frequencies import shell_index
-from cryoalign.fourier.slicing import PaddedTransform, extract_slices, rotated_spectra
+from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.reconstruct.backproject import Accumulator, insert_volumes
-from cryoalign.reconstruct.pipeline import ReconstructConfig, WeightedPoses, accumulate_images
-from cryoalign.refine.estep import PreparedChunk
-from cryoalign.types import ParticleSet
+from cryoalign.reconstruct.pipeline import ReconstructConfig, accumulate_images
+from cryoalign.refinement.estep import PreparedChunk
+from cryoalign.types import ParticleSet, WeightedPoses
 
 Loader = Callable[[np.ndarray], np.ndarray]
 
 
-def mean_power_whitening(model, chunk_size: int) -> np.ndarray:
-    """The first noise model: ``1/sigma^2`` per shell from the mean power of the measured
-    coefficients of the first ``model.noise_sample`` particles (at cryo-EM SNRs the
-    particles' power is mostly noise; :func:`residual_whitening` replaces it later)."""
-    indices = np.arange(min(model.noise_sample, len(model.particles)))
-    d = model.particles.box_size
-    shape = (d,) * model.ndim
-    power = np.zeros(shape[:-1] + (d // 2 + 1,))
-    count = np.zeros_like(power)
-    for start in range(0, len(indices), chunk_size):
-        chunk = model.prepare(indices[start:start + chunk_size])
-        measured = np.ones(chunk.spectra.shape) if chunk.weights is None else chunk.weights != 0
-        power += (np.abs(chunk.spectra) ** 2 * measured).sum(0)
-        count += measured.sum(0)
-    sigma2 = shell_average(power / np.maximum(count, 1), shape)
-    return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
+class ParticleData(Protocol):
+    """What the refinement needs of a kind of data (the one interface a new kind meets).
 
+    ``particles``: the metadata; ``ndim``: 2 (images) or 3 (subtomograms);
+    ``uses_coverage``: scores run over where the reference is measured (its coverage);
+    ``noise_sample``: particles that estimate the noise per shell. ``prepare(indices)``
+    gives a chunk's spectra and weights for scoring; ``accumulate(indices, poses,
+    config)`` inserts the particles at their weighted poses for the M-step."""
 
-def residual_whitening(model, indices: np.ndarray, transform: PaddedTransform,
-                       rotations: np.ndarray, origins_px: np.ndarray, chunk_size: int) -> np.ndarray:
-    """``1/sigma^2`` per shell from the particles' residuals against a reference at their poses.
+    particles: ParticleSet
+    ndim: int
+    uses_coverage: bool
+    noise_sample: int
 
-    For the particles ``indices`` (poses ``rotations`` ``(n, 3, 3)``, RELION origins
-    ``origins_px`` ``(n, ndim)``), with ``X`` the re-centred spectrum, ``c`` the data weight
-    (CTF, wedge) and ``Y`` the reference seen at the pose, the noise power of shell ``s``
-    is the residual after the least-squares scale ``a_s`` of the prediction::
+    def prepare(self, chunk: np.ndarray) -> PreparedChunk: ...
 
-        sigma^2_s = ( sum |X|^2 - (sum Re conj(X) c Y)^2 / sum |c Y|^2 ) / n_s
-
-    over the shell's ``n_s`` measured coefficients (RELION's ``sigma2_noise`` from the
-    difference between image and projection, with a per-shell scale so that a reference on
-    another scale, or Wiener-attenuated, is fitted rather than subtracted wrongly). Unlike
-    the mean power (:func:`mean_power_whitening`), it does not count the signal
-    as noise, which at low frequencies is most of the power.
-    """
-    d, ndim = model.particles.box_size, model.ndim
-    shells = shell_index((d,) * ndim)
-    n_shells = d // 2 + 1
-    keep = shells < n_shells
-    sums = np.zeros((4, n_shells))              # sum |X|^2, sum Re conj(X) cY, sum |cY|^2, count
-    section = extract_slices if ndim == 2 else rotated_spectra
-    for start in range(0, len(indices), chunk_size):
-        sl = slice(start, start + chunk_size)
-        chunk = model.prepare(indices[sl])
-        x = phase_shift(chunk.spectra, origins_px[sl])
-        y = section(transform, rotations[sl])
-        weights = np.ones(x.shape[1:], np.float32) if chunk.weights is None else chunk.weights
-        measured = np.broadcast_to(weights != 0, x.shape)
-        cy = weights * y
-        for row, values in enumerate((np.abs(x) ** 2, (np.conj(x) * cy).real, np.abs(cy) ** 2,
-                                      measured)):
-            per_grid = (values * measured).sum(0)
-            sums[row] += np.bincount(shells[keep], per_grid[keep], minlength=n_shells)
-    xx, xy, yy, count = sums
-    fitted = np.divide(xy ** 2, yy, out=np.zeros(n_shells), where=yy > 0)
-    sigma2 = np.maximum(xx - fitted, 0.0) / np.maximum(count, 1)
-    return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
+    def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
+                   ) -> Accumulator: ...
 
 
 def image_window(box_size: int, pixel_size_angstrom: float,
@@ -105,7 +64,7 @@ def image_window(box_size: int, pixel_size_angstrom: float,
     return soft_sphere_mask(box_size, 0.5 * diameter_px, 3.0, ndim=2)
 
 
-class SingleParticleModel:
+class SingleParticleData:
     """2D particle images with CTFs (see the module docstring)."""
 
     ndim = 2
@@ -134,7 +93,7 @@ class SingleParticleModel:
 INSERT_BYTES = 2 ** 28
 
 
-class SubtomogramModel:
+class SubtomogramData:
     """3D subtomograms with per-particle Fourier weights (see the module docstring).
 
     ``load_weights(indices)`` gives the weights on the rfft grid ``(n, D, D, D//2 + 1)``.

@@ -20,9 +20,9 @@ from cryoalign.fourier.frequencies import centered_frequencies
 from cryoalign.io.mrc import atomic_target, write_map, write_stack
 from cryoalign.io.relion import write_particles
 from cryoalign.io.tomograms import write_tomogram_table
+from cryoalign.optics.wedge import fourier_weights
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
-from cryoalign.simulate.subtomograms import (SubtomoConfig, fourier_weights,
-                                             random_subtomo_set, simulate_subtomograms)
+from cryoalign.simulate.subtomograms import SubtomoConfig, random_subtomo_set, simulate_subtomograms
 from cryoalign.types import ParticleSet
 
 SNR_DEFINITION = ("variance of the noise-free particle (CTF/wedge applied) over the whole box, "

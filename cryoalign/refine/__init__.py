@@ -1,1 +1,0 @@
-"""Single-particle refinement: configuration, E-step search, the gold-standard loop, the run driver."""

@@ -1,0 +1,316 @@
+"""One gold-standard projection-matching iteration, in its named steps.
+
+:func:`iterate` runs, for iteration ``state.iteration + 1``:
+
+1. :func:`e_step`: the pose search of each half against its own reference
+   (:mod:`cryoalign.refinement.estep`, planned by :mod:`cryoalign.refinement.plan`);
+2. :func:`m_step`: Fourier insertion of each half with its new poses (and CTFs), the raw
+   half maps and their masked FSC, whose 0.143 crossing is the new resolution;
+3. :func:`next_references`: the halves, Wiener-filtered by their FSC and masked, become
+   the next references; their coverage and the noise per shell are updated;
+
+and records the iteration (:class:`~cryoalign.refinement.state.IterationRecord`). The
+halves are split once (``rlnRandomSubset`` if present, else seeded) and never see each
+other's particles; only the FSC between them (and the noise spectrum) is shared. The
+final iteration (``final=True``, as RELION auto-refine's last one) still aligns each half
+against its own reference, with posterior-mean poses; its half-map FSC is the run's
+gold-standard resolution. When to search globally and when to stop:
+:mod:`cryoalign.refinement.schedule`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from cryoalign.align.coverage import (
+    coverage_from_centered_volume,
+    coverage_from_weights,
+    coverage_transform,
+)
+from cryoalign.errors import InputError
+from cryoalign.fourier.filters import lowpass, soft_sphere_mask
+from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
+from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
+from cryoalign.reconstruct.backproject import Accumulator, combine, reconstruct_map
+from cryoalign.reconstruct.masks import dynamic_mask
+from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets
+from cryoalign.refinement.backend import Backend, SerialBackend, estep_task, groups, mstep_task
+from cryoalign.refinement.calibration import likelihood_scale
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.estep import chunk_slices, merge_chunks, prepare_search
+from cryoalign.refinement.noise import mean_power_whitening, residual_noise
+from cryoalign.refinement.particle_data import ParticleData
+from cryoalign.refinement.plan import SearchPlan, healpix_order, plan_iteration
+from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
+from cryoalign.types import FSCCurve, ParticleSet, WeightedPoses
+from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
+
+ProgressFactory = Callable[[str, int], Callable[[int], None]]
+
+
+def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarray:
+    """The soft spherical mask of ``config.diameter_angstrom`` (3-px cosine edge)."""
+    return soft_sphere_mask(box_size, 0.5 * config.diameter_angstrom / pixel, 3.0)
+
+
+def initial_state(data: ParticleData, reference: np.ndarray, config: RefineConfig,
+                  reference_weight: np.ndarray | None = None) -> RefineState:
+    """Iteration 0: the low-passed, masked reference for both halves, the half split, the
+    noise model of ``data`` (:mod:`cryoalign.refinement.noise`).
+
+    ``reference_weight`` (full ``(D, D, D)`` box, zero frequency at ``D//2``) says where the
+    starting reference is measured (e.g. the missing wedge of an earlier average); with a
+    wedge-aware model it restricts the first iteration's scores to that region."""
+    particles = data.particles
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    if reference.shape != (d, d, d):
+        raise InputError(f"reference box {reference.shape}: expected the particles' {(d, d, d)}")
+    start = lowpass(reference, config.initial_lowpass_angstrom, pixel) * particle_mask(d, pixel, config)
+    n = len(particles)
+    rotations, origins = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, data.ndim))
+    check_start_poses(particles, config)
+    if config.global_iterations == 0:             # local refinement of the input poses
+        rotations = euler_to_matrix(particles.euler_deg)
+        origins = np.asarray(particles.origins_angstrom, dtype=np.float64) / pixel
+    return RefineState(iteration=0, rotations=rotations, origins_px=origins, scores=np.zeros(n),
+                       subsets=half_subsets(particles, config.seed),
+                       references=np.stack([start, start]).astype(np.float32),
+                       resolution_angstrom=config.initial_lowpass_angstrom,
+                       inv_sigma2=mean_power_whitening(data, config.chunk_size),
+                       reference_coverage=_start_coverage(data, reference_weight, config.pad))
+
+
+def check_start_poses(particles: ParticleSet, config: RefineConfig) -> None:
+    """Refuse ``global_iterations=0`` (a local refinement of the particles' own poses) for
+    particles that carry no poses (:class:`~cryoalign.errors.InputError`)."""
+    if config.global_iterations == 0 and not np.any(particles.euler_deg):
+        raise InputError("global_iterations=0 refines the particles' own poses locally, but "
+                         "their rlnAngleRot/Tilt/Psi are missing (all zero); use >= 1")
+
+
+def _start_coverage(data: ParticleData, reference_weight: np.ndarray | None, pad: int) -> np.ndarray:
+    if reference_weight is None or not data.uses_coverage:
+        return np.zeros(0, bool)
+    if reference_weight.shape != (data.particles.box_size,) * 3:
+        raise InputError(f"reference weight box {reference_weight.shape}: expected the "
+                         f"particles' {(data.particles.box_size,) * 3}")
+    return np.stack([coverage_from_centered_volume(reference_weight, pad)] * 2)
+
+
+def _coverage(state: RefineState, half: int, pad: int) -> PaddedTransform | None:
+    """Where half ``half``'s reference is measured (``None``: everywhere)."""
+    cov = state.reference_coverage
+    if not cov.size:
+        return None
+    return coverage_transform(cov[half - 1], pad)
+
+
+def with_poses(particles: ParticleSet, state: RefineState) -> ParticleSet:
+    """The particle set carrying the state's poses, origins (2D or 3D) and half assignment."""
+    return particles.replace(euler_deg=matrix_to_euler(state.rotations),
+                             origins_angstrom=state.origins_px * particles.pixel_size_angstrom,
+                             random_subset=state.subsets)
+
+
+@dataclass(frozen=True)
+class EStepResult:
+    """Every particle's new pose (arrays over all particles), each half's weighted
+    candidates for the M-step (``None``: the best pose only), each half's likelihood scale,
+    and the search's cost (scores evaluated, GEMM FLOPs)."""
+
+    rotations: np.ndarray
+    origins_px: np.ndarray
+    scores: np.ndarray
+    candidates: dict[int, WeightedPoses | None]
+    likelihood_scales: tuple[float, float]
+    scores_evaluated: float
+    gemm_flop: float
+
+
+def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineConfig,
+           plan: SearchPlan, backend: Backend, has_previous: bool,
+           progress: ProgressFactory | None = None) -> EStepResult:
+    """Search each half against its own reference, where that reference is measured.
+
+    Both halves' chunks are queued on ``backend`` before any is gathered. The random draws
+    (lattice turns, the likelihood-scale sample) are seeded by ``(seed, iteration, half)``,
+    so the poses do not depend on the backend or its number of workers. ``shared_data`` is
+    ``data`` as ``backend.share`` returned it."""
+    it = state.iteration + 1
+    d = data.particles.box_size
+    serial = isinstance(backend, SerialBackend)
+    rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
+    evaluated = flop = 0.0
+    candidates = {}
+    pending = []
+    transforms = [prepare_transform(r, config.pad) for r in state.references]
+    coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
+    scales = []
+    for h in (1, 2):
+        idx = np.nonzero(state.subsets == h)[0]
+        setup = prepare_search(data.ndim, d, transforms[h - 1],
+                               plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
+                               config.marginal_poses, coverages[h - 1],
+                               local_only_ok=has_previous,
+                               kernel=config.kernel)
+        sample = idx[:data.noise_sample]
+        scales.append(likelihood_scale(data, setup.transform, setup.freqs, state.inv_sigma2,
+                                       rotations[sample], sample,
+                                       np.random.default_rng([config.seed, it, h, 1]), setup.coverage))
+        setup = replace(setup, likelihood_scale=scales[-1])
+        slices = chunk_slices(len(idx), config.chunk_size)
+        items = [(idx[sl], None if plan.global_order is not None
+                  else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
+                 for sl in slices]
+        sizes = [len(idx[sl]) for sl in slices]
+        bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress and serial else None
+        pending.append((idx, setup, sizes,
+                        backend.map(estep_task, items, shared_data, backend.share(setup),
+                                    progress=bar, sizes=sizes)))
+    bar = (progress(f"iteration {it} E-step ({backend.describe()})", len(rotations))
+           if progress and not serial else None)
+    for h, (idx, setup, sizes, handles) in zip((1, 2), pending):
+        found = merge_chunks(backend.results(handles, bar, sizes), data.ndim, config.marginal_poses)
+        if not serial:
+            backend.forget(setup)
+        rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
+        evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
+        candidates[h] = found.candidates
+    return EStepResult(rotations, origins, scores, candidates, (scales[0], scales[1]), evaluated, flop)
+
+
+@dataclass(frozen=True)
+class MStepResult:
+    """Each half's accumulator, its raw (unfiltered, unmasked) map, and their FSC inside
+    the particle's sphere ``mask``."""
+
+    halves: tuple[Accumulator, Accumulator]
+    raw: tuple[np.ndarray, np.ndarray]
+    half_fsc: FSCCurve
+    mask: np.ndarray
+
+
+def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepResult,
+           config: RefineConfig, backend: Backend) -> MStepResult:
+    """Insert each half's particles at their new (weighted) poses, in groups that
+    ``backend`` sums in a fixed tree; reconstruct both halves and their masked FSC."""
+    d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
+    rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
+                              chunk_size=config.chunk_size)
+    group = backend.mstep_group_size(config.chunk_size)
+    partial = []
+    for h in (1, 2):
+        idx = np.nonzero(subsets == h)[0]
+        poses = found.candidates[h] or WeightedPoses(found.rotations[idx, None],
+                                                     found.origins_px[idx, None],
+                                                     np.ones((len(idx), 1)))
+        items = [(idx[sl], WeightedPoses(poses.rotations[sl], poses.origins_px[sl], poses.weights[sl]))
+                 for sl in groups(idx, group)]
+        partial.append(backend.map(mstep_task, items, shared_data, rconf))
+    halves = [backend.sum_accumulators(handles) for handles in partial]
+    mask = particle_mask(d, pixel, config)
+    raw = [reconstruct_map(a) for a in halves]
+    return MStepResult((halves[0], halves[1]), (raw[0], raw[1]), fsc(raw[0], raw[1], pixel, mask), mask)
+
+
+@dataclass(frozen=True)
+class NextReferences:
+    """The next iteration's half references ``(2, D, D, D)``, the maps this iteration
+    delivers, where each reference is measured, and the noise model."""
+
+    references: np.ndarray
+    maps: IterationMaps
+    coverage: np.ndarray
+    inv_sigma2: np.ndarray
+
+
+def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
+                    state: RefineState, config: RefineConfig,
+                    solvent_mask: np.ndarray | None = None) -> NextReferences:
+    """Each half Wiener-filtered by the half-map FSC and masked by the sphere, then (with
+    ``config.dynamic_mask`` or a ``solvent_mask``) by its own envelope or the user's mask;
+    the combined map; each half's coverage; the noise re-estimated at the new poses."""
+    pixel = data.particles.pixel_size_angstrom
+    halves, raw, mask = built.halves, built.raw, built.mask
+    half_ssnr = ssnr_from_half_fsc(built.half_fsc.values, full_map=False)
+    filtered = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
+    both = combine(*halves)
+    full = reconstruct_map(both, ssnr_from_half_fsc(built.half_fsc.values)) * mask
+    refs, solvent = filtered, None
+    if solvent_mask is not None or config.dynamic_mask:
+        # each half masked by its own map's envelope (the halves stay apart), or by the user's
+        masks = np.stack([(dynamic_mask(r, pixel) if solvent_mask is None else solvent_mask) * mask
+                          for r in filtered])
+        solvent = masks.max(axis=0)
+        # a masked reference holds the noise of the mask's volume only: its Wiener filter
+        # takes the SNR from the FSC inside the mask (shared by both halves, as the FSC is)
+        inside = fsc(raw[0], raw[1], pixel, solvent).values
+        refs = np.stack([reconstruct_map(a, ssnr_from_half_fsc(inside, full_map=False)) * m
+                         for a, m in zip(halves, masks)]).astype(np.float32)
+    coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
+                if data.uses_coverage else np.zeros(0, bool))
+    inv_sigma2 = (residual_noise(data, state.subsets, refs, found.rotations, found.origins_px, config)
+                  if config.noise_from_residuals else state.inv_sigma2)
+    maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both.summed()[1], solvent)
+    return NextReferences(refs, maps, coverage, inv_sigma2)
+
+
+def iteration_record(state: RefineState, found: EStepResult, plan: SearchPlan, config: RefineConfig,
+                     resolution: float, global_now: bool, has_previous: bool, final: bool,
+                     estep_seconds: float, mstep_seconds: float) -> IterationRecord:
+    """The history entry of iteration ``state.iteration + 1`` (``state``: the one before)."""
+    change = (geodesic_distance_deg(found.rotations, state.rotations) if has_previous
+              else np.full(len(found.rotations), np.nan))
+    far = 2.0 * 60.0 / 2 ** healpix_order(config.global_step_deg)   # two global steps (deg)
+    shift_change = np.linalg.norm(found.origins_px - state.origins_px, axis=1)
+    return IterationRecord(
+        iteration=state.iteration + 1, resolution_angstrom=resolution, final_iteration=final,
+        search=plan.describe() + ("; final iteration" if final else ""),
+        global_search=global_now, radius_shells=plan.radius_shells,
+        far_move_fraction=float(np.mean(change > far)) if has_previous else None,
+        median_angular_change_deg=float(np.nanmedian(change)) if has_previous else None,
+        p90_angular_change_deg=float(np.nanpercentile(change, 90)) if has_previous else None,
+        median_shift_change_px=float(np.median(shift_change)) if has_previous else None,
+        mean_score=float(np.mean(found.scores)), likelihood_scale=found.likelihood_scales,
+        estep_seconds=estep_seconds, mstep_seconds=mstep_seconds,
+        scores_evaluated=found.scores_evaluated, estep_flop=found.gemm_flop)
+
+
+def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global_now: bool,
+            progress: ProgressFactory | None = None, backend: Backend | None = None,
+            solvent_mask: np.ndarray | None = None,
+            final: bool = False) -> tuple[RefineState, IterationMaps]:
+    """Run iteration ``state.iteration + 1`` on ``data``; return the new state and its maps.
+
+    ``global_now``: start with the exhaustive search
+    (:func:`~cryoalign.refinement.schedule.global_search_next`). ``backend``
+    (:mod:`cryoalign.refinement.backend`; ``None``: in process) runs the E-step chunks and
+    the M-step insertions. ``solvent_mask`` ``(D, D, D)`` in [0, 1] masks both next
+    references in place of ``config.dynamic_mask``. ``final`` makes it the run's final
+    iteration: each half is still searched against its own reference and reconstructed
+    from its own particles, and the last local pass returns posterior-mean poses."""
+    particles = data.particles
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    plan = plan_iteration(config, global_now, state.resolution_angstrom, d, pixel, posterior_mean=final)
+    t0 = time.perf_counter()
+    backend = SerialBackend() if backend is None else backend
+    has_previous = state.iteration + 1 > 1 or config.global_iterations == 0
+    shared_data = backend.share(data)
+    found = e_step(state, data, shared_data, config, plan, backend, has_previous, progress)
+    t1 = time.perf_counter()
+    built = m_step(data, shared_data, state.subsets, found, config, backend)
+    resolution = built.half_fsc.resolution_angstrom(0.143)
+    nxt = next_references(data, built, found, state, config, solvent_mask)
+    t2 = time.perf_counter()
+    record = iteration_record(state, found, plan, config, resolution, global_now, has_previous, final,
+                              t1 - t0, t2 - t1)
+    new = RefineState(iteration=state.iteration + 1, rotations=found.rotations,
+                      origins_px=found.origins_px, scores=found.scores, subsets=state.subsets,
+                      references=nxt.references, resolution_angstrom=resolution,
+                      inv_sigma2=nxt.inv_sigma2, reference_coverage=nxt.coverage,
+                      history=state.history + (record,))
+    return new, nxt.maps

@@ -1,0 +1,97 @@
+"""``cryoalign.evaluate_run``: a refinement compared with the truth it was simulated from.
+
+Angular errors are geodesic, after the best global rotation of the pose set (and, with
+``allow_flip``, a handedness flip) (:mod:`cryoalign.validate.poses`); the map's FSC
+against the true map, and for subtomograms within 30° cones about z (the beam) and x.
+:func:`write_evaluation` writes what ``cryoalign evaluate`` leaves in a run folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign.errors import InputError
+from cryoalign.io.fsc_table import write_fsc_csv
+from cryoalign.io.mrc import atomic_target, read_map
+from cryoalign.io.relion import read_particles
+from cryoalign.io.rundir import read_metrics, write_json
+from cryoalign.refinement.schedule import gold_standard_resolution
+from cryoalign.runs.refine_run import RefineResult
+from cryoalign.types import FSCCurve, ParticleSet
+from cryoalign.validate.fsc import fsc
+from cryoalign.validate.poses import PoseEvaluation, evaluate_poses
+
+PathLike = str | Path
+
+
+@dataclass(frozen=True)
+class RunEvaluation:
+    """Poses and map against the truth: the per-particle errors (``poses``), the map's FSC
+    against the true map (``None`` without one), the directional FSCs of subtomograms
+    (``{"z": ..., "x": ...}``) and ``summary``, the figures of ``evaluation.json``."""
+
+    poses: PoseEvaluation
+    summary: dict
+    fsc_truth: FSCCurve | None = None
+    cone_fsc: dict[str, FSCCurve] = field(default_factory=dict)
+
+
+def _run_outputs(run: RefineResult | PathLike) -> tuple[ParticleSet, np.ndarray, str, float | None]:
+    """(refined particles, map, the map's name, gold-standard resolution) of a result or a
+    run folder."""
+    if isinstance(run, RefineResult):
+        return run.particles, run.map, "the result's map", run.resolution_angstrom
+    folder = Path(run)
+    metrics = folder / "metrics.json"
+    resolution = gold_standard_resolution(read_metrics(metrics)[1]) if metrics.exists() else None
+    return (read_particles(folder / "particles.star"), read_map(folder / "map.mrc")[0],
+            str(folder / "map.mrc"), resolution)
+
+
+def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
+                 truth_map: np.ndarray | PathLike | None = None,
+                 allow_flip: bool = False) -> RunEvaluation:
+    """Compare a refinement (a :class:`~cryoalign.runs.refine_run.RefineResult` or a run
+    folder) with the true poses (a STAR path or a ParticleSet, the same particles in the
+    same order) and, if given, the true map (an MRC path or a ``(D, D, D)`` array)."""
+    estimated, refined, map_name, resolution = _run_outputs(run)
+    truth = truth if isinstance(truth, ParticleSet) else read_particles(truth)
+    poses = evaluate_poses(estimated, truth, allow_flip)
+    summary = poses.summary()
+    curve, cones = None, {}
+    if truth_map is not None:
+        true_map = read_map(truth_map)[0] if isinstance(truth_map, (str, Path)) else np.asarray(truth_map)
+        if true_map.shape != refined.shape:
+            raise InputError(f"{truth_map if isinstance(truth_map, (str, Path)) else 'truth map'}: box "
+                             f"{true_map.shape}: expected that of {map_name}, {refined.shape}")
+        pixel = estimated.pixel_size_angstrom
+        curve = fsc(refined, true_map, pixel)
+        summary["fsc_truth_0.5_angstrom"] = curve.resolution_angstrom(0.5)
+        if estimated.dimensionality == 3:       # anisotropy: along the beam (z) vs across (x)
+            for name, axis in (("z", (0, 0, 1)), ("x", (1, 0, 0))):
+                cones[name] = cone = fsc(refined, true_map, pixel, cone_axis=axis)
+                summary[f"fsc_truth_{name}_cone30_0.5_angstrom"] = cone.resolution_angstrom(0.5)
+                summary[f"fsc_truth_{name}_cone30_mean"] = float(np.mean(cone.values[1:]))
+    if resolution is not None:
+        summary["half_map_fsc_0.143_angstrom"] = resolution
+    return RunEvaluation(poses, summary, curve, cones)
+
+
+def write_evaluation(folder: PathLike, evaluation: RunEvaluation) -> None:
+    """Write ``evaluation.json``, ``angular_error.png`` and, with a true map,
+    ``fsc_truth.csv`` and ``fsc_truth.png`` into ``folder`` (each atomically)."""
+    from cryoalign.plotting.evaluation import angular_error_figure
+    from cryoalign.plotting.fsc import fsc_figure
+    folder = Path(folder)
+    figures = {"angular_error.png": angular_error_figure(evaluation.poses.angular_error_deg,
+                                                         evaluation.summary["median_angular_error_deg"])}
+    if evaluation.fsc_truth is not None:
+        write_fsc_csv(folder / "fsc_truth.csv", {"map vs truth": evaluation.fsc_truth})
+        figures["fsc_truth.png"] = fsc_figure({"map vs truth": evaluation.fsc_truth})
+    for name, figure in figures.items():
+        with atomic_target(folder / name) as tmp:
+            figure.savefig(tmp, dpi=150, format="png")
+    write_json(folder / "evaluation.json", evaluation.summary)

@@ -1,0 +1,380 @@
+"""``cryoalign.refine`` / ``cryoalign.sta``: a refinement from files or arrays, in memory or
+into a run folder.
+
+Inputs are checked before any heavy work. Without ``out`` the run stays in memory (a
+notebook's use): nothing is written, and the :class:`RefineResult` holds the maps, the
+refined particles, the FSC and the history. With ``out`` the run folder
+(:mod:`cryoalign.io.rundir`) is claimed, every iteration is checkpointed atomically with
+its maps, particles STAR (poses, origins, scores, ``rlnRandomSubset``), FSC,
+``metrics.json``, plots and report, and ``resume=True`` continues from the last finished
+iteration.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import sys
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign import __version__
+from cryoalign.errors import InputError
+from cryoalign.fourier.frequencies import rfft_frequencies
+from cryoalign.io.fsc_table import read_fsc_csv, write_fsc_csv
+from cryoalign.io.mrc import read_map, write_map
+from cryoalign.io.relion import (
+    check_particle_files,
+    load_fourier_weights,
+    load_particle_images,
+    read_particles,
+    write_particles,
+)
+from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_metrics
+from cryoalign.io.tomograms import particle_tilts
+from cryoalign.optics.wedge import fourier_weights
+from cryoalign.reconstruct.pipeline import check_usable
+from cryoalign.refinement.backend import Backend
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.iteration import ProgressFactory, check_start_poses, initial_state, with_poses
+from cryoalign.refinement.memory import chunk_size_for_budget
+from cryoalign.refinement.particle_data import ParticleData, SingleParticleData, SubtomogramData
+from cryoalign.refinement.schedule import gold_standard_resolution, run_iterations, status
+from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
+from cryoalign.types import FSCCurve, ParticleSet, TiltGeometry
+
+PathLike = str | Path
+Tilts = dict[str, TiltGeometry] | TiltGeometry
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """What a refinement delivers.
+
+    ``map`` ``(D, D, D)``: both halves combined, Wiener-filtered by their FSC and masked;
+    ``half_maps`` ``(2, D, D, D)``: each half filtered and masked (the next references);
+    ``half_fsc``: FSC of the raw half maps inside the particle's sphere; ``particles``:
+    the input particles with the refined poses, origins, half sets (``rlnRandomSubset``)
+    and scores (``rlnCryoalignScore``); ``history``: one record per iteration;
+    ``status``: ``"converged"`` or ``"max_iter"``; ``out``: the run folder (``None``: in
+    memory)."""
+
+    map: np.ndarray
+    half_maps: np.ndarray
+    half_fsc: FSCCurve
+    particles: ParticleSet
+    history: tuple[IterationRecord, ...]
+    status: str
+    config: RefineConfig
+    out: Path | None = None
+    solvent_mask: np.ndarray | None = None
+
+    @property
+    def resolution_angstrom(self) -> float | None:
+        """The gold-standard half-map FSC 0.143 resolution (Å) of the last iteration."""
+        return gold_standard_resolution(self.history)
+
+    @property
+    def pixel_size_angstrom(self) -> float:
+        return self.particles.pixel_size_angstrom
+
+    @property
+    def iterations(self) -> int:
+        return len(self.history)
+
+
+def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet:
+    """The particles with the state's poses and scores; their image names stay relative to
+    the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
+    posed = with_poses(particles, state)
+    return posed.replace(extra=dict(posed.extra, rlnCryoalignScore=state.scores))
+
+
+def particle_data(particles: ParticleSet, config: RefineConfig, wedge_aware: bool = True,
+                  tilts: list[TiltGeometry] | None = None, images: np.ndarray | None = None,
+                  weights: np.ndarray | None = None) -> ParticleData:
+    """The particles as the refinement sees them: 2D images with CTFs, or subtomograms with
+    their Fourier weights (``weights``, ``(N, D, D, D//2 + 1)`` on the rfft grid, else the
+    wedges of ``tilts``, one per particle, else the ``rlnCtfImage`` volumes). The images or
+    volumes come from ``images`` ``(N, D, D[, D])`` when given, else from the files the
+    STAR names (:mod:`cryoalign.refinement.particle_data`)."""
+    load = ((lambda idx: load_particle_images(particles, idx)) if images is None
+            else (lambda idx: images[idx]))
+    if particles.dimensionality == 3:
+        if weights is not None:
+            load_weights = lambda idx: weights[idx]                        # noqa: E731
+        elif tilts is not None:
+            grid = rfft_frequencies((particles.box_size,) * 3)
+            load_weights = lambda idx: fourier_weights(grid, particles,    # noqa: E731
+                                                       [tilts[i] for i in idx], with_ctf=False)
+        elif particles.ctf_image_names is None:
+            raise InputError(f"{particles.root}: column rlnCtfImage: expected each subtomogram's "
+                             "Fourier weight (missing wedge) volume, or a tilt range "
+                             "(--tilt-range or --tomograms)")
+        else:
+            load_weights = lambda idx: load_fourier_weights(particles, idx)  # noqa: E731
+        return SubtomogramData(particles, load, load_weights, config.diameter_angstrom, wedge_aware)
+    return SingleParticleData(particles, load, config.image_mask_diameter_angstrom, config.apply_ctf)
+
+
+def _identity(source) -> dict | None:
+    """A run input's identity: a file's path, size and SHA-256, or an array's shape and
+    SHA-256 (``None``: not given)."""
+    if source is None:
+        return None
+    if isinstance(source, (str, Path)):
+        return file_identity(Path(source))
+    digest = hashlib.sha256()
+    if isinstance(source, ParticleSet):
+        table = {f.name: getattr(source, f.name) for f in fields(source) if f.name != "ctf"}
+        for name, value in sorted({**table, **asdict(source.ctf), **source.extra}.items()):
+            digest.update(name.encode())
+            digest.update(np.ascontiguousarray(value).tobytes() if isinstance(value, np.ndarray)
+                          else repr(value).encode())
+        return {"particle_set": len(source), "sha256": digest.hexdigest()}
+    array = np.ascontiguousarray(source)
+    digest.update(array.tobytes())
+    return {"array": list(array.shape), "sha256": digest.hexdigest()}
+
+
+def _read_volume(source, what: str, box_size: int, name: str) -> tuple[np.ndarray, float]:
+    """A volume given as an MRC path or an array, checked to be ``box_size``^3."""
+    volume, voxel = read_map(source) if isinstance(source, (str, Path)) else (np.asarray(source), 0.0)
+    if volume.shape != (box_size,) * 3:
+        box = f"{volume.shape[0]} px" if len(set(volume.shape)) == 1 else str(volume.shape)
+        raise InputError(f"{name}: box {box}: expected the particles' {box_size} px ({what})")
+    return volume, voxel
+
+
+def _solvent_mask(source, box_size: int) -> np.ndarray | None:
+    if source is None:
+        return None
+    name = str(source) if isinstance(source, (str, Path)) else "solvent mask"
+    mask, _ = _read_volume(source, "a solvent mask", box_size, name)
+    if not np.all(np.isfinite(mask)) or mask.min() < -1e-3 or mask.max() > 1 + 1e-3 or mask.max() <= 0:
+        raise InputError(f"{name}: values {mask.min():g}..{mask.max():g}: expected a solvent mask "
+                         "with values in [0, 1], not all zero")
+    return np.clip(mask, 0.0, 1.0)
+
+
+def _particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
+               images: np.ndarray | None) -> tuple[ParticleSet, str]:
+    """The particles (read from a STAR path, or given) checked for this refinement."""
+    particles = source if isinstance(source, ParticleSet) else read_particles(source)
+    name = "particles" if isinstance(source, ParticleSet) else str(source)
+    if particles.dimensionality != dimensionality:
+        other = "`cryoalign sta`" if particles.dimensionality == 3 else "`cryoalign refine`"
+        raise InputError(f"{name}: rlnImageDimensionality {particles.dimensionality}: "
+                         f"expected {dimensionality} (these particles are for {other})")
+    check_usable(particles, config.seed, config.apply_ctf, name)
+    try:
+        check_start_poses(particles, config)
+    except InputError as err:
+        raise InputError(f"{name}: {err}") from None
+    if images is not None:
+        if images.shape != (len(particles),) + (particles.box_size,) * dimensionality:
+            raise InputError(f"images: shape {images.shape}: expected {len(particles)} boxes of "
+                             f"{particles.box_size} px in {dimensionality}D")
+    else:
+        check_particle_files(particles)     # every file, image number, box, pixel size, value
+    return particles, name
+
+
+def _tilts_record(tilts: Tilts | None, source: str):
+    """The run identity's record of where the wedges come from."""
+    if tilts is None:
+        return "rlnCtfImage"
+    if isinstance(tilts, TiltGeometry):
+        return asdict(tilts)
+    return {"table": source, "tomograms": {k: asdict(v) for k, v in tilts.items()}}
+
+
+def _write_iteration(folder: Path, state: RefineState, maps: IterationMaps, particles: ParticleSet) -> None:
+    pixel = particles.pixel_size_angstrom
+    save_state(folder / "state.npz", state)
+    write_map(folder / "map.mrc", maps.full, pixel)
+    write_map(folder / "half1.mrc", maps.half1, pixel)
+    write_map(folder / "half2.mrc", maps.half2, pixel)
+    if maps.solvent_mask is not None:
+        write_map(folder / "mask.mrc", maps.solvent_mask, pixel)
+    write_fsc_csv(folder / "fsc.csv", {"half maps": maps.half_fsc})
+    write_particles(folder / "particles.star", refined_particles(particles, state))
+
+
+def _write_summary(run: RunDirectory, state: RefineState, particles: ParticleSet,
+                   config: RefineConfig) -> None:
+    """The top-level particles.star and metrics.json of the state's iteration."""
+    write_particles(run.path / "particles.star", refined_particles(particles, state))
+    write_metrics(run.path / "metrics.json", config.seed, config.to_dict(), state.history)
+
+
+def _plots(run: RunDirectory, state: RefineState, maps: IterationMaps) -> None:
+    """The run's PNG plots (each written atomically), then its report."""
+    from cryoalign.io.mrc import atomic_target
+    from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.plotting.maps import central_slices_png
+    from cryoalign.plotting.refine import angular_distribution_figure, coverage_figure, progress_figure
+    from cryoalign.report.html import write_report
+    figures = {"fsc.png": fsc_figure({"half maps": maps.half_fsc}, title=f"iteration {state.iteration}"),
+               "angular_distribution.png": angular_distribution_figure(state.rotations),
+               "pose_change.png": progress_figure(state.history),
+               "coverage.png": coverage_figure(maps.coverage,
+                                               title=f"Fourier coverage, iteration {state.iteration}")}
+    for name, figure in figures.items():
+        with atomic_target(run.path / name) as tmp:
+            figure.savefig(tmp, dpi=150, format="png")
+    central_slices_png(maps.full, run.path / "central_slices.png", f"map, iteration {state.iteration}")
+    write_report(run.path)                     # report.html: after the plots it shows
+
+
+class _LoggedRun(RunDirectory):
+    def log(self, line: str) -> None:
+        super().log(line)
+        logging.getLogger("cryoalign.refine").info(line)
+
+
+def _maps_from_folder(run: RunDirectory) -> IterationMaps:
+    """A finished run's delivered maps, read back (a resumed run with nothing left to do)."""
+    maps = {name: read_map(run.path / f"{name}.mrc")[0] for name in ("map", "half1", "half2")}
+    mask = run.path / "mask.mrc"
+    return IterationMaps(maps["map"], maps["half1"], maps["half2"],
+                         read_fsc_csv(run.path / "fsc.csv")["half maps"], np.zeros(0),
+                         read_map(mask)[0] if mask.exists() else None)
+
+
+def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | None,
+         config: RefineConfig, dimensionality: int, *, resume: bool = False,
+         progress: ProgressFactory | None = None, backend: Backend | None = None,
+         memory_budget_bytes: float | None = None, solvent_mask=None,
+         images: np.ndarray | None = None, wedge_aware: bool = True, tilts: Tilts | None = None,
+         tilts_source: str = "", weights: np.ndarray | None = None,
+         reference_weight=None) -> RefineResult:
+    particles, particles_name = _particles(particles_source, dimensionality, config, images)
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    reference_name = str(reference) if isinstance(reference, (str, Path)) else "reference"
+    volume, voxel = _read_volume(reference, "the starting map", d, reference_name)
+    if voxel > 0 and abs(voxel - pixel) > 0.01 * pixel:
+        raise InputError(f"{reference_name}: pixel size {voxel} Å: expected the particles' "
+                         f"{pixel} Å ({particles_name})")
+    if memory_budget_bytes is not None:
+        config = replace(config, chunk_size=chunk_size_for_budget(memory_budget_bytes, config, d, pixel,
+                                                                  dimensionality))
+    weight = (None if reference_weight is None else
+              _read_volume(reference_weight, "a Fourier weight, zero frequency at D//2", d,
+                           str(reference_weight) if isinstance(reference_weight, (str, Path))
+                           else "reference weight")[0])
+    mask = _solvent_mask(solvent_mask, d)
+    per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
+    data = particle_data(particles, config, wedge_aware, per_particle, images, weights)
+    if out is None:
+        state = initial_state(data, volume, config, weight)
+        state, maps = run_iterations(state, data, config, progress, backend, mask)
+        assert maps is not None                  # a new state always has an iteration to run
+        return _result(state, maps, particles, config, None)
+    run = _LoggedRun(out)             # run.log lines also to the logger (--verbose)
+    inputs = {"particles": _identity(particles_source), "reference": _identity(reference),
+              "wedges": "weights" if weights is not None else _tilts_record(tilts, tilts_source),
+              "reference_weight": _identity(reference_weight), "solvent_mask": _identity(solvent_mask)}
+    if images is not None:
+        inputs["images"] = _identity(images)
+    identity = {"inputs": inputs, "config": dict(config.to_dict(), wedge_aware=wedge_aware),
+                "seed": config.seed, "cryoalign_version": __version__, "command": sys.argv}
+    done = run.start(identity, resume)
+    if done:
+        state = load_state(run.iteration_dir(done) / "state.npz")
+        _write_summary(run, state, particles, config)     # in case the kill came just after `latest`
+        run.log(f"continuing after iteration {done}")
+    else:
+        state = initial_state(data, volume, config, weight)
+        run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
+                f"seed {config.seed}")
+    if memory_budget_bytes is not None:
+        run.log(f"memory budget {memory_budget_bytes / 2 ** 30:.2f} GiB: chunks of "
+                f"{config.chunk_size} particles")
+    if backend is not None:
+        run.log(f"E-step and M-step on {backend.describe()}")
+
+    def checkpoint(new: RefineState, maps: IterationMaps) -> None:
+        # particles.star names its stacks relative to its own folder: written at each level
+        run.commit_iteration(new.iteration, lambda folder: _write_iteration(folder, new, maps, particles),
+                             keep_in_iteration=("state.npz", "particles.star"))
+        _write_summary(run, new, particles, config)
+        h = new.history[-1]
+        run.log(f"iteration {new.iteration}: {h.search}; resolution {h.resolution_angstrom:.2f} Å; "
+                f"median pose change {h.median_angular_change_deg}; {h.seconds:.1f} s")
+        _plots(run, new, maps)                  # after the log line, which the report shows
+
+    state, maps = run_iterations(state, data, config, progress, backend, mask, checkpoint, run.log)
+    run.log(f"finished after iteration {state.iteration}: gold-standard resolution "
+            f"{gold_standard_resolution(state.history):.2f} Å")
+    if (run.path / "report.html").exists():
+        from cryoalign.report.html import write_report
+        write_report(run.path)                    # its log tail now ends with "finished"
+    return _result(state, maps if maps is not None else _maps_from_folder(run), particles, config,
+                   run.path)
+
+
+def _result(state: RefineState, maps: IterationMaps, particles: ParticleSet, config: RefineConfig,
+            out: Path | None) -> RefineResult:
+    return RefineResult(map=maps.full, half_maps=np.stack([maps.half1, maps.half2]),
+                        half_fsc=maps.half_fsc, particles=refined_particles(particles, state),
+                        history=state.history, status=status(state, config), config=config, out=out,
+                        solvent_mask=maps.solvent_mask)
+
+
+def _config(config: RefineConfig | None, defaults: RefineConfig, options: dict) -> RefineConfig:
+    base = defaults if config is None else config
+    unknown = sorted(set(options) - {f.name for f in fields(RefineConfig)})
+    if unknown:
+        raise InputError(f"refine option {unknown[0]}: expected one of RefineConfig's fields")
+    return replace(base, **options)
+
+
+def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike,
+           out: PathLike | None = None, *, config: RefineConfig | None = None,
+           images: np.ndarray | None = None, resume: bool = False,
+           progress: ProgressFactory | None = None, backend: Backend | None = None,
+           memory_budget_bytes: float | None = None, solvent_mask: np.ndarray | PathLike | None = None,
+           **options) -> RefineResult:
+    """Refine single-particle poses and the map (gold-standard halves) until converged.
+
+    ``particles``: a RELION particles STAR (path) or a :class:`~cryoalign.types.ParticleSet`;
+    ``reference``: the starting map, an MRC path or a ``(D, D, D)`` array (low-passed to
+    ``config.initial_lowpass_angstrom`` first). ``images`` ``(N, D, D)``: the particle images
+    in memory (default: read from the files the STAR names). ``out``: a run folder to write
+    and checkpoint (``None``: in memory, nothing written); ``resume`` continues the run in
+    it. ``config`` (default :class:`~cryoalign.refinement.config.RefineConfig`) with
+    ``options`` replacing its fields, e.g. ``max_iter=4``. ``backend`` runs the E-step and
+    M-step tasks (:func:`~cryoalign.refinement.backend.make_backend`; ``None``: in process;
+    not part of the run's identity). ``memory_budget_bytes`` sizes the chunks to it
+    (:mod:`cryoalign.refinement.memory`). ``solvent_mask`` (values in [0, 1]) masks the
+    references in place of the dynamic mask."""
+    return _run(particles, reference, out, _config(config, RefineConfig(), options), 2,
+                resume=resume, progress=progress, backend=backend,
+                memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=images)
+
+
+def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike,
+        out: PathLike | None = None, *, config: RefineConfig | None = None,
+        volumes: np.ndarray | None = None, weights: np.ndarray | None = None,
+        tilts: Tilts | None = None, tilts_source: str = "", wedge_aware: bool = True,
+        reference_weight: np.ndarray | PathLike | None = None, resume: bool = False,
+        progress: ProgressFactory | None = None, backend: Backend | None = None,
+        memory_budget_bytes: float | None = None, solvent_mask: np.ndarray | PathLike | None = None,
+        **options) -> RefineResult:
+    """Subtomogram averaging: :func:`refine` for 3D particles with missing wedges, with the
+    subtomogram defaults (:meth:`~cryoalign.refinement.config.RefineConfig.for_subtomograms`).
+
+    The wedges come from ``weights`` (``(N, D, D, D//2 + 1)``, rfft grid), else ``tilts``
+    (one :class:`~cryoalign.types.TiltGeometry` for all, or ``{tomogram name: geometry}``
+    read from ``tilts_source``), else the STAR's ``rlnCtfImage`` volumes. ``volumes``
+    ``(N, D, D, D)``: the subtomograms in memory. ``wedge_aware=False`` scores with the
+    plain correlation (for comparison). ``reference_weight`` (the ``rlnCtfImage`` layout)
+    says where the starting reference is measured. Other arguments as :func:`refine`."""
+    return _run(particles, reference, out, _config(config, RefineConfig.for_subtomograms(), options), 3,
+                resume=resume, progress=progress, backend=backend,
+                memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=volumes,
+                wedge_aware=wedge_aware, tilts=tilts, tilts_source=tilts_source, weights=weights,
+                reference_weight=reference_weight)
