@@ -137,7 +137,8 @@ class ParticleSet:
 @dataclass(frozen=True)
 class WeightedPoses:
     """``M`` candidate poses per particle with weights summing to 1: rotations
-    ``(N, M, 3, 3)``, RELION origins ``(N, M, 2)`` in pixels, weights ``(N, M)``."""
+    ``(N, M, 3, 3)``, RELION origins ``(N, M, ndim)`` in pixels (2 for images, 3 for
+    subtomograms), weights ``(N, M)``."""
 
     rotations: np.ndarray
     origins_px: np.ndarray

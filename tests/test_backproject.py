@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cryoalign.fourier.slicing import prepare_transform, extract_slices, rotated_spectra
+from cryoalign.fourier.slicing import extract_slices, prepare_transform, rotated_spectra
 from cryoalign.fourier.transforms import rfft_centered
-from cryoalign.reconstruct.backproject import (Accumulator, insert_images, insert_volumes,
-                                               reconstruct_map)
+from cryoalign.reconstruct.backproject import Accumulator, insert_images, insert_volumes, reconstruct_map
 from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets, reconstruct_particles
 from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set
 from cryoalign.validate.fsc import fsc

@@ -111,6 +111,7 @@ def fake_run(config: dict, extra_files=()):
 def other_config_run(d):
     """A run folder of the same inputs with other options (another particle diameter)."""
     import json
+
     from cryoalign.io.rundir import file_identity
     run = d / "run"
     run.mkdir()
@@ -289,8 +290,8 @@ def tripwires(monkeypatch):
     def tripwire(*args, **kwargs):
         raise AssertionError("heavy work started before the input was checked")
     import cryoalign.reconstruct.pipeline as pipeline
-    import cryoalign.runs.refine_run as driver
     import cryoalign.runs.datasets as dataset
+    import cryoalign.runs.refine_run as driver
     for module, name in ((driver, "initial_state"), (driver, "run_iterations"),
                          (pipeline, "reconstruct_particles"), (dataset, "simulate_images"),
                          (dataset, "simulate_subtomograms")):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import blob_phantom
 
 from cryoalign.align.scoring import frequency_set
 from cryoalign.fourier.filters import soft_sphere_mask
@@ -15,7 +16,6 @@ from cryoalign.refinement.calibration import likelihood_scale, noise_like_partic
 from cryoalign.refinement.particle_data import SingleParticleData
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
 from cryoalign.simulate.poses import random_euler_deg
-from conftest import blob_phantom
 
 D, PIXEL = 32, 4.0
 

@@ -6,11 +6,21 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cryoalign.align.coverage import (coverage_from_centered_volume, coverage_from_weights,
-                                      coverage_transform, sample_coverage)
-from cryoalign.align.scoring import (frequency_set, particle_terms, reference_block,
-                                     score_against_set, score_per_particle, shift_phases,
-                                     shifted_particles)
+from cryoalign.align.coverage import (
+    coverage_from_centered_volume,
+    coverage_from_weights,
+    coverage_transform,
+    sample_coverage,
+)
+from cryoalign.align.scoring import (
+    frequency_set,
+    particle_terms,
+    reference_block,
+    score_against_set,
+    score_per_particle,
+    shift_phases,
+    shifted_particles,
+)
 from cryoalign.fourier.frequencies import centered_frequencies
 from cryoalign.optics.wedge import wedge_mask
 from cryoalign.types import TiltGeometry

@@ -59,12 +59,12 @@ def test_two_dask_workers_give_the_in_process_poses_and_maps(dataset, tmp_path):
 
 
 def test_grouped_m_step_sums_differ_from_one_pass_by_rounding_only(dataset):
+    from cryoalign.geometry.rotations import euler_to_matrix
     from cryoalign.reconstruct.pipeline import ReconstructConfig
-    from cryoalign.types import WeightedPoses
     from cryoalign.refinement.backend import SerialBackend, add_accumulators, groups, mstep_task, tree_sum
     from cryoalign.refinement.config import RefineConfig
     from cryoalign.runs.refine_run import particle_data
-    from cryoalign.geometry.rotations import euler_to_matrix
+    from cryoalign.types import WeightedPoses
     particles = read_particles(dataset / "sim" / "particles.star")
     model = particle_data(particles, RefineConfig(diameter_angstrom=170))
     idx = np.arange(150)

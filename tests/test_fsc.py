@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
 from cryoalign.types import FSCCurve
+from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
 
 
 def brute_force_fsc(a, b):

@@ -6,7 +6,8 @@ import subprocess
 import mrcfile
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from cryoalign.io import InputError, open_stack, read_images, read_map, write_map, write_stack

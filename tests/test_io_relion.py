@@ -6,10 +6,18 @@ import subprocess
 import mrcfile
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from cryoalign.io import (InputError, load_particle_images, locate, read_particles,
-                          resolve_image_path, write_map, write_particles)
+from cryoalign.io import (
+    InputError,
+    load_particle_images,
+    locate,
+    read_particles,
+    resolve_image_path,
+    write_map,
+    write_particles,
+)
 from cryoalign.types import CTFParams, ParticleSet
 
 FAST = settings(max_examples=15, deadline=None)
@@ -290,8 +298,9 @@ def test_subtomograms_3d(tmp_path):
 
 
 def _particle_set(n, dim, root, draw):
-    f = lambda lo, hi, shape: np.array(draw(st.lists(st.floats(lo, hi), min_size=int(
-        np.prod(shape)), max_size=int(np.prod(shape))))).reshape(shape)
+    def f(lo, hi, shape):
+        size = int(np.prod(shape))
+        return np.array(draw(st.lists(st.floats(lo, hi), min_size=size, max_size=size))).reshape(shape)
     triples = [(300.0, 2.7, 0.1), (200.0, 2.0, 0.07), (300.0, 0.01, 0.1)]
     pick = draw(st.lists(st.integers(0, 2), min_size=n, max_size=n))
     ctf = CTFParams(

@@ -5,8 +5,13 @@ from __future__ import annotations
 import pytest
 
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.refinement.memory import (MAX_CHUNK, bytes_per_particle, chunk_size_for_budget,
-                                     estep_base_bytes, mstep_bytes)
+from cryoalign.refinement.memory import (
+    MAX_CHUNK,
+    bytes_per_particle,
+    chunk_size_for_budget,
+    estep_base_bytes,
+    mstep_bytes,
+)
 
 GIB = 2 ** 30
 
@@ -34,7 +39,8 @@ def test_bigger_particles_and_subtomograms_take_more_memory():
         assert sizes[0] < sizes[1] < sizes[2], cost.__name__
     # a particle's 3D volume and spectra outweigh its image by about the box size
     assert bytes_per_particle(config, 64, 3.0, 3) > 30 * bytes_per_particle(config, 64, 3.0, 2)
-    assert chunk_size_for_budget(2 * GIB, config, 64, 3.0, 3) < chunk_size_for_budget(2 * GIB, config, 64, 3.0, 2) / 10
+    subtomograms = chunk_size_for_budget(2 * GIB, config, 64, 3.0, 3)
+    assert subtomograms < chunk_size_for_budget(2 * GIB, config, 64, 3.0, 2) / 10
     # the insertion threads' accumulators are part of the M-step's peak
     assert mstep_bytes(RefineConfig(threads=4), 64, 3.0, 2) > mstep_bytes(config, 64, 3.0, 2)
 

@@ -20,13 +20,13 @@ from pathlib import Path
 import mrcfile
 import numpy as np
 import pytest
+from relion_tools import run_relion
 
 from cryoalign.fourier.filters import fourier_crop
 from cryoalign.io.mrc import write_map
 from cryoalign.io.relion import read_particles
 from cryoalign.io.star import read_star
 from cryoalign.validate.fsc import fsc
-from relion_tools import run_relion
 
 BOX, PIXEL, N = 32, 6.0, 300
 STACK = "Extract/job005/Movies/a.mrcs"

@@ -77,8 +77,9 @@ def test_relion_reconstructs_from_the_refined_star(small_dataset, tmp_path):
     """RELION reads the run's particles.star as it is (run in its folder, as RELION resolves
     names against the working directory) and its map agrees with ours."""
     import mrcfile
-    from cryoalign.validate.fsc import fsc
     from relion_tools import run_relion
+
+    from cryoalign.validate.fsc import fsc
     out = tmp_path / "run"
     assert refine(small_dataset, out, "--max-iter", "2") == 0
     run_relion(["relion_reconstruct", "--i", "particles.star", "--o", "relion.mrc", "--ctf"], out)
@@ -100,8 +101,12 @@ def test_jax_kernel_refines_to_the_numpy_kernels_poses(small_dataset, tmp_path):
 def test_global_iterations_0_refines_the_stars_own_poses_locally(small_dataset, tmp_path, capsys):
     """From the true poses turned by 5° about random axes (written into a STAR), a local-only
     refinement against the truth finds them again; a STAR without angles is refused."""
-    from cryoalign.geometry.rotations import (euler_to_matrix, geodesic_distance_deg,
-                                              matrix_to_euler, rotvec_to_matrix)
+    from cryoalign.geometry.rotations import (
+        euler_to_matrix,
+        geodesic_distance_deg,
+        matrix_to_euler,
+        rotvec_to_matrix,
+    )
     from cryoalign.io.relion import write_particles
     truth = read_particles(small_dataset / "sim" / "particles.star")
     rng = np.random.default_rng(3)
@@ -118,7 +123,8 @@ def test_global_iterations_0_refines_the_stars_own_poses_locally(small_dataset, 
     assert np.median(error) < 2.5                       # from 5.0 at the start
     metrics = json.loads((tmp_path / "local" / "metrics.json").read_text())["iterations"][0]
     assert metrics["search"].startswith("local") and 3.0 < metrics["median_angular_change_deg"] < 7.0
-    write_particles(small_dataset / "sim" / "no_angles.star", truth.replace(euler_deg=np.zeros((len(truth), 3))))
+    write_particles(small_dataset / "sim" / "no_angles.star",
+                    truth.replace(euler_deg=np.zeros((len(truth), 3))))
     args[2] = str(small_dataset / "sim" / "no_angles.star")
     assert cli(args + ["--out", str(tmp_path / "refused")]) == 2
     assert "rlnAngleRot/Tilt/Psi are missing" in capsys.readouterr().err
@@ -163,6 +169,7 @@ def test_global_search_goes_on_while_particles_still_move_far():
     iteration moved more than ``global_settled_fraction`` of the particles by over two
     global steps, up to ``max_global_iterations`` in all; never after a local iteration."""
     from types import SimpleNamespace
+
     from cryoalign.refinement.config import RefineConfig
     from cryoalign.refinement.schedule import converged, global_search_next
     config = RefineConfig(global_iterations=2, max_global_iterations=4, global_settled_fraction=0.02)
@@ -179,13 +186,15 @@ def test_global_search_goes_on_while_particles_still_move_far():
     assert global_search_next(state(None, 0.30, 0.05), config)           # iteration 4 <= 4
     assert not global_search_next(state(None, 0.30, 0.05, 0.05), config)  # the cap
     assert not global_search_next(state(None, 0.30, 0.0, global_count=2), config)  # 3 was local
-    assert not global_search_next(state(None, 0.30), RefineConfig(global_iterations=2, max_global_iterations=2))
+    capped = RefineConfig(global_iterations=2, max_global_iterations=2)
+    assert not global_search_next(state(None, 0.30), capped)
     assert not converged(state(None, 0.30, 0.0), config)                 # still global: no stop
     assert global_search_next(state(None, 0.30, 0.0), config) is False
 
 
 def test_stop_rule_then_one_final_iteration_then_finished():
     from types import SimpleNamespace
+
     from cryoalign.refinement.config import RefineConfig
     from cryoalign.refinement.schedule import converged, finished, gold_standard_resolution
     config = RefineConfig(global_iterations=2, max_iter=10)
@@ -241,7 +250,8 @@ def test_a_converged_run_ends_with_a_final_iteration_whose_halves_stay_apart(sma
     before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
     final = load_state(last / "state.npz")
     assert median_error(final.rotations) <= median_error(before.rotations) + 0.05
-    assert f"gold-standard resolution {history[-1]['resolution_angstrom']:.2f}" in (out / "run.log").read_text()
+    log = (out / "run.log").read_text()
+    assert f"gold-standard resolution {history[-1]['resolution_angstrom']:.2f}" in log
     assert refine(small_dataset, tmp_path / "apart", "--max-iter", "10", "--no-final-iteration") == 0
     apart = json.loads((tmp_path / "apart" / "metrics.json").read_text())["iterations"]
     assert len(apart) == n - 1 and not any(h["final_iteration"] for h in apart)
@@ -255,6 +265,7 @@ def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):
     own reference only (not a combined map). With half 2's images mirrored, half 1's do not
     change either: half 2's data do not reach half 1."""
     from dataclasses import replace
+
     from cryoalign.io.mrc import read_map
     from cryoalign.refinement.config import RefineConfig
     from cryoalign.refinement.iteration import iterate

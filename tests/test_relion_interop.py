@@ -11,12 +11,12 @@ from pathlib import Path
 import mrcfile
 import numpy as np
 import pytest
+from relion_tools import run_relion
 
 from cryoalign.cli.main import main as cli
 from cryoalign.io.mrc import write_map
 from cryoalign.io.relion import read_particles, write_particles
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
-from relion_tools import run_relion
 
 pytestmark = pytest.mark.relion
 

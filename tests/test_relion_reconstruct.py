@@ -13,15 +13,14 @@ from pathlib import Path
 import mrcfile
 import numpy as np
 import pytest
+from conftest import RELION_BINARIES, REQUIRE_RELION_ENV, dpkg_says_installed, relion_decision
+from relion_tools import run_relion
 
 from cryoalign.cli.main import main as cli
 from cryoalign.io.mrc import write_map
 from cryoalign.io.relion import write_particles
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
 from cryoalign.validate.fsc import fsc
-from conftest import (RELION_BINARIES, REQUIRE_RELION_ENV, dpkg_says_installed,
-                      relion_decision)
-from relion_tools import run_relion
 
 N_PARTICLES = 1500
 

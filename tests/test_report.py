@@ -15,8 +15,8 @@ import pytest
 from matplotlib.image import imread
 
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.runs.refine_run import refine
 from cryoalign.report.html import FIGURES, render_report
+from cryoalign.runs.refine_run import refine
 
 
 class _Images(html.parser.HTMLParser):

@@ -11,12 +11,23 @@ from hypothesis import strategies as st
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from cryoalign.geometry.rotations import (HANDEDNESS_FLIP, align_rotation_sets, compose, mean_rotation,
-                                          euler_to_matrix, geodesic_distance_deg,
-                                          inverse, kabsch, matrix_to_euler,
-                                          matrix_to_quaternion, matrix_to_rotvec,
-                                          pose_errors_deg, quaternion_to_matrix,
-                                          random_rotations, rotvec_to_matrix)
+from cryoalign.geometry.rotations import (
+    HANDEDNESS_FLIP,
+    align_rotation_sets,
+    compose,
+    euler_to_matrix,
+    geodesic_distance_deg,
+    inverse,
+    kabsch,
+    matrix_to_euler,
+    matrix_to_quaternion,
+    matrix_to_rotvec,
+    mean_rotation,
+    pose_errors_deg,
+    quaternion_to_matrix,
+    random_rotations,
+    rotvec_to_matrix,
+)
 
 J = np.diag([1.0, 1.0, -1.0])
 

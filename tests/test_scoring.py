@@ -6,12 +6,18 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cryoalign.align.scoring import (frequency_set, particle_terms, reference_block,
-                                     score_against_set, shift_phases, shifted_particles)
+from cryoalign.align.scoring import (
+    frequency_set,
+    particle_terms,
+    reference_block,
+    score_against_set,
+    shift_phases,
+    shifted_particles,
+)
 from cryoalign.align.search import global_search, local_search, project_set, shift_grid
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.fourier.transforms import rfft_centered
-from cryoalign.geometry.rotations import geodesic_distance_deg, euler_to_matrix
+from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
 from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set
 
@@ -64,7 +70,8 @@ def test_global_search_recovers_on_grid_poses_and_origins(phantom_48):
     from cryoalign.optics.ctf import ctf_2d
     terms = particle_terms(rfft_centered(imgs, 2), ctf_2d(p.ctf, 48, 2.0), np.ones(25), f)
     t = prepare_transform(phantom_48)
-    est = global_search(terms, grid, reference_block(project_set(t, grid, f)), shift_grid(3.2, 1.0), f, top_k=3)
+    est = global_search(terms, grid, reference_block(project_set(t, grid, f)), shift_grid(3.2, 1.0), f,
+                        top_k=3)
     assert np.all(geodesic_distance_deg(est.rotations[:, 0], grid[pick]) < 1e-6)
     np.testing.assert_allclose(est.origins_px[:, 0], origins_px)
     assert np.all(np.diff(est.scores, axis=1) <= 0)                  # best first
@@ -77,7 +84,8 @@ def test_local_search_refines_a_perturbed_pose(phantom_48):
     f = frequency_set(48, 20)
     from cryoalign.optics.ctf import ctf_2d
     terms = particle_terms(rfft_centered(imgs, 2), ctf_2d(p.ctf, 48, 2.0), np.ones(25), f)
-    start = true @ Rotation.from_rotvec(np.radians(3.0) * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]]) / np.sqrt([[1], [1], [1], [2]])).as_matrix()
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]]) / np.sqrt([[1], [1], [1], [2]])
+    start = true @ Rotation.from_rotvec(np.radians(3.0) * axes).as_matrix()
     t = prepare_transform(phantom_48)
     rot, org = start, np.full((4, 2), 0.4)
     for step in (2.0, 1.0, 0.5, 0.25):
@@ -178,8 +186,10 @@ def _every_candidate(terms, transform, freqs, start, origins, rot_offsets, shift
     candidate's angle from ``prior_mean`` ``(B, K)`` by scipy."""
     from cryoalign.align.scoring import score_per_particle
     candidates = np.einsum("bij,kjl->bkil", start, rot_offsets)
-    refs = project_set(transform, candidates.reshape(-1, 3, 3), freqs).reshape(len(start), len(rot_offsets), -1)
-    s = score_per_particle(terms.recentred(shift_phases(freqs, origins)), shift_phases(freqs, shift_offsets), refs)
+    refs = project_set(transform, candidates.reshape(-1, 3, 3), freqs).reshape(len(start), len(rot_offsets),
+                                                                               -1)
+    s = score_per_particle(terms.recentred(shift_phases(freqs, origins)), shift_phases(freqs, shift_offsets),
+                           refs)
     theta = np.array([[Rotation.from_matrix(c @ m.T).magnitude() for c in cs]
                       for cs, m in zip(candidates, prior_mean)])
     return candidates, s, theta
@@ -223,14 +233,16 @@ def test_local_search_posterior_mean_is_the_weighted_mean_of_the_candidates(phan
     args = (terms, transform, freqs, start, origins, rot_offsets, shift_offsets)
     candidates, s, theta = _every_candidate(*args, start)                 # s: (B, S, K)
     for kappa in (None, 1.0 / np.radians(1.5) ** 2):
-        log_w = 0.5 * np.maximum(s, 0) ** 2 - (0.0 if kappa is None else kappa * (1 - np.cos(theta))[:, None, :])
+        prior = 0.0 if kappa is None else kappa * (1 - np.cos(theta))[:, None, :]
+        log_w = 0.5 * np.maximum(s, 0) ** 2 - prior
         w = np.exp(log_w - log_w.max(axis=(1, 2), keepdims=True))
         w /= w.sum(axis=(1, 2), keepdims=True)
         est = local_search(*args, prior=None if kappa is None else (start, kappa), posterior_mean=True)
         for b in range(5):
             expect = Rotation.from_matrix(candidates[b]).mean(weights=w[b].sum(axis=0)).as_matrix()
             np.testing.assert_allclose(est.rotations[b], expect, atol=1e-6)
-        np.testing.assert_allclose(est.origins_px, origins + np.einsum("bs,sd->bd", w.sum(axis=2), shift_offsets),
+        mean_shift = np.einsum("bs,sd->bd", w.sum(axis=2), shift_offsets)
+        np.testing.assert_allclose(est.origins_px, origins + mean_shift,
                                    atol=1e-6)
         np.testing.assert_allclose(est.scores, s.reshape(5, -1).max(axis=1), rtol=1e-6)
     best = local_search(*args)

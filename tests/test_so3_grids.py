@@ -8,9 +8,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cryoalign.geometry.rotations import euler_to_matrix
-from cryoalign.geometry.so3_grids import (covering_radius_deg, healpix_grid, hopf_children,
-                                          hopf_grid, hopf_rotations, local_grid,
-                                          orientation_grid)
+from cryoalign.geometry.so3_grids import (
+    covering_radius_deg,
+    healpix_grid,
+    hopf_children,
+    hopf_grid,
+    hopf_rotations,
+    local_grid,
+    orientation_grid,
+)
 
 
 def scipy_distance_deg(A, B) -> np.ndarray:

@@ -7,10 +7,10 @@ import pytest
 
 from cryoalign.cli.main import main as cli
 from cryoalign.fourier.filters import fourier_crop, lowpass
+from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.io.mrc import write_map
 from cryoalign.io.relion import load_fourier_weights, read_particles
 from cryoalign.optics.wedge import wedge_mask
-from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.types import TiltGeometry
 from cryoalign.validate.poses import evaluate_poses
 

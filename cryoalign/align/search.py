@@ -29,7 +29,7 @@ from cryoalign.geometry.rotations import mean_rotation
 
 @dataclass(frozen=True)
 class PoseEstimate:
-    """Best pose per particle: rotations ``(B, 3, 3)``, origins ``(B, 2)`` px, scores ``(B,)``."""
+    """Best pose per particle: rotations ``(B, 3, 3)``, origins ``(B, ndim)`` px, scores ``(B,)``."""
 
     rotations: np.ndarray
     origins_px: np.ndarray
@@ -66,8 +66,8 @@ def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_project
 
     ``grid_projections`` are the grid's projections (:func:`project_set`) in GEMM form
     (:func:`~cryoalign.align.scoring.reference_block`), made once per iteration for all
-    particles; ``origins_px`` ``(S, 2)`` are the trial origins. Returns rotations
-    ``(B, K, 3, 3)``, origins ``(B, K, 2)`` and scores ``(B, K)``, best first.
+    particles; ``origins_px`` ``(S, ndim)`` are the trial origins. Returns rotations
+    ``(B, K, 3, 3)``, origins ``(B, K, ndim)`` and scores ``(B, K)``, best first.
     ``kernel`` names the scoring kernel (:func:`score_kernel`): ``"numpy"`` (BLAS) or
     ``"jax"`` (XLA: the same code on a GPU when JAX has one).
     """

@@ -4,7 +4,7 @@ Layout of ``DIR``::
 
     run.json                 inputs (paths, sizes, SHA-256), options, seed, version, command
     iterations/it_NNN/       one finished iteration: state.npz, half1.mrc, half2.mrc, map.mrc,
-                             mask.mrc (refine's dynamic mask), particles.star, fsc.csv
+                             mask.mrc (the references' mask), particles.star, fsc.csv
                              (written in a temporary folder, then
                              renamed into place: a folder here is always complete)
     latest                   the number of the last finished iteration (replaced atomically)

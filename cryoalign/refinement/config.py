@@ -48,7 +48,7 @@ class RefineConfig:
     own particles, so its half maps, FSC and resolution are gold-standard. A run stopped by
     ``max_iter`` has no final iteration.
     ``marginal_poses``: the M-step inserts each particle at its best ``marginal_poses``
-    candidates of the last local pass, weighted by their posterior ``exp(s^2/2)``
+    candidates of the last local pass, weighted by their posterior ``exp(beta s^2/2)``
     (RELION's marginalisation over the significant poses; 1: the best pose only).
     ``dynamic_mask``: each half's next reference is masked by a soft envelope of its own
     map (:func:`cryoalign.reconstruct.masks.dynamic_mask`) inside the sphere, which
@@ -57,7 +57,7 @@ class RefineConfig:
     prior of this width around the previous pose (0: a flat prior over the search ball).
     ``noise_from_residuals``: after each iteration the noise per shell, which whitens the
     next scores, is re-estimated from the particles' residuals against the new references
-    at the new poses (:func:`cryoalign.refinement.particle_data.residual_whitening`, as RELION updates
+    at the new poses (:func:`cryoalign.refinement.noise.residual_whitening`, as RELION updates
     ``sigma2_noise``); False keeps the first estimate, the particles' mean power (which
     counts the signal as noise and so under-weights the low frequencies).
     ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,

@@ -9,7 +9,6 @@ chunks can run anywhere), :func:`merge_chunks` joins them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -234,35 +233,3 @@ def merge_chunks(results: list[ChunkResult], ndim: int, marginal_poses: int = 1)
         out.gemm_flop += r.gemm_flop
         start = sl.stop
     return out
-
-
-def run_estep(prepare: Callable[[np.ndarray], PreparedChunk], ndim: int, box_size: int,
-              indices: np.ndarray, transform: PaddedTransform, plan: SearchPlan,
-              previous: HalfResult | None, inv_sigma2: np.ndarray, chunk_size: int,
-              rng: np.random.Generator, progress: Callable[[int], None] | None = None,
-              marginal_poses: int = 1, coverage: PaddedTransform | None = None) -> HalfResult:
-    """Search poses for ``indices`` (images, ``ndim = 2``, or subtomograms, ``ndim = 3``)
-    against one half's reference ``transform``; ``prepare`` turns a chunk of indices into
-    spectra and weights.
-
-    Each local lattice is turned by a random rotation of up to half its step (drawn from
-    ``rng``, one per pass, as RELION perturbs its sampling every iteration), so poses are
-    not locked to the lattice of the previous iteration. With ``marginal_poses > 1`` the
-    last pass also keeps that many best poses with their posterior weights, for a
-    weighted M-step. ``coverage`` (the reference's measured region,
-    :mod:`cryoalign.align.coverage`) restricts every score to where both the particle and
-    the rotated reference are measured.
-
-    In process, chunk after chunk: :func:`prepare_search` once, then :func:`search_chunk`
-    per chunk (:mod:`cryoalign.refinement.backend` spreads the chunks over workers)."""
-    setup = prepare_search(ndim, box_size, transform, plan, inv_sigma2, rng, marginal_poses,
-                           coverage, local_only_ok=previous is not None)
-    results = []
-    for sl in chunk_slices(len(indices), chunk_size):
-        chunk = indices[sl]
-        prev = None if previous is None else (previous.rotations[sl], previous.origins_px[sl],
-                                              previous.scores[sl])
-        results.append(search_chunk(setup, prepare(chunk), prev))
-        if progress is not None:
-            progress(len(chunk))
-    return merge_chunks(results, ndim, marginal_poses)

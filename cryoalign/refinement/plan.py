@@ -3,9 +3,10 @@
 A :class:`SearchPlan` says what one iteration does: an optional exhaustive pass over the
 HEALPix grid at a capped radius (keeping ``top_k`` candidates), then local passes whose
 angular step halves down to the finest step, each with a ball of half-width 1.8 steps
-(27 rotations: the previous pass's covering radius) and a 3 x 3 origin grid whose step
-halves with it. Every pass uses the Fourier coefficients inside the current resolution
-radius (frequency marching). :func:`plan_iteration` makes it from the run's options.
+(27 rotations: the previous pass's covering radius) and an origin grid out to 1.5 origin
+steps (3 x 3 in 2D; 3 steps in the first pass of a local-only iteration) whose step halves
+with it. Every pass uses the Fourier coefficients inside the current resolution radius
+(frequency marching). :func:`plan_iteration` makes it from the run's options.
 """
 
 from __future__ import annotations

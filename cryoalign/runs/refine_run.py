@@ -161,7 +161,8 @@ def _solvent_mask(source, box_size: int) -> np.ndarray | None:
 
 def _particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
                images: np.ndarray | None) -> tuple[ParticleSet, str]:
-    """The particles (read from a STAR path, or given) checked for this refinement."""
+    """The particles (read from a STAR path, or given) checked for this refinement (their
+    image files are checked once the reference is)."""
     particles = source if isinstance(source, ParticleSet) else read_particles(source)
     name = "particles" if isinstance(source, ParticleSet) else str(source)
     if particles.dimensionality != dimensionality:
@@ -173,12 +174,9 @@ def _particles(source: ParticleSet | PathLike, dimensionality: int, config: Refi
         check_start_poses(particles, config)
     except InputError as err:
         raise InputError(f"{name}: {err}") from None
-    if images is not None:
-        if images.shape != (len(particles),) + (particles.box_size,) * dimensionality:
-            raise InputError(f"images: shape {images.shape}: expected {len(particles)} boxes of "
-                             f"{particles.box_size} px in {dimensionality}D")
-    else:
-        check_particle_files(particles)     # every file, image number, box, pixel size, value
+    if images is not None and images.shape != (len(particles),) + (particles.box_size,) * dimensionality:
+        raise InputError(f"images: shape {images.shape}: expected {len(particles)} boxes of "
+                         f"{particles.box_size} px in {dimensionality}D")
     return particles, name
 
 
@@ -258,6 +256,8 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     if voxel > 0 and abs(voxel - pixel) > 0.01 * pixel:
         raise InputError(f"{reference_name}: pixel size {voxel} Å: expected the particles' "
                          f"{pixel} Å ({particles_name})")
+    if images is None:
+        check_particle_files(particles)     # every file, image number, box, pixel size, value
     if memory_budget_bytes is not None:
         config = replace(config, chunk_size=chunk_size_for_budget(memory_budget_bytes, config, d, pixel,
                                                                   dimensionality))
