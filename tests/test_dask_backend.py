@@ -63,7 +63,7 @@ def test_grouped_m_step_sums_differ_from_one_pass_by_rounding_only(dataset):
     from cryoalign.reconstruct.pipeline import ReconstructConfig
     from cryoalign.refinement.backend import SerialBackend, add_accumulators, groups, mstep_task, tree_sum
     from cryoalign.refinement.config import RefineConfig
-    from cryoalign.runs.refine_run import particle_data
+    from cryoalign.runs.inputs import particle_data
     from cryoalign.types import WeightedPoses
     particles = read_particles(dataset / "sim" / "particles.star")
     model = particle_data(particles, RefineConfig(diameter_angstrom=170))

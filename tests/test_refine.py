@@ -270,7 +270,7 @@ def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):
     from cryoalign.refinement.config import RefineConfig
     from cryoalign.refinement.iteration import iterate
     from cryoalign.refinement.schedule import global_search_next
-    from cryoalign.runs.refine_run import particle_data
+    from cryoalign.runs.inputs import particle_data
     config = RefineConfig(**json.loads((out / "metrics.json").read_text())["config"])
     model = particle_data(read_particles(folder / "sim" / "particles.star"), config)
     global_now = global_search_next(before, config)

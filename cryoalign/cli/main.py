@@ -6,10 +6,22 @@ import argparse
 import sys
 
 from cryoalign import __version__
-from cryoalign.cli import demo, evaluate, fsc, hand, info, reconstruct, refine, simulate, sta, workflow
+from cryoalign.cli import (
+    abinitio,
+    demo,
+    evaluate,
+    fsc,
+    hand,
+    info,
+    reconstruct,
+    refine,
+    simulate,
+    sta,
+    workflow,
+)
 
-COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "refine": refine, "sta": sta,
-            "evaluate": evaluate, "fsc": fsc, "hand": hand, "info": info, "workflow": workflow,
+COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
+            "sta": sta, "evaluate": evaluate, "fsc": fsc, "hand": hand, "info": info, "workflow": workflow,
             "demo": demo}
 
 

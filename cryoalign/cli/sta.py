@@ -35,7 +35,7 @@ from cryoalign.cli.common import number_pair
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     from cryoalign.refinement.config import RefineConfig
-    refine.add_args(parser, RefineConfig.for_subtomograms())
+    refine.add_args(parser, RefineConfig.for_subtomograms(), reference_required=True)
     parser.add_argument("--plain-cc", action="store_true",
                         help="normalise the reference over all of Fourier space (not wedge-aware)")
     wedges = parser.add_mutually_exclusive_group()

@@ -173,17 +173,22 @@ def read_metrics(path: Path) -> tuple[dict, tuple]:
 
 
 def save_state(path: Path, state) -> None:
-    """Write a :class:`~cryoalign.refinement.state.RefineState` as ``.npz`` (atomically)."""
+    """Write a state (anything with ``to_arrays()``: a
+    :class:`~cryoalign.refinement.state.RefineState`, an ab initio state) as ``.npz``
+    (atomically)."""
     with atomic_target(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **state.to_arrays())
 
 
-def load_state(path: Path):
-    """Read a state written by :func:`save_state`."""
+def load_state(path: Path, kind=None):
+    """Read a state written by :func:`save_state`: a
+    :class:`~cryoalign.refinement.state.RefineState`, or of the class ``kind`` (one with
+    ``from_arrays(arrays, source)``, e.g. an ab initio state)."""
     from cryoalign.refinement.state import RefineState
+    kind = RefineState if kind is None else kind
     try:
         with np.load(path) as z:
-            return RefineState.from_arrays(z, str(path))
+            return kind.from_arrays(z, str(path))
     except (OSError, KeyError, ValueError) as err:
         raise InputError(f"{path}: not a readable refinement checkpoint ({err})") from err

@@ -33,6 +33,9 @@ class ReconstructConfig:
     ``wiener``: filter with the SSNR from the half-map FSC (RELION's auto-refine rule);
     otherwise divide by the weights with a 1e-3 floor (``relion_reconstruct``'s default).
     ``mask_diameter_angstrom``: soft spherical mask for the FSC and the output maps.
+    ``max_frequency``: image coefficients beyond this frequency (cycles per pixel) are not
+    inserted (0.5: all; e.g. the current resolution of an ab initio run, to insert only what
+    is used).
     """
 
     apply_ctf: bool = True
@@ -42,6 +45,7 @@ class ReconstructConfig:
     wiener: bool = True
     mask_diameter_angstrom: float | None = None
     seed: int = 0
+    max_frequency: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -131,7 +135,7 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
         for m in range(poses.weights.shape[1]):
             # the particle is the projection translated by -origin: translate back by +origin
             insert_images(acc, poses.rotations[sl, m], phase_shift(spectra, poses.origins_px[sl, m]),
-                          ctf, particle_weights=poses.weights[sl, m])
+                          ctf, r_max=config.max_frequency, particle_weights=poses.weights[sl, m])
         if progress is not None:
             progress(len(chunk))
     return acc

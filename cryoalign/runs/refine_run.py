@@ -12,7 +12,6 @@ iteration.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import sys
 from dataclasses import asdict, dataclass, fields, replace
@@ -22,30 +21,25 @@ import numpy as np
 
 from cryoalign import __version__
 from cryoalign.errors import InputError
-from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.io.fsc_table import read_fsc_csv, write_fsc_csv
 from cryoalign.io.mrc import read_map, write_map
 from cryoalign.io.relion import (
     check_particle_files,
-    load_fourier_weights,
-    load_particle_images,
     read_particles,
     write_particles,
 )
-from cryoalign.io.rundir import RunDirectory, file_identity, load_state, save_state, write_metrics
+from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_metrics
 from cryoalign.io.tomograms import particle_tilts
-from cryoalign.optics.wedge import fourier_weights
 from cryoalign.reconstruct.pipeline import check_usable
 from cryoalign.refinement.backend import Backend
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.iteration import ProgressFactory, check_start_poses, initial_state, with_poses
 from cryoalign.refinement.memory import chunk_size_for_budget
-from cryoalign.refinement.particle_data import ParticleData, SingleParticleData, SubtomogramData
 from cryoalign.refinement.schedule import gold_standard_resolution, run_iterations, status
 from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
+from cryoalign.runs.inputs import PathLike, input_identity, particle_data
 from cryoalign.types import FSCCurve, ParticleSet, TiltGeometry
 
-PathLike = str | Path
 Tilts = dict[str, TiltGeometry] | TiltGeometry
 
 
@@ -90,53 +84,6 @@ def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet
     the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
     posed = with_poses(particles, state)
     return posed.replace(extra=dict(posed.extra, rlnCryoalignScore=state.scores))
-
-
-def particle_data(particles: ParticleSet, config: RefineConfig, wedge_aware: bool = True,
-                  tilts: list[TiltGeometry] | None = None, images: np.ndarray | None = None,
-                  weights: np.ndarray | None = None) -> ParticleData:
-    """The particles as the refinement sees them: 2D images with CTFs, or subtomograms with
-    their Fourier weights (``weights``, ``(N, D, D, D//2 + 1)`` on the rfft grid, else the
-    wedges of ``tilts``, one per particle, else the ``rlnCtfImage`` volumes). The images or
-    volumes come from ``images`` ``(N, D, D[, D])`` when given, else from the files the
-    STAR names (:mod:`cryoalign.refinement.particle_data`)."""
-    load = ((lambda idx: load_particle_images(particles, idx)) if images is None
-            else (lambda idx: images[idx]))
-    if particles.dimensionality == 3:
-        if weights is not None:
-            load_weights = lambda idx: weights[idx]                        # noqa: E731
-        elif tilts is not None:
-            grid = rfft_frequencies((particles.box_size,) * 3)
-            load_weights = lambda idx: fourier_weights(grid, particles,    # noqa: E731
-                                                       [tilts[i] for i in idx], with_ctf=False)
-        elif particles.ctf_image_names is None:
-            raise InputError(f"{particles.root}: column rlnCtfImage: expected each subtomogram's "
-                             "Fourier weight (missing wedge) volume, or a tilt range "
-                             "(--tilt-range or --tomograms)")
-        else:
-            load_weights = lambda idx: load_fourier_weights(particles, idx)  # noqa: E731
-        return SubtomogramData(particles, load, load_weights, config.diameter_angstrom, wedge_aware)
-    return SingleParticleData(particles, load, config.image_mask_diameter_angstrom, config.apply_ctf)
-
-
-def _identity(source) -> dict | None:
-    """A run input's identity: a file's path, size and SHA-256, or an array's shape and
-    SHA-256 (``None``: not given)."""
-    if source is None:
-        return None
-    if isinstance(source, (str, Path)):
-        return file_identity(Path(source))
-    digest = hashlib.sha256()
-    if isinstance(source, ParticleSet):
-        table = {f.name: getattr(source, f.name) for f in fields(source) if f.name != "ctf"}
-        for name, value in sorted({**table, **asdict(source.ctf), **source.extra}.items()):
-            digest.update(name.encode())
-            digest.update(np.ascontiguousarray(value).tobytes() if isinstance(value, np.ndarray)
-                          else repr(value).encode())
-        return {"particle_set": len(source), "sha256": digest.hexdigest()}
-    array = np.ascontiguousarray(source)
-    digest.update(array.tobytes())
-    return {"array": list(array.shape), "sha256": digest.hexdigest()}
 
 
 def _read_volume(source, what: str, box_size: int, name: str) -> tuple[np.ndarray, float]:
@@ -252,7 +199,8 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     particles, particles_name = _particles(particles_source, dimensionality, config, images)
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     reference_name = str(reference) if isinstance(reference, (str, Path)) else "reference"
-    volume, voxel = _read_volume(reference, "the starting map", d, reference_name)
+    volume, voxel = (None, 0.0) if reference is None else _read_volume(reference, "the starting map", d,
+                                                                        reference_name)
     if voxel > 0 and abs(voxel - pixel) > 0.01 * pixel:
         raise InputError(f"{reference_name}: pixel size {voxel} Å: expected the particles' "
                          f"{pixel} Å ({particles_name})")
@@ -269,16 +217,19 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     data = particle_data(particles, config, wedge_aware, per_particle, images, weights)
     if out is None:
+        volume = _abinitio_map(particles, None, config, images, progress) if volume is None else volume
         state = initial_state(data, volume, config, weight)
         state, maps = run_iterations(state, data, config, progress, backend, mask)
         assert maps is not None                  # a new state always has an iteration to run
         return _result(state, maps, particles, config, None)
     run = _LoggedRun(out)             # run.log lines also to the logger (--verbose)
-    inputs = {"particles": _identity(particles_source), "reference": _identity(reference),
+    inputs = {"particles": input_identity(particles_source),
+              "reference": "abinitio/" if reference is None else input_identity(reference),
               "wedges": "weights" if weights is not None else _tilts_record(tilts, tilts_source),
-              "reference_weight": _identity(reference_weight), "solvent_mask": _identity(solvent_mask)}
+              "reference_weight": input_identity(reference_weight),
+              "solvent_mask": input_identity(solvent_mask)}
     if images is not None:
-        inputs["images"] = _identity(images)
+        inputs["images"] = input_identity(images)
     identity = {"inputs": inputs, "config": dict(config.to_dict(), wedge_aware=wedge_aware),
                 "seed": config.seed, "cryoalign_version": __version__, "command": sys.argv}
     done = run.start(identity, resume)
@@ -287,6 +238,10 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         _write_summary(run, state, particles, config)     # in case the kill came just after `latest`
         run.log(f"continuing after iteration {done}")
     else:
+        if volume is None:
+            run.log("no reference: an ab initio map from the particles (abinitio/), low-passed to "
+                    f"{config.initial_lowpass_angstrom:g} Å for both halves")
+            volume = _abinitio_map(particles, run.path / "abinitio", config, images, progress)
         state = initial_state(data, volume, config, weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
                 f"seed {config.seed}")
@@ -316,6 +271,17 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
                    run.path)
 
 
+def _abinitio_map(particles: ParticleSet, out: Path | None, config: RefineConfig,
+                  images: np.ndarray | None, progress: ProgressFactory | None) -> np.ndarray:
+    """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio`) with the
+    refinement's diameter, seed, CTF use, threads and kernel; continued if ``out`` holds one."""
+    from cryoalign.runs.abinitio_run import abinitio
+    resume = out is not None and (out / "run.json").exists()
+    return abinitio(particles, out, images=images, resume=resume, progress=progress,
+                    diameter_angstrom=config.diameter_angstrom, seed=config.seed,
+                    apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel).map
+
+
 def _result(state: RefineState, maps: IterationMaps, particles: ParticleSet, config: RefineConfig,
             out: Path | None) -> RefineResult:
     return RefineResult(map=maps.full, half_maps=np.stack([maps.half1, maps.half2]),
@@ -332,7 +298,7 @@ def _config(config: RefineConfig | None, defaults: RefineConfig, options: dict) 
     return replace(base, **options)
 
 
-def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike,
+def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike | None = None,
            out: PathLike | None = None, *, config: RefineConfig | None = None,
            images: np.ndarray | None = None, resume: bool = False,
            progress: ProgressFactory | None = None, backend: Backend | None = None,
@@ -342,7 +308,10 @@ def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike,
 
     ``particles``: a RELION particles STAR (path) or a :class:`~cryoalign.types.ParticleSet`;
     ``reference``: the starting map, an MRC path or a ``(D, D, D)`` array (low-passed to
-    ``config.initial_lowpass_angstrom`` first). ``images`` ``(N, D, D)``: the particle images
+    ``config.initial_lowpass_angstrom`` first); ``None``: an ab initio map from the particles
+    (:func:`cryoalign.runs.abinitio_run.abinitio`, in ``out/abinitio/`` with a run folder),
+    low-passed to ``config.initial_lowpass_angstrom`` (40 Å: coarse enough that the noise of
+    the particles it came from does not reach both halves). ``images`` ``(N, D, D)``: the particle images
     in memory (default: read from the files the STAR names). ``out``: a run folder to write
     and checkpoint (``None``: in memory, nothing written); ``resume`` continues the run in
     it. ``config`` (default :class:`~cryoalign.refinement.config.RefineConfig`) with

@@ -1,0 +1,303 @@
+"""Ab initio: an initial map from the particles alone, by minibatch EM with frequency marching.
+
+The method is cryoSPARC's (Punjani et al. 2017) in its expectation-maximisation form
+(online EM on the reconstruction's sufficient statistics, Cappé & Moulines 2009) rather
+than a gradient step: each iteration takes a random minibatch of particles, searches every
+particle over the whole HEALPix grid against the current map at the current resolution,
+keeps its ``candidates`` best poses with their posterior weights (the GEMM kernel of the
+global search, :func:`cryoalign.align.search.global_search`), inserts them, and blends the
+minibatch's Fourier sums into the running ones, ``S <- memory * S + S_batch``; the map is
+their Wiener-floored ratio, low-passed to the current resolution and masked by the
+particle's sphere. A start is a reconstruction of a random subset at random poses (a
+featureless blob that differs from start to start); ``starts`` of them run
+``start_iterations`` at the initial resolution, and the one whose map best explains the
+held-out particles (mean best score) goes on, marching to ``max_resolution_angstrom`` while
+the minibatch grows. The angular step follows the resolution (the finest HEALPix order
+whose step is at least ``resolution / radius``), the origin step too (resolution / 4,
+between 1 and 2 px).
+
+Every random draw is seeded by ``(seed, start, iteration)``, so a run continued from any
+step (:class:`AbinitioState`) repeats the uninterrupted one. The map's hand is arbitrary
+(projections cannot tell it): ``cryoalign hand`` decides it against a reference.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Callable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cryoalign.align.scoring import frequency_set, particle_terms, reference_block
+from cryoalign.align.search import global_search, project_set, shift_grid
+from cryoalign.errors import InputError
+from cryoalign.fourier.filters import lowpass, soft_sphere_mask
+from cryoalign.fourier.slicing import prepare_transform
+from cryoalign.geometry.rotations import euler_to_matrix
+from cryoalign.geometry.so3_grids import healpix_grid
+from cryoalign.reconstruct.backproject import Accumulator, reconstruct_map
+from cryoalign.reconstruct.pipeline import ReconstructConfig
+from cryoalign.refinement.calibration import likelihood_scale
+from cryoalign.refinement.estep import posterior_weights
+from cryoalign.refinement.noise import mean_power_whitening
+from cryoalign.refinement.particle_data import ParticleData
+from cryoalign.types import WeightedPoses
+
+
+@dataclass(frozen=True)
+class AbinitioConfig:
+    """Options of an ab initio run (see the module docstring; units in the names).
+
+    ``batch_size`` particles per iteration at first, growing linearly to
+    ``max_batch_size`` over the first two thirds of the ``iterations`` after the starts,
+    while the resolution marches (linearly in 1/d) from ``initial_resolution_angstrom`` to
+    ``max_resolution_angstrom``. ``held_out`` particles never enter a minibatch: they score
+    the starts. ``candidates``: poses per particle inserted with their posterior weights.
+    ``memory``: the weight of the running sums at each iteration after the starts (0.5
+    during them)."""
+
+    diameter_angstrom: float = 160.0
+    seed: int = 0
+    initial_resolution_angstrom: float = 40.0
+    max_resolution_angstrom: float = 15.0
+    starts: int = 3
+    start_iterations: int = 8
+    iterations: int = 22
+    batch_size: int = 300
+    max_batch_size: int = 1000
+    held_out: int = 100
+    candidates: int = 10
+    max_shift_px: float = 4.0
+    memory: float = 0.7
+    apply_ctf: bool = True
+    chunk_size: int = 128
+    threads: int = 1
+    pad: int = 2
+    kernel: str = "numpy"
+
+    def __post_init__(self) -> None:
+        checks = {"diameter_angstrom": self.diameter_angstrom > 0,
+                  "initial_resolution_angstrom": self.initial_resolution_angstrom > 0,
+                  "max_resolution_angstrom":
+                      0 < self.max_resolution_angstrom <= self.initial_resolution_angstrom,
+                  "starts": self.starts >= 1, "start_iterations": self.start_iterations >= 1,
+                  "iterations": self.iterations >= 1, "batch_size": self.batch_size >= 10,
+                  "max_batch_size": self.max_batch_size >= self.batch_size,
+                  "held_out": self.held_out >= 10, "candidates": self.candidates >= 1,
+                  "max_shift_px": self.max_shift_px >= 0, "memory": 0 <= self.memory < 1,
+                  "chunk_size": self.chunk_size >= 1, "threads": self.threads >= 1}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise InputError(f"abinitio option {bad[0]}={getattr(self, bad[0])!r} is out of range")
+        if self.kernel not in ("numpy", "jax"):
+            raise InputError(f"abinitio option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
+
+    @property
+    def steps(self) -> int:
+        """Iterations in all: each start's, then the chosen start's."""
+        return self.starts * self.start_iterations + self.iterations
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class AbinitioRecord:
+    """One ab initio iteration: which start (``-1``: the chosen one, going on), at what
+    resolution, HEALPix order and minibatch size; the minibatch's mean best score and
+    likelihood scale; the start's held-out score when it was its last iteration."""
+
+    iteration: int
+    start: int
+    resolution_angstrom: float
+    healpix_order: int
+    batch: int
+    mean_score: float
+    likelihood_scale: float
+    held_out_score: float | None
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, record: dict) -> AbinitioRecord:
+        return cls(**{f.name: record[f.name] for f in fields(cls)})
+
+
+@dataclass(frozen=True)
+class AbinitioState:
+    """Everything needed to continue after ``iteration`` finished iterations: the running
+    sums and map of the start in progress (or of the chosen one), the best start so far
+    (its index, held-out score, sums and map; ``-1`` before any start is scored), and
+    the history."""
+
+    iteration: int
+    data: np.ndarray                # running sums of the current start (Accumulator.data)
+    weight: np.ndarray
+    volume: np.ndarray              # (D, D, D) its current map
+    best_start: int
+    best_score: float
+    best_data: np.ndarray
+    best_weight: np.ndarray
+    best_volume: np.ndarray
+    history: tuple[AbinitioRecord, ...] = ()
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        import json
+        out = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "history"}
+        out["history_json"] = np.asarray(json.dumps([r.to_dict() for r in self.history]))
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays, source: str = "") -> AbinitioState:
+        import json
+        scalars = {"iteration": int, "best_start": int, "best_score": float}
+        values = {f.name: (scalars[f.name](arrays[f.name]) if f.name in scalars else arrays[f.name])
+                  for f in fields(cls) if f.name != "history"}
+        history = tuple(AbinitioRecord.from_dict(r) for r in json.loads(str(arrays["history_json"])))
+        return cls(**values, history=history)
+
+
+def healpix_order_for(resolution_angstrom: float, diameter_angstrom: float) -> int:
+    """The finest HEALPix order (1 to 3) whose step is at least the angle that
+    ``resolution_angstrom`` subtends at the particle's radius."""
+    step = np.degrees(resolution_angstrom / (0.5 * diameter_angstrom))
+    return int(np.clip(np.floor(np.log2(60.0 / step)), 1, 3))
+
+
+def schedule(config: AbinitioConfig, iteration: int) -> tuple[int, float, int, float]:
+    """(start, resolution Å, minibatch size, memory) of 0-based ``iteration``; start ``-1``
+    is the chosen start going on."""
+    per_start = config.start_iterations
+    if iteration < config.starts * per_start:
+        return iteration // per_start, config.initial_resolution_angstrom, config.batch_size, 0.5
+    i = iteration - config.starts * per_start
+    progress = min(1.0, i / max(1.0, (2 * config.iterations) / 3))
+    inverse = (1 / config.initial_resolution_angstrom
+               + progress * (1 / config.max_resolution_angstrom - 1 / config.initial_resolution_angstrom))
+    batch = int(round(config.batch_size + progress * (config.max_batch_size - config.batch_size)))
+    return -1, 1.0 / inverse, batch, config.memory
+
+
+def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolution: float,
+            config: AbinitioConfig, inv_sigma2: np.ndarray, top_k: int,
+            rng: np.random.Generator) -> tuple[WeightedPoses, np.ndarray, float, int]:
+    """Every particle of ``indices`` over the whole grid against ``volume`` at
+    ``resolution``: (its ``top_k`` poses with posterior weights, its best scores, the
+    likelihood scale, the HEALPix order)."""
+    particles = data.particles
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    order = healpix_order_for(resolution, config.diameter_angstrom)
+    grid = euler_to_matrix(healpix_grid(order)[0])
+    step = float(np.clip(resolution / (4 * pixel), 1.0, 2.0))
+    shifts = shift_grid(config.max_shift_px, step, data.ndim)
+    freqs = frequency_set(d, min(d // 2, d * pixel / resolution), data.ndim)
+    transform = prepare_transform(volume, config.pad)
+    block = reference_block(project_set(transform, grid, freqs))
+    found = []
+    for start in range(0, len(indices), config.chunk_size):
+        chunk = data.prepare(indices[start:start + config.chunk_size])
+        terms = particle_terms(chunk.spectra, chunk.weights, inv_sigma2, freqs, chunk.norm_weights)
+        est = global_search(terms, grid, block, shifts, freqs, top_k=min(top_k, len(grid)),
+                            kernel=config.kernel)
+        found.append((est.rotations, est.origins_px, est.scores))
+    rotations, origins, scores = (np.concatenate(x) for x in zip(*found))
+    sample = slice(0, min(len(indices), data.noise_sample))
+    beta = likelihood_scale(data, transform, freqs, inv_sigma2, rotations[sample, 0], indices[sample], rng)
+    return (WeightedPoses(rotations, origins, posterior_weights(scores, beta)), scores[:, 0], beta, order)
+
+
+def _map(acc: Accumulator, resolution: float, mask: np.ndarray, pixel: float) -> np.ndarray:
+    """The running sums' map, low-passed to ``resolution`` and masked."""
+    return (lowpass(reconstruct_map(acc), resolution, pixel) * mask).astype(np.float32)
+
+
+def _split(n: int, config: AbinitioConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(held-out particles, the pool minibatches are drawn from), fixed by the seed."""
+    if n < config.held_out + config.batch_size:
+        raise InputError(f"abinitio: {n} particles: expected at least held_out + batch_size = "
+                         f"{config.held_out + config.batch_size}")
+    order = np.random.default_rng([config.seed, 7]).permutation(n)
+    return np.sort(order[:config.held_out]), np.sort(order[config.held_out:])
+
+
+def initial_abinitio_state(data: ParticleData, config: AbinitioConfig) -> AbinitioState:
+    """Before the first iteration: nothing yet (the first start's blob is made by its
+    first iteration)."""
+    d = data.particles.box_size
+    dp = config.pad * d
+    empty = np.zeros((1, dp, dp, dp // 2 + 1))
+    volume = np.zeros((d, d, d), np.float32)
+    return AbinitioState(0, empty.astype(np.complex128), empty, volume, -1, -np.inf,
+                         empty.astype(np.complex128), empty, volume)
+
+
+def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConfig,
+                  inv_sigma2: np.ndarray) -> AbinitioState:
+    """Iteration ``state.iteration + 1`` (see the module docstring)."""
+    t0 = time.perf_counter()
+    particles = data.particles
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    mask = soft_sphere_mask(d, 0.5 * config.diameter_angstrom / pixel, 3.0)
+    held, pool = _split(len(particles), config)
+    it = state.iteration
+    start, resolution, batch, memory = schedule(config, it)
+    rng = np.random.default_rng([config.seed, start + 1, it])
+    rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
+                              chunk_size=config.chunk_size,
+                              max_frequency=min(0.5, pixel / resolution + 2.0 / d))
+    acc = Accumulator(state.data, state.weight, d, config.pad)
+    volume = state.volume
+    if start >= 0 and it % config.start_iterations == 0:          # a new start: a random blob
+        idx = np.sort(rng.choice(pool, batch, replace=False))
+        blob = WeightedPoses(Rotation.random(batch, random_state=rng).as_matrix()[:, None],
+                             np.zeros((batch, 1, data.ndim)), np.ones((batch, 1)))
+        acc = data.accumulate(idx, blob, rconf)
+        volume = _map(acc, resolution, mask, pixel)
+    if start < 0 and state.best_start >= 0 and it == config.starts * config.start_iterations:
+        acc = Accumulator(state.best_data, state.best_weight, d, config.pad)   # the chosen start
+        volume = state.best_volume
+    idx = np.sort(rng.choice(pool, min(batch, len(pool)), replace=False))
+    poses, best, beta, order = _search(data, volume, idx, resolution, config, inv_sigma2,
+                                       config.candidates, rng)
+    new = data.accumulate(idx, poses, rconf)          # raw sums (over threads), blended
+    acc = Accumulator((memory * acc.data.sum(0) + new.data.sum(0))[None],
+                      (memory * acc.weight.sum(0) + new.weight.sum(0))[None], d, config.pad)
+    volume = _map(acc, resolution, mask, pixel)
+    held_score = None
+    best_state = (state.best_start, state.best_score, state.best_data, state.best_weight, state.best_volume)
+    if start >= 0 and (it + 1) % config.start_iterations == 0:     # the start's last iteration
+        _, scores, _, _ = _search(data, volume, held, resolution, config, inv_sigma2, 1, rng)
+        held_score = float(np.mean(scores))
+        if held_score > state.best_score:
+            best_state = (start, held_score, acc.data, acc.weight, volume)
+    record = AbinitioRecord(it + 1, start, resolution, order, len(idx), float(np.mean(best)), beta,
+                            held_score, time.perf_counter() - t0)
+    return AbinitioState(it + 1, acc.data, acc.weight, volume, *best_state,
+                         history=state.history + (record,))
+
+
+def run_abinitio(data: ParticleData, config: AbinitioConfig, state: AbinitioState | None = None,
+                 on_iteration: Callable[[AbinitioState], None] | None = None,
+                 progress: Callable[[int], None] | None = None) -> AbinitioState:
+    """Run (or continue ``state``) to the last iteration; the map is ``state.volume``."""
+    state = initial_abinitio_state(data, config) if state is None else state
+    inv_sigma2 = mean_power_whitening(data, config.chunk_size)
+    while state.iteration < config.steps:
+        state = abinitio_step(state, data, config, inv_sigma2)
+        if on_iteration:
+            on_iteration(state)
+        if progress:
+            progress(1)
+    return state
+
+
+def with_options(config: AbinitioConfig, **changes) -> AbinitioConfig:
+    """``config`` with ``changes``; an unknown name is an :class:`InputError`."""
+    unknown = sorted(set(changes) - {f.name for f in fields(AbinitioConfig)})
+    if unknown:
+        raise InputError(f"abinitio option {unknown[0]}: expected one of AbinitioConfig's fields")
+    return replace(config, **changes)

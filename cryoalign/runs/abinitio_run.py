@@ -1,0 +1,130 @@
+"""``cryoalign.abinitio``: an initial map from the particles alone, in memory or into a run
+folder (:mod:`cryoalign.refinement.abinitio` does the work).
+
+A run folder holds ``run.json`` (inputs, options, seed), ``iterations/it_NNN/`` (the state
+and map of every iteration, written atomically, so ``resume=True`` continues from the last
+one), ``metrics.json`` (one record per iteration), ``map.mrc`` (the latest map),
+``initial_model.mrc`` (the final map, voxel size in the header; written last),
+``central_slices.png``, ``abinitio_progress.png`` and ``run.log``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign import __version__
+from cryoalign.io.mrc import atomic_target, write_map
+from cryoalign.io.relion import check_particle_files, read_particles
+from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
+from cryoalign.refinement.abinitio import (
+    AbinitioConfig,
+    AbinitioRecord,
+    AbinitioState,
+    run_abinitio,
+    with_options,
+)
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.runs.inputs import PathLike, input_identity, particle_data
+from cryoalign.types import ParticleSet
+
+
+@dataclass(frozen=True)
+class AbinitioResult:
+    """The initial map ``(D, D, D)`` (low-passed to the run's last resolution, masked; its
+    hand is arbitrary), the history, the chosen start and the run folder (``None``: in
+    memory)."""
+
+    map: np.ndarray
+    pixel_size_angstrom: float
+    history: tuple[AbinitioRecord, ...]
+    chosen_start: int
+    config: AbinitioConfig
+    out: Path | None = None
+
+    @property
+    def resolution_angstrom(self) -> float:
+        """The resolution the map was low-passed to (not a measured one: ab initio has no
+        independent halves)."""
+        return self.history[-1].resolution_angstrom
+
+
+def _figures(folder: Path, state: AbinitioState, pixel: float) -> None:
+    from matplotlib.figure import Figure
+
+    from cryoalign.plotting.maps import central_slices_png
+    central_slices_png(state.volume, folder / "central_slices.png", f"ab initio, iteration {state.iteration}")
+    fig = Figure(figsize=(7.0, 3.0))
+    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    it = [h.iteration for h in state.history]
+    ax1.plot(it, [h.resolution_angstrom for h in state.history], "-")
+    ax1.set_xlabel("iteration")
+    ax1.set_ylabel("resolution in use (Å)")
+    ax2.plot(it, [h.mean_score for h in state.history], ".")
+    ax2.set_xlabel("iteration")
+    ax2.set_ylabel("minibatch mean best score")
+    fig.tight_layout()
+    with atomic_target(folder / "abinitio_progress.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+
+
+def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
+             config: AbinitioConfig | None = None, images: np.ndarray | None = None,
+             resume: bool = False, progress=None, **options) -> AbinitioResult:
+    """An initial map from ``particles`` (a RELION STAR path or a ParticleSet; 2D images)
+    alone. ``images`` ``(N, D, D)``: the images in memory (default: from the STAR's
+    files). ``config`` (default :class:`~cryoalign.refinement.abinitio.AbinitioConfig`)
+    with ``options`` replacing its fields, e.g. ``seed=3``, ``max_resolution_angstrom=12``.
+    ``out``: a run folder (``None``: in memory); ``resume`` continues it. ``progress``:
+    a factory ``progress(label, total) -> update(n)`` (progress bars)."""
+    config = with_options(AbinitioConfig() if config is None else config, **options)
+    source = particles
+    particles = source if isinstance(source, ParticleSet) else read_particles(source)
+    if particles.dimensionality != 2:
+        from cryoalign.errors import InputError
+        raise InputError(f"{source if not isinstance(source, ParticleSet) else 'particles'}: "
+                         "rlnImageDimensionality 3: ab initio takes 2D particle images (a "
+                         "reference-free start for subtomograms is not available yet)")
+    if images is None:
+        check_particle_files(particles)
+    data = particle_data(particles, RefineConfig(diameter_angstrom=config.diameter_angstrom,
+                                                 apply_ctf=config.apply_ctf), images=images)
+    pixel = particles.pixel_size_angstrom
+    bar = progress("ab initio", config.steps) if progress else None
+    if out is None:
+        done_in_memory = run_abinitio(data, config, progress=bar)
+        return AbinitioResult(done_in_memory.volume, pixel, done_in_memory.history,
+                              done_in_memory.best_start, config)
+    run = RunDirectory(out)
+    inputs = {"particles": input_identity(source)}
+    if images is not None:
+        inputs["images"] = input_identity(images)
+    identity = {"inputs": inputs, "config": config.to_dict(), "seed": config.seed,
+                "cryoalign_version": __version__, "command": sys.argv}
+    done = run.start(identity, resume)
+    state: AbinitioState | None = (load_state(run.iteration_dir(done) / "state.npz", AbinitioState)
+                                   if done else None)
+    if bar and done:
+        bar(done)
+
+    def checkpoint(new: AbinitioState) -> None:
+        def write(folder: Path) -> None:
+            save_state(folder / "state.npz", new)
+            write_map(folder / "map.mrc", new.volume, pixel)
+        run.commit_iteration(new.iteration, write)
+        write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
+                                               "iterations": [h.to_dict() for h in new.history]})
+        h = new.history[-1]
+        held = "" if h.held_out_score is None else f"; start {h.start} held-out score {h.held_out_score:.3f}"
+        run.log(f"iteration {new.iteration}: {h.batch} particles at {h.resolution_angstrom:.1f} Å, "
+                f"HEALPix order {h.healpix_order}; mean score {h.mean_score:.3f}{held}; {h.seconds:.1f} s")
+        _figures(run.path, new, pixel)
+
+    state = run_abinitio(data, config, state, checkpoint, bar)
+    write_map(run.path / "initial_model.mrc", state.volume, pixel)
+    run.log(f"finished: start {state.best_start} chosen; initial_model.mrc low-passed to "
+            f"{state.history[-1].resolution_angstrom:.1f} Å (its hand is arbitrary)")
+    return AbinitioResult(state.volume, pixel, state.history, state.best_start, config, run.path)

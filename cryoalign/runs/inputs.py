@@ -1,0 +1,68 @@
+"""What the library's runs take as input: the particles as the refinement sees them, and
+the identity of each input that a run folder records (to refuse continuing another run)."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+
+from cryoalign.errors import InputError
+from cryoalign.fourier.frequencies import rfft_frequencies
+from cryoalign.io.relion import load_fourier_weights, load_particle_images
+from cryoalign.io.rundir import file_identity
+from cryoalign.optics.wedge import fourier_weights
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.particle_data import ParticleData, SingleParticleData, SubtomogramData
+from cryoalign.types import ParticleSet, TiltGeometry
+
+PathLike = str | Path
+
+
+def particle_data(particles: ParticleSet, config: RefineConfig, wedge_aware: bool = True,
+                  tilts: list[TiltGeometry] | None = None, images: np.ndarray | None = None,
+                  weights: np.ndarray | None = None) -> ParticleData:
+    """The particles as the refinement sees them: 2D images with CTFs, or subtomograms with
+    their Fourier weights (``weights``, ``(N, D, D, D//2 + 1)`` on the rfft grid, else the
+    wedges of ``tilts``, one per particle, else the ``rlnCtfImage`` volumes). The images or
+    volumes come from ``images`` ``(N, D, D[, D])`` when given, else from the files the
+    STAR names (:mod:`cryoalign.refinement.particle_data`)."""
+    load = ((lambda idx: load_particle_images(particles, idx)) if images is None
+            else (lambda idx: images[idx]))
+    if particles.dimensionality == 3:
+        if weights is not None:
+            load_weights = lambda idx: weights[idx]                        # noqa: E731
+        elif tilts is not None:
+            grid = rfft_frequencies((particles.box_size,) * 3)
+            load_weights = lambda idx: fourier_weights(grid, particles,    # noqa: E731
+                                                       [tilts[i] for i in idx], with_ctf=False)
+        elif particles.ctf_image_names is None:
+            raise InputError(f"{particles.root}: column rlnCtfImage: expected each subtomogram's "
+                             "Fourier weight (missing wedge) volume, or a tilt range "
+                             "(--tilt-range or --tomograms)")
+        else:
+            load_weights = lambda idx: load_fourier_weights(particles, idx)  # noqa: E731
+        return SubtomogramData(particles, load, load_weights, config.diameter_angstrom, wedge_aware)
+    return SingleParticleData(particles, load, config.image_mask_diameter_angstrom, config.apply_ctf)
+
+
+def input_identity(source) -> dict | None:
+    """A run input's identity: a file's path, size and SHA-256, or an array's shape and
+    SHA-256 (``None``: not given)."""
+    if source is None:
+        return None
+    if isinstance(source, (str, Path)):
+        return file_identity(Path(source))
+    digest = hashlib.sha256()
+    if isinstance(source, ParticleSet):
+        table = {f.name: getattr(source, f.name) for f in fields(source) if f.name != "ctf"}
+        for name, value in sorted({**table, **asdict(source.ctf), **source.extra}.items()):
+            digest.update(name.encode())
+            digest.update(np.ascontiguousarray(value).tobytes() if isinstance(value, np.ndarray)
+                          else repr(value).encode())
+        return {"particle_set": len(source), "sha256": digest.hexdigest()}
+    array = np.ascontiguousarray(source)
+    digest.update(array.tobytes())
+    return {"array": list(array.shape), "sha256": digest.hexdigest()}

@@ -1,0 +1,117 @@
+"""Ab initio: an initial map from the particles alone (``cryoalign abinitio``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cryoalign.align.map_alignment import hand_test
+from cryoalign.errors import InputError
+from cryoalign.io.mrc import read_map
+from cryoalign.io.relion import load_particle_images, read_particles
+from cryoalign.refinement.abinitio import (
+    AbinitioConfig,
+    abinitio_step,
+    healpix_order_for,
+    initial_abinitio_state,
+    run_abinitio,
+    schedule,
+)
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.noise import mean_power_whitening
+from cryoalign.runs.inputs import particle_data
+from cryoalign.validate.fsc import fsc
+
+#: A small run for 32-px particles (6 Å/px): 2 starts of 6 iterations, 12 more to 18 Å.
+SMALL = AbinitioConfig(diameter_angstrom=170, starts=2, start_iterations=6, iterations=12,
+                       batch_size=150, max_batch_size=250, held_out=50, candidates=5,
+                       max_resolution_angstrom=18.0, max_shift_px=2.0, threads=2, seed=4)
+
+
+def test_schedule_marches_from_the_initial_to_the_final_resolution_as_the_batch_grows():
+    config = AbinitioConfig()
+    plan = [schedule(config, i) for i in range(config.steps)]
+    starts = [p for p in plan if p[0] >= 0]
+    assert [p[0] for p in starts] == [s for s in range(config.starts) for _ in range(config.start_iterations)]
+    assert {p[1] for p in starts} == {config.initial_resolution_angstrom} and {p[2] for p in starts} == {300}
+    main = [p for p in plan if p[0] < 0]
+    assert len(main) == config.iterations
+    res, batch = [p[1] for p in main], [p[2] for p in main]
+    assert res[0] == pytest.approx(40.0) and res[-1] == pytest.approx(15.0)
+    assert all(a >= b for a, b in zip(res, res[1:])) and all(a <= b for a, b in zip(batch, batch[1:]))
+    assert batch[-1] == config.max_batch_size
+
+
+def test_angular_step_follows_the_resolution_at_the_particle_radius():
+    # the angle 40 Å subtends at 80 Å is 28.6 deg: HEALPix order 1 (30 deg); 15 Å: 10.7 -> 15;
+    # 8 Å: 5.7 -> 7.5 (order 3, the finest used)
+    assert [healpix_order_for(r, 160.0) for r in (40.0, 15.0, 8.0, 2.0)] == [1, 2, 3, 3]
+
+
+@pytest.fixture(scope="module")
+def small(cftr_refine_dataset):
+    folder = cftr_refine_dataset(400)
+    particles = read_particles(folder / "sim" / "particles.star")
+    images = load_particle_images(particles, np.arange(len(particles)))
+    data = particle_data(particles, RefineConfig(diameter_angstrom=170), images=images)
+    return folder, particles, images, data
+
+
+def test_ab_initio_map_matches_the_truth_after_the_best_rotation_and_hand(small):
+    folder, _, _, data = small
+    truth, pixel = read_map(folder / "truth.mrc")
+    state = run_abinitio(data, SMALL)
+    hand = hand_test(state.volume, truth, pixel, lowpass_angstrom=20.0)
+    best = hand.flipped if hand.flipped.correlation > hand.original.correlation else hand.original
+    from cryoalign.align.map_alignment import mirror_z, rotate_map
+    moved = rotate_map(mirror_z(state.volume) if best is hand.flipped else state.volume, best.rotation,
+                       best.shift_px)
+    resolution = fsc(moved, truth, pixel).resolution_angstrom(0.5)
+    # a map low-passed to 18 Å crosses 0.5 near 18 Å at best; this short run gets within a
+    # few Å of it (21-27 Å over seeds 4-8), where the random blob it starts from is > 40 Å
+    assert resolution < 30.0, resolution
+    assert state.best_start in (0, 1) and len(state.history) == SMALL.steps
+    held = [h.held_out_score for h in state.history if h.held_out_score is not None]
+    assert len(held) == SMALL.starts and state.best_score == max(held)
+
+
+def test_continuing_from_any_iteration_repeats_the_uninterrupted_run(small):
+    _, _, _, data = small
+    config = AbinitioConfig(**{**SMALL.to_dict(), "iterations": 2})
+    straight = run_abinitio(data, config)
+    inv_sigma2 = mean_power_whitening(data, config.chunk_size)
+    state = initial_abinitio_state(data, config)
+    for _ in range(7):                                   # across the first start's end
+        state = abinitio_step(state, data, config, inv_sigma2)
+    resumed = run_abinitio(data, config, state)
+    np.testing.assert_array_equal(resumed.volume, straight.volume)
+    assert resumed.best_start == straight.best_start
+
+
+def test_too_few_particles_and_bad_options_are_refused(small):
+    _, particles, images, _ = small
+    from cryoalign.runs.abinitio_run import abinitio
+    with pytest.raises(InputError, match="held_out"):
+        abinitio(particles.take(np.arange(120)), images=images[:120], config=SMALL)
+    with pytest.raises(InputError, match="max_resolution_angstrom"):
+        AbinitioConfig(max_resolution_angstrom=50.0)
+    with pytest.raises(InputError, match="abinitio option starts_"):
+        abinitio(particles, images=images, starts_=2)
+
+
+def test_command_line_writes_the_initial_model_and_continues_a_finished_run(small, tmp_path, monkeypatch):
+    from cryoalign.cli.main import main
+    folder, _, _, _ = small
+    config = AbinitioConfig(**{**SMALL.to_dict(), "iterations": 2, "starts": 1})
+    argv = ["-q", "abinitio", "--particles", str(folder / "sim" / "particles.star"), "--out",
+            str(tmp_path / "ab"), "--diameter", "170", "--starts", "1", "--iterations", "2",
+            "--max-resolution", "18", "--threads", "2", "--seed", "4"]
+    from cryoalign.runs import abinitio_run
+    monkeypatch.setattr(abinitio_run, "AbinitioConfig", lambda: config)   # the small batches
+    assert main(argv) == 0
+    model, voxel = read_map(tmp_path / "ab" / "initial_model.mrc")
+    assert voxel == pytest.approx(6.0) and model.shape == (32, 32, 32)
+    assert (tmp_path / "ab" / "iterations" / f"it_{config.steps:03d}" / "state.npz").exists()
+    assert main(argv + ["--continue"]) == 0
+    np.testing.assert_array_equal(read_map(tmp_path / "ab" / "initial_model.mrc")[0], model)
+    assert main(argv) == 2                                # a new run refuses a used folder
