@@ -166,3 +166,17 @@ def test_importing_the_package_or_the_workflow_runner_imports_no_command_line_en
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=ROOT).stdout
     assert "cryoalign.cli.main" not in out and "cryoalign.cli.workflow" not in out
+
+
+def test_evaluate_with_allow_flip_aligns_a_map_in_another_frame_and_hand(runs):
+    from cryoalign.align.map_alignment import mirror_z, rotate_map
+    from cryoalign.geometry.rotations import euler_to_matrix
+    folder, _, result, _, _ = runs
+    truth = folder / "sim" / "particles.star"
+    plain = cryoalign.evaluate_run(result, truth, folder / "truth.mrc").summary["fsc_truth_0.5_angstrom"]
+    turned = mirror_z(rotate_map(result.map, euler_to_matrix(np.array([[40.0, 70.0, -25.0]]))[0]))
+    moved = replace(result, map=turned)
+    unaligned = cryoalign.evaluate_run(moved, truth, folder / "truth.mrc").summary
+    assert unaligned["fsc_truth_0.5_angstrom"] > 2 * plain
+    found = cryoalign.evaluate_run(moved, truth, folder / "truth.mrc", allow_flip=True).summary
+    assert found["map_aligned_to_truth"] and found["fsc_truth_0.5_angstrom"] < 1.1 * plain

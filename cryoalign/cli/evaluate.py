@@ -21,7 +21,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", type=Path, required=True, help="STAR file with the true poses")
     parser.add_argument("--truth-map", type=Path, default=None, help="the true map (MRC)")
     parser.add_argument("--allow-flip", action="store_true",
-                        help="also try the mirror hand (reference-free runs)")
+                        help="reference-free runs: also try the mirror hand for the poses, and "
+                             "align the map onto --truth-map (rotation, shift, hand) before its FSC")
 
 
 def main(args: argparse.Namespace) -> int:

@@ -56,7 +56,9 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
                  allow_flip: bool = False) -> RunEvaluation:
     """Compare a refinement (a :class:`~cryoalign.runs.refine_run.RefineResult` or a run
     folder) with the true poses (a STAR path or a ParticleSet, the same particles in the
-    same order) and, if given, the true map (an MRC path or a ``(D, D, D)`` array)."""
+    same order) and, if given, the true map (an MRC path or a ``(D, D, D)`` array).
+    ``allow_flip`` (reference-free runs) also tries the mirror hand for the poses, and
+    aligns the map onto the true one (rotation, shift, hand) before its FSC."""
     estimated, refined, map_name, resolution = _run_outputs(run)
     truth = truth if isinstance(truth, ParticleSet) else read_particles(truth)
     poses = evaluate_poses(estimated, truth, allow_flip)
@@ -68,6 +70,9 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
             raise InputError(f"{truth_map if isinstance(truth_map, (str, Path)) else 'truth map'}: box "
                              f"{true_map.shape}: expected that of {map_name}, {refined.shape}")
         pixel = estimated.pixel_size_angstrom
+        if allow_flip:               # a reference-free map sits in a frame and hand of its own
+            refined = aligned_to(refined, true_map, pixel)
+            summary["map_aligned_to_truth"] = True
         curve = fsc(refined, true_map, pixel)
         summary["fsc_truth_0.5_angstrom"] = curve.resolution_angstrom(0.5)
         if estimated.dimensionality == 3:       # anisotropy: along the beam (z) vs across (x)
@@ -78,6 +83,16 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
     if resolution is not None:
         summary["half_map_fsc_0.143_angstrom"] = resolution
     return RunEvaluation(poses, summary, curve, cones)
+
+
+def aligned_to(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float) -> np.ndarray:
+    """``volume`` rotated, shifted and, if that fits better, mirrored onto ``reference``
+    (:func:`cryoalign.align.map_alignment.hand_test`)."""
+    from cryoalign.align.map_alignment import hand_test, mirror_z, rotate_map
+    test = hand_test(volume, reference, pixel_size_angstrom)
+    flipped = test.flipped.correlation > test.original.correlation
+    best = test.flipped if flipped else test.original
+    return rotate_map(mirror_z(volume) if flipped else volume, best.rotation, best.shift_px)
 
 
 def write_evaluation(folder: PathLike, evaluation: RunEvaluation) -> None:
