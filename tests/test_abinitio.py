@@ -11,11 +11,13 @@ from cryoalign.io.mrc import read_map
 from cryoalign.io.relion import load_particle_images, read_particles
 from cryoalign.refinement.abinitio import (
     AbinitioConfig,
+    SignalTest,
     abinitio_step,
     healpix_order_for,
     initial_abinitio_state,
     run_abinitio,
     schedule,
+    signal_test,
 )
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.noise import mean_power_whitening
@@ -73,6 +75,25 @@ def test_ab_initio_map_matches_the_truth_after_the_best_rotation_and_hand(small)
     assert state.best_start in (0, 1) and len(state.history) == SMALL.steps
     held = [h.held_out_score for h in state.history if h.held_out_score is not None]
     assert len(held) == SMALL.starts and state.best_score == max(held)
+    signal = signal_test(data, state.volume, SMALL, state.history[-1].resolution_angstrom)
+    assert signal.structure_found and signal.z > 10 and signal.data_score > signal.noise_score
+
+
+def test_a_reference_free_refinement_of_pure_noise_is_refused_not_given_a_resolution(small):
+    """Noise refined against a shared start gives a gold-standard FSC of its own (about 29 Å
+    here, measured): the ab initio map's signal test stops the run before that."""
+    import cryoalign
+    _, particles, _, data = small
+    noise = np.random.default_rng(0).standard_normal((len(particles), 32, 32)).astype(np.float32)
+    noise_data = particle_data(particles, RefineConfig(diameter_angstrom=170), images=noise)
+    state = run_abinitio(noise_data, SMALL)
+    test = signal_test(noise_data, state.volume, SMALL, state.history[-1].resolution_angstrom)
+    assert not test.structure_found and abs(test.z) < SignalTest.THRESHOLD
+    from cryoalign.runs import abinitio_run
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(abinitio_run, "AbinitioConfig", lambda: SMALL)
+        with pytest.raises(InputError, match="NO STRUCTURE FOUND"):
+            cryoalign.refine(particles, None, images=noise, diameter_angstrom=170, threads=2)
 
 
 def test_continuing_from_any_iteration_repeats_the_uninterrupted_run(small):

@@ -57,6 +57,8 @@ def main(args: argparse.Namespace) -> int:
                       max_resolution_angstrom=args.max_resolution, starts=args.starts,
                       iterations=args.iterations, apply_ctf=args.ctf, threads=args.threads)
     bars.close()
+    from cryoalign.runs.abinitio_run import describe_signal
     print(f"{args.out}: initial model (start {result.chosen_start} of {result.config.starts}, "
-          f"low-passed to {result.resolution_angstrom:.1f} Å) in {args.out / 'initial_model.mrc'}")
+          f"low-passed to {result.resolution_angstrom:.1f} Å) in {args.out / 'initial_model.mrc'}; "
+          f"{describe_signal(result.signal)}")
     return 0

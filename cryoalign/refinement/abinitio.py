@@ -295,6 +295,47 @@ def run_abinitio(data: ParticleData, config: AbinitioConfig, state: AbinitioStat
     return state
 
 
+@dataclass(frozen=True)
+class SignalTest:
+    """Whether the map explains the particles better than noise: the held-out particles'
+    mean best score against it, that of as many noise boxes with the particles' noise
+    spectrum, masks and CTFs searched the same way, and their difference in standard
+    errors ``z``. A map that the data support has ``z`` in the tens (22 for 1,000 particles
+    at SNR 0.05); pure noise gives about 1."""
+
+    data_score: float
+    noise_score: float
+    z: float
+
+    #: ``z`` below this: no structure found (5 standard errors)
+    THRESHOLD = 5.0
+
+    @property
+    def structure_found(self) -> bool:
+        return self.z >= self.THRESHOLD
+
+
+def signal_test(data: ParticleData, volume: np.ndarray, config: AbinitioConfig,
+                resolution_angstrom: float) -> SignalTest:
+    """:class:`SignalTest` of ``volume`` at ``resolution_angstrom`` on the held-out particles
+    (seeded by ``config.seed``)."""
+    import copy
+
+    from cryoalign.refinement.calibration import noise_like_particles
+    held, _ = _split(len(data.particles), config)
+    inv_sigma2 = mean_power_whitening(data, config.chunk_size)
+    rng = np.random.default_rng([config.seed, 11])
+    _, real, _, _ = _search(data, volume, held, resolution_angstrom, config, inv_sigma2, 1, rng)
+    boxes = noise_like_particles(data.particles.box_size, data.ndim, data.mask, inv_sigma2, len(held), rng)
+    row = {int(i): k for k, i in enumerate(held)}
+    noise = copy.copy(data)
+    noise.load = lambda idx: boxes[[row[int(i)] for i in idx]]
+    _, fake, _, _ = _search(noise, volume, held, resolution_angstrom, config, inv_sigma2, 1, rng)
+    error = np.sqrt((np.var(real) + np.var(fake)) / len(held))
+    return SignalTest(float(np.mean(real)), float(np.mean(fake)),
+                      float((np.mean(real) - np.mean(fake)) / max(error, 1e-12)))
+
+
 def with_options(config: AbinitioConfig, **changes) -> AbinitioConfig:
     """``config`` with ``changes``; an unknown name is an :class:`InputError`."""
     unknown = sorted(set(changes) - {f.name for f in fields(AbinitioConfig)})

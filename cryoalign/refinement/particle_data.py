@@ -43,6 +43,8 @@ class ParticleData(Protocol):
     ndim: int
     uses_coverage: bool
     noise_sample: int
+    mask: np.ndarray                 # the real-space window applied before scoring
+    load: Loader                     # indices -> images or volumes
 
     def prepare(self, chunk: np.ndarray) -> PreparedChunk: ...
 

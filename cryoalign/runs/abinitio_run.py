@@ -11,7 +11,7 @@ one), ``metrics.json`` (one record per iteration), ``map.mrc`` (the latest map),
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,9 @@ from cryoalign.refinement.abinitio import (
     AbinitioConfig,
     AbinitioRecord,
     AbinitioState,
+    SignalTest,
     run_abinitio,
+    signal_test,
     with_options,
 )
 from cryoalign.refinement.config import RefineConfig
@@ -35,7 +37,8 @@ from cryoalign.types import ParticleSet
 @dataclass(frozen=True)
 class AbinitioResult:
     """The initial map ``(D, D, D)`` (low-passed to the run's last resolution, masked; its
-    hand is arbitrary), the history, the chosen start and the run folder (``None``: in
+    hand is arbitrary), the history, the chosen start, whether the map explains the
+    held-out particles better than noise (``signal``) and the run folder (``None``: in
     memory)."""
 
     map: np.ndarray
@@ -43,6 +46,7 @@ class AbinitioResult:
     history: tuple[AbinitioRecord, ...]
     chosen_start: int
     config: AbinitioConfig
+    signal: SignalTest
     out: Path | None = None
 
     @property
@@ -96,8 +100,9 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
     bar = progress("ab initio", config.steps) if progress else None
     if out is None:
         done_in_memory = run_abinitio(data, config, progress=bar)
-        return AbinitioResult(done_in_memory.volume, pixel, done_in_memory.history,
-                              done_in_memory.best_start, config)
+        return AbinitioResult(done_in_memory.volume, pixel, done_in_memory.history, done_in_memory.best_start,
+                              config, signal_test(data, done_in_memory.volume, config,
+                                                  done_in_memory.history[-1].resolution_angstrom))
     run = RunDirectory(out)
     inputs = {"particles": input_identity(source)}
     if images is not None:
@@ -124,7 +129,22 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
         _figures(run.path, new, pixel)
 
     state = run_abinitio(data, config, state, checkpoint, bar)
+    signal = signal_test(data, state.volume, config, state.history[-1].resolution_angstrom)
+    signal_record = dict(asdict(signal), structure_found=signal.structure_found)
+    write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
+                                           "iterations": [h.to_dict() for h in state.history],
+                                           "signal": signal_record})
     write_map(run.path / "initial_model.mrc", state.volume, pixel)
     run.log(f"finished: start {state.best_start} chosen; initial_model.mrc low-passed to "
             f"{state.history[-1].resolution_angstrom:.1f} Å (its hand is arbitrary)")
-    return AbinitioResult(state.volume, pixel, state.history, state.best_start, config, run.path)
+    run.log(describe_signal(signal))
+    return AbinitioResult(state.volume, pixel, state.history, state.best_start, config, signal, run.path)
+
+
+def describe_signal(signal: SignalTest) -> str:
+    """One line on whether the map explains the particles better than noise."""
+    verdict = ("structure found" if signal.structure_found else
+               f"NO STRUCTURE FOUND (z < {signal.THRESHOLD:g}): the particles fit this map no better "
+               "than noise does")
+    return (f"held-out particles score {signal.data_score:.3f} against {signal.noise_score:.3f} for "
+            f"noise (z = {signal.z:.1f}): {verdict}")

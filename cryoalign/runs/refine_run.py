@@ -274,12 +274,22 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
 def _abinitio_map(particles: ParticleSet, out: Path | None, config: RefineConfig,
                   images: np.ndarray | None, progress: ProgressFactory | None) -> np.ndarray:
     """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio`) with the
-    refinement's diameter, seed, CTF use, threads and kernel; continued if ``out`` holds one."""
-    from cryoalign.runs.abinitio_run import abinitio
+    refinement's diameter, seed, CTF use, threads and kernel; continued if ``out`` holds one.
+    An ab initio map that explains the particles no better than noise is refused
+    (:class:`~cryoalign.refinement.abinitio.SignalTest`)."""
+    from cryoalign.runs.abinitio_run import abinitio, describe_signal
     resume = out is not None and (out / "run.json").exists()
-    return abinitio(particles, out, images=images, resume=resume, progress=progress,
-                    diameter_angstrom=config.diameter_angstrom, seed=config.seed,
-                    apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel).map
+    result = abinitio(particles, out, images=images, resume=resume, progress=progress,
+                      diameter_angstrom=config.diameter_angstrom, seed=config.seed,
+                      apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel)
+    if not result.signal.structure_found:
+        # refining noise against a shared start only returns the start ("Einstein from noise"),
+        # with a gold-standard FSC the data do not support: refuse instead
+        where = "" if out is None else f" ({out})"
+        raise InputError(f"ab initio{where}: {describe_signal(result.signal)}; a refinement from it "
+                         "would fit noise to its own start. Check the particles (centred? the right "
+                         "--diameter?) or give --reference")
+    return result.map
 
 
 def _result(state: RefineState, maps: IterationMaps, particles: ParticleSet, config: RefineConfig,
