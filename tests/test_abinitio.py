@@ -133,6 +133,9 @@ def test_command_line_writes_the_initial_model_and_continues_a_finished_run(smal
     model, voxel = read_map(tmp_path / "ab" / "initial_model.mrc")
     assert voxel == pytest.approx(6.0) and model.shape == (32, 32, 32)
     assert (tmp_path / "ab" / "iterations" / f"it_{config.steps:03d}" / "state.npz").exists()
+    report = (tmp_path / "ab" / "report.html").read_text(encoding="utf-8")
+    assert report.count("<tr><td>") == config.steps and "held-out particles score" in report
+    assert 'src="central_slices.png"' in report and 'src="abinitio_progress.png"' in report
     assert main(argv + ["--continue"]) == 0
     np.testing.assert_array_equal(read_map(tmp_path / "ab" / "initial_model.mrc")[0], model)
     assert main(argv) == 2                                # a new run refuses a used folder

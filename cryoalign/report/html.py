@@ -128,17 +128,17 @@ def render_report(run_dir: str | os.PathLike) -> str:
     run = _read_json(folder / "run.json")
     metrics, history = (read_metrics(folder / "metrics.json") if (folder / "metrics.json").exists()
                         else ({}, ()))
-    title = f"cryoalign run {folder.resolve().name}"
     summary = (f"{len(history)} iteration(s); gold-standard half-map FSC 0.143 at "
                f"{_fmt(gold_standard_resolution(history), 4)} Å" if history else "no iteration yet")
-    out = ["<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
-           f"<title>{_e(title)}</title>", f"<style>{_STYLE}</style>", "</head>", "<body>",
-           f"<h1>{_e(title)}</h1>", f"<p>{_e(summary)}.</p>",
-           "<h2>Iterations</h2>"]
-    out += _iteration_table(history)
-    out += ["<h2>Timings</h2>"] + _timings(history)
-    out += ["<h2>Figures</h2>", '<div class="figures">']
-    for i, (name, heading, caption) in enumerate(FIGURES):
+    body = (["<h2>Iterations</h2>"] + _iteration_table(history) + ["<h2>Timings</h2>"] + _timings(history)
+            + _figures(folder, FIGURES) + ["<h2>Settings</h2>"] + _settings_table(run, metrics))
+    return _page(folder, summary, body)
+
+
+def _figures(folder: Path, figures: tuple[tuple[str, str, str], ...]) -> list[str]:
+    """The figures section: each PNG the folder holds, or a note that it is missing."""
+    out = ["<h2>Figures</h2>", '<div class="figures">']
+    for i, (name, heading, caption) in enumerate(figures):
         wide = ' class="wide"' if i == 0 else ""
         out.append(f"<div{wide}><h3>{_e(heading)}</h3>")
         if (folder / name).is_file():
@@ -147,22 +147,63 @@ def render_report(run_dir: str | os.PathLike) -> str:
         else:
             out.append(f'<p class="missing">{_e(name)}: not written yet.</p>')
         out.append("</div>")
-    out.append("</div>")
-    out += ["<h2>Settings</h2>"] + _settings_table(run, metrics)
+    return out + ["</div>"]
+
+
+def _page(folder: Path, summary: str, body: list[str]) -> str:
+    """A whole page: title, summary line, ``body``, the last lines of ``run.log``."""
+    title = f"cryoalign run {folder.resolve().name}"
+    out = ["<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
+           f"<title>{_e(title)}</title>", f"<style>{_STYLE}</style>", "</head>", "<body>",
+           f"<h1>{_e(title)}</h1>", f"<p>{_e(summary)}.</p>"] + body
     log = folder / "run.log"
     if log.is_file():
         lines = log.read_text(encoding="utf-8", errors="replace").splitlines()[-30:]
         out += ["<h2>run.log (last lines)</h2>", "<pre>" + _e("\n".join(lines)) + "</pre>"]
-    out += ["</body>", "</html>", ""]
-    return "\n".join(out)
+    return "\n".join(out + ["</body>", "</html>", ""])
 
 
-def write_report(run_dir: str | os.PathLike) -> Path:
-    """Write :func:`render_report` to ``run_dir/report.html`` (a temporary file renamed
-    into place, so a reader never sees half a page); return its path."""
+#: An ab initio run folder's figures, in page order.
+ABINITIO_FIGURES = (
+    ("central_slices.png", "Initial model: central slices",
+     "Central xy, xz and yz slices of the latest map (its hand is arbitrary)."),
+    ("abinitio_progress.png", "Progress",
+     "The resolution in use and the minibatch's mean best score at each iteration."),
+)
+
+_ABINITIO_COLUMNS = (("iteration", "iteration", 0), ("start", "start (-1: chosen)", 0),
+                     ("resolution_angstrom", "resolution (Å)", 3), ("healpix_order", "HEALPix order", 0),
+                     ("batch", "particles", 0), ("mean_score", "mean score", 4),
+                     ("held_out_score", "held-out score", 4), ("seconds", "time (s)", 3))
+
+
+def render_abinitio_report(run_dir: str | os.PathLike) -> str:
+    """The HTML text of an ab initio run folder's report (pure: reads, never writes): the
+    signal test's verdict, one row per iteration, the figures and the log."""
+    folder = Path(run_dir)
+    metrics = _read_json(folder / "metrics.json")
+    history = metrics.get("iterations") or []
+    signal = metrics.get("signal")
+    summary = f"{len(history)} iteration(s)"
+    if signal:
+        verdict = "structure found" if signal["structure_found"] else "NO STRUCTURE FOUND"
+        summary += (f"; held-out particles score {signal['data_score']:.3f} against "
+                    f"{signal['noise_score']:.3f} for noise (z = {signal['z']:.1f}): {verdict}")
+    rows = ["<table>", "<tr>" + "".join(f"<th>{_e(t)}</th>" for _, t, _ in _ABINITIO_COLUMNS) + "</tr>"]
+    for h in history:
+        rows.append("<tr>" + "".join(f"<td>{_e(_fmt(h.get(k), d) if d else _fmt(h.get(k)))}</td>"
+                                     for k, _, d in _ABINITIO_COLUMNS) + "</tr>")
+    body = ["<h2>Iterations</h2>"] + (rows + ["</table>"] if history else ["<p>No iteration yet.</p>"])
+    return _page(folder, summary, body + _figures(folder, ABINITIO_FIGURES))
+
+
+def write_report(run_dir: str | os.PathLike, abinitio: bool = False) -> Path:
+    """Write :func:`render_report` (``abinitio``: :func:`render_abinitio_report`) to
+    ``run_dir/report.html`` (a temporary file renamed into place, so a reader never sees
+    half a page); return its path."""
     from cryoalign.io.mrc import atomic_target
     path = Path(run_dir) / REPORT_FILE
-    text = render_report(run_dir)
+    text = render_abinitio_report(run_dir) if abinitio else render_report(run_dir)
     with atomic_target(path) as tmp:
         Path(tmp).write_text(text, encoding="utf-8")
     return path

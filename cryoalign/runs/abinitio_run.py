@@ -5,7 +5,8 @@ A run folder holds ``run.json`` (inputs, options, seed), ``iterations/it_NNN/`` 
 and map of every iteration, written atomically, so ``resume=True`` continues from the last
 one), ``metrics.json`` (one record per iteration), ``map.mrc`` (the latest map),
 ``initial_model.mrc`` (the final map, voxel size in the header; written last),
-``central_slices.png``, ``abinitio_progress.png`` and ``run.log``.
+``central_slices.png``, ``abinitio_progress.png``, ``report.html`` (the signal test's
+verdict, the iterations, the figures) and ``run.log``.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from cryoalign.refinement.abinitio import (
     with_options,
 )
 from cryoalign.refinement.config import RefineConfig
+from cryoalign.report.html import write_report
 from cryoalign.runs.inputs import PathLike, input_identity, particle_data
 from cryoalign.types import ParticleSet
 
@@ -127,6 +129,7 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
         run.log(f"iteration {new.iteration}: {h.batch} particles at {h.resolution_angstrom:.1f} Å, "
                 f"HEALPix order {h.healpix_order}; mean score {h.mean_score:.3f}{held}; {h.seconds:.1f} s")
         _figures(run.path, new, pixel)
+        write_report(run.path, abinitio=True)
 
     state = run_abinitio(data, config, state, checkpoint, bar)
     signal = signal_test(data, state.volume, config, state.history[-1].resolution_angstrom)
@@ -138,6 +141,7 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
     run.log(f"finished: start {state.best_start} chosen; initial_model.mrc low-passed to "
             f"{state.history[-1].resolution_angstrom:.1f} Å (its hand is arbitrary)")
     run.log(describe_signal(signal))
+    write_report(run.path, abinitio=True)            # with the verdict and the log's last lines
     return AbinitioResult(state.volume, pixel, state.history, state.best_start, config, signal, run.path)
 
 
