@@ -35,6 +35,10 @@ from cryoalign.report.html import write_report
 from cryoalign.runs.inputs import PathLike, input_identity, particle_data
 from cryoalign.types import ParticleSet
 
+#: The figures and report are redrawn every this many iterations (and after each start and
+#: at the end): drawing them after every iteration cost a fifth of a 1,000-particle run.
+FIGURE_EVERY = 5
+
 
 @dataclass(frozen=True)
 class AbinitioResult:
@@ -128,10 +132,12 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
         held = "" if h.held_out_score is None else f"; start {h.start} held-out score {h.held_out_score:.3f}"
         run.log(f"iteration {new.iteration}: {h.batch} particles at {h.resolution_angstrom:.1f} Å, "
                 f"HEALPix order {h.healpix_order}; mean score {h.mean_score:.3f}{held}; {h.seconds:.1f} s")
-        _figures(run.path, new, pixel)
-        write_report(run.path, abinitio=True)
+        if new.iteration % FIGURE_EVERY == 0 or h.held_out_score is not None:
+            _figures(run.path, new, pixel)
+            write_report(run.path, abinitio=True)
 
     state = run_abinitio(data, config, state, checkpoint, bar)
+    _figures(run.path, state, pixel)
     signal = signal_test(data, state.volume, config, state.history[-1].resolution_angstrom)
     signal_record = dict(asdict(signal), structure_found=signal.structure_found)
     write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
