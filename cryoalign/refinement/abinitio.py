@@ -23,6 +23,7 @@ step (:class:`AbinitioState`) repeats the uninterrupted one. The map's hand is a
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Callable
@@ -146,14 +147,12 @@ class AbinitioState:
     history: tuple[AbinitioRecord, ...] = ()
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        import json
         out = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "history"}
         out["history_json"] = np.asarray(json.dumps([r.to_dict() for r in self.history]))
         return out
 
     @classmethod
     def from_arrays(cls, arrays, source: str = "") -> AbinitioState:
-        import json
         scalars = {"iteration": int, "best_start": int, "best_score": float}
         values = {f.name: (scalars[f.name](arrays[f.name]) if f.name in scalars else arrays[f.name])
                   for f in fields(cls) if f.name != "history"}
