@@ -89,9 +89,9 @@ def test_a_reference_free_refinement_of_pure_noise_is_refused_not_given_a_resolu
     state = run_abinitio(noise_data, SMALL)
     test = signal_test(noise_data, state.volume, SMALL, state.history[-1].resolution_angstrom)
     assert not test.structure_found and abs(test.z) < SignalTest.THRESHOLD
-    from cryoalign.runs import abinitio_run
+    from cryoalign.refinement import abinitio as abinitio_module
     with pytest.MonkeyPatch.context() as m:
-        m.setattr(abinitio_run, "AbinitioConfig", lambda: SMALL)
+        m.setattr(abinitio_module, "AbinitioConfig", lambda: SMALL)
         with pytest.raises(InputError, match="NO STRUCTURE FOUND"):
             cryoalign.refine(particles, None, images=noise, diameter_angstrom=170, threads=2)
 

@@ -96,3 +96,47 @@ def test_bad_tomogram_tables_are_refused_before_work(tomo, tmp_path, capsys, row
     err = capsys.readouterr().err
     assert str(table) in err and message in err
     assert not out.exists()
+
+
+def _small_abinitio_3d():
+    """A short subtomogram ab initio run for the 120 particles here: two starts of three
+    iterations at 40 Å, four more to 30 Å (HEALPix order 1 throughout)."""
+    from cryoalign.refinement.abinitio import AbinitioConfig
+    return AbinitioConfig.for_subtomograms(diameter_angstrom=160, starts=2, start_iterations=3,
+                                           iterations=4, batch_size=60, max_batch_size=90, held_out=20,
+                                           max_resolution_angstrom=30.0, threads=2, seed=1)
+
+
+def test_sta_without_a_reference_starts_from_the_subtomograms_alone(tomo, tmp_path):
+    """The average of randomly rotated subtomograms, searched with their wedges, gives a map
+    like the truth after the best rotation and hand; `sta` without a reference refines from
+    it to the true poses (up to one global rotation and the hand), as from the 36 Å truth."""
+    import cryoalign
+    from cryoalign.io.mrc import read_map
+    from cryoalign.refinement.abinitio import AbinitioConfig
+    from cryoalign.runs.evaluation import aligned_to
+    from cryoalign.validate.fsc import fsc
+    particles = read_particles(tomo / "tomo" / "particles.star")
+    truth, pixel = read_map(tomo / "truth.mrc")
+    small = _small_abinitio_3d()
+    model = cryoalign.abinitio(particles, tmp_path / "abinitio", config=small)
+    assert model.signal.structure_found
+    written, voxel = read_map(tmp_path / "abinitio" / "initial_model.mrc")
+    np.testing.assert_array_equal(written, model.map)
+    assert voxel == pytest.approx(pixel)
+    resolution = fsc(aligned_to(model.map, truth, pixel), truth, pixel).resolution_angstrom(0.5)
+    assert resolution < 36.0, resolution             # the blob it starts from: > 60 Å
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(AbinitioConfig, "for_subtomograms", classmethod(lambda cls, **changes: small))
+        result = cryoalign.sta(particles, None, tmp_path / "sta", diameter_angstrom=160, max_iter=3,
+                               threads=2)
+    assert (tmp_path / "sta" / "abinitio" / "initial_model.mrc").exists()
+    summary = evaluate_poses(result.particles, particles, allow_flip=True).summary()
+    assert summary["median_angular_error_deg"] < 4.0, summary
+
+
+def test_subtomogram_ab_initio_refuses_too_few_particles_for_its_defaults(tomo, tmp_path, capsys):
+    out = tmp_path / "abinitio"
+    assert cli(["abinitio", "--particles", str(tomo / "tomo" / "particles.star"), "--out", str(out),
+                "--tilt-range=-60,60"]) == 2
+    assert "held_out + batch_size = 150" in capsys.readouterr().err

@@ -4,12 +4,16 @@ Example usage:
   cryoalign abinitio --particles particles.star --out abinitio1 --diameter 160
   cryoalign abinitio --particles particles.star --out abinitio1 --continue
   cryoalign refine --particles particles.star --out run1 --diameter 160   # ab initio, then refine
+  cryoalign abinitio --particles tomo/particles.star --out abinitio3d --diameter 150 --tilt-range=-60,60
 
 Random minibatches of particles are searched over the whole HEALPix grid against the
 current map (posterior-weighted over their best poses) and blended into it, while the
 resolution marches from --initial-resolution to --max-resolution and the minibatch grows;
 several random starts are scored on held-out particles and the best goes on
-(docs/refine.md). Writes into DIR: initial_model.mrc (voxel size in the header),
+(docs/refine.md). Subtomograms (rlnImageDimensionality 3) start from the average of randomly
+rotated subtomograms and are searched with their wedges (rlnCtfImage, --tomograms or
+--tilt-range, as `cryoalign sta`), with their own defaults (shown in each option's help).
+Writes into DIR: initial_model.mrc (voxel size in the header),
 map.mrc (latest), metrics.json, central_slices.png, abinitio_progress.png, run.log and
 iterations/it_NNN/ checkpoints. The map's hand is arbitrary: projections cannot tell a map
 from its mirror image (`cryoalign hand MAP --reference REF` decides it against a map of
@@ -23,9 +27,17 @@ from pathlib import Path
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
+    from cryoalign.cli.sta import add_wedge_args
     from cryoalign.refinement.abinitio import AbinitioConfig
-    d = AbinitioConfig()
-    parser.add_argument("--particles", type=Path, required=True, help="RELION particles STAR (2D images)")
+    d, t = AbinitioConfig(), AbinitioConfig.for_subtomograms()
+
+    def default(name: str) -> str:
+        """The default of a field, and the subtomograms' where it differs."""
+        spa, sub = getattr(d, name), getattr(t, name)
+        return f"{spa:g}" if spa == sub else f"{spa:g}; {sub:g} for subtomograms"
+
+    parser.add_argument("--particles", type=Path, required=True,
+                        help="RELION particles STAR (2D images, or subtomograms)")
     parser.add_argument("--out", type=Path, required=True, help="run folder")
     parser.add_argument("--continue", dest="resume", action="store_true",
                         help="resume the run in --out from its last finished iteration")
@@ -33,31 +45,34 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="particle diameter for the mask and the angular step "
                              f"({d.diameter_angstrom:g})")
     parser.add_argument("--seed", type=int, default=d.seed, help=f"random seed, recorded ({d.seed})")
-    parser.add_argument("--initial-resolution", type=float, default=d.initial_resolution_angstrom,
-                        metavar="ANGSTROM",
-                        help=f"resolution of the starts ({d.initial_resolution_angstrom:g})")
-    parser.add_argument("--max-resolution", type=float, default=d.max_resolution_angstrom, metavar="ANGSTROM",
-                        help=f"the resolution the run marches to ({d.max_resolution_angstrom:g})")
-    parser.add_argument("--starts", type=int, default=d.starts,
-                        help=f"random starts, scored on held-out particles ({d.starts})")
-    parser.add_argument("--iterations", type=int, default=d.iterations,
-                        help=f"iterations after the starts ({d.iterations})")
-    parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=d.apply_ctf,
-                        help="use the CTF (default: --ctf)")
+    parser.add_argument("--initial-resolution", type=float, default=None, metavar="ANGSTROM",
+                        help=f"resolution of the starts ({default('initial_resolution_angstrom')})")
+    parser.add_argument("--max-resolution", type=float, default=None, metavar="ANGSTROM",
+                        help=f"the resolution the run marches to ({default('max_resolution_angstrom')})")
+    parser.add_argument("--starts", type=int, default=None,
+                        help=f"random starts, scored on held-out particles ({default('starts')})")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help=f"iterations after the starts ({default('iterations')})")
+    parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=None,
+                        help="use the 2D CTF (default: --ctf for images; subtomograms' Fourier "
+                             "weights carry theirs)")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
+    add_wedge_args(parser)
 
 
 def main(args: argparse.Namespace) -> int:
     from cryoalign.cli.common import ProgressBars
-    from cryoalign.runs.abinitio_run import abinitio
+    from cryoalign.cli.sta import tilts_from_args
+    from cryoalign.runs.abinitio_run import abinitio, describe_signal
+    chosen = {"initial_resolution_angstrom": args.initial_resolution,
+              "max_resolution_angstrom": args.max_resolution, "starts": args.starts,
+              "iterations": args.iterations, "apply_ctf": args.ctf}
     bars = ProgressBars()
     result = abinitio(args.particles, args.out, resume=args.resume, progress=bars,
-                      diameter_angstrom=args.diameter, seed=args.seed,
-                      initial_resolution_angstrom=args.initial_resolution,
-                      max_resolution_angstrom=args.max_resolution, starts=args.starts,
-                      iterations=args.iterations, apply_ctf=args.ctf, threads=args.threads)
+                      tilts=tilts_from_args(args), tilts_source=str(args.tomograms or "--tilt-range"),
+                      diameter_angstrom=args.diameter, seed=args.seed, threads=args.threads,
+                      **{k: v for k, v in chosen.items() if v is not None})
     bars.close()
-    from cryoalign.runs.abinitio_run import describe_signal
     print(f"{args.out}: initial model (start {result.chosen_start} of {result.config.starts}, "
           f"low-passed to {result.resolution_angstrom:.1f} Å) in {args.out / 'initial_model.mrc'}; "
           f"{describe_signal(result.signal)}")

@@ -73,15 +73,14 @@ OPTIONS = (
 _CHOICES = {"kernel": ("numpy", "jax")}
 
 
-def add_args(parser: argparse.ArgumentParser, defaults=None, reference_required: bool = False) -> None:
+def add_args(parser: argparse.ArgumentParser, defaults=None) -> None:
     """The ``refine`` options, with ``defaults`` (a RefineConfig; default: its own)."""
     from cryoalign.refinement.config import RefineConfig
     d = RefineConfig() if defaults is None else defaults
     parser.add_argument("--particles", type=Path, required=True, help="RELION particles STAR")
-    parser.add_argument("--reference", type=Path, required=reference_required,
-                        help="starting map (MRC)" if reference_required else
-                        "starting map (MRC); without it, an ab initio map from the particles "
-                        "(as `cryoalign abinitio`, in OUT/abinitio/) low-passed to --ini-lowpass")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="starting map (MRC); without it, an ab initio map from the particles "
+                             "(as `cryoalign abinitio`, in OUT/abinitio/) low-passed to --ini-lowpass")
     parser.add_argument("--out", type=Path, required=True, help="run folder")
     parser.add_argument("--continue", dest="resume", action="store_true",
                         help="resume the run in --out from its last finished iteration")

@@ -6,6 +6,7 @@ Example usage:
   cryoalign sta --particles tomo/particles.star --reference start.mrc --out sta2 \\
       --tomograms tomo/tomograms.star
   cryoalign sta --particles p.star --reference start.mrc --out sta3 --tilt-range=-60,60 --tilt-axis 0
+  cryoalign sta --particles tomo/particles.star --out sta4 --diameter 150   # ab initio, then averaging
 
 Reads RELION 3.1 subtomogram STAR files: rlnImageName names one 3D MRC per particle,
 rlnCtfImage its Fourier weight (missing wedge or 3D CTF; full box, zero frequency at
@@ -21,7 +22,11 @@ normalised over that region (Förster et al. 2008, in the Fourier form of Xu, Be
 2012); --plain-cc normalises over the whole of Fourier space instead, for comparison. The
 average divides the summed, back-rotated, weighted subtomograms by the summed back-rotated
 squared weights (Wiener-regularised from the half-map FSC). Options
-and outputs are those of `cryoalign refine` (3D origins in particles.star).
+and outputs are those of `cryoalign refine` (3D origins in particles.star). Without
+--reference, an ab initio map from the subtomograms themselves (OUT/abinitio/, as
+`cryoalign abinitio` does for them: the average of randomly rotated subtomograms, then
+minibatches searched over all orientations against it with their wedges, marching to
+20 Å) is low-passed to --ini-lowpass and starts both halves.
 """
 
 from __future__ import annotations
@@ -35,17 +40,22 @@ from cryoalign.cli.common import number_pair
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     from cryoalign.refinement.config import RefineConfig
-    refine.add_args(parser, RefineConfig.for_subtomograms(), reference_required=True)
+    refine.add_args(parser, RefineConfig.for_subtomograms())
     parser.add_argument("--plain-cc", action="store_true",
                         help="normalise the reference over all of Fourier space (not wedge-aware)")
+    add_wedge_args(parser)
+    parser.add_argument("--reference-weight", type=Path, default=None, metavar="MRC",
+                        help="where the starting reference is measured in Fourier space (full "
+                             "box, zero frequency at D//2, as rlnCtfImage; default: everywhere)")
+
+
+def add_wedge_args(parser: argparse.ArgumentParser) -> None:
+    """Where the subtomograms' wedges come from, in place of their rlnCtfImage volumes."""
     wedges = parser.add_mutually_exclusive_group()
     wedges.add_argument("--tomograms", type=Path, default=None, metavar="STAR",
                         help="tilt range per tomogram, in place of the rlnCtfImage weight volumes")
     wedges.add_argument("--tilt-range", type=number_pair, default=None, metavar="MIN,MAX",
                         help="one tilt range (degrees) for every particle, in place of rlnCtfImage")
-    parser.add_argument("--reference-weight", type=Path, default=None, metavar="MRC",
-                        help="where the starting reference is measured in Fourier space (full "
-                             "box, zero frequency at D//2, as rlnCtfImage; default: everywhere)")
     parser.add_argument("--tilt-axis", type=float, default=0.0, metavar="DEG",
                         help="tilt axis angle from y in the x-y plane with --tilt-range (0)")
 

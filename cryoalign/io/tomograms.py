@@ -17,6 +17,7 @@ Particles name their tomogram in the same column (``rlnTomoName`` or
 from __future__ import annotations
 
 import os
+from dataclasses import asdict
 
 import numpy as np
 import pandas as pd
@@ -25,6 +26,10 @@ from cryoalign.types import ParticleSet, TiltGeometry
 
 from .errors import InputError
 from .star import read_star, write_star
+
+#: Where subtomograms' wedges come from when no weight volumes are given: one tilt
+#: geometry for all, or one per tomogram name.
+Tilts = dict[str, TiltGeometry] | TiltGeometry
 
 NAME_COLUMNS = ("rlnTomoName", "rlnMicrographName")
 TILT_COLUMNS = ("cryoalignTiltMin", "cryoalignTiltMax", "cryoalignTiltAxisAngle")
@@ -70,7 +75,7 @@ def read_tomogram_table(path: str | os.PathLike) -> dict[str, TiltGeometry]:
     return out
 
 
-def particle_tilts(particles: ParticleSet, tilts: dict[str, TiltGeometry] | TiltGeometry,
+def particle_tilts(particles: ParticleSet, tilts: Tilts,
                    table_path: str | os.PathLike = "tomogram table") -> list[TiltGeometry]:
     """Each particle's tilt geometry: one geometry for all, or looked up by the particle's
     tomogram name (``rlnTomoName`` or ``rlnMicrographName``)."""
@@ -86,3 +91,13 @@ def particle_tilts(particles: ParticleSet, tilts: dict[str, TiltGeometry] | Tilt
         raise InputError.at(table_path, f"tomogram {missing[0]!r}",
                             f"a row for every tomogram the particles name ({len(missing)} missing)")
     return [tilts[n] for n in names]
+
+
+def tilts_record(tilts: Tilts | None, source: str) -> str | dict:
+    """A run identity's record of where the wedges come from (``source``: the table's path)."""
+    if tilts is None:
+        return "rlnCtfImage"
+    if isinstance(tilts, TiltGeometry):
+        return asdict(tilts)
+    return {"table": source, "tomograms": {k: asdict(v) for k, v in tilts.items()}}
+

@@ -95,6 +95,11 @@ class AbinitioConfig:
         if self.kernel not in ("numpy", "jax"):
             raise InputError(f"abinitio option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
 
+    @classmethod
+    def for_subtomograms(cls, **changes) -> AbinitioConfig:
+        """The defaults for subtomograms (:data:`SUBTOMOGRAM_ABINITIO_DEFAULTS`), with ``changes``."""
+        return cls(**{**SUBTOMOGRAM_ABINITIO_DEFAULTS, **changes})
+
     @property
     def steps(self) -> int:
         """Iterations in all: each start's, then the chosen start's."""
@@ -102,6 +107,19 @@ class AbinitioConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: Where subtomograms differ from the single-particle defaults: a subtomogram holds every
+#: view of its particle outside the wedge, so a few hundred of them fix the map that
+#: thousands of images do. Smaller minibatches (100 -> 200) and held-out set (50) suit
+#: the few hundred of a typical tomogram's set; two starts of six iterations and twelve
+#: iterations to 20 Å (a start for refinement, which low-passes it to 40 Å); three
+#: candidates per particle (each 3D insertion costs a padded volume); the origin search of
+#: ``sta`` (+-2 px); no 2D CTF (the Fourier weights carry the wedge and any 3D CTF).
+SUBTOMOGRAM_ABINITIO_DEFAULTS = {"starts": 2, "start_iterations": 6, "iterations": 12,
+                                 "max_resolution_angstrom": 20.0, "batch_size": 100,
+                                 "max_batch_size": 200, "held_out": 50, "candidates": 3,
+                                 "max_shift_px": 2.0, "apply_ctf": False}
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ verdict, the iterations, the figures) and ``run.log``.
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ from cryoalign import __version__
 from cryoalign.io.mrc import atomic_target, write_map
 from cryoalign.io.relion import check_particle_files, read_particles
 from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
+from cryoalign.io.tomograms import Tilts, particle_tilts, tilts_record
 from cryoalign.refinement.abinitio import (
     AbinitioConfig,
     AbinitioRecord,
@@ -31,6 +32,7 @@ from cryoalign.refinement.abinitio import (
     with_options,
 )
 from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.report.html import write_report
 from cryoalign.runs.inputs import PathLike, input_identity, particle_data
 from cryoalign.types import ParticleSet
@@ -83,26 +85,41 @@ def _figures(folder: Path, state: AbinitioState, pixel: float) -> None:
 
 def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
              config: AbinitioConfig | None = None, images: np.ndarray | None = None,
+             weights: np.ndarray | None = None, tilts: Tilts | None = None, tilts_source: str = "",
              resume: bool = False, progress=None, **options) -> AbinitioResult:
-    """An initial map from ``particles`` (a RELION STAR path or a ParticleSet; 2D images)
-    alone. ``images`` ``(N, D, D)``: the images in memory (default: from the STAR's
-    files). ``config`` (default :class:`~cryoalign.refinement.abinitio.AbinitioConfig`)
-    with ``options`` replacing its fields, e.g. ``seed=3``, ``max_resolution_angstrom=12``.
+    """An initial map from ``particles`` (a RELION STAR path or a ParticleSet: 2D images, or
+    subtomograms) alone. ``images`` ``(N, D, D[, D])``: the images or subtomograms in
+    memory (default: from the STAR's files). Subtomograms take their wedges as
+    :func:`cryoalign.sta` does (``weights``, else ``tilts``, else the ``rlnCtfImage``
+    volumes). ``config`` (default :class:`~cryoalign.refinement.abinitio.AbinitioConfig`,
+    or its :meth:`~cryoalign.refinement.abinitio.AbinitioConfig.for_subtomograms`) with
+    ``options`` replacing its fields, e.g. ``seed=3``, ``max_resolution_angstrom=12``.
     ``out``: a run folder (``None``: in memory); ``resume`` continues it. ``progress``:
     a factory ``progress(label, total) -> update(n)`` (progress bars)."""
-    config = with_options(AbinitioConfig() if config is None else config, **options)
     source = particles
     particles = source if isinstance(source, ParticleSet) else read_particles(source)
-    if particles.dimensionality != 2:
-        from cryoalign.errors import InputError
-        raise InputError(f"{source if not isinstance(source, ParticleSet) else 'particles'}: "
-                         "rlnImageDimensionality 3: ab initio takes 2D particle images (a "
-                         "reference-free start for subtomograms is not available yet)")
+    subtomograms = particles.dimensionality == 3
+    defaults = AbinitioConfig.for_subtomograms() if subtomograms else AbinitioConfig()
+    config = with_options(defaults if config is None else config, **options)
     if images is None:
         check_particle_files(particles)
-    data = particle_data(particles, RefineConfig(diameter_angstrom=config.diameter_angstrom,
-                                                 apply_ctf=config.apply_ctf), images=images)
-    pixel = particles.pixel_size_angstrom
+    refine_defaults = RefineConfig.for_subtomograms() if subtomograms else RefineConfig()
+    per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
+    data = particle_data(particles, replace(refine_defaults, diameter_angstrom=config.diameter_angstrom,
+                                            apply_ctf=config.apply_ctf),
+                         tilts=per_particle, images=images, weights=weights)
+    inputs: dict[str, object] = {"particles": input_identity(source), "images": input_identity(images)}
+    if subtomograms:
+        inputs["wedges"] = (input_identity(weights) if weights is not None
+                            else tilts_record(tilts, tilts_source))
+    return abinitio_from_data(data, out, config, inputs, resume, progress)
+
+
+def abinitio_from_data(data: ParticleData, out: PathLike | None, config: AbinitioConfig,
+                       inputs: dict, resume: bool = False, progress=None) -> AbinitioResult:
+    """:func:`abinitio` on particles as the refinement sees them (``data``); ``inputs``:
+    their identity, recorded in the run folder (a run is continued only on the same)."""
+    pixel = data.particles.pixel_size_angstrom
     bar = progress("ab initio", config.steps) if progress else None
     if out is None:
         done_in_memory = run_abinitio(data, config, progress=bar)
@@ -110,9 +127,6 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
                               config, signal_test(data, done_in_memory.volume, config,
                                                   done_in_memory.history[-1].resolution_angstrom))
     run = RunDirectory(out)
-    inputs = {"particles": input_identity(source)}
-    if images is not None:
-        inputs["images"] = input_identity(images)
     identity = {"inputs": inputs, "config": config.to_dict(), "seed": config.seed,
                 "cryoalign_version": __version__, "command": sys.argv}
     done = run.start(identity, resume)

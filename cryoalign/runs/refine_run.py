@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,18 +29,17 @@ from cryoalign.io.relion import (
     write_particles,
 )
 from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_metrics
-from cryoalign.io.tomograms import particle_tilts
+from cryoalign.io.tomograms import Tilts, particle_tilts, tilts_record
 from cryoalign.reconstruct.pipeline import check_usable
 from cryoalign.refinement.backend import Backend
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.iteration import ProgressFactory, check_start_poses, initial_state, with_poses
 from cryoalign.refinement.memory import chunk_size_for_budget
+from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.schedule import gold_standard_resolution, run_iterations, status
 from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
 from cryoalign.runs.inputs import PathLike, input_identity, particle_data
-from cryoalign.types import FSCCurve, ParticleSet, TiltGeometry
-
-Tilts = dict[str, TiltGeometry] | TiltGeometry
+from cryoalign.types import FSCCurve, ParticleSet
 
 
 @dataclass(frozen=True)
@@ -127,15 +126,6 @@ def _particles(source: ParticleSet | PathLike, dimensionality: int, config: Refi
     return particles, name
 
 
-def _tilts_record(tilts: Tilts | None, source: str):
-    """The run identity's record of where the wedges come from."""
-    if tilts is None:
-        return "rlnCtfImage"
-    if isinstance(tilts, TiltGeometry):
-        return asdict(tilts)
-    return {"table": source, "tomograms": {k: asdict(v) for k, v in tilts.items()}}
-
-
 def _write_iteration(folder: Path, state: RefineState, maps: IterationMaps, particles: ParticleSet) -> None:
     pixel = particles.pixel_size_angstrom
     save_state(folder / "state.npz", state)
@@ -217,7 +207,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     data = particle_data(particles, config, wedge_aware, per_particle, images, weights)
     if out is None:
-        volume = _abinitio_map(particles, None, config, images, progress) if volume is None else volume
+        volume = _abinitio_map(data, None, config, inputs={}, progress=progress) if volume is None else volume
         state = initial_state(data, volume, config, weight)
         state, maps = run_iterations(state, data, config, progress, backend, mask)
         assert maps is not None                  # a new state always has an iteration to run
@@ -225,7 +215,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     run = _LoggedRun(out)             # run.log lines also to the logger (--verbose)
     inputs = {"particles": input_identity(particles_source),
               "reference": "abinitio/" if reference is None else input_identity(reference),
-              "wedges": "weights" if weights is not None else _tilts_record(tilts, tilts_source),
+              "wedges": "weights" if weights is not None else tilts_record(tilts, tilts_source),
               "reference_weight": input_identity(reference_weight),
               "solvent_mask": input_identity(solvent_mask)}
     if images is not None:
@@ -241,7 +231,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         if volume is None:
             run.log("no reference: an ab initio map from the particles (abinitio/), low-passed to "
                     f"{config.initial_lowpass_angstrom:g} Å for both halves")
-            volume = _abinitio_map(particles, run.path / "abinitio", config, images, progress)
+            volume = _abinitio_map(data, run.path / "abinitio", config, inputs, progress)
         state = initial_state(data, volume, config, weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
                 f"seed {config.seed}")
@@ -271,17 +261,20 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
                    run.path)
 
 
-def _abinitio_map(particles: ParticleSet, out: Path | None, config: RefineConfig,
-                  images: np.ndarray | None, progress: ProgressFactory | None) -> np.ndarray:
-    """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio`) with the
-    refinement's diameter, seed, CTF use, threads and kernel; continued if ``out`` holds one.
-    An ab initio map that explains the particles no better than noise is refused
+def _abinitio_map(data: ParticleData, out: Path | None, config: RefineConfig, inputs: dict,
+                  progress: ProgressFactory | None) -> np.ndarray:
+    """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`,
+    with the subtomogram defaults for 3D data) with the refinement's diameter, seed, CTF
+    use, threads and kernel; continued if ``out`` holds one. An ab initio map that explains
+    the particles no better than noise is refused
     (:class:`~cryoalign.refinement.abinitio.SignalTest`)."""
-    from cryoalign.runs.abinitio_run import abinitio, describe_signal
+    from cryoalign.refinement.abinitio import AbinitioConfig
+    from cryoalign.runs.abinitio_run import abinitio_from_data, describe_signal
+    defaults = AbinitioConfig.for_subtomograms() if data.ndim == 3 else AbinitioConfig()
+    abinitio_config = replace(defaults, diameter_angstrom=config.diameter_angstrom, seed=config.seed,
+                              apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel)
     resume = out is not None and (out / "run.json").exists()
-    result = abinitio(particles, out, images=images, resume=resume, progress=progress,
-                      diameter_angstrom=config.diameter_angstrom, seed=config.seed,
-                      apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel)
+    result = abinitio_from_data(data, out, abinitio_config, inputs, resume, progress)
     if not result.signal.structure_found:
         # refining noise against a shared start only returns the start ("Einstein from noise"),
         # with a gold-standard FSC the data do not support: refuse instead
@@ -335,7 +328,7 @@ def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike |
                 memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=images)
 
 
-def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike,
+def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike | None = None,
         out: PathLike | None = None, *, config: RefineConfig | None = None,
         volumes: np.ndarray | None = None, weights: np.ndarray | None = None,
         tilts: Tilts | None = None, tilts_source: str = "", wedge_aware: bool = True,
@@ -351,7 +344,10 @@ def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike,
     read from ``tilts_source``), else the STAR's ``rlnCtfImage`` volumes. ``volumes``
     ``(N, D, D, D)``: the subtomograms in memory. ``wedge_aware=False`` scores with the
     plain correlation (for comparison). ``reference_weight`` (the ``rlnCtfImage`` layout)
-    says where the starting reference is measured. Other arguments as :func:`refine`."""
+    says where the starting reference is measured. ``reference=None``: an ab initio map from
+    the subtomograms (:func:`cryoalign.runs.abinitio_run.abinitio` with the subtomogram
+    defaults, in ``out/abinitio/``), low-passed to ``config.initial_lowpass_angstrom``.
+    Other arguments as :func:`refine`."""
     return _run(particles, reference, out, _config(config, RefineConfig.for_subtomograms(), options), 3,
                 resume=resume, progress=progress, backend=backend,
                 memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=volumes,
