@@ -14,7 +14,10 @@ asymmetric -45..65°, both about y), SNR 0.1. Two starting references:
   particles without alignment would give), with that wedge as ``--reference-weight`` for
   the constrained score.
 
-From each, ``cryoalign sta`` runs with the constrained score and with ``--plain-cc``.
+From each, ``cryoalign sta`` runs with the constrained score and with ``--plain-cc``; a
+fifth run (``none``) has no reference: ``cryoalign sta`` makes its own ab initio start from
+the subtomograms, and its poses are scored with either hand (``allow_flip``). ``--runs``
+picks some of them (e.g. ``--runs "full start, constrained" "no reference, constrained"``).
 Per run: wall time, CPU seconds, peak RSS; median and 90th-percentile rotation error
 after the first iteration (``it1``, against the starting reference) and at the end; the
 **wedge bias**: for each particle, ``|cos|`` of the angle between its beam (missing-wedge)
@@ -56,6 +59,7 @@ from cryoalign.geometry.rotations import euler_to_matrix  # noqa: E402
 from cryoalign.io.mrc import write_map  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
 from cryoalign.optics.wedge import wedge_mask  # noqa: E402
+from cryoalign.runs.evaluation import aligned_to  # noqa: E402
 from cryoalign.types import TiltGeometry  # noqa: E402
 from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
@@ -84,6 +88,8 @@ def main() -> None:
     ap.add_argument("--snr", type=float, default=0.1)
     ap.add_argument("--max-iter", type=int, default=8)
     ap.add_argument("--work", type=Path, default=None, help="keep the runs here (default: temp)")
+    ap.add_argument("--runs", nargs="+", default=None, metavar="NAME",
+                    help="only these runs (their names in the table; default: all five)")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_sta_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -109,27 +115,34 @@ def main() -> None:
                                                   wedge_bias(true_set.euler_deg)))}]
     runs = [("full", "constrained", []), ("full", "plain", ["--plain-cc"]),
             ("wedged", "constrained", ["--reference-weight", "start_wedged_weight.mrc"]),
-            ("wedged", "plain", ["--plain-cc"])]
+            ("wedged", "plain", ["--plain-cc"]), ("none", "constrained", [])]
+    label = {"full": "full start", "wedged": "wedged start", "none": "no reference"}
+    if args.runs is not None:
+        runs = [r for r in runs if f"{label[r[0]]}, {r[1]}" in args.runs]
     scores = seconds = flop = 0.0
     for start_name, score, extra in runs:
         out = f"sta_{start_name}_{score}"
         shutil.rmtree(work / out, ignore_errors=True)
-        wall, rss = run_measured(cli + ["sta", "--particles", "sim/particles.star", "--reference",
-                                        f"start_{start_name}.mrc", "--out", out, "--diameter", "160",
-                                        "--max-iter", str(args.max_iter), "--threads", "2"] + extra,
-                                 work, env)
+        reference = [] if start_name == "none" else ["--reference", f"start_{start_name}.mrc"]
+        wall, rss = run_measured(cli + ["sta", "--particles", "sim/particles.star", *reference, "--out", out,
+                                        "--diameter", "160", "--max-iter", str(args.max_iter),
+                                        "--threads", "2"] + extra, work, env)
         refined = read_particles(work / out / "particles.star")
-        summary = evaluate_poses(refined, true_set).summary()
+        flip = start_name == "none"             # a reference-free map has a hand of its own
+        summary = evaluate_poses(refined, true_set, allow_flip=flip).summary()
         history = json.loads((work / out / "metrics.json").read_text())["iterations"]
         average = mrcfile.read(work / out / "map.mrc")
-        row = {"run": f"{start_name} start, {score}", "wall_s": wall, "cpu_s": LAST_CPU_SECONDS[0],
+        row = {"run": f"{label[start_name]}, {score}", "wall_s": wall, "cpu_s": LAST_CPU_SECONDS[0],
                "peak_rss_mib": rss, "iterations": len(history),
                "median_err_deg": summary["median_angular_error_deg"],
                "p90_err_deg": summary["p90_angular_error_deg"]}
         row["bias_mean_abs_cos"], row["bias_ks_p"] = wedge_bias(refined.euler_deg)
         first = read_particles(work / out / "iterations" / "it_001" / "particles.star")
-        row["it1_median_err_deg"] = evaluate_poses(first, true_set).summary()["median_angular_error_deg"]
+        row["it1_median_err_deg"] = evaluate_poses(first, true_set, allow_flip=flip).summary()[
+            "median_angular_error_deg"]
         row["it1_bias_mean_abs_cos"], row["it1_bias_ks_p"] = wedge_bias(first.euler_deg)
+        if flip:                                 # its map, onto the truth's frame and hand
+            average = aligned_to(average, truth, pixel)
         row["fsc_z"], row["fsc_x"] = directional_fsc(average, truth, pixel)
         row["fsc_truth_0.5_angstrom"] = fsc(average, truth, pixel).resolution_angstrom(0.5)
         rows.append(row)
