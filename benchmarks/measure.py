@@ -69,16 +69,40 @@ def cryoalign_env(root: Path, threads: int | None = None) -> dict:
     return env
 
 
-def spa_workspace(work: Path | None, prefix: str, root: Path) -> tuple[Path, list[str], dict]:
+def blob_structure(box_size: int = 64, n_blobs: int = 40, seed: int = 7, sigma_px: float = 2.5) -> np.ndarray:
+    """A second structure, unlike CFTR: ``n_blobs`` Gaussian blobs (``sigma_px``) of random
+    weights at random points of an ellipsoid with semi-axes 0.40, 0.28 and 0.22 D about
+    the box centre, in a ``(D, D, D)`` map (asymmetric; independent of the package)."""
+    from scipy.ndimage import gaussian_filter
+    rng = np.random.default_rng(seed)
+    axes = np.array([0.40, 0.28, 0.22]) * box_size
+    volume = np.zeros((box_size,) * 3)
+    placed = 0
+    while placed < n_blobs:
+        p = rng.uniform(-1, 1, 3)
+        if np.sum(p ** 2) < 1:
+            volume[tuple(np.round(p * axes).astype(int) + box_size // 2)] += rng.uniform(0.5, 1.0)
+            placed += 1
+    return gaussian_filter(volume, sigma_px).astype(np.float32)
+
+
+def spa_workspace(work: Path | None, prefix: str, root: Path,
+                  structure: str = "cftr") -> tuple[Path, list[str], dict]:
     """The benchmarks' single-particle work folder (``work``, or a new temporary one) with
-    the shipped CFTR map as ``truth.mrc`` and it low-passed to 40 Å as ``start40.mrc``;
-    returns (folder, the ``cryoalign`` command line, the child environment)."""
+    the structure as ``truth.mrc`` (``"cftr"``: the shipped CFTR map, 64 px, 3 Å/px;
+    ``"blobs"``: :func:`blob_structure` at the same box and pixel) and it low-passed to
+    40 Å as ``start40.mrc``; returns (folder, the ``cryoalign`` command line, the child
+    environment)."""
     from cryoalign.density.phantom import load_phantom
     from cryoalign.fourier.filters import lowpass
     from cryoalign.io.mrc import write_map
     work = work or Path(tempfile.mkdtemp(prefix=prefix))
     work.mkdir(parents=True, exist_ok=True)
     volume, pixel = load_phantom()
+    if structure == "blobs":
+        volume = blob_structure(volume.shape[0])
+    elif structure != "cftr":
+        raise ValueError(f"structure {structure!r}: expected 'cftr' or 'blobs'")
     write_map(work / "truth.mrc", volume, pixel)
     write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
     return work, [sys.executable, "-m", "cryoalign.cli.main"], cryoalign_env(root)
