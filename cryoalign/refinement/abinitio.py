@@ -65,9 +65,9 @@ class AbinitioConfig:
     max_resolution_angstrom: float = 15.0
     starts: int = 3
     start_iterations: int = 8
-    iterations: int = 22
+    iterations: int = 18
     batch_size: int = 300
-    max_batch_size: int = 1000
+    max_batch_size: int = 700
     held_out: int = 100
     candidates: int = 10
     max_shift_px: float = 4.0
