@@ -67,3 +67,24 @@ def test_residuals_at_wrong_poses_count_the_unexplained_signal(noisy_particles):
                              particles.origins_angstrom / particles.pixel_size_angstrom, 128)
     ratio = (1.0 / inv[1:-1]) / expected_noise_power(model, sigma)
     assert ratio[:4].max() > 1.5
+
+
+def test_the_mean_power_of_subtomograms_counts_only_their_measured_coefficients():
+    """White noise seen through a ±45° missing wedge (half of Fourier space unmeasured): the
+    noise power per measured coefficient is that of the noise, not half of it (which is
+    what averaging the wedge's empty coefficients in would give)."""
+    from cryoalign.fourier.frequencies import rfft_frequencies
+    from cryoalign.optics.wedge import wedge_mask
+    from cryoalign.refinement.particle_data import SubtomogramData
+    from cryoalign.types import TiltGeometry
+    d, pixel, sigma = 24, 6.0, 1.5
+    particles = random_particle_set(SPAConfig(n_particles=40), d, pixel, np.random.default_rng(0))
+    noise = sigma * np.random.default_rng(1).standard_normal((40, d, d, d)).astype(np.float32)
+    wedge = wedge_mask(rfft_frequencies((d,) * 3), TiltGeometry(-45.0, 45.0)).astype(np.float32)
+    model = SubtomogramData(particles, lambda idx: noise[idx],
+                            lambda idx: np.repeat(wedge[None], len(idx), 0), diameter_angstrom=120.0)
+    sphere = soft_sphere_mask(d, 0.5 * 120.0 / pixel, 3.0, ndim=3)
+    expected = sigma ** 2 * float(np.sum(sphere.astype(np.float64) ** 2))
+    assert 0.4 < wedge.mean() < 0.6
+    ratio = (1.0 / mean_power_whitening(model, 16)[2:-1]) / expected
+    assert np.all(np.abs(ratio - 1.0) < 0.1), ratio

@@ -140,3 +140,18 @@ def test_subtomogram_ab_initio_refuses_too_few_particles_for_its_defaults(tomo, 
     assert cli(["abinitio", "--particles", str(tomo / "tomo" / "particles.star"), "--out", str(out),
                 "--tilt-range=-60,60"]) == 2
     assert "held_out + batch_size = 150" in capsys.readouterr().err
+
+
+def test_subtomogram_ab_initio_on_pure_noise_finds_no_structure(tomo):
+    """Noise volumes with the particles' wedges: the map ab initio makes from them explains
+    held-out noise no better than fresh noise, so `sta` without a reference would refuse."""
+    from cryoalign.refinement.abinitio import SignalTest, run_abinitio, signal_test
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.runs.inputs import particle_data
+    particles = read_particles(tomo / "tomo" / "particles.star")
+    noise = np.random.default_rng(3).standard_normal((len(particles), 32, 32, 32)).astype(np.float32)
+    data = particle_data(particles, RefineConfig.for_subtomograms(diameter_angstrom=160), images=noise)
+    small = _small_abinitio_3d()
+    state = run_abinitio(data, small)
+    test = signal_test(data, state.volume, small, state.history[-1].resolution_angstrom)
+    assert not test.structure_found and abs(test.z) < SignalTest.THRESHOLD, test

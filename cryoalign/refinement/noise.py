@@ -32,7 +32,10 @@ def mean_power_whitening(model: ParticleData, chunk_size: int) -> np.ndarray:
         measured = np.ones(chunk.spectra.shape) if chunk.weights is None else chunk.weights != 0
         power += (np.abs(chunk.spectra) ** 2 * measured).sum(0)
         count += measured.sum(0)
-    sigma2 = shell_average(power / np.maximum(count, 1), shape)
+    # the mean over each shell's measured coefficients: a subtomogram's missing wedge is
+    # no coefficient of noise, not one of zero power (all measured: the fraction is 1)
+    fraction = shell_average((count > 0).astype(np.float64), shape)
+    sigma2 = shell_average(power / np.maximum(count, 1), shape) / np.maximum(fraction, 1e-12)
     return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
 
 
