@@ -109,8 +109,11 @@ def _small_abinitio_3d():
 
 def test_sta_without_a_reference_starts_from_the_subtomograms_alone(tomo, tmp_path):
     """The average of randomly rotated subtomograms, searched with their wedges, gives a map
-    like the truth after the best rotation and hand; `sta` without a reference refines from
-    it to the true poses (up to one global rotation and the hand), as from the 36 Å truth."""
+    like the truth after the best rotation and hand (OUT/abinitio/initial_model.mrc); `sta`
+    without a reference refines from it to the true poses (up to one global rotation and
+    the hand), as from the 36 Å truth."""
+    import json
+
     import cryoalign
     from cryoalign.io.mrc import read_map
     from cryoalign.refinement.abinitio import AbinitioConfig
@@ -119,18 +122,16 @@ def test_sta_without_a_reference_starts_from_the_subtomograms_alone(tomo, tmp_pa
     particles = read_particles(tomo / "tomo" / "particles.star")
     truth, pixel = read_map(tomo / "truth.mrc")
     small = _small_abinitio_3d()
-    model = cryoalign.abinitio(particles, tmp_path / "abinitio", config=small)
-    assert model.signal.structure_found
-    written, voxel = read_map(tmp_path / "abinitio" / "initial_model.mrc")
-    np.testing.assert_array_equal(written, model.map)
-    assert voxel == pytest.approx(pixel)
-    resolution = fsc(aligned_to(model.map, truth, pixel), truth, pixel).resolution_angstrom(0.5)
-    assert resolution < 36.0, resolution             # the blob it starts from: > 60 Å
     with pytest.MonkeyPatch.context() as m:
         m.setattr(AbinitioConfig, "for_subtomograms", classmethod(lambda cls, **changes: small))
         result = cryoalign.sta(particles, None, tmp_path / "sta", diameter_angstrom=160, max_iter=3,
                                threads=2)
-    assert (tmp_path / "sta" / "abinitio" / "initial_model.mrc").exists()
+    model, voxel = read_map(tmp_path / "sta" / "abinitio" / "initial_model.mrc")
+    assert voxel == pytest.approx(pixel)
+    metrics = json.loads((tmp_path / "sta" / "abinitio" / "metrics.json").read_text())
+    assert metrics["signal"]["structure_found"]
+    resolution = fsc(aligned_to(model, truth, pixel), truth, pixel).resolution_angstrom(0.5)
+    assert resolution < 36.0, resolution             # the blob it starts from: > 60 Å
     summary = evaluate_poses(result.particles, particles, allow_flip=True).summary()
     assert summary["median_angular_error_deg"] < 4.0, summary
 
