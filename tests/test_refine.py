@@ -198,11 +198,16 @@ def test_stop_rule_then_one_final_iteration_then_finished():
     from cryoalign.refinement.config import RefineConfig
     from cryoalign.refinement.schedule import converged, finished, gold_standard_resolution
     config = RefineConfig(global_iterations=2, max_iter=10)
+    from dataclasses import replace
     steady = [(20.0, None, False), (12.0, 30.0, False), (10.0, 3.0, False), (9.99, 0.5, False)]
+    settled_at_once = [(20.0, None, False), (12.0, 30.0, False), (11.99, 0.5, False)]
+    first_local = SimpleNamespace(iteration=3, history=_history(*settled_at_once))
+    assert not converged(first_local, config)                             # the one after a global one
+    second_local = SimpleNamespace(iteration=4, history=_history(*settled_at_once, (11.98, 0.4, False)))
+    assert converged(second_local, config)
     state = SimpleNamespace(iteration=4, history=_history(*steady))
     assert converged(state, config) and not finished(state, config)      # the final one is due
     assert gold_standard_resolution(state.history) == 9.99
-    from dataclasses import replace
     assert finished(state, replace(config, final_iteration=False))
     final = SimpleNamespace(iteration=5, history=_history(*steady, (9.5, 0.3, True)))
     assert finished(final, config)
