@@ -13,7 +13,7 @@ from scipy.ndimage import gaussian_filter
 
 #: Every RELION binary the ``relion``-marked tests call; without them (and without a reason
 #: to expect them, below) those tests are skipped.
-RELION_BINARIES = ("relion_project", "relion_reconstruct", "relion_image_handler",
+RELION_BINARIES = ("relion_project", "relion_reconstruct", "relion_refine", "relion_image_handler",
                    "relion_star_printtable")
 #: Set (to anything but "" or "0") by ``.ci/run`` after it installed RELION.
 REQUIRE_RELION_ENV = "CRYOALIGN_REQUIRE_RELION"
@@ -102,6 +102,35 @@ def blob_phantom(box_size: int, n_blobs: int = 12, seed: int = 0, sigma_px: floa
             if np.linalg.norm(p) < box_size / 4:
                 break
         v[tuple(np.round(p).astype(int) + c)] += r.uniform(0.5, 1.0)
+    return gaussian_filter(v, sigma_px)
+
+
+#: Integer-exact operators of two groups (RELION's axes), written out independently of
+#: cryoalign.geometry.symmetry: C4 about z, D2 with its two-folds along x, y and z.
+EXACT_GROUPS = {
+    "C4": [np.linalg.matrix_power(np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]]), k) for k in range(4)],
+    "D2": [np.diag(d) for d in ((1, 1, 1), (-1, -1, 1), (1, -1, -1), (-1, 1, -1))],
+}
+
+
+def symmetric_blob_phantom(box_size: int, group: str, n_blobs: int = 12, seed: int = 0,
+                           sigma_px: float = 1.5) -> np.ndarray:
+    """A map symmetric under ``group`` ("C4" or "D2", :data:`EXACT_GROUPS`): an asymmetric
+    monomer of Gaussian blobs within ``0.11 D`` of an off-axis point ``(0.17, 0.07, 0.05) D``
+    (x, y, z), copied exactly by each operator (integer points stay on the grid)."""
+    r = np.random.default_rng(seed)
+    v = np.zeros((box_size,) * 3)
+    c = box_size // 2
+    centre = np.array([0.17, 0.07, 0.05]) * box_size
+    for _ in range(n_blobs):
+        while True:
+            p = r.uniform(-0.11, 0.11, 3) * box_size
+            if np.linalg.norm(p) < 0.11 * box_size:
+                break
+        xyz, weight = np.round(centre + p).astype(int), r.uniform(0.5, 1.0)
+        for op in EXACT_GROUPS[group]:
+            x, y, z = op @ xyz + c
+            v[z, y, x] += weight
     return gaussian_filter(v, sigma_px)
 
 

@@ -18,7 +18,8 @@ def number_pair(text: str) -> tuple[float, float]:
 
 
 def add_density_args(parser: argparse.ArgumentParser) -> None:
-    """``--map`` or ``--model`` (with ``--box`` and ``--angpix``)."""
+    """``--map`` or ``--model`` (with ``--box`` and ``--angpix``), and their symmetric forms
+    (``--sym`` for a map, ``--assemble`` with ``--radius`` for a model)."""
     g = parser.add_argument_group("density (one of)")
     src = g.add_mutually_exclusive_group(required=True)
     src.add_argument("--map", type=Path, help="3D map (MRC, cubic, even box)")
@@ -26,23 +27,44 @@ def add_density_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--box", type=int, default=64, help="box size in px for --model (default 64)")
     g.add_argument("--angpix", type=float, default=None,
                    help="pixel size in Å (required for --model; overrides a --map header)")
+    g.add_argument("--sym", default=None, metavar="GROUP",
+                   help="symmetrise the --map under this point group (RELION's names and axes) "
+                        "before simulating (none)")
+    g.add_argument("--assemble", default=None, metavar="GROUP",
+                   help="simulate the assembly of |G| copies of the --model under this point "
+                        "group, the model moved --radius Å along +x first (none)")
+    g.add_argument("--radius", type=float, default=0.0, metavar="ANGSTROM",
+                   help="distance of the model's centroid from the symmetry axis for --assemble (0)")
 
 
 def load_density(args: argparse.Namespace):
     """The map ``(D, D, D)`` float32, its pixel size (Å) and a description of its source."""
+    from cryoalign.geometry.symmetry import point_group
     if args.model is not None:
         from cryoalign.density.atomic import density_from_model
 
         if args.angpix is None:
             raise InputError("--model needs --angpix (pixel size in Å)")
-        volume = density_from_model(args.model, args.box, args.angpix)
-        return volume, args.angpix, f"model {args.model} ({args.box} px, {args.angpix} Å/px)"
+        if args.sym is not None:
+            raise InputError("--sym symmetrises a --map; for a --model use --assemble GROUP --radius R")
+        group = point_group(args.assemble) if args.assemble is not None else None
+        volume = density_from_model(args.model, args.box, args.angpix,
+                                    assembly=None if group is None else group.operators,
+                                    assembly_radius_angstrom=args.radius)
+        built = "" if group is None else f", assembled {group.name} at radius {args.radius:g} Å"
+        return volume, args.angpix, f"model {args.model} ({args.box} px, {args.angpix} Å/px{built})"
+    if args.assemble is not None:
+        raise InputError("--assemble builds copies of a --model; for a --map use --sym GROUP")
     from cryoalign.io.mrc import read_map
+    group = point_group(args.sym) if args.sym is not None else None      # before reading
     volume, voxel = read_map(args.map)
     pixel = args.angpix if args.angpix is not None else voxel
     if not pixel > 0:
         raise InputError(f"{args.map}: header voxel size is 0; give the pixel size with --angpix")
-    return volume, pixel, f"map {args.map}"
+    if group is None:
+        return volume, pixel, f"map {args.map}"
+    from cryoalign.density.symmetrise import symmetrise_map
+    return symmetrise_map(volume, group.operators), pixel, f"map {args.map}, symmetrised {group.name}"
 
 
 def load_map_pair(first: Path, second: Path, angpix: float | None):

@@ -4,6 +4,7 @@ Example usage:
   cryoalign reconstruct --particles particles.star --out map.mrc
   cryoalign reconstruct --particles relion_proj.star --out map.mrc --no-ctf --threads 2
   cryoalign reconstruct --particles sim/particles.star --out rec.mrc --truth sim/truth.mrc
+  cryoalign reconstruct --particles c4/particles.star --out rec.mrc --sym C4
 
 Reads any RELION 3.0/3.1 particles STAR (poses, origins, CTFs; rlnRandomSubset if set).
 Writes MAP, MAP_half1.mrc, MAP_half2.mrc, MAP_fsc.csv, MAP_fsc.png (half-map FSC, and
@@ -30,6 +31,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="soft spherical mask for the FSC and the maps (none)")
     parser.add_argument("--truth", type=Path, default=None,
                         help="a true map: also report the FSC against it (threshold 0.5)")
+    parser.add_argument("--sym", default="C1", metavar="GROUP",
+                        help="point group, RELION's names and axes: C1, Cn, Dn, T, O, I (= I2), "
+                             "I1-I4 (C1)")
     parser.add_argument("--threads", type=int, default=1, help="insertion threads (1)")
     parser.add_argument("--chunk-size", type=int, default=256,
                         help="particles read and inserted at a time (256)")
@@ -43,6 +47,7 @@ def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from cryoalign.cli.common import progress_disabled, save_figure, sibling
+    from cryoalign.geometry.symmetry import point_group
     from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.io.mrc import atomic_target, read_map, write_map
     from cryoalign.io.relion import check_particle_files, load_particle_images, read_particles
@@ -50,6 +55,7 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.reconstruct.pipeline import ReconstructConfig, check_usable, reconstruct_particles
     from cryoalign.validate.fsc import fsc
 
+    symmetry = point_group(args.sym).name            # a bad name fails before any reading
     particles = read_particles(args.particles)
     check_usable(particles, args.seed, args.ctf, str(args.particles))
     check_particle_files(particles)           # before any insertion
@@ -61,7 +67,8 @@ def main(args: argparse.Namespace) -> int:
                              f"{particles.box_size} ({args.particles})")
     config = ReconstructConfig(apply_ctf=args.ctf, threads=args.threads,
                                chunk_size=args.chunk_size, wiener=args.wiener,
-                               mask_diameter_angstrom=args.mask_diameter, seed=args.seed)
+                               mask_diameter_angstrom=args.mask_diameter, seed=args.seed,
+                               symmetry=symmetry)
     with tqdm(total=len(particles), unit="particle", desc="inserting",
               disable=progress_disabled()) as bar:
         result = reconstruct_particles(particles, lambda i: load_particle_images(particles, i),

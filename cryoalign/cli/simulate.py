@@ -4,6 +4,8 @@ Example usage:
   cryoalign simulate spa --map map.mrc --out sim/ --n 5000 --snr 0.05 --seed 1
   cryoalign simulate spa --map map.mrc --out sim/ --poses given.star      # exactly these poses/CTFs
   cryoalign simulate spa --model synthetic/6msm.pdb --box 64 --angpix 3 --out sim/
+  cryoalign simulate spa --map monomer.mrc --sym C4 --out c4/            # a C4 phantom
+  cryoalign simulate spa --model monomer.pdb --assemble D2 --radius 25 --box 96 --angpix 2 --out d2/
   cryoalign simulate subtomo --map map32.mrc --out tomo/ --n 300 --snr 0.1 \\
       --tilt-range=-60,60 --tilt-range=-45,65   # "=" because the value starts with "-"
 

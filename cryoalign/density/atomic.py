@@ -40,7 +40,8 @@ def _atoms(path: str | Path) -> tuple[np.ndarray, np.ndarray, gemmi.Structure]:
 
 def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: float,
                        method: str = "electron", blur_angstrom2: float = 0.0,
-                       sigma_angstrom: float = 1.0) -> np.ndarray:
+                       sigma_angstrom: float = 1.0, assembly: np.ndarray | None = None,
+                       assembly_radius_angstrom: float = 0.0) -> np.ndarray:
     """Map of an atomic model in a ``box_size``^3 box with the given pixel size.
 
     Parameters
@@ -50,21 +51,31 @@ def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: flo
     method : ``"electron"`` (electron scattering factors) or ``"gaussian"``.
     blur_angstrom2 : extra B-factor added to every atom for ``electron`` (Å^2).
     sigma_angstrom : Gaussian width for ``gaussian`` (Å).
+    assembly : ``(|G|, 3, 3)`` point-group operators (:mod:`cryoalign.geometry.symmetry`):
+        the map of the assembly ``{S x}`` of the model moved to ``assembly_radius_angstrom``
+        along +x (its centroid at ``(R, 0, 0)`` from the box centre), a map symmetric under
+        the group. ``None``: the model alone, centred.
     """
     xyz, znum, st = _atoms(path)
+    centred = xyz - xyz.mean(axis=0)
+    if assembly is None:
+        copies = centred[None]
+    else:
+        moved = centred + np.array([assembly_radius_angstrom, 0.0, 0.0])
+        copies = np.einsum("gij,nj->gni", np.asarray(assembly, np.float64), moved)
     centre = (box_size // 2) * pixel_size_angstrom
-    shifted = xyz - xyz.mean(axis=0) + centre
     extent = box_size * pixel_size_angstrom
-    if shifted.min() < 0 or shifted.max() >= extent:
-        radius = np.linalg.norm(xyz - xyz.mean(axis=0), axis=1).max()
-        raise InputError(f"{path}: model radius {radius:.1f} Å does not fit a box of "
+    if copies.min() + centre < 0 or copies.max() + centre >= extent:
+        radius = np.linalg.norm(copies, axis=2).max()
+        what = "model" if assembly is None else f"assembly of {len(copies)} copies"
+        raise InputError(f"{path}: {what} radius {radius:.1f} Å does not fit a box of "
                          f"{box_size} px x {pixel_size_angstrom} Å = {extent:.1f} Å")
     if method == "gaussian":
-        return _gaussian_map(shifted, znum, box_size, pixel_size_angstrom, sigma_angstrom)
+        return _gaussian_map((copies + centre).reshape(-1, 3), np.tile(znum, len(copies)), box_size,
+                             pixel_size_angstrom, sigma_angstrom)
     if method != "electron":
         raise ValueError(f"method {method!r}: expected 'electron' or 'gaussian'")
-    return _electron_map(st, xyz.mean(axis=0), centre, box_size, pixel_size_angstrom,
-                         blur_angstrom2)
+    return _electron_map(st, copies + centre, box_size, pixel_size_angstrom, blur_angstrom2)
 
 
 def _gaussian_map(xyz: np.ndarray, weights: np.ndarray, box_size: int, pixel: float,
@@ -75,14 +86,11 @@ def _gaussian_map(xyz: np.ndarray, weights: np.ndarray, box_size: int, pixel: fl
     return gaussian_filter(grid, sigma / pixel, mode="constant").astype(np.float32)
 
 
-def _electron_map(st: gemmi.Structure, centroid: np.ndarray, centre: float, box_size: int,
-                  pixel: float, blur: float) -> np.ndarray:
+def _electron_map(st: gemmi.Structure, copies: np.ndarray, box_size: int, pixel: float,
+                  blur: float) -> np.ndarray:
+    """The summed density of the model's atoms placed at each ``copies[g]`` ``(n_atoms, 3)``
+    (Å, in the order :func:`_atoms` reads them)."""
     st = st.clone()
-    move = gemmi.Position(*(centre - centroid))
-    for chain in st[0]:
-        for res in chain:
-            for atom in res:
-                atom.pos = atom.pos + move
     extent = box_size * pixel
     st.cell = gemmi.UnitCell(extent, extent, extent, 90, 90, 90)
     st.spacegroup_hm = "P 1"
@@ -92,5 +100,9 @@ def _electron_map(st: gemmi.Structure, centroid: np.ndarray, centre: float, box_
     calc.set_grid_cell_and_spacegroup(st)
     calc.grid.set_size(box_size, box_size, box_size)
     calc.grid.fill(0.0)
-    calc.add_model_density_to_grid(st[0])
+    atoms = [atom for chain in st[0] for res in chain for atom in res]
+    for positions in copies:
+        for atom, position in zip(atoms, positions):
+            atom.pos = gemmi.Position(*position)
+        calc.add_model_density_to_grid(st[0])
     return np.ascontiguousarray(np.array(calc.grid, copy=True).transpose(2, 1, 0)).astype(np.float32)

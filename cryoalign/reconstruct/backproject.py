@@ -24,7 +24,13 @@ from scipy import fft as sfft
 
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.frequencies import hermitian_weights
-from cryoalign.fourier.slicing import central_section_points, gridding_correction, volume_points
+from cryoalign.fourier.slicing import (
+    PaddedTransform,
+    central_section_points,
+    gridding_correction,
+    sample_rotated,
+    volume_points,
+)
 
 
 @dataclass
@@ -212,3 +218,45 @@ def combine(a: Accumulator, b: Accumulator) -> Accumulator:
     """The accumulator of both sets (e.g. the two half sets for the final map)."""
     return Accumulator(np.concatenate([a.data, b.data]), np.concatenate([a.weight, b.weight]),
                        a.box_size, a.pad)
+
+
+def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
+    """The accumulator of a symmetric map: data and weight summed over the group,
+    ``D_sym(k) = sum_S D(S^T k)`` (``operators`` ``(|G|, 3, 3)``, the identity included), as
+    RELION's ``BackProjector::symmetrise`` does before its reconstruction.
+
+    Each image counts once for each symmetry mate ``A @ S`` of its pose, up to one trilinear
+    resampling of the accumulated grid. Returned with one thread copy; the identity alone
+    returns the summed accumulator unchanged.
+    """
+    operators = np.asarray(operators, np.float64).reshape(-1, 3, 3)
+    data, weight = acc.summed()
+    if len(operators) == 1 and np.allclose(operators[0], np.eye(3)):
+        return Accumulator(data[None], weight[None], acc.box_size, acc.pad)
+    dp = acc.pad * acc.box_size
+    half_shape = data.shape
+    full_data = PaddedTransform(_hermitian_full_grid(data), acc.box_size, acc.pad)
+    full_weight = PaddedTransform(_hermitian_full_grid(weight.astype(np.complex128)), acc.box_size, acc.pad)
+    kz, ky, kx = np.meshgrid(np.arange(dp) - dp // 2, np.arange(dp) - dp // 2, np.arange(dp // 2 + 1),
+                             indexing="ij")
+    points = np.stack([kx.ravel(), ky.ravel(), kz.ravel()], axis=1) / dp   # cycles per unpadded pixel
+    sym_data = np.zeros(data.size, np.complex128)
+    sym_weight = np.zeros(weight.size, np.float64)
+    for operator in operators:
+        sym_data += sample_rotated(full_data, operator[None], points)[0]
+        sym_weight += sample_rotated(full_weight, operator[None], points)[0].real
+    return Accumulator(sym_data.reshape(half_shape)[None], sym_weight.reshape(half_shape)[None],
+                       acc.box_size, acc.pad)
+
+
+def _hermitian_full_grid(half: np.ndarray) -> np.ndarray:
+    """The full centred ``(Dp, Dp, Dp)`` complex64 grid of a half grid ``(Dp, Dp, Dp//2 + 1)``
+    (``k_x >= 0``; ``z``, ``y`` in ``fftshift`` order), completed by ``F(-k) = conj(F(k))``.
+    The ``k_x = -Dp/2`` plane is left zero (beyond the Nyquist radius that is used)."""
+    dp = half.shape[0]
+    c = dp // 2
+    full = np.zeros((dp, dp, dp), np.complex64)
+    full[:, :, c:] = half[:, :, :c]
+    mirrored = np.roll(half[::-1, ::-1, :], 1, axis=(0, 1))     # mirrored[z, y, j] = half[-z, -y, j]
+    full[:, :, c - 1::-1] = np.conj(mirrored[:, :, 1:c + 1])
+    return full

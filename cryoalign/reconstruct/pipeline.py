@@ -18,8 +18,15 @@ from cryoalign.errors import InputError
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
+from cryoalign.geometry.symmetry import point_group
 from cryoalign.optics.ctf import ctf_2d
-from cryoalign.reconstruct.backproject import Accumulator, combine, insert_images, reconstruct_map
+from cryoalign.reconstruct.backproject import (
+    Accumulator,
+    combine,
+    insert_images,
+    reconstruct_map,
+    symmetrised,
+)
 from cryoalign.types import FSCCurve, ParticleSet, WeightedPoses
 from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
 
@@ -35,7 +42,8 @@ class ReconstructConfig:
     ``mask_diameter_angstrom``: soft spherical mask for the FSC and the output maps.
     ``max_frequency``: image coefficients beyond this frequency (cycles per pixel) are not
     inserted (0.5: all; e.g. the current resolution of an ab initio run, to insert only what
-    is used).
+    is used). ``symmetry``: a point group (RELION's name, :func:`~cryoalign.geometry.symmetry.point_group`);
+    each half's accumulator is summed over it before the division (RELION's ``--sym``).
     """
 
     apply_ctf: bool = True
@@ -46,6 +54,7 @@ class ReconstructConfig:
     mask_diameter_angstrom: float | None = None
     seed: int = 0
     max_frequency: float = 0.5
+    symmetry: str = "C1"
 
 
 @dataclass(frozen=True)
@@ -144,13 +153,15 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
 def reconstruct_particles(particles: ParticleSet, load_images: ImageLoader,
                           config: ReconstructConfig = ReconstructConfig(),
                           progress: Callable[[int], None] | None = None) -> Reconstruction:
-    """Half maps, their FSC and the combined map of 2D particles with known poses."""
+    """Half maps, their FSC and the combined map of 2D particles with known poses (symmetric
+    under ``config.symmetry``)."""
     if particles.dimensionality != 2:
         raise InputError("particles: expected 2D images for reconstruct_particles; "
                          "subtomograms are averaged by `cryoalign sta`")
     subsets = check_usable(particles, config.seed, config.apply_ctf)
-    halves = [accumulate_images(particles, load_images, np.nonzero(subsets == h)[0], config,
-                                progress) for h in (1, 2)]
+    operators = point_group(config.symmetry).operators
+    halves = [symmetrised(accumulate_images(particles, load_images, np.nonzero(subsets == h)[0], config,
+                                            progress), operators) for h in (1, 2)]
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     mask = None
     if config.mask_diameter_angstrom:

@@ -1,7 +1,9 @@
 """Write simulated datasets to disk: MRC stacks, a RELION 3.1 STAR file and a record.
 
 The record ``simulation.json`` holds everything needed to reproduce the dataset (seed,
-SNR and the noise sigma it gave, configuration, map source) and the SNR definition. A
+SNR and the noise sigma it gave, configuration, map source) and the SNR definition;
+``truth.mrc`` is the map the particles were projected from (symmetrised or assembled, when
+asked), for evaluation. A
 dataset is self-contained: its STAR file names its images relative to its own folder, so
 the folder can be moved or copied whole (RELION reads it run from inside that folder).
 """
@@ -27,6 +29,10 @@ from cryoalign.types import ParticleSet
 
 SNR_DEFINITION = ("variance of the noise-free particle (CTF/wedge applied) over the whole box, "
                   "averaged over particles, divided by the noise variance")
+
+
+#: The map the particles were simulated from (after any --sym / --assemble), beside them.
+TRUTH_MAP = "truth.mrc"
 
 
 def _write_record(out_dir: Path, record: dict) -> None:
@@ -55,12 +61,13 @@ def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size
                                       pixel_size_angstrom=pixel_size_angstrom, box_size=d)
     images, sigma = simulate_images(volume, particles, config.snr, rng, config.apply_ctf)
     write_stack(out / "particles.mrcs", images, pixel_size_angstrom)
+    write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
     write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
     record = {"kind": "spa", "cryoalign_version": __version__, "seed": config.seed,
               "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
               "n_particles": len(particles), "box_size": d,
               "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
-              "config": asdict(config)}
+              "truth_map": TRUTH_MAP, "config": asdict(config)}
     _write_record(out, record)
     return record
 
@@ -93,6 +100,7 @@ def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
         ctf_names.append(weight_name)
     particles = particles.replace(ctf_image_names=tuple(ctf_names), root=str(out))
     write_particles(out / "particles.star", particles, project=out)
+    write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
     write_tomogram_table(out / "tomograms.star",
                          {f"tomo{t + 1}": g for t, g in enumerate(config.tomograms)})
     record = {"kind": "subtomo", "cryoalign_version": __version__, "seed": config.seed,
@@ -100,6 +108,6 @@ def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
               "n_particles": len(particles), "box_size": d,
               "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
               "tomograms": {f"tomo{t + 1}": asdict(g) for t, g in enumerate(config.tomograms)},
-              "config": asdict(config)}
+              "truth_map": TRUTH_MAP, "config": asdict(config)}
     _write_record(out, record)
     return record

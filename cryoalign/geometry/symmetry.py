@@ -1,0 +1,134 @@
+"""Point groups C\\ *n*, D\\ *n*, T, O and I (I1–I4) in RELION's axis conventions.
+
+A group is the set of proper rotations ``S`` (shape ``(|G|, 3, 3)``, float64, the identity
+first) under which a symmetric map is invariant: ``V(S r) = V(r)``. With this package's
+pose convention (``P(r) = V(A.T r)``, :mod:`cryoalign.geometry.rotations`) the poses ``A``
+and ``A @ S`` of a symmetric map give the same image for every ``S`` in the group, so a
+particle's pose is defined only up to its orbit ``{A @ S}``.
+
+Axis conventions (those of ``relion_refine --sym X --print_symmetry_ops``, RELION 3.1):
+
+* **C**\\ *n*: the *n*-fold axis along z.
+* **D**\\ *n*: C\\ *n* plus a two-fold along x.
+* **T**: a three-fold along z, a two-fold along ``(0, √(2/3), √(1/3))``.
+* **O**: four-folds along x, y, z (a three-fold along ``(1, 1, 1)/√3``).
+* **I1**: two-folds along x, y, z, a five-fold along ``(φ, 0, −1)``; **I2** (RELION's
+  ``I``): two-folds along x, y, z, a five-fold along ``(1, 0, φ)``; **I3**: a five-fold
+  along z and a two-fold along ``(−1, 0, φ)``; **I4**: a five-fold along z and a two-fold
+  along ``(1, 0, φ)`` (``φ`` the golden ratio, axes normalised).
+
+Each group is generated from those axes and closed under multiplication, so every operator
+is exact to rounding.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from cryoalign.errors import InputError
+
+_PHI = (1.0 + np.sqrt(5.0)) / 2.0
+_X, _Y, _Z = np.eye(3)
+
+#: Generators (fold, axis) of the polyhedral groups, as above.
+_POLYHEDRAL_GENERATORS: dict[str, tuple[tuple[int, tuple[float, float, float]], ...]] = {
+    "T": ((3, (0.0, 0.0, 1.0)), (2, (0.0, np.sqrt(2.0 / 3.0), np.sqrt(1.0 / 3.0)))),
+    "O": ((4, (0.0, 0.0, 1.0)), (3, (1.0, 1.0, 1.0))),
+    "I1": ((2, (1.0, 0.0, 0.0)), (2, (0.0, 0.0, 1.0)), (5, (_PHI, 0.0, -1.0))),
+    "I2": ((2, (1.0, 0.0, 0.0)), (2, (0.0, 0.0, 1.0)), (5, (1.0, 0.0, _PHI))),
+    "I3": ((5, (0.0, 0.0, 1.0)), (2, (-1.0, 0.0, _PHI))),
+    "I4": ((5, (0.0, 0.0, 1.0)), (2, (1.0, 0.0, _PHI))),
+}
+_NAME = re.compile(r"^(?:(?P<family>[CD])(?P<n>[1-9][0-9]*)|(?P<poly>T|O|I[1-4]?))$")
+#: The largest n accepted for C n and D n (RELION's ``--sym`` accepts any, but n > 100
+#: is no specimen's).
+MAX_CYCLIC_ORDER = 100
+
+
+@dataclass(frozen=True)
+class PointGroup:
+    """A point group: its RELION name (``"C4"``, ``"D7"``, ``"I2"``...) and operators
+    ``(|G|, 3, 3)`` float64, the identity first."""
+
+    name: str
+    operators: np.ndarray
+
+    @property
+    def order(self) -> int:
+        """``|G|``, the number of operators."""
+        return int(self.operators.shape[0])
+
+    @property
+    def is_trivial(self) -> bool:
+        """Whether the group is C1 (no symmetry)."""
+        return self.order == 1
+
+
+def axis_rotation(axis, angle_rad: float) -> np.ndarray:
+    """The rotation by ``angle_rad`` (right-handed) about ``axis`` (any length), ``(3, 3)``."""
+    u = np.asarray(axis, np.float64)
+    u = u / np.linalg.norm(u)
+    k = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
+
+
+def _closure(generators: list[np.ndarray], expected_order: int) -> np.ndarray:
+    """Every product of ``generators``, identity first (rounding-stable: a product is new
+    when it differs from each known element by more than 1e-6)."""
+    elements = [np.eye(3)]
+    frontier = [np.eye(3)]
+    while frontier:
+        new = []
+        for element in frontier:
+            for generator in generators:
+                product = generator @ element
+                if all(np.abs(product - known).max() > 1e-6 for known in elements):
+                    elements.append(product)
+                    new.append(product)
+        frontier = new
+        if len(elements) > expected_order:
+            raise AssertionError(f"generators make more than {expected_order} elements")
+    if len(elements) != expected_order:
+        raise AssertionError(f"generators make {len(elements)} elements, not {expected_order}")
+    return np.array(elements)
+
+
+@lru_cache(maxsize=None)
+def _operators(name: str) -> np.ndarray:
+    match = _NAME.match(name)
+    assert match is not None
+    if match["family"]:
+        n = int(match["n"])
+        generators = [axis_rotation(_Z, 2.0 * np.pi / n)]
+        if match["family"] == "D":
+            generators.append(axis_rotation(_X, np.pi))
+        return _closure(generators, n * (2 if match["family"] == "D" else 1))
+    poly = "I2" if match["poly"] == "I" else match["poly"]
+    generators = [axis_rotation(axis, 2.0 * np.pi / fold) for fold, axis in _POLYHEDRAL_GENERATORS[poly]]
+    return _closure(generators, {"T": 12, "O": 24}.get(poly, 60))
+
+
+def point_group(name: str) -> PointGroup:
+    """The point group called ``name`` (RELION's ``--sym``: ``C1``, ``C4``, ``D7``, ``T``,
+    ``O``, ``I``, ``I1``–``I4``; case-insensitive; ``I`` is ``I2``, as in RELION). Raises
+    :class:`~cryoalign.errors.InputError` naming what is accepted otherwise."""
+    canonical = str(name).strip().upper()
+    match = _NAME.match(canonical)
+    if match is None or (match["n"] is not None and int(match["n"]) > MAX_CYCLIC_ORDER) or canonical == "D1":
+        raise InputError(
+            f"symmetry {name!r}: expected a point group Cn (n = 1..{MAX_CYCLIC_ORDER}), Dn "
+            f"(n = 2..{MAX_CYCLIC_ORDER}), T, O, I or I1-I4 (RELION's names)")
+    canonical = "I2" if canonical == "I" else canonical
+    operators = _operators(canonical)
+    operators.setflags(write=False)
+    return PointGroup(canonical, operators)
+
+
+def orbit(rotations: np.ndarray, group: PointGroup) -> np.ndarray:
+    """Every symmetry mate ``A @ S`` of each pose: ``(..., |G|, 3, 3)`` from ``(..., 3, 3)``."""
+    rotations = np.asarray(rotations, np.float64)
+    return np.einsum("...ij,gjk->...gik", rotations, group.operators)

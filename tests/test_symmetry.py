@@ -1,0 +1,152 @@
+"""Point groups: RELION's operators, group properties, symmetric maps and reconstructions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import EXACT_GROUPS, blob_phantom, symmetric_blob_phantom
+from relion_tools import run_relion
+from scipy.spatial.transform import Rotation
+
+from cryoalign.cli.main import main as cli
+from cryoalign.density.symmetrise import symmetrise_map
+from cryoalign.errors import InputError
+from cryoalign.geometry.rotations import random_rotations
+from cryoalign.geometry.symmetry import orbit, point_group
+from cryoalign.io.mrc import read_map, write_map
+from cryoalign.validate.fsc import fsc
+
+RELION_GROUPS = ([f"C{n}" for n in range(1, 13)] + [f"D{n}" for n in range(2, 13)]
+                 + ["T", "O", "I1", "I2", "I3", "I4"])
+
+
+def relion_operators(text: str) -> np.ndarray:
+    """The ``R(i)=`` matrices of ``relion_refine --print_symmetry_ops``'s output."""
+    lines = text.splitlines()
+    return np.array([[[float(x) for x in lines[i + k].split()] for k in (1, 2, 3)]
+                     for i, line in enumerate(lines) if line.strip().startswith("R(")])
+
+
+def same_set(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    """Whether two sets of matrices are equal as sets (every element of each within ``tol``,
+    entrywise, of one of the other; the same sizes)."""
+    distance = np.abs(a[:, None] - b[None]).max(axis=(2, 3))
+    close = (distance.min(axis=1) < tol).all() and (distance.min(axis=0) < tol).all()
+    return len(a) == len(b) and bool(close)
+
+
+@pytest.mark.relion
+def test_operators_equal_relions_printed_ones(tmp_path):
+    for name in RELION_GROUPS:
+        theirs = relion_operators(run_relion(["relion_refine", "--sym", name, "--print_symmetry_ops"],
+                                             tmp_path, timeout=60))
+        assert same_set(point_group(name).operators, theirs, 1e-5), name
+    default_i = relion_operators(run_relion(["relion_refine", "--sym", "I", "--print_symmetry_ops"],
+                                            tmp_path, timeout=60))
+    assert same_set(point_group("I").operators, default_i, 1e-5) and point_group("I").name == "I2"
+
+
+#: How many elements of each group turn by each angle (degrees; textbook counts).
+ANGLE_COUNTS = {
+    "C1": {0: 1}, "c7": {0: 1, 51.43: 2, 102.86: 2, 154.29: 2}, "D2": {0: 1, 180: 3},
+    "D7": {0: 1, 51.43: 2, 102.86: 2, 154.29: 2, 180: 7}, "T": {0: 1, 120: 8, 180: 3},
+    "O": {0: 1, 90: 6, 120: 8, 180: 9}, "I1": {0: 1, 72: 12, 120: 20, 144: 12, 180: 15},
+    "I3": {0: 1, 72: 12, 120: 20, 144: 12, 180: 15},
+}
+
+
+@pytest.mark.parametrize("name", sorted(ANGLE_COUNTS))
+def test_each_group_is_closed_proper_and_has_its_textbook_rotation_angles(name):
+    ops = point_group(name).operators
+    assert np.array_equal(ops[0], np.eye(3))
+    np.testing.assert_allclose(ops @ ops.transpose(0, 2, 1), np.broadcast_to(np.eye(3), ops.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(ops), 1.0, atol=1e-12)
+    products = (ops[:, None] @ ops[None]).reshape(-1, 3, 3)          # closed under products
+    assert same_set(np.unique(products.round(9), axis=0), ops, 1e-8)
+    angles = np.degrees(Rotation.from_matrix(ops).magnitude())      # scipy's axis-angle
+    counts = {a: int(np.sum(np.isclose(angles, a, atol=0.01))) for a in ANGLE_COUNTS[name]}
+    assert counts == ANGLE_COUNTS[name] and point_group(name).order == sum(counts.values())
+
+
+def test_axis_conventions_are_relions():
+    """C n about z, D n's extra two-fold along x, O's four-folds along x, y, z, I2's
+    two-folds along x, y, z, I3/I4's five-fold along z."""
+    def has(group, axis, degrees):
+        want = Rotation.from_rotvec(np.radians(degrees) * np.asarray(axis, float)).as_matrix()
+        return bool((np.abs(point_group(group).operators - want).max(axis=(1, 2)) < 1e-9).any())
+    assert has("C5", [0, 0, 1], 72) and not has("C5", [1, 0, 0], 180)
+    assert has("D5", [1, 0, 0], 180) and not has("D5", [0, 1, 0], 180)
+    assert all(has("O", axis, 90) for axis in np.eye(3))
+    assert all(has("I2", axis, 180) for axis in np.eye(3)) and not has("I2", [0, 0, 1], 72)
+    assert has("I3", [0, 0, 1], 72) and has("I4", [0, 0, 1], 72) and not has("I1", [0, 0, 1], 72)
+    assert has("T", [0, 0, 1], 120)
+
+
+@pytest.mark.parametrize("bad", ["C0", "D1", "X2", "I5", "C", "C1000", ""])
+def test_unknown_groups_are_refused_naming_what_is_accepted(bad):
+    with pytest.raises(InputError, match="expected a point group Cn"):
+        point_group(bad)
+
+
+def test_orbit_lists_every_mate_of_each_pose(rng):
+    group = point_group("D3")
+    poses = random_rotations(5, rng)
+    mates = orbit(poses, group)
+    assert mates.shape == (5, 6, 3, 3)
+    np.testing.assert_allclose(mates[:, 0], poses, atol=1e-12)
+    np.testing.assert_allclose(mates[2, 4], poses[2] @ group.operators[4], atol=1e-12)
+
+
+def test_a_symmetrised_map_is_symmetric_and_symmetrising_it_again_changes_nothing():
+    volume = blob_phantom(32, n_blobs=10, seed=3)
+    ops = point_group("C4").operators
+    sym = symmetrise_map(volume, ops)
+    z, y, x = np.indices(sym.shape)                     # V(S r), S = 90° about z, centre 16:
+    quarter = sym[z, (16 + (x - 16)) % 32, (16 - (y - 16)) % 32]   # S (x, y) = (-y, x)
+    inside = np.s_[4:-4, 4:-4, 4:-4]
+    assert np.corrcoef(quarter[inside].ravel(), sym[inside].ravel())[0, 1] > 0.999
+    assert np.corrcoef(volume[inside].ravel(), sym[inside].ravel())[0, 1] < 0.9   # it was not C4
+    again = symmetrise_map(sym, ops)
+    assert np.abs(again - sym).max() < 0.02 * np.abs(sym).max()
+    five = symmetrise_map(volume, point_group("C5").operators)     # off-grid rotations: spline error
+    assert np.abs(symmetrise_map(five, point_group("C5").operators) - five).max() < 0.02 * np.abs(five).max()
+
+
+def test_the_independent_phantoms_are_symmetric_under_cryoalign_s_operators():
+    for name in ("C4", "D2"):
+        volume = symmetric_blob_phantom(32, name, seed=2)
+        assert same_set(point_group(name).operators, np.array(EXACT_GROUPS[name], float), 1e-12)
+        np.testing.assert_allclose(symmetrise_map(volume, point_group(name).operators), volume, atol=1e-5)
+        assert np.abs(symmetrise_map(volume, point_group("C2" if name == "D2" else "C4").operators)
+                      - volume).max() < 1e-5            # D2 contains C2 about z
+        assert np.abs(symmetrise_map(volume, point_group("D4").operators) - volume).max() > 0.01
+
+
+@pytest.mark.relion
+def test_reconstruct_with_symmetry_matches_relion_reconstruct_shell_by_shell(tmp_path):
+    """1,000 particles of a C4 phantom (64 px, SNR 0.05, CTF): `cryoalign reconstruct --sym C4`
+    and `relion_reconstruct --sym C4 --ctf` agree to 0.9 Nyquist, as the C1 interop test;
+    and the C4 map is closer to the truth than the C1 one."""
+    box, pixel = 64, 3.0
+    phantom = symmetric_blob_phantom(box, "C4", n_blobs=14, seed=4).astype(np.float32)
+    write_map(tmp_path / "c4.mrc", phantom, pixel)
+    assert cli(["-q", "simulate", "spa", "--map", str(tmp_path / "c4.mrc"), "--out", str(tmp_path / "sim"),
+                "--n", "1000", "--snr", "0.05", "--seed", "8"]) == 0
+    run_relion(["relion_reconstruct", "--i", "particles.star", "--o", "relion_c4.mrc", "--ctf",
+                "--sym", "C4"], tmp_path / "sim")
+    for sym in ("C4", "C1"):
+        assert cli(["-q", "reconstruct", "--particles", str(tmp_path / "sim" / "particles.star"),
+                    "--out", str(tmp_path / f"ours_{sym}.mrc"), "--sym", sym, "--no-wiener"]) == 0
+    theirs, _ = read_map(tmp_path / "sim" / "relion_c4.mrc")
+    ours, _ = read_map(tmp_path / "ours_C4.mrc")
+    truth, _ = read_map(tmp_path / "sim" / "truth.mrc")
+    shells = int(0.9 * box / 2)
+    agree = fsc(theirs, ours, pixel).values[1:shells + 1]
+    print(f"FSC(relion_reconstruct --sym C4, cryoalign reconstruct --sym C4) to 0.9 Nyquist: "
+          f"min {agree.min():.4f}")
+    assert agree.min() >= 0.9, agree
+    c1, _ = read_map(tmp_path / "ours_C1.mrc")
+    vs_truth = {name: fsc(m, truth, pixel).values[1:shells + 1].mean()
+                for name, m in (("C4", ours), ("C1", c1))}
+    assert vs_truth["C4"] > vs_truth["C1"] + 0.05, vs_truth
