@@ -150,3 +150,23 @@ def test_reconstruct_with_symmetry_matches_relion_reconstruct_shell_by_shell(tmp
     vs_truth = {name: fsc(m, truth, pixel).values[1:shells + 1].mean()
                 for name, m in (("C4", ours), ("C1", c1))}
     assert vs_truth["C4"] > vs_truth["C1"] + 0.05, vs_truth
+
+
+@pytest.mark.parametrize("name", ["C4", "D2", "O"])
+def test_a_symmetrised_accumulator_equals_inserting_every_image_at_all_its_mates(name, rng):
+    """Summing the accumulated grid over the group (RELION's way) gives the map that
+    inserting each image at every ``A @ S`` gives, to interpolation."""
+    from cryoalign.fourier.slicing import extract_slices, prepare_transform
+    from cryoalign.reconstruct.backproject import Accumulator, insert_images, reconstruct_map, symmetrised
+    volume = blob_phantom(32, n_blobs=10, seed=5)
+    group = point_group(name)
+    poses = random_rotations(200, rng)
+    slices = extract_slices(prepare_transform(volume), poses)
+    once, every_mate = Accumulator.empty(32), Accumulator.empty(32)
+    insert_images(once, poses, slices, None)
+    for op in group.operators:
+        insert_images(every_mate, poses @ op, slices, None)
+    a, b = reconstruct_map(symmetrised(once, group.operators)), reconstruct_map(every_mate)
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.99999
+    assert np.abs(a - b).max() < 1e-2 * np.abs(b).max()
+    assert symmetrised(once, point_group("C1").operators) is once

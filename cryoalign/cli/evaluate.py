@@ -4,7 +4,8 @@ Example usage:
   cryoalign evaluate --run run1 --truth sim/particles.star --truth-map sim/truth.mrc
 
 Angular errors are geodesic, after the best global rotation of the pose set (and, with
---allow-flip, a handedness flip). For subtomograms the FSC against the truth is also
+--allow-flip, a handedness flip); with --sym (or a run refined with a point group), each
+pose's nearest symmetry mate counts. For subtomograms the FSC against the truth is also
 given within 30° cones about z (the beam) and x (directional FSC). Writes DIR/evaluation.json,
 DIR/angular_error.png and,
 with --truth-map, DIR/fsc_truth.png and DIR/fsc_truth.csv.
@@ -23,11 +24,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-flip", action="store_true",
                         help="reference-free runs: also try the mirror hand for the poses, and "
                              "align the map onto --truth-map (rotation, shift, hand) before its FSC")
+    parser.add_argument("--sym", default=None, metavar="GROUP",
+                        help="count each pose's nearest symmetry mate under this point group "
+                             "(default: the group the run was refined with)")
 
 
 def main(args: argparse.Namespace) -> int:
     from cryoalign.runs.evaluation import evaluate_run, write_evaluation
-    evaluation = evaluate_run(args.run, args.truth, args.truth_map, args.allow_flip)
+    evaluation = evaluate_run(args.run, args.truth, args.truth_map, args.allow_flip, args.sym)
     write_evaluation(args.run, evaluation)
     for key, value in evaluation.summary.items():
         print(f"{key:32s} {value:.3f}" if isinstance(value, float) else f"{key:32s} {value}")

@@ -51,6 +51,8 @@ OPTIONS = (
      "from landing far off on weak data, SNR 0.02, at about 30%% more time)"),
     ("--kernel", "kernel", None, "scoring kernel of the global search: numpy (BLAS) or jax (XLA; "
      "uses a GPU when JAX has one)"),
+    ("--sym", "symmetry", "GROUP", "point group, RELION's names and axes (C1, Cn, Dn, T, O, I = I2, "
+     "I1-I4; {default}): the global search covers its asymmetric unit, the maps are symmetrised"),
     ("--marginal-poses", "marginal_poses", None,
      "poses per particle in the M-step, posterior-weighted ({default}; 1: the best pose only)"),
     ("--prior-width", "prior_width_deg", "DEG",

@@ -30,6 +30,7 @@ from functools import lru_cache
 import numpy as np
 
 from cryoalign.errors import InputError
+from cryoalign.geometry.rotations import HANDEDNESS_FLIP, align_rotation_sets, random_rotations
 
 _PHI = (1.0 + np.sqrt(5.0)) / 2.0
 _X, _Y, _Z = np.eye(3)
@@ -132,3 +133,72 @@ def orbit(rotations: np.ndarray, group: PointGroup) -> np.ndarray:
     """Every symmetry mate ``A @ S`` of each pose: ``(..., |G|, 3, 3)`` from ``(..., 3, 3)``."""
     rotations = np.asarray(rotations, np.float64)
     return np.einsum("...ij,gjk->...gik", rotations, group.operators)
+
+
+def nearest_mates(rotations: np.ndarray, targets: np.ndarray, group: PointGroup) -> np.ndarray:
+    """For each pose ``A_i`` ``(N, 3, 3)`` the mate ``A_i @ S`` nearest (geodesically) to
+    ``targets[i]`` ``(N, 3, 3)``; ``(N, 3, 3)``."""
+    mates = orbit(rotations, group)                                        # (N, |G|, 3, 3)
+    closeness = np.einsum("ngij,nij->ng", mates, np.asarray(targets, np.float64))   # tr(M^T T)
+    return mates[np.arange(len(mates)), np.argmax(closeness, axis=1)]
+
+
+def align_symmetric_rotation_sets(estimated: np.ndarray, truth: np.ndarray, group: PointGroup,
+                                  free_rotation: bool, allow_flip: bool = False, starts: int = 24,
+                                  seed: int = 0) -> tuple[np.ndarray, bool, np.ndarray]:
+    """:func:`~cryoalign.geometry.rotations.align_rotation_sets` for poses of a symmetric
+    map: each estimate counts as its nearest symmetry mate ``E_i @ S_i``.
+
+    ``free_rotation``: any global rotation ``G`` (a map refined without the symmetry sits
+    in a frame of its own), found by alternating the mate choice and the fit of ``G`` from
+    the identity and ``starts`` seeded random rotations (the lowest residual wins).
+    Otherwise ``G`` is restricted to the rotations that commute with the group (the map
+    was refined with it, so its axes are the truth's): rotations about z for C n, the
+    identity for the others (their commuting rotations are group elements, absorbed by
+    the mates). Returns ``(G, flipped, aligned)`` with ``aligned_i = E'_i @ S_i @ G``.
+    """
+    E = np.asarray(estimated, np.float64)
+    T = np.asarray(truth, np.float64)
+    candidates = [(False, E)] + ([(True, HANDEDNESS_FLIP @ E @ HANDEDNESS_FLIP)] if allow_flip else [])
+    cyclic = group.name.startswith("C")
+    best: tuple[float, np.ndarray, bool, np.ndarray] | None = None
+    for flipped, Ec in candidates:
+        initial = [np.eye(3)]
+        if free_rotation:
+            initial += list(random_rotations(starts, np.random.default_rng(seed)))
+        for G in initial:
+            for _ in range(20):
+                mates = nearest_mates(Ec, T @ G.T, group)                     # E_i S_i
+                if free_rotation:
+                    new, _, _ = align_rotation_sets(mates, T)
+                elif cyclic:            # argmax over alpha of tr(Rz(alpha)^T M), M = sum (E S)^T T
+                    M = np.einsum("nji,njk->ik", mates, T)
+                    alpha = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
+                    new = axis_rotation(_Z, alpha)
+                else:
+                    new = np.eye(3)
+                if np.abs(new - G).max() < 1e-10:
+                    break
+                G = new
+            aligned = nearest_mates(Ec, T @ G.T, group) @ G
+            score = float(np.einsum("nij,nij->", aligned, T))
+            if best is None or score > best[0]:
+                best = (score, G, flipped, aligned)
+    assert best is not None
+    _, G, flipped, aligned = best
+    return G, flipped, aligned
+
+
+def asymmetric_unit(rotations: np.ndarray, group: PointGroup) -> np.ndarray:
+    """The poses of a grid ``(M, 3, 3)`` in the group's asymmetric unit of SO(3): those at
+    least as near the identity as each of their mates ``A @ S`` (``tr(A) >= tr(A S)``, the
+    Dirichlet cell of the identity), about ``M / |G|`` of them. Every orbit has a member
+    there, so an exhaustive search over them misses no pose (on HEALPix order 2, the
+    farthest orbit is 11.5° from the nearest kept pose for C4 and D2, as on the whole grid,
+    and 13-14° for D7, O and I). The local searches that follow are not confined to it: a
+    symmetric map scores every mate the same."""
+    rotations = np.asarray(rotations, np.float64)
+    if group.is_trivial:
+        return rotations
+    traces = np.einsum("mij,gji->mg", rotations, group.operators)          # tr(A S)
+    return rotations[traces[:, 0] >= traces.max(axis=1) - 1e-9]

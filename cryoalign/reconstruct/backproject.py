@@ -226,15 +226,15 @@ def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
     RELION's ``BackProjector::symmetrise`` does before its reconstruction.
 
     Each image counts once for each symmetry mate ``A @ S`` of its pose, up to one trilinear
-    resampling of the accumulated grid. Returned with one thread copy; the identity alone
-    returns the summed accumulator unchanged.
+    resampling of the accumulated grid. The result has one thread copy whose ``k_x = 0``
+    plane holds half the (Hermitian) sums, so that :meth:`Accumulator.summed` folds it back
+    to the whole; the identity alone returns ``acc`` itself.
     """
     operators = np.asarray(operators, np.float64).reshape(-1, 3, 3)
+    if len(operators) == 1 and np.array_equal(operators[0], np.eye(3)):
+        return acc
     data, weight = acc.summed()
-    if len(operators) == 1 and np.allclose(operators[0], np.eye(3)):
-        return Accumulator(data[None], weight[None], acc.box_size, acc.pad)
     dp = acc.pad * acc.box_size
-    half_shape = data.shape
     full_data = PaddedTransform(_hermitian_full_grid(data), acc.box_size, acc.pad)
     full_weight = PaddedTransform(_hermitian_full_grid(weight.astype(np.complex128)), acc.box_size, acc.pad)
     kz, ky, kx = np.meshgrid(np.arange(dp) - dp // 2, np.arange(dp) - dp // 2, np.arange(dp // 2 + 1),
@@ -245,8 +245,10 @@ def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
     for operator in operators:
         sym_data += sample_rotated(full_data, operator[None], points)[0]
         sym_weight += sample_rotated(full_weight, operator[None], points)[0].real
-    return Accumulator(sym_data.reshape(half_shape)[None], sym_weight.reshape(half_shape)[None],
-                       acc.box_size, acc.pad)
+    sym_data, sym_weight = sym_data.reshape(data.shape), sym_weight.reshape(weight.shape)
+    sym_data[..., 0] *= 0.5
+    sym_weight[..., 0] *= 0.5
+    return Accumulator(sym_data[None], sym_weight[None], acc.box_size, acc.pad)
 
 
 def _hermitian_full_grid(half: np.ndarray) -> np.ndarray:

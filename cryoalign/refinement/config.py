@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cryoalign.errors import InputError
+from cryoalign.geometry.symmetry import point_group
 
 _EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
@@ -62,6 +63,12 @@ class RefineConfig:
     counts the signal as noise and so under-weights the low frequencies).
     ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
     on a GPU when JAX has one; same scores within float32 rounding).
+    ``symmetry``: the specimen's point group (RELION's names and axes,
+    :func:`cryoalign.geometry.symmetry.point_group`; the reference must have its symmetry
+    axes there): the exhaustive search covers the asymmetric unit only (``|G|`` times fewer
+    poses), each half's accumulator is summed over the group before its reconstruction
+    (:func:`cryoalign.reconstruct.backproject.symmetrised`, RELION's way), and pose changes
+    count the nearest symmetry mate.
     """
 
     diameter_angstrom: float = 160.0
@@ -86,6 +93,7 @@ class RefineConfig:
     prior_width_deg: float = 0.0
     noise_from_residuals: bool = True
     kernel: str = "numpy"
+    symmetry: str = "C1"
     apply_ctf: bool = True
     chunk_size: int = 128
     threads: int = 1
@@ -111,6 +119,7 @@ class RefineConfig:
             "chunk_size": self.chunk_size >= 1,
             "threads": self.threads >= 1,
         }
+        object.__setattr__(self, "symmetry", point_group(self.symmetry).name)   # refuses unknown ones
         if self.kernel not in ("numpy", "jax"):
             raise InputError(f"refine option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
         bad = [k for k, ok in checks.items()

@@ -31,6 +31,7 @@ from cryoalign.align.search import (
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.geometry.rotations import euler_to_matrix, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
+from cryoalign.geometry.symmetry import asymmetric_unit, point_group
 from cryoalign.refinement.plan import SearchPlan
 from cryoalign.types import WeightedPoses
 
@@ -130,7 +131,8 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
     grid = None
     if plan.global_order is not None:
         gfreqs = frequency_set(box_size, plan.global_radius_shells, ndim)
-        grid_rot = euler_to_matrix(healpix_grid(plan.global_order)[0])
+        grid_rot = asymmetric_unit(euler_to_matrix(healpix_grid(plan.global_order)[0]),
+                                   point_group(plan.symmetry))
         seen = None if coverage is None else sample_coverage(coverage, grid_rot, gfreqs.points)
         grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs), seen),
                 shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))

@@ -35,7 +35,8 @@ from cryoalign.errors import InputError
 from cryoalign.fourier.filters import lowpass, soft_sphere_mask
 from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
-from cryoalign.reconstruct.backproject import Accumulator, combine, reconstruct_map
+from cryoalign.geometry.symmetry import nearest_mates, point_group
+from cryoalign.reconstruct.backproject import Accumulator, combine, reconstruct_map, symmetrised
 from cryoalign.reconstruct.masks import dynamic_mask
 from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets
 from cryoalign.refinement.backend import Backend, SerialBackend, estep_task, groups, mstep_task
@@ -211,7 +212,8 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
         items = [(idx[sl], WeightedPoses(poses.rotations[sl], poses.origins_px[sl], poses.weights[sl]))
                  for sl in groups(idx, group)]
         partial.append(backend.map(mstep_task, items, shared_data, rconf))
-    halves = [backend.sum_accumulators(handles) for handles in partial]
+    operators = point_group(config.symmetry).operators
+    halves = [symmetrised(backend.sum_accumulators(handles), operators) for handles in partial]
     mask = particle_mask(d, pixel, config)
     raw = [reconstruct_map(a) for a in halves]
     return MStepResult((halves[0], halves[1]), (raw[0], raw[1]), fsc(raw[0], raw[1], pixel, mask), mask)
@@ -263,8 +265,9 @@ def iteration_record(state: RefineState, found: EStepResult, plan: SearchPlan, c
                      resolution: float, global_now: bool, has_previous: bool, final: bool,
                      estep_seconds: float, mstep_seconds: float) -> IterationRecord:
     """The history entry of iteration ``state.iteration + 1`` (``state``: the one before)."""
-    change = (geodesic_distance_deg(found.rotations, state.rotations) if has_previous
-              else np.full(len(found.rotations), np.nan))
+    change = (geodesic_distance_deg(found.rotations, nearest_mates(state.rotations, found.rotations,
+                                                                   point_group(config.symmetry)))
+              if has_previous else np.full(len(found.rotations), np.nan))
     far = 2.0 * 60.0 / 2 ** healpix_order(config.global_step_deg)   # two global steps (deg)
     shift_change = np.linalg.norm(found.origins_px - state.origins_px, axis=1)
     return IterationRecord(

@@ -42,10 +42,12 @@ class SearchPlan:
     local_passes: tuple[LocalPass, ...]
     prior_width_deg: float = 0.0
     posterior_mean: bool = False
+    symmetry: str = "C1"
 
     def describe(self) -> str:
         """One line for the log."""
-        g = (f"global HEALPix order {self.global_order} (r {self.global_radius_shells:.0f}, "
+        unit = f" {self.symmetry} asymmetric unit" if self.symmetry != "C1" else ""
+        g = (f"global HEALPix order {self.global_order}{unit} (r {self.global_radius_shells:.0f}, "
              f"top {self.top_k}) + " if self.global_order is not None else "")
         steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
         prior = f", prior width {self.prior_width_deg:g} deg" if self.prior_width_deg > 0 else ""
@@ -96,4 +98,5 @@ def plan_iteration(config: RefineConfig, global_search_now: bool, resolution_ang
         passes[-1] = LocalPass(last.step_deg, 4 * last.step_deg, last.shift_step_px, 3 * last.shift_step_px)
     return SearchPlan(radius, order if global_search_now else None, global_radius, config.max_shift_px,
                       config.shift_step_px, config.top_k, tuple(passes),
-                      0.0 if global_search_now else config.prior_width_deg, posterior_mean)
+                      0.0 if global_search_now else config.prior_width_deg, posterior_mean,
+                      config.symmetry)

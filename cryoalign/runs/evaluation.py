@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from cryoalign.errors import InputError
+from cryoalign.geometry.symmetry import point_group
 from cryoalign.io.fsc_table import write_fsc_csv
 from cryoalign.io.mrc import atomic_target, read_map
 from cryoalign.io.relion import read_particles
@@ -39,30 +40,41 @@ class RunEvaluation:
     cone_fsc: dict[str, FSCCurve] = field(default_factory=dict)
 
 
-def _run_outputs(run: RefineResult | PathLike) -> tuple[ParticleSet, np.ndarray, str, float | None]:
-    """(refined particles, map, the map's name, gold-standard resolution) of a result or a
-    run folder."""
+def _run_outputs(run: RefineResult | PathLike
+                 ) -> tuple[ParticleSet, np.ndarray, str, float | None, str]:
+    """(refined particles, map, the map's name, gold-standard resolution, the point group
+    it was refined with) of a result or a run folder."""
     if isinstance(run, RefineResult):
-        return run.particles, run.map, "the result's map", run.resolution_angstrom
+        return run.particles, run.map, "the result's map", run.resolution_angstrom, run.config.symmetry
     folder = Path(run)
     metrics = folder / "metrics.json"
-    resolution = gold_standard_resolution(read_metrics(metrics)[1]) if metrics.exists() else None
+    resolution, symmetry = None, "C1"
+    if metrics.exists():
+        head, history = read_metrics(metrics)
+        resolution = gold_standard_resolution(history)
+        symmetry = head.get("config", {}).get("symmetry", "C1")
     return (read_particles(folder / "particles.star"), read_map(folder / "map.mrc")[0],
-            str(folder / "map.mrc"), resolution)
+            str(folder / "map.mrc"), resolution, symmetry)
 
 
 def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
                  truth_map: np.ndarray | PathLike | None = None,
-                 allow_flip: bool = False) -> RunEvaluation:
+                 allow_flip: bool = False, symmetry: str | None = None) -> RunEvaluation:
     """Compare a refinement (a :class:`~cryoalign.runs.refine_run.RefineResult` or a run
     folder) with the true poses (a STAR path or a ParticleSet, the same particles in the
     same order) and, if given, the true map (an MRC path or a ``(D, D, D)`` array).
     ``allow_flip`` (reference-free runs) also tries the mirror hand for the poses, and
-    aligns the map onto the true one (rotation, shift, hand) before its FSC."""
-    estimated, refined, map_name, resolution = _run_outputs(run)
+    aligns the map onto the true one (rotation, shift, hand) before its FSC. ``symmetry``
+    (default: the group the run was refined with): errors are those of each pose's nearest
+    symmetry mate; for a run refined with that group the global rotation is restricted to
+    those that commute with it, for one refined without it (C1) any rotation is allowed."""
+    estimated, refined, map_name, resolution, refined_with = _run_outputs(run)
     truth = truth if isinstance(truth, ParticleSet) else read_particles(truth)
-    poses = evaluate_poses(estimated, truth, allow_flip)
+    symmetry = refined_with if symmetry is None else point_group(symmetry).name
+    poses = evaluate_poses(estimated, truth, allow_flip, symmetry,
+                           free_rotation=point_group(refined_with).is_trivial)
     summary = poses.summary()
+    summary["symmetry"] = symmetry
     curve, cones = None, {}
     if truth_map is not None:
         true_map = read_map(truth_map)[0] if isinstance(truth_map, (str, Path)) else np.asarray(truth_map)

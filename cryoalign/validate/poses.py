@@ -1,5 +1,7 @@
 """Pose accuracy against the truth, after the best global rotation (and optionally a hand flip).
 
+For a symmetric specimen each pose counts as its nearest symmetry mate.
+
 A refined pose set is defined up to a rotation of the map frame (and, without a
 reference, its handedness): :func:`cryoalign.geometry.rotations.align_rotation_sets`
 finds it, then each particle's geodesic error, its out-of-plane part (angle between the
@@ -18,6 +20,7 @@ from cryoalign.geometry.rotations import (
     euler_to_matrix,
     geodesic_distance_deg,
 )
+from cryoalign.geometry.symmetry import align_symmetric_rotation_sets, point_group
 from cryoalign.types import ParticleSet
 
 
@@ -46,13 +49,23 @@ class PoseEvaluation:
                 "handedness_flipped": bool(self.flipped)}
 
 
-def evaluate_poses(estimated: ParticleSet, truth: ParticleSet, allow_flip: bool = False) -> PoseEvaluation:
-    """Errors of ``estimated`` poses and origins against ``truth`` (same particles, same order)."""
+def evaluate_poses(estimated: ParticleSet, truth: ParticleSet, allow_flip: bool = False,
+                   symmetry: str = "C1", free_rotation: bool = True) -> PoseEvaluation:
+    """Errors of ``estimated`` poses and origins against ``truth`` (same particles, same order).
+
+    ``symmetry``: the specimen's point group; each pose's error is that of its nearest
+    symmetry mate (:func:`~cryoalign.geometry.symmetry.align_symmetric_rotation_sets`), and
+    ``free_rotation=False`` (a run refined with that symmetry) restricts the global rotation
+    to those that commute with the group."""
     if len(estimated) != len(truth):
         raise InputError(f"{len(estimated)} estimated poses but {len(truth)} true ones: "
                          "expected the same particles in the same order")
     est, true = euler_to_matrix(estimated.euler_deg), euler_to_matrix(truth.euler_deg)
-    g, flipped, aligned = align_rotation_sets(est, true, allow_flip=allow_flip)
+    group = point_group(symmetry)
+    if group.is_trivial:
+        g, flipped, aligned = align_rotation_sets(est, true, allow_flip=allow_flip)
+    else:
+        g, flipped, aligned = align_symmetric_rotation_sets(est, true, group, free_rotation, allow_flip)
     views = np.clip(np.einsum("ni,ni->n", aligned[:, 2, :], true[:, 2, :]), -1.0, 1.0)
     ndim = min(estimated.origins_angstrom.shape[1], truth.origins_angstrom.shape[1])
     shift = np.linalg.norm(estimated.origins_angstrom[:, :ndim] - truth.origins_angstrom[:, :ndim], axis=1)
