@@ -86,11 +86,39 @@ def blob_structure(box_size: int = 64, n_blobs: int = 40, seed: int = 7, sigma_p
     return gaussian_filter(volume, sigma_px).astype(np.float32)
 
 
+def symmetric_blob_structure(group: str, box_size: int = 64, n_blobs: int = 24, seed: int = 5,
+                             sigma_px: float = 2.0) -> np.ndarray:
+    """A symmetric structure: an asymmetric monomer of ``n_blobs`` Gaussian blobs
+    (``sigma_px``) within ``0.12 D`` of the off-axis point ``(0.17, 0.07, 0.05) D`` (x, y, z),
+    copied by each operator of ``group`` (``"C4"`` or ``"D2"``, whose operators keep integer
+    points on the grid), in a ``(D, D, D)`` map."""
+    from scipy.ndimage import gaussian_filter
+
+    from cryoalign.geometry.symmetry import point_group
+    if group not in ("C4", "D2"):
+        raise ValueError(f"group {group!r}: expected C4 or D2 (operators that keep the grid)")
+    operators = np.rint(point_group(group).operators).astype(int)
+    rng = np.random.default_rng(seed)
+    centre, c = np.array([0.17, 0.07, 0.05]) * box_size, box_size // 2
+    volume = np.zeros((box_size,) * 3)
+    placed = 0
+    while placed < n_blobs:
+        p = rng.uniform(-1, 1, 3)
+        if np.sum(p ** 2) < 1:
+            xyz, weight = np.rint(centre + 0.12 * box_size * p).astype(int), rng.uniform(0.5, 1.0)
+            for op in operators:
+                x, y, z = op @ xyz + c
+                volume[z, y, x] += weight
+            placed += 1
+    return gaussian_filter(volume, sigma_px).astype(np.float32)
+
+
 def spa_workspace(work: Path | None, prefix: str, root: Path,
                   structure: str = "cftr") -> tuple[Path, list[str], dict]:
     """The benchmarks' single-particle work folder (``work``, or a new temporary one) with
     the structure as ``truth.mrc`` (``"cftr"``: the shipped CFTR map, 64 px, 3 Å/px;
-    ``"blobs"``: :func:`blob_structure` at the same box and pixel) and it low-passed to
+    ``"blobs"``: :func:`blob_structure` at the same box and pixel; ``"c4"``, ``"d2"``:
+    :func:`symmetric_blob_structure`) and it low-passed to
     40 Å as ``start40.mrc``; returns (folder, the ``cryoalign`` command line, the child
     environment)."""
     from cryoalign.density.phantom import load_phantom
@@ -101,8 +129,10 @@ def spa_workspace(work: Path | None, prefix: str, root: Path,
     volume, pixel = load_phantom()
     if structure == "blobs":
         volume = blob_structure(volume.shape[0])
+    elif structure in ("c4", "d2"):
+        volume = symmetric_blob_structure(structure.upper(), volume.shape[0])
     elif structure != "cftr":
-        raise ValueError(f"structure {structure!r}: expected 'cftr' or 'blobs'")
+        raise ValueError(f"structure {structure!r}: expected 'cftr', 'blobs', 'c4' or 'd2'")
     write_map(work / "truth.mrc", volume, pixel)
     write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
     return work, [sys.executable, "-m", "cryoalign.cli.main"], cryoalign_env(root)

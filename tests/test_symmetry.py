@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from conftest import EXACT_GROUPS, blob_phantom, symmetric_blob_phantom
@@ -170,3 +172,87 @@ def test_a_symmetrised_accumulator_equals_inserting_every_image_at_all_its_mates
     assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.99999
     assert np.abs(a - b).max() < 1e-2 * np.abs(b).max()
     assert symmetrised(once, point_group("C1").operators) is once
+
+
+@pytest.mark.relion
+@pytest.mark.parametrize("name", ["C4", "D2", "I1"])
+def test_expand_gives_relion_particle_symmetry_expand_s_rows(tmp_path, name, rng, monkeypatch):
+    """Each particle's rows hold the same poses as RELION's expansion, as sets (RELION
+    orders the mates its own way), with the origins and names copied; both run in the
+    project folder, as RELION's jobs are."""
+    from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg
+    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
+    given = random_particle_set(SPAConfig(n_particles=5, max_shift_px=3.0), 32, 3.0, rng,
+                                stack_name="p.mrcs")
+    write_particles(tmp_path / "in.star", given.replace(root=str(tmp_path)), project=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    assert cli(["expand", "--particles", "in.star", "--sym", name, "--out", "ours.star"]) == 0
+    run_relion(["relion_particle_symmetry_expand", "--i", "in.star", "--o", "theirs.star", "--sym", name],
+               tmp_path)
+    ours, theirs = read_particles(tmp_path / "ours.star"), read_particles(tmp_path / "theirs.star")
+    order = point_group(name).order
+    assert len(ours) == len(theirs) == 5 * order and ours.image_names == theirs.image_names
+    np.testing.assert_allclose(ours.origins_angstrom, theirs.origins_angstrom, atol=1e-4)
+    np.testing.assert_allclose(ours.euler_deg[::order], given.euler_deg, atol=1e-6)   # identity first
+    a = euler_to_matrix(ours.euler_deg).reshape(5, order, 1, 3, 3)
+    b = euler_to_matrix(theirs.euler_deg).reshape(5, 1, order, 3, 3)
+    distance = geodesic_distance_deg(np.broadcast_to(a, (5, order, order, 3, 3)),
+                                     np.broadcast_to(b, (5, order, order, 3, 3)))
+    assert distance.min(axis=2).max() < 1e-3 and distance.min(axis=1).max() < 1e-3
+
+
+@pytest.fixture(scope="module")
+def c4_runs(tmp_path_factory):
+    """400 particles of a 32 px C4 phantom (6 Å/px, SNR 0.1), refined from the truth
+    low-passed to 40 Å with --sym C4 and without (C1), 4 iterations each."""
+    from cryoalign.fourier.filters import lowpass
+    root = tmp_path_factory.mktemp("c4")
+    phantom = symmetric_blob_phantom(32, "C4", n_blobs=12, seed=6).astype(np.float32)
+    write_map(root / "c4.mrc", phantom, 6.0)
+    write_map(root / "start.mrc", lowpass(phantom, 40.0, 6.0).astype(np.float32), 6.0)
+    assert cli(["-q", "simulate", "spa", "--map", str(root / "c4.mrc"), "--out", str(root / "sim"),
+                "--n", "400", "--snr", "0.1", "--seed", "2", "--max-shift-px", "2"]) == 0
+    for sym in ("C4", "C1"):
+        assert cli(["-q", "refine", "--particles", str(root / "sim" / "particles.star"), "--reference",
+                    str(root / "start.mrc"), "--out", str(root / sym), "--diameter", "150",
+                    "--max-iter", "4", "--sym", sym]) == 0
+    return root
+
+
+def test_refine_with_symmetry_searches_the_asymmetric_unit_and_beats_c1(c4_runs):
+    """--sym C4: the global pass scores about |G| = 4 times fewer poses, the map is closer to
+    the truth (FSC) than a C1 run's on the same particles, and the poses (nearest mate) are
+    no worse (at 6 Å/px and 21 Å they are limited by the resolution, not the data)."""
+    import json
+
+    from cryoalign.runs.evaluation import evaluate_run
+    history = {sym: json.loads((c4_runs / sym / "metrics.json").read_text())["iterations"]
+               for sym in ("C4", "C1")}
+    ratio = history["C1"][0]["scores_evaluated"] / history["C4"][0]["scores_evaluated"]
+    assert 3.5 < ratio <= 4.0, ratio
+    assert "C4 asymmetric unit" in history["C4"][0]["search"]
+    truth = c4_runs / "sim" / "particles.star"
+    c4 = evaluate_run(c4_runs / "C4", truth, c4_runs / "sim" / "truth.mrc").summary
+    c1 = evaluate_run(c4_runs / "C1", truth, c4_runs / "sim" / "truth.mrc", symmetry="C4").summary
+    plain = evaluate_run(c4_runs / "C1", truth, c4_runs / "sim" / "truth.mrc").summary
+    print({k: (c4[k], c1[k]) for k in ("median_angular_error_deg", "fsc_truth_0.5_angstrom")})
+    assert c4["symmetry"] == "C4" and c4["median_angular_error_deg"] < c1["median_angular_error_deg"] + 0.3
+    assert c4["median_angular_error_deg"] < 8.0 and c4["global_rotation_deg"] < 2.0
+    assert c4["fsc_truth_0.5_angstrom"] < c1["fsc_truth_0.5_angstrom"]
+    assert plain["median_angular_error_deg"] > 20.0       # C1 scoring counts mates as errors
+
+
+@pytest.mark.relion
+def test_relion_reconstruct_with_symmetry_on_our_refined_star_gives_our_map(c4_runs):
+    out = c4_runs / "C4"
+    run_relion(["relion_reconstruct", "--i", "particles.star", "--o", "relion.mrc", "--ctf", "--sym", "C4"],
+               out)
+    theirs, _ = read_map(out / "relion.mrc")
+    ours, pixel = read_map(out / "map.mrc")
+    resolution = json.loads((out / "metrics.json").read_text())["iterations"][-1]["resolution_angstrom"]
+    agree = fsc(theirs, ours, pixel)
+    inside = agree.frequency_per_angstrom[1:] <= 1.0 / resolution
+    print(f"FSC(relion_reconstruct --sym C4 on our STAR, our map) to {resolution:.1f} Å: "
+          f"min {agree.values[1:][inside].min():.3f}")
+    assert agree.values[1:][inside].min() > 0.85          # as the C1 test in test_refine.py (0.8)

@@ -10,6 +10,7 @@ from cryoalign.cli import (
     abinitio,
     demo,
     evaluate,
+    expand,
     fsc,
     hand,
     info,
@@ -21,7 +22,7 @@ from cryoalign.cli import (
 )
 
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
-            "sta": sta, "evaluate": evaluate, "fsc": fsc, "hand": hand, "info": info, "workflow": workflow,
+            "sta": sta, "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info, "workflow": workflow,
             "demo": demo}
 
 

@@ -30,7 +30,14 @@ from functools import lru_cache
 import numpy as np
 
 from cryoalign.errors import InputError
-from cryoalign.geometry.rotations import HANDEDNESS_FLIP, align_rotation_sets, random_rotations
+from cryoalign.geometry.rotations import (
+    HANDEDNESS_FLIP,
+    align_rotation_sets,
+    euler_to_matrix,
+    matrix_to_euler,
+    random_rotations,
+)
+from cryoalign.types import ParticleSet
 
 _PHI = (1.0 + np.sqrt(5.0)) / 2.0
 _X, _Y, _Z = np.eye(3)
@@ -202,3 +209,12 @@ def asymmetric_unit(rotations: np.ndarray, group: PointGroup) -> np.ndarray:
         return rotations
     traces = np.einsum("mij,gji->mg", rotations, group.operators)          # tr(A S)
     return rotations[traces[:, 0] >= traces.max(axis=1) - 1e-9]
+
+
+def expand_particles(particles: ParticleSet, group: PointGroup) -> ParticleSet:
+    """Symmetry expansion (``relion_particle_symmetry_expand``): each particle repeated
+    ``|G|`` times in a row, with the poses ``A @ S`` for each operator in turn (the identity
+    first); every other column copied."""
+    repeated = particles.take(np.repeat(np.arange(len(particles)), group.order))
+    mates = orbit(euler_to_matrix(particles.euler_deg), group).reshape(-1, 3, 3)
+    return repeated.replace(euler_deg=matrix_to_euler(mates))
