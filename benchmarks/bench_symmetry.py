@@ -8,9 +8,10 @@ Run from the repository root:
 The structure is :func:`measure.symmetric_blob_structure` (an off-axis monomer of blobs
 copied by the group; 64 px, 3 Å/px). Datasets: ``--n-sym`` and ``--n-c1`` particles
 (CTF 1-3 µm, origins ±3 px, SNR 0.05; seeds 71 and 72). Runs, each in its own process
-(wall, CPU, peak RSS): the oracle (`reconstruct --sym G` at the true poses of the small
-set), `refine --sym G` and `refine` (C1) on the small set, and `refine` (C1) on the large
-set (``--skip-large`` leaves it out), all from the truth low-passed to 40 Å. Poses are
+(wall, CPU, peak RSS): the oracle (`reconstruct --sym G --mask-diameter 160` at the true
+poses of the small set; the refined maps carry their dynamic mask besides), `refine --sym
+G` and `refine` (C1) on the small set, and `refine` (C1) on the large set
+(``--skip-large`` leaves it out), all from the truth low-passed to 40 Å. Poses are
 scored by each particle's nearest symmetry mate (`evaluate --sym G`); maps by their FSC
 0.5 against the truth. The issue's bars: the symmetric run within 5% (FSC 0.5, Å) of the
 oracle and within 3% of the large C1 run, its median error within 10% of that run's.
@@ -58,8 +59,8 @@ def main() -> None:
         name = f"{kind}_{sim}_{sym}"
         if kind == "oracle":
             wall, rss = run_measured(cli + ["-q", "reconstruct", "--particles", f"{sim}/particles.star",
-                                            "--out", f"{name}.mrc", "--sym", sym, "--threads",
-                                            str(args.threads)], work, env)
+                                            "--out", f"{name}.mrc", "--sym", sym, "--mask-diameter",
+                                            "160", "--threads", str(args.threads)], work, env)
             cpu = LAST_CPU_SECONDS[0]
             volume, _ = read_map(work / f"{name}.mrc")
             row = dict(run=f"oracle {sym} (true poses)", n=args.n_sym, wall_s=wall, cpu_s=cpu,
