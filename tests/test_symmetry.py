@@ -256,3 +256,22 @@ def test_relion_reconstruct_with_symmetry_on_our_refined_star_gives_our_map(c4_r
     print(f"FSC(relion_reconstruct --sym C4 on our STAR, our map) to {resolution:.1f} Å: "
           f"min {agree.values[1:][inside].min():.3f}")
     assert agree.values[1:][inside].min() > 0.85          # as the C1 test in test_refine.py (0.8)
+
+
+@pytest.mark.slow
+def test_abinitio_with_symmetry_makes_a_symmetric_model_of_the_structure(c4_runs):
+    """`abinitio --sym C4` on the C4 particles: the model is C4-symmetric about z, and it is
+    the structure (FSC against the truth after the best rotation and hand; 23.5 Å with C4,
+    30.4 Å without, when this test was written: at 32 px the alignment itself costs some)."""
+    from cryoalign.runs.evaluation import aligned_to
+    out = c4_runs / "abinitio"
+    assert cli(["-q", "abinitio", "--particles", str(c4_runs / "sim" / "particles.star"), "--out", str(out),
+                "--diameter", "150", "--sym", "C4", "--seed", "3"]) == 0
+    model, pixel = read_map(out / "initial_model.mrc")
+    truth, _ = read_map(c4_runs / "sim" / "truth.mrc")
+    z, y, x = np.indices(model.shape)                        # 90° about z, exactly (centre 16)
+    quarter = model[z, (16 + (x - 16)) % 32, (16 - (y - 16)) % 32]
+    assert np.corrcoef(quarter.ravel(), model.ravel())[0, 1] > 0.99
+    resolution = fsc(aligned_to(model, truth, pixel), truth, pixel).resolution_angstrom(0.5)
+    print(f"abinitio --sym C4: FSC 0.5 vs truth {resolution:.1f} Å after alignment")
+    assert resolution < 28.0

@@ -56,6 +56,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ctf", action=argparse.BooleanOptionalAction, default=None,
                         help="use the 2D CTF (default: --ctf for images; subtomograms' Fourier "
                              "weights carry theirs)")
+    parser.add_argument("--sym", default=d.symmetry, metavar="GROUP",
+                        help="point group, RELION's names and axes (C1, Cn, Dn, T, O, I = I2, I1-I4; "
+                             f"{d.symmetry}): the model comes out with its axes where refine --sym "
+                             "expects them")
     parser.add_argument("--threads", type=int, default=d.threads, help=f"insertion threads ({d.threads})")
     add_wedge_args(parser)
 
@@ -71,6 +75,7 @@ def main(args: argparse.Namespace) -> int:
     result = abinitio(args.particles, args.out, resume=args.resume, progress=bars,
                       tilts=tilts_from_args(args), tilts_source=str(args.tomograms or "--tilt-range"),
                       diameter_angstrom=args.diameter, seed=args.seed, threads=args.threads,
+                      symmetry=args.sym,
                       **{k: v for k, v in chosen.items() if v is not None})
     bars.close()
     print(f"{args.out}: initial model (start {result.chosen_start} of {result.config.starts}, "

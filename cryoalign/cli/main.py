@@ -22,8 +22,8 @@ from cryoalign.cli import (
 )
 
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
-            "sta": sta, "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info, "workflow": workflow,
-            "demo": demo}
+            "sta": sta, "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info,
+            "workflow": workflow, "demo": demo}
 
 
 def _add_output_options(parser: argparse.ArgumentParser, default=None) -> None:

@@ -38,7 +38,8 @@ from cryoalign.fourier.filters import lowpass, soft_sphere_mask
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid
-from cryoalign.reconstruct.backproject import Accumulator, reconstruct_map
+from cryoalign.geometry.symmetry import asymmetric_unit, point_group
+from cryoalign.reconstruct.backproject import Accumulator, reconstruct_map, symmetrised
 from cryoalign.reconstruct.pipeline import ReconstructConfig
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.estep import posterior_weights
@@ -57,7 +58,9 @@ class AbinitioConfig:
     ``max_resolution_angstrom``. ``held_out`` particles never enter a minibatch: they score
     the starts. ``candidates``: poses per particle inserted with their posterior weights.
     ``memory``: the weight of the running sums at each iteration after the starts (0.5
-    during them)."""
+    during them). ``symmetry``: a point group (RELION's names and axes): each search covers
+    its asymmetric unit and each map is symmetrised (the sums before the division), so the
+    model comes out with its symmetry axes where ``refine --sym`` expects them."""
 
     diameter_angstrom: float = 160.0
     seed: int = 0
@@ -77,8 +80,10 @@ class AbinitioConfig:
     threads: int = 1
     pad: int = 2
     kernel: str = "numpy"
+    symmetry: str = "C1"
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "symmetry", point_group(self.symmetry).name)   # refuses unknown ones
         checks = {"diameter_angstrom": self.diameter_angstrom > 0,
                   "initial_resolution_angstrom": self.initial_resolution_angstrom > 0,
                   "max_resolution_angstrom":
@@ -208,7 +213,7 @@ def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolut
     particles = data.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     order = healpix_order_for(resolution, config.diameter_angstrom)
-    grid = euler_to_matrix(healpix_grid(order)[0])
+    grid = asymmetric_unit(euler_to_matrix(healpix_grid(order)[0]), point_group(config.symmetry))
     step = float(np.clip(resolution / (4 * pixel), 1.0, 2.0))
     shifts = shift_grid(config.max_shift_px, step, data.ndim)
     freqs = frequency_set(d, min(d // 2, d * pixel / resolution), data.ndim)
@@ -227,9 +232,11 @@ def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolut
     return (WeightedPoses(rotations, origins, posterior_weights(scores, beta)), scores[:, 0], beta, order)
 
 
-def _map(acc: Accumulator, resolution: float, mask: np.ndarray, pixel: float) -> np.ndarray:
-    """The running sums' map, low-passed to ``resolution`` and masked."""
-    return (lowpass(reconstruct_map(acc), resolution, pixel) * mask).astype(np.float32)
+def _map(acc: Accumulator, resolution: float, mask: np.ndarray, pixel: float, symmetry: str) -> np.ndarray:
+    """The running sums' map, symmetrised under ``symmetry``, low-passed to ``resolution``
+    and masked."""
+    symmetric = symmetrised(acc, point_group(symmetry).operators)
+    return (lowpass(reconstruct_map(symmetric), resolution, pixel) * mask).astype(np.float32)
 
 
 def _split(n: int, config: AbinitioConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -273,7 +280,7 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
         blob = WeightedPoses(Rotation.random(batch, random_state=rng).as_matrix()[:, None],
                              np.zeros((batch, 1, data.ndim)), np.ones((batch, 1)))
         acc = data.accumulate(idx, blob, rconf)
-        volume = _map(acc, resolution, mask, pixel)
+        volume = _map(acc, resolution, mask, pixel, config.symmetry)
     if start < 0 and state.best_start >= 0 and it == config.starts * config.start_iterations:
         acc = Accumulator(state.best_data, state.best_weight, d, config.pad)   # the chosen start
         volume = state.best_volume
@@ -283,7 +290,7 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
     new = data.accumulate(idx, poses, rconf)          # raw sums (over threads), blended
     acc = Accumulator((memory * acc.data.sum(0) + new.data.sum(0))[None],
                       (memory * acc.weight.sum(0) + new.weight.sum(0))[None], d, config.pad)
-    volume = _map(acc, resolution, mask, pixel)
+    volume = _map(acc, resolution, mask, pixel, config.symmetry)
     held_score = None
     best_state = (state.best_start, state.best_score, state.best_data, state.best_weight, state.best_volume)
     if start >= 0 and (it + 1) % config.start_iterations == 0:     # the start's last iteration

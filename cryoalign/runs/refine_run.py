@@ -265,14 +265,15 @@ def _abinitio_map(data: ParticleData, out: Path | None, config: RefineConfig, in
                   progress: ProgressFactory | None) -> np.ndarray:
     """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`,
     with the subtomogram defaults for 3D data) with the refinement's diameter, seed, CTF
-    use, threads and kernel; continued if ``out`` holds one. An ab initio map that explains
+    use, threads, kernel and symmetry; continued if ``out`` holds one. An ab initio map that explains
     the particles no better than noise is refused
     (:class:`~cryoalign.refinement.abinitio.SignalTest`)."""
     from cryoalign.refinement.abinitio import AbinitioConfig
     from cryoalign.runs.abinitio_run import abinitio_from_data, describe_signal
     defaults = AbinitioConfig.for_subtomograms() if data.ndim == 3 else AbinitioConfig()
     abinitio_config = replace(defaults, diameter_angstrom=config.diameter_angstrom, seed=config.seed,
-                              apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel)
+                              apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel,
+                              symmetry=config.symmetry)
     resume = out is not None and (out / "run.json").exists()
     result = abinitio_from_data(data, out, abinitio_config, inputs, resume, progress)
     if not result.signal.structure_found:
