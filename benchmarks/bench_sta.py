@@ -3,7 +3,7 @@ directional FSC and 3D search throughput, side by side on the same subtomograms.
 
 Run from the repository root:
 
-    python benchmarks/bench_sta.py [--n 300] [--snr 0.1] [--work DIR]
+    python benchmarks/bench_sta.py [--n 300] [--snr 0.1] [--work DIR] [--structure cftr|c4] [--sym GROUP]
 
 It simulates subtomograms of the shipped CFTR map Fourier-cropped to 32³ (6 Å/px):
 uniform random poses, origins up to ±1.5 px, two tomograms (tilt -60..60° and the
@@ -26,7 +26,10 @@ is uniform on [0, 1] (mean 0.5); particles pulled into the reference's wedge pus
 The KS p-value against uniform is printed with it, and the same statistic for the true
 poses as the control. Then the FSC of each average against the truth in cones (30° half
 angle) along z and along x, and the E-step's scores per second with this machine's sgemm
-rate measured in the same run.
+rate measured in the same run. ``--structure c4`` simulates a C4 structure
+(:func:`measure.symmetric_blob_structure`, 32 px) in place of CFTR, scored by each
+particle's nearest symmetry mate; ``--sym C4`` runs ``sta --sym C4`` (its global rotation
+then restricted to rotations about z).
 """
 
 from __future__ import annotations
@@ -46,7 +49,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+from measure import (  # noqa: E402
+    LAST_CPU_SECONDS,
+    cryoalign_env,
+    gemm_gflops,
+    run_measured,
+    symmetric_blob_structure,
+)
 
 from cryoalign.density.phantom import load_phantom  # noqa: E402
 from cryoalign.fourier.filters import fourier_crop, lowpass  # noqa: E402
@@ -90,12 +99,17 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="keep the runs here (default: temp)")
     ap.add_argument("--runs", nargs="+", default=None, metavar="NAME",
                     help="only these runs (their names in the table; default: all five)")
+    ap.add_argument("--structure", choices=("cftr", "c4"), default="cftr")
+    ap.add_argument("--sym", default="C1", metavar="GROUP", help="sta --sym GROUP (C1)")
     args = ap.parse_args()
+    scored_sym = "C4" if args.structure == "c4" else "C1"
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_sta_"))
     work.mkdir(parents=True, exist_ok=True)
     volume, pixel = load_phantom()
     truth = fourier_crop(volume, BOX)
     pixel *= volume.shape[0] / BOX
+    if args.structure == "c4":
+        truth = symmetric_blob_structure("C4", BOX, n_blobs=16, sigma_px=1.2)
     write_map(work / "truth.mrc", truth, pixel)
     start = lowpass(truth, 36.0, pixel)
     write_map(work / "start_full.mrc", start, pixel)
@@ -126,10 +140,13 @@ def main() -> None:
         reference = [] if start_name == "none" else ["--reference", f"start_{start_name}.mrc"]
         wall, rss = run_measured(cli + ["sta", "--particles", "sim/particles.star", *reference, "--out", out,
                                         "--diameter", "160", "--max-iter", str(args.max_iter),
-                                        "--threads", "2"] + extra, work, env)
+                                        "--threads", "2", "--sym", args.sym] + extra, work, env)
         refined = read_particles(work / out / "particles.star")
         flip = start_name == "none"             # a reference-free map has a hand of its own
-        summary = evaluate_poses(refined, true_set, allow_flip=flip).summary()
+        def scored(found, flip=flip):
+            return evaluate_poses(found, true_set, allow_flip=flip, symmetry=scored_sym,
+                                  free_rotation=args.sym == "C1").summary()
+        summary = scored(refined)
         history = json.loads((work / out / "metrics.json").read_text())["iterations"]
         average = mrcfile.read(work / out / "map.mrc")
         row = {"run": f"{label[start_name]}, {score}", "wall_s": wall, "cpu_s": LAST_CPU_SECONDS[0],
@@ -138,8 +155,7 @@ def main() -> None:
                "p90_err_deg": summary["p90_angular_error_deg"]}
         row["bias_mean_abs_cos"], row["bias_ks_p"] = wedge_bias(refined.euler_deg)
         first = read_particles(work / out / "iterations" / "it_001" / "particles.star")
-        row["it1_median_err_deg"] = evaluate_poses(first, true_set, allow_flip=flip).summary()[
-            "median_angular_error_deg"]
+        row["it1_median_err_deg"] = scored(first)["median_angular_error_deg"]
         row["it1_bias_mean_abs_cos"], row["it1_bias_ks_p"] = wedge_bias(first.euler_deg)
         if flip:                                 # its map, onto the truth's frame and hand
             average = aligned_to(average, truth, pixel)
@@ -149,8 +165,8 @@ def main() -> None:
         scores += sum(h["scores_evaluated"] for h in history)
         seconds += sum(h["estep_seconds"] for h in history)
         flop += sum(h["estep_flop"] for h in history)
-    print(f"# STA benchmark: {args.n} subtomograms {BOX}³, {pixel:g} Å/px, SNR {args.snr}, tilts "
-          "-60..60 and -45..65 about y, origins ±1.5 px")
+    print(f"# STA benchmark: {args.n} subtomograms {BOX}³ of {args.structure}, {pixel:g} Å/px, SNR "
+          f"{args.snr}, tilts -60..60 and -45..65 about y, origins ±1.5 px; sta --sym {args.sym}")
     cols = [("wall_s", "wall s"), ("cpu_s", "CPU s"), ("peak_rss_mib", "peak MiB"),
             ("it1_median_err_deg", "it1 med°"), ("it1_bias_mean_abs_cos", "it1 |cos|"),
             ("it1_bias_ks_p", "it1 KS p"),
