@@ -205,6 +205,8 @@ def test_stop_rule_then_one_final_iteration_then_finished():
     assert not converged(first_local, config)                             # the one after a global one
     second_local = SimpleNamespace(iteration=4, history=_history(*settled_at_once, (11.98, 0.4, False)))
     assert converged(second_local, config)
+    assert converged(first_local, replace(config, min_local_iterations=1))   # the subtomograms' rule
+    assert RefineConfig.for_subtomograms().min_local_iterations == 1
     state = SimpleNamespace(iteration=4, history=_history(*steady))
     assert converged(state, config) and not finished(state, config)      # the final one is due
     assert gold_standard_resolution(state.history) == 9.99

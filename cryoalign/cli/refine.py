@@ -61,6 +61,8 @@ OPTIONS = (
     ("--dynamic-mask", "dynamic_mask", None,
      "mask each half's next reference by a soft envelope of its own map (written as mask.mrc); "
      "--no-dynamic-mask keeps the sphere only"),
+    ("--min-local-iterations", "min_local_iterations", None,
+     "local-only iterations in a row before the stop rule may hold ({default}; refine 2, sta 1)"),
     ("--final-iteration", "final_iteration", None,
      "once converged, run one last iteration with posterior-mean poses, each half still aligned "
      "against its own reference as in RELION auto-refine's last iteration (its half maps and "

@@ -11,7 +11,7 @@ import numpy as np
 from cryoalign.errors import InputError
 from cryoalign.geometry.symmetry import point_group
 
-_EXPECTED = {"max_iter": ">= 1", "global_step_deg": "0 < step <= 60",
+_EXPECTED = {"max_iter": ">= 1", "min_local_iterations": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
              "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0",
              "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
@@ -42,7 +42,8 @@ class RefineConfig:
     :func:`cryoalign.refinement.schedule.global_search_next`). ``top_k``: candidates kept from
     the global search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
-    ``converge_change_deg`` (or ``finest_step_deg``, if larger), after a local-only iteration;
+    ``converge_change_deg`` (or ``finest_step_deg``, if larger), after
+    ``min_local_iterations`` local-only iterations in a row;
     ``final_iteration`` then runs one more iteration whose last local pass returns each
     particle's posterior-mean pose; as in every iteration (and as in RELION auto-refine's
     last one), each half is aligned against its own reference and reconstructed from its
@@ -87,6 +88,7 @@ class RefineConfig:
     resolution_margin_shells: int = 4
     converge_resolution_fraction: float = 0.01
     converge_change_deg: float = 1.0
+    min_local_iterations: int = 2
     marginal_poses: int = 8
     dynamic_mask: bool = True
     final_iteration: bool = True
@@ -111,6 +113,7 @@ class RefineConfig:
             "max_shift_px": self.max_shift_px >= 0,
             "global_iterations": self.global_iterations >= 0,
             "max_global_iterations": self.max_global_iterations >= 0,
+            "min_local_iterations": self.min_local_iterations >= 1,
             "global_settled_fraction": 0 <= self.global_settled_fraction <= 1,
             "prior_width_deg": self.prior_width_deg >= 0,
             "shift_step_px": self.shift_step_px > 0,
@@ -140,6 +143,9 @@ class RefineConfig:
 
 #: Where subtomograms differ from the single-particle defaults (``cryoalign sta``'s since it
 #: was added; docs/refine.md): a +-2 px origin search, a 1.875 deg finest step, no 2D CTF
-#: (the Fourier weights carry the wedge and any 3D CTF), the best pose only in the M-step.
+#: (the Fourier weights carry the wedge and any 3D CTF), the best pose only in the M-step,
+#: and the stop rule free to hold after one local-only iteration (a second one, at the
+#: 1.875 deg lattice, moved the benchmark's poses by 1.35 deg and ended at 0.97 deg median
+#: error instead of 0.88 deg).
 SUBTOMOGRAM_DEFAULTS = {"max_shift_px": 2.0, "finest_step_deg": 1.875, "apply_ctf": False,
-                        "marginal_poses": 1}
+                        "marginal_poses": 1, "min_local_iterations": 1}

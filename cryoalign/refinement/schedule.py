@@ -38,13 +38,15 @@ def global_search_next(state: RefineState, config: RefineConfig) -> bool:
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:
-    """Stop rule: after two local-only iterations in a row, the last one improved the
-    resolution by less than ``converge_resolution_fraction`` and moved the median pose by
-    less than ``converge_change_deg`` or the finest local step, whichever is larger (the
-    randomly turned lattice moves a settled pose by up to about one finest step). The first
-    local-only iteration never stops the run: its pose change and resolution gain measure
-    the switch from the global grid to local balls, not whether the poses have settled."""
-    if len(state.history) < 2 or any(record.global_search for record in state.history[-2:]):
+    """Stop rule: after ``config.min_local_iterations`` local-only iterations in a row, the
+    last one improved the resolution by less than ``converge_resolution_fraction`` and moved
+    the median pose by less than ``converge_change_deg`` or the finest local step, whichever
+    is larger (the randomly turned lattice moves a settled pose by up to about one finest
+    step). With 2 (the single-particle default) the first local-only iteration never stops
+    the run: its pose change and resolution gain measure the switch from the global grid to
+    local balls as much as whether the poses have settled."""
+    k = config.min_local_iterations
+    if len(state.history) < max(2, k) or any(record.global_search for record in state.history[-k:]):
         return False
     last, before = state.history[-1], state.history[-2]
     gain = (before.resolution_angstrom - last.resolution_angstrom) / before.resolution_angstrom
