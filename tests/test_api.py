@@ -78,8 +78,11 @@ def test_evaluate_run_on_a_result_matches_the_run_folder(runs):
     from_files = cryoalign.evaluate_run(out, truth, folder / "truth.mrc").summary
     assert in_memory.keys() == from_files.keys()
     for key, value in in_memory.items():          # STAR angles and MRC maps are rounded
-        assert from_files[key] == pytest.approx(value, rel=1e-3, abs=1e-3), key
-    assert in_memory["median_angular_error_deg"] < 10
+        if isinstance(value, str):
+            assert from_files[key] == value, key
+        else:
+            assert from_files[key] == pytest.approx(value, rel=1e-3, abs=1e-3), key
+    assert in_memory["median_angular_error_deg"] < 10 and in_memory["symmetry"] == "C1"
     with pytest.raises(InputError, match="box"):
         cryoalign.evaluate_run(result, truth, np.zeros((16, 16, 16)))
 
@@ -153,6 +156,8 @@ def test_command_line_defaults_are_the_configs_and_every_option_reaches_it():
             changed = not value
         elif name == "kernel":
             argv, changed = [flag, "jax"], "jax"
+        elif name == "symmetry":
+            argv, changed = [flag, "d7"], "D7"                 # RELION's names, any case
         else:
             changed = 3 if isinstance(value, int) else 0.5 if value is None else value / 2
             argv = [flag, str(changed)]

@@ -49,3 +49,25 @@ def test_shipped_phantom_is_the_model_map():
     v, pixel = load_phantom()
     assert v.shape == (64, 64, 64) and pixel == 3.0
     np.testing.assert_allclose(v, density_from_model(MODEL, 64, 3.0), atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["gaussian", "electron"])
+def test_an_assembled_model_is_the_sum_of_the_moved_monomer_s_copies(method):
+    """``--assemble C4 --radius 24``: the map is exactly C4 about z (90° on the grid), equals
+    the sum of the monomer maps moved to each copy's place, and its centroid is on the axis."""
+    from cryoalign.geometry.symmetry import point_group
+    ops = point_group("C4").operators
+    kwargs = dict(method=method, sigma_angstrom=1.5)
+    assembled = density_from_model(MODEL, 96, 3.0, assembly=ops, assembly_radius_angstrom=24.0, **kwargs)
+    z, y, x = np.indices(assembled.shape)
+    quarter = assembled[z, (48 + (x - 48)) % 96, (48 - (y - 48)) % 96]     # V(S r), S = 90° about z
+    assert np.corrcoef(quarter.ravel(), assembled.ravel())[0, 1] > 0.9999
+    monomer = density_from_model(MODEL, 96, 3.0, assembly=ops[:1], assembly_radius_angstrom=24.0, **kwargs)
+    on_axis = density_from_model(MODEL, 96, 3.0, **kwargs)
+    assert np.abs(np.roll(on_axis, 8, axis=2) - monomer).max() < 1e-3 * on_axis.max()   # 24 Å = 8 px
+    mass = assembled.clip(0)
+    centroid = [(a * mass).sum() / mass.sum() for a in (x, y, z)]
+    np.testing.assert_allclose(centroid, 48, atol=0.2)
+    np.testing.assert_allclose(assembled.sum(), 4 * monomer.sum(), rtol=1e-3)
+    with pytest.raises(ValueError, match="assembly of 4 copies .* does not fit"):
+        density_from_model(MODEL, 64, 3.0, assembly=ops, assembly_radius_angstrom=70.0, **kwargs)

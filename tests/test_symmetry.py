@@ -275,3 +275,37 @@ def test_abinitio_with_symmetry_makes_a_symmetric_model_of_the_structure(c4_runs
     resolution = fsc(aligned_to(model, truth, pixel), truth, pixel).resolution_angstrom(0.5)
     print(f"abinitio --sym C4: FSC 0.5 vs truth {resolution:.1f} Å after alignment")
     assert resolution < 28.0
+
+
+@pytest.mark.slow
+def test_local_refinement_with_symmetry_is_not_held_at_the_asymmetric_unit_border(c4_runs):
+    """Local-only refinement (--global-iterations 0) from the true poses turned 4° away and
+    each replaced by a random symmetry mate: the particles whose true pose lies within 5° of
+    the asymmetric unit's border end as close to the truth as the others (5.8° and 5.4°
+    when written: at 32 px, 6 Å/px, the data's own limit is about 6°, as the global runs')."""
+    from cryoalign.geometry.rotations import euler_to_matrix, matrix_to_euler, random_rotations
+    from cryoalign.geometry.symmetry import axis_rotation
+    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.runs.evaluation import evaluate_run
+    rng = np.random.default_rng(11)
+    truth = read_particles(c4_runs / "sim" / "particles.star")
+    group = point_group("C4")
+    true_rot = euler_to_matrix(truth.euler_deg)
+    axes = random_rotations(len(truth), rng)[:, 0]            # random unit vectors
+    turns = np.array([axis_rotation(axis, np.radians(4.0)) for axis in axes])
+    mates = group.operators[rng.integers(0, 4, len(truth))]
+    start = truth.replace(euler_deg=matrix_to_euler(turns @ true_rot @ mates))
+    write_particles(c4_runs / "near_truth.star", start, project=c4_runs / "sim")
+    out = c4_runs / "local"
+    assert cli(["-q", "refine", "--particles", str(c4_runs / "near_truth.star"), "--reference",
+                str(c4_runs / "start.mrc"), "--out", str(out), "--diameter", "150", "--sym", "C4",
+                "--global-iterations", "0", "--max-iter", "2"]) == 0
+    errors = evaluate_run(out, c4_runs / "sim" / "particles.star").poses.angular_error_deg
+    angles = np.sort(np.degrees(np.arccos(np.clip(
+        (np.einsum("nij,gji->ng", true_rot, group.operators) - 1) / 2, -1, 1))), axis=1)
+    border = angles[:, 1] - angles[:, 0] < 5.0                # two mates about as near the identity
+    assert 20 < border.sum() < len(truth) - 20
+    print(f"median error near the border {np.median(errors[border]):.2f}°, "
+          f"elsewhere {np.median(errors[~border]):.2f}°")
+    assert np.median(errors) < 8.0
+    assert np.median(errors[border]) < np.median(errors[~border]) + 1.0
