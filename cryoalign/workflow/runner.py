@@ -120,6 +120,7 @@ def _refine(workflow: Workflow, case: Case, start: Path, sim: Path, run: Path):
 def run_case(workflow: Workflow, case: Case, out: Path, truth: Path, start: Path) -> dict:
     """Run one case to its ``case.json`` (or read it if the case already finished)."""
     from cryoalign.cli.simulate import dataset_from_args
+    from cryoalign.runs.datasets import TRUTH_MAP
     from cryoalign.runs.evaluation import evaluate_run, write_evaluation
     folder = out / "cases" / case.case_id
     done = folder / "case.json"
@@ -131,7 +132,8 @@ def run_case(workflow: Workflow, case: Case, out: Path, truth: Path, start: Path
         shutil.rmtree(sim, ignore_errors=True)
         dataset_from_args(_parse("simulate", _simulate_argv(workflow, case, truth, sim), workflow, case))
     result = _refine(workflow, case, start, sim, run)
-    evaluation = evaluate_run(result, sim / "particles.star", truth)
+    # the map the particles were projected from (the truth, or its --sym / --assemble form)
+    evaluation = evaluate_run(result, sim / "particles.star", sim / TRUTH_MAP)
     write_evaluation(run, evaluation)
     record = {"case": case.case_id, **case.values, **evaluation.summary,
               "iterations": result.iterations,
