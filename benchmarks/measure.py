@@ -86,26 +86,34 @@ def blob_structure(box_size: int = 64, n_blobs: int = 40, seed: int = 7, sigma_p
     return gaussian_filter(volume, sigma_px).astype(np.float32)
 
 
+#: Where :func:`symmetric_blob_structure` puts its monomer: (centre (x, y, z), radius), in
+#: units of the box. D2's is farther from all three two-fold axes than C4's from its one,
+#: so that its four copies stay apart (at C4's place they fused into one blob whose poses
+#: no refinement, C1 or D2, found better than 11° median).
+MONOMER_PLACES = {"C4": ((0.17, 0.07, 0.05), 0.12), "D2": ((0.20, 0.14, 0.12), 0.09)}
+
+
 def symmetric_blob_structure(group: str, box_size: int = 64, n_blobs: int = 24, seed: int = 5,
                              sigma_px: float = 2.0) -> np.ndarray:
     """A symmetric structure: an asymmetric monomer of ``n_blobs`` Gaussian blobs
-    (``sigma_px``) within ``0.12 D`` of the off-axis point ``(0.17, 0.07, 0.05) D`` (x, y, z),
-    copied by each operator of ``group`` (``"C4"`` or ``"D2"``, whose operators keep integer
-    points on the grid), in a ``(D, D, D)`` map."""
+    (``sigma_px``) within a ball off the symmetry axes (:data:`MONOMER_PLACES`), copied by
+    each operator of ``group`` (``"C4"`` or ``"D2"``, whose operators keep integer points on
+    the grid), in a ``(D, D, D)`` map."""
     from scipy.ndimage import gaussian_filter
 
     from cryoalign.geometry.symmetry import point_group
-    if group not in ("C4", "D2"):
+    if group not in MONOMER_PLACES:
         raise ValueError(f"group {group!r}: expected C4 or D2 (operators that keep the grid)")
     operators = np.rint(point_group(group).operators).astype(int)
+    place, radius = MONOMER_PLACES[group]
     rng = np.random.default_rng(seed)
-    centre, c = np.array([0.17, 0.07, 0.05]) * box_size, box_size // 2
+    centre, c = np.array(place) * box_size, box_size // 2
     volume = np.zeros((box_size,) * 3)
     placed = 0
     while placed < n_blobs:
         p = rng.uniform(-1, 1, 3)
         if np.sum(p ** 2) < 1:
-            xyz, weight = np.rint(centre + 0.12 * box_size * p).astype(int), rng.uniform(0.5, 1.0)
+            xyz, weight = np.rint(centre + radius * box_size * p).astype(int), rng.uniform(0.5, 1.0)
             for op in operators:
                 x, y, z = op @ xyz + c
                 volume[z, y, x] += weight
