@@ -240,12 +240,11 @@ def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
     kz, ky, kx = np.meshgrid(np.arange(dp) - dp // 2, np.arange(dp) - dp // 2, np.arange(dp // 2 + 1),
                              indexing="ij")
     points = np.stack([kx.ravel(), ky.ravel(), kz.ravel()], axis=1) / dp   # cycles per unpadded pixel
-    sym_data = np.zeros(data.size, np.complex128)
-    sym_weight = np.zeros(weight.size, np.float64)
+    sym_data = np.zeros(data.shape, np.complex128)
+    sym_weight = np.zeros(weight.shape, np.float64)
     for operator in operators:
-        sym_data += sample_rotated(full_data, operator[None], points)[0]
-        sym_weight += sample_rotated(full_weight, operator[None], points)[0].real
-    sym_data, sym_weight = sym_data.reshape(data.shape), sym_weight.reshape(weight.shape)
+        sym_data += sample_rotated(full_data, operator[None], points)[0].reshape(data.shape)
+        sym_weight += sample_rotated(full_weight, operator[None], points)[0].real.reshape(weight.shape)
     sym_data[..., 0] *= 0.5
     sym_weight[..., 0] *= 0.5
     return Accumulator(sym_data[None], sym_weight[None], acc.box_size, acc.pad)
