@@ -36,6 +36,18 @@ def test_small_noise_blobs_are_left_out():
     assert mask[24, 24, 20] == 1.0 and mask[8, 40, 40] == 0.0
 
 
+def test_the_separate_subunits_of_an_assembly_are_all_kept():
+    """Four equal balls that do not touch (a D2 assembly of separate subunits): each is
+    inside the mask, not only the largest region."""
+    box, pixel = 48, 2.0
+    centres = [(34, 28, 27), (14, 20, 27), (34, 20, 21), (14, 28, 21)]
+    volume = sum(_ball(box, c, 4.0) for c in centres)
+    mask = dynamic_mask(volume, pixel, lowpass_angstrom=2 * pixel, threshold=0.5, dilate_angstrom=2.0,
+                        edge_angstrom=2.0)
+    assert all(mask[z, y, x] == 1.0 for x, y, z in centres)
+    assert mask[24, 24, 24] < 1.0                     # and the gap between them is not
+
+
 def test_a_flat_map_is_not_masked():
     for volume in (np.zeros((16, 16, 16)), np.ones((16, 16, 16))):
         assert np.all(dynamic_mask(volume, 2.0) == 1.0)

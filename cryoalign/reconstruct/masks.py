@@ -11,13 +11,14 @@ from cryoalign.fourier.filters import lowpass
 
 def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstrom: float = 15.0,
                  threshold: float = 0.2, dilate_angstrom: float = 6.0,
-                 edge_angstrom: float = 6.0) -> np.ndarray:
+                 edge_angstrom: float = 6.0, min_region_fraction: float = 0.1) -> np.ndarray:
     """A soft mask ``(D, D, D)`` in ``[0, 1]`` around the density of ``volume``.
 
     The map is low-passed to ``lowpass_angstrom`` and thresholded at ``threshold`` x its
-    maximum; the largest connected region is kept (noise blobs are not), dilated by
-    ``dilate_angstrom`` and given a raised-cosine edge ``edge_angstrom`` wide. A flat map
-    (nothing or everything above the threshold) gets a mask of ones.
+    maximum; every connected region at least ``min_region_fraction`` the size of the
+    largest is kept (the separate subunits of an assembly are; small noise blobs are not),
+    dilated by ``dilate_angstrom`` and given a raised-cosine edge ``edge_angstrom`` wide. A
+    flat map (nothing or everything above the threshold) gets a mask of ones.
     """
     smooth = lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom)
     inside = smooth > threshold * smooth.max()
@@ -25,8 +26,9 @@ def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstro
         return np.ones(np.shape(volume), np.float32)
     labels, n = ndimage.label(inside)
     if n > 1:
-        sizes = ndimage.sum(inside, labels, index=np.arange(1, n + 1))
-        inside = labels == 1 + int(np.argmax(sizes))
+        sizes = np.asarray(ndimage.sum(inside, labels, index=np.arange(1, n + 1)))
+        kept = 1 + np.nonzero(sizes >= min_region_fraction * sizes.max())[0]
+        inside = np.isin(labels, kept)
     distance = ndimage.distance_transform_edt(~inside) * pixel_size_angstrom   # Å outside the core
     beyond = np.clip((distance - dilate_angstrom) / max(edge_angstrom, 1e-9), 0.0, 1.0)
     return (0.5 * (1.0 + np.cos(np.pi * beyond))).astype(np.float32)
