@@ -10,8 +10,9 @@ Example usage:
       --tilt-range=-60,60 --tilt-range=-45,65   # "=" because the value starts with "-"
 
 Outputs: an MRC stack (or one MRC per subtomogram with its Fourier weight), a RELION 3.1
-particles.star with the true poses, origins and CTFs, and simulation.json (seed, SNR,
-noise sigma). Without --snr, no noise is added.
+particles.star with the true poses, origins and CTFs, truth.mrc (the map projected, after
+any --sym or --assemble) and simulation.json (seed, SNR, noise sigma). Without --snr, no
+noise is added.
 """
 
 from __future__ import annotations
