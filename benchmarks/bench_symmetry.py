@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -67,6 +68,7 @@ def main() -> None:
                        peak_rss_mib=rss,
                        fsc_truth_0_5_angstrom=fsc(volume, truth, pixel).resolution_angstrom(0.5))
         else:
+            shutil.rmtree(work / name, ignore_errors=True)      # a fresh run each time
             wall, rss = run_measured(cli + ["-q", "refine", "--particles", f"{sim}/particles.star",
                                             "--reference", "start40.mrc", "--out", name, "--diameter",
                                             "160", "--sym", sym, "--threads", str(args.threads)], work, env)
