@@ -26,7 +26,8 @@ is uniform on [0, 1] (mean 0.5); particles pulled into the reference's wedge pus
 The KS p-value against uniform is printed with it, and the same statistic for the true
 poses as the control. Then the FSC of each average against the truth in cones (30° half
 angle) along z and along x, and the E-step's scores per second with this machine's sgemm
-rate measured in the same run. ``--structure c4`` simulates a C4 structure
+rate measured in the same run. The control row's FSC is the oracle's: the subtomograms
+averaged at their true poses (symmetrised with ``--sym``). ``--structure c4`` simulates a C4 structure
 (:func:`measure.symmetric_blob_structure`, 32 px) in place of CFTR, scored by each
 particle's nearest symmetry mate; ``--sym C4`` runs ``sta --sym C4`` (its global rotation
 then restricted to rotations about z).
@@ -91,6 +92,25 @@ def directional_fsc(average: np.ndarray, truth: np.ndarray, pixel: float) -> tup
     return float(np.mean(z)), float(np.mean(x))
 
 
+def oracle_average(true_set, symmetry: str, work: Path) -> np.ndarray:
+    """The wedge-compensated average of the subtomograms at their true poses and origins,
+    symmetrised under ``symmetry``, inside the runs' 160 Å sphere (no filter): the oracle."""
+    from cryoalign.fourier.filters import soft_sphere_mask
+    from cryoalign.geometry.symmetry import point_group
+    from cryoalign.reconstruct.backproject import reconstruct_map, symmetrised
+    from cryoalign.reconstruct.pipeline import ReconstructConfig
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.runs.inputs import particle_data
+    from cryoalign.types import WeightedPoses
+    n, pixel = len(true_set), true_set.pixel_size_angstrom
+    data = particle_data(true_set.replace(root=str(work / "sim")), RefineConfig.for_subtomograms())
+    poses = WeightedPoses(euler_to_matrix(true_set.euler_deg)[:, None],
+                          true_set.origins_angstrom[:, None, :] / pixel, np.ones((n, 1)))
+    acc = data.accumulate(np.arange(n), poses, ReconstructConfig(apply_ctf=False, threads=2))
+    average = reconstruct_map(symmetrised(acc, point_group(symmetry).operators))
+    return average * soft_sphere_mask(BOX, 80.0 / pixel)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=300)
@@ -126,7 +146,9 @@ def main() -> None:
                             "--tilt-range=-45,65", "--max-shift-px", "1.5", "--seed", "11"], work, env)
     true_set = read_particles(work / "sim" / "particles.star")
     rows = [{"run": "truth (control)", **dict(zip(("bias_mean_abs_cos", "bias_ks_p"),
-                                                  wedge_bias(true_set.euler_deg)))}]
+                                                  wedge_bias(true_set.euler_deg))),
+             "fsc_truth_0.5_angstrom": fsc(oracle_average(true_set, args.sym, work), truth,
+                                           pixel).resolution_angstrom(0.5)}]
     runs = [("full", "constrained", []), ("full", "plain", ["--plain-cc"]),
             ("wedged", "constrained", ["--reference-weight", "start_wedged_weight.mrc"]),
             ("wedged", "plain", ["--plain-cc"]), ("none", "constrained", [])]
