@@ -283,8 +283,12 @@ def test_local_refinement_with_symmetry_is_not_held_at_the_asymmetric_unit_borde
     each replaced by a random symmetry mate: the particles whose true pose lies within 5° of
     the asymmetric unit's border end as close to the truth as the others (5.8° and 5.4°
     when written: at 32 px, 6 Å/px, the data's own limit is about 6°, as the global runs')."""
-    from cryoalign.geometry.rotations import euler_to_matrix, matrix_to_euler, random_rotations
-    from cryoalign.geometry.symmetry import axis_rotation
+    from cryoalign.geometry.rotations import (
+        euler_to_matrix,
+        matrix_to_euler,
+        random_rotations,
+        rotvec_to_matrix,
+    )
     from cryoalign.io.relion import read_particles, write_particles
     from cryoalign.runs.evaluation import evaluate_run
     rng = np.random.default_rng(11)
@@ -292,7 +296,7 @@ def test_local_refinement_with_symmetry_is_not_held_at_the_asymmetric_unit_borde
     group = point_group("C4")
     true_rot = euler_to_matrix(truth.euler_deg)
     axes = random_rotations(len(truth), rng)[:, 0]            # random unit vectors
-    turns = np.array([axis_rotation(axis, np.radians(4.0)) for axis in axes])
+    turns = rotvec_to_matrix(np.radians(4.0) * axes)
     mates = group.operators[rng.integers(0, 4, len(truth))]
     start = truth.replace(euler_deg=matrix_to_euler(turns @ true_rot @ mates))
     write_particles(c4_runs / "near_truth.star", start, project=c4_runs / "sim")

@@ -36,6 +36,7 @@ from cryoalign.geometry.rotations import (
     euler_to_matrix,
     matrix_to_euler,
     random_rotations,
+    rotvec_to_matrix,
 )
 from cryoalign.types import ParticleSet
 
@@ -76,12 +77,10 @@ class PointGroup:
         return self.order == 1
 
 
-def axis_rotation(axis, angle_rad: float) -> np.ndarray:
-    """The rotation by ``angle_rad`` (right-handed) about ``axis`` (any length), ``(3, 3)``."""
+def _turn(axis, angle_rad: float) -> np.ndarray:
+    """The rotation by ``angle_rad`` about ``axis`` (any length), ``(3, 3)``."""
     u = np.asarray(axis, np.float64)
-    u = u / np.linalg.norm(u)
-    k = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-    return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
+    return rotvec_to_matrix(angle_rad * u / np.linalg.norm(u))
 
 
 def _closure(generators: list[np.ndarray], expected_order: int) -> np.ndarray:
@@ -111,12 +110,12 @@ def _operators(name: str) -> np.ndarray:
     assert match is not None
     if match["family"]:
         n = int(match["n"])
-        generators = [axis_rotation(_Z, 2.0 * np.pi / n)]
+        generators = [_turn(_Z, 2.0 * np.pi / n)]
         if match["family"] == "D":
-            generators.append(axis_rotation(_X, np.pi))
+            generators.append(_turn(_X, np.pi))
         return _closure(generators, n * (2 if match["family"] == "D" else 1))
     poly = "I2" if match["poly"] == "I" else match["poly"]
-    generators = [axis_rotation(axis, 2.0 * np.pi / fold) for fold, axis in _POLYHEDRAL_GENERATORS[poly]]
+    generators = [_turn(axis, 2.0 * np.pi / fold) for fold, axis in _POLYHEDRAL_GENERATORS[poly]]
     return _closure(generators, {"T": 12, "O": 24}.get(poly, 60))
 
 
@@ -181,7 +180,7 @@ def align_symmetric_rotation_sets(estimated: np.ndarray, truth: np.ndarray, grou
                 elif cyclic:            # argmax over alpha of tr(Rz(alpha)^T M), M = sum (E S)^T T
                     M = np.einsum("nji,njk->ik", mates, T)
                     alpha = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
-                    new = axis_rotation(_Z, alpha)
+                    new = _turn(_Z, alpha)
                 else:
                     new = np.eye(3)
                 if np.abs(new - G).max() < 1e-10:
