@@ -14,7 +14,7 @@ from scipy.ndimage import gaussian_filter
 #: Every RELION binary the ``relion``-marked tests call; without them (and without a reason
 #: to expect them, below) those tests are skipped.
 RELION_BINARIES = ("relion_project", "relion_reconstruct", "relion_refine", "relion_image_handler",
-                   "relion_star_printtable")
+                   "relion_star_printtable", "relion_mask_create", "relion_postprocess")
 #: Set (to anything but "" or "0") by ``.ci/run`` after it installed RELION.
 REQUIRE_RELION_ENV = "CRYOALIGN_REQUIRE_RELION"
 

@@ -28,9 +28,9 @@ from cryoalign.io.star import read_star
 
 ROOT = Path(__file__).resolve().parents[1]
 N, BOX = 100, 32
-ITERATION_FILES = ("state.npz", "map.mrc", "half1.mrc", "half2.mrc", "mask.mrc", "fsc.csv",
-                   "particles.star")
-RESULT_FILES = ("map.mrc", "half1.mrc", "half2.mrc", "mask.mrc", "fsc.csv", "particles.star")
+MAPS = ("map.mrc", "half1.mrc", "half2.mrc", "half1_unfil.mrc", "half2_unfil.mrc")
+ITERATION_FILES = ("state.npz", *MAPS, "mask.mrc", "fsc.csv", "particles.star")
+RESULT_FILES = (*MAPS, "mask.mrc", "fsc.csv", "particles.star")
 POSE_COLUMNS = ("rlnAngleRot", "rlnAngleTilt", "rlnAnglePsi", "rlnOriginXAngst",
                 "rlnOriginYAngst", "rlnCryoalignScore")
 
@@ -135,7 +135,7 @@ def assert_iteration_complete(folder: Path, n: int = N, box: int = BOX) -> None:
     """Every file of a committed iteration is present, readable and of the right size."""
     names = sorted(p.name for p in folder.iterdir())
     assert names == sorted(ITERATION_FILES), names
-    for name in ("map.mrc", "half1.mrc", "half2.mrc"):
+    for name in MAPS:
         vol, _ = read_map(folder / name)             # complete: size matches the header
         assert vol.shape == (box,) * 3 and (folder / name).stat().st_size == 1024 + 4 * box ** 3
     assert len(read_particles(folder / "particles.star")) == n

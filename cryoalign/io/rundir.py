@@ -4,12 +4,14 @@ Layout of ``DIR``::
 
     run.json                 inputs (paths, sizes, SHA-256), options, seed, version, command
     iterations/it_NNN/       one finished iteration: state.npz, half1.mrc, half2.mrc, map.mrc,
-                             mask.mrc (the references' mask), particles.star, fsc.csv
+                             mask.mrc (the references' mask), half1_unfil.mrc, half2_unfil.mrc
+                             (unfiltered, unmasked), particles.star, fsc.csv
                              (written in a temporary folder, then
                              renamed into place: a folder here is always complete)
     latest                   the number of the last finished iteration (replaced atomically)
     metrics.json             per-iteration history (rewritten after every iteration)
-    map.mrc half1.mrc half2.mrc mask.mrc particles.star fsc.csv   copies of the latest iteration
+    map.mrc half1.mrc half2.mrc mask.mrc half*_unfil.mrc particles.star fsc.csv
+                             copies of the latest iteration
     *.png, run.log           plots and the log
 
 An interrupted run loses at most the iteration in flight; ``--continue`` removes what it

@@ -1,5 +1,11 @@
-"""Solvent masks made from a map itself (cryoSPARC's dynamic masking, RELION's
-``relion_mask_create``): threshold the map low-passed, dilate, add a soft cosine edge."""
+"""Solvent masks made from a map itself: ``relion_mask_create``'s threshold, extension and
+soft edge (:func:`threshold_mask`), and cryoSPARC's dynamic masking, the same steps at a
+threshold relative to the map's maximum, keeping only sizeable regions (:func:`dynamic_mask`).
+
+Distances follow ``relion_mask_create``: a voxel joins the extended mask when a voxel at or
+above the threshold lies closer than the extension (strictly); outside it, a voxel at
+distance ``d < edge`` from the extended mask gets ``0.5 + 0.5 cos(pi d / edge)``.
+"""
 
 from __future__ import annotations
 
@@ -8,27 +14,66 @@ from scipy import ndimage
 
 from cryoalign.fourier.filters import lowpass
 
+#: ``cryoalign mask --auto``'s threshold, as a fraction of the low-passed map's maximum
+#: (cryoSPARC's dynamic-mask default), and the smallest region kept (of the largest's size)
+AUTO_THRESHOLD_FRACTION = 0.2
+MIN_REGION_FRACTION = 0.1
+
+
+def soft_extended_mask(inside: np.ndarray, pixel_size_angstrom: float, extend_angstrom: float = 0.0,
+                       soft_edge_angstrom: float = 0.0) -> np.ndarray:
+    """A mask ``(D, D, D)`` float32 in [0, 1]: the boolean region ``inside`` grown by
+    ``extend_angstrom`` (shrunk, when negative) and given a raised-cosine edge
+    ``soft_edge_angstrom`` wide, as ``relion_mask_create --extend_inimask --width_soft_edge``."""
+    inside = np.asarray(inside, dtype=bool)
+    if not inside.any():
+        return np.zeros(inside.shape, np.float32)
+    extend_px, edge_px = extend_angstrom / pixel_size_angstrom, soft_edge_angstrom / pixel_size_angstrom
+    if extend_px > 0:
+        inside = ndimage.distance_transform_edt(~inside) < extend_px
+    elif extend_px < 0:
+        inside = ndimage.distance_transform_edt(inside) >= -extend_px   # no outside voxel closer
+    if edge_px <= 0 or not inside.any():
+        return inside.astype(np.float32)
+    distance = ndimage.distance_transform_edt(~inside)          # pixels to the extended mask
+    edge = np.where(distance < edge_px, 0.5 + 0.5 * np.cos(np.pi * distance / edge_px), 0.0)
+    return edge.astype(np.float32)
+
+
+def sizeable_regions(inside: np.ndarray, min_region_fraction: float = MIN_REGION_FRACTION) -> np.ndarray:
+    """The connected regions of ``inside`` at least ``min_region_fraction`` the size of the
+    largest (the separate subunits of an assembly are kept; small noise blobs are not)."""
+    labels, n = ndimage.label(inside)
+    if n <= 1:
+        return np.asarray(inside, dtype=bool)
+    sizes = np.asarray(ndimage.sum(inside, labels, index=np.arange(1, n + 1)))
+    return np.isin(labels, 1 + np.nonzero(sizes >= min_region_fraction * sizes.max())[0])
+
+
+def threshold_mask(volume: np.ndarray, pixel_size_angstrom: float, threshold: float,
+                   lowpass_angstrom: float | None = None, extend_angstrom: float = 0.0,
+                   soft_edge_angstrom: float = 0.0) -> np.ndarray:
+    """``relion_mask_create``: ``volume`` low-passed to ``lowpass_angstrom`` (``None``: as
+    is), the voxels ``>= threshold`` (map units), extended and softened as
+    :func:`soft_extended_mask`. ``(D, D, D)`` float32 in [0, 1]."""
+    smooth = (np.asarray(volume, dtype=np.float64) if lowpass_angstrom is None
+              else lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom))
+    return soft_extended_mask(smooth >= threshold, pixel_size_angstrom, extend_angstrom, soft_edge_angstrom)
+
 
 def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstrom: float = 15.0,
-                 threshold: float = 0.2, dilate_angstrom: float = 6.0,
-                 edge_angstrom: float = 6.0, min_region_fraction: float = 0.1) -> np.ndarray:
+                 threshold: float = AUTO_THRESHOLD_FRACTION, dilate_angstrom: float = 6.0,
+                 edge_angstrom: float = 6.0, min_region_fraction: float = MIN_REGION_FRACTION) -> np.ndarray:
     """A soft mask ``(D, D, D)`` in ``[0, 1]`` around the density of ``volume``.
 
     The map is low-passed to ``lowpass_angstrom`` and thresholded at ``threshold`` x its
-    maximum; every connected region at least ``min_region_fraction`` the size of the
-    largest is kept (the separate subunits of an assembly are; small noise blobs are not),
-    dilated by ``dilate_angstrom`` and given a raised-cosine edge ``edge_angstrom`` wide. A
-    flat map (nothing or everything above the threshold) gets a mask of ones.
+    maximum; the :func:`sizeable_regions` are kept, extended by ``dilate_angstrom`` and given
+    a raised-cosine edge ``edge_angstrom`` wide. A flat map (nothing or everything above the
+    threshold) gets a mask of ones.
     """
     smooth = lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom)
-    inside = smooth > threshold * smooth.max()
-    if not inside.any() or inside.all():          # a flat map has no envelope: mask nothing
+    inside = smooth >= threshold * smooth.max()
+    if smooth.max() <= 0 or inside.all():          # a flat map has no envelope: mask nothing
         return np.ones(np.shape(volume), np.float32)
-    labels, n = ndimage.label(inside)
-    if n > 1:
-        sizes = np.asarray(ndimage.sum(inside, labels, index=np.arange(1, n + 1)))
-        kept = 1 + np.nonzero(sizes >= min_region_fraction * sizes.max())[0]
-        inside = np.isin(labels, kept)
-    distance = ndimage.distance_transform_edt(~inside) * pixel_size_angstrom   # Å outside the core
-    beyond = np.clip((distance - dilate_angstrom) / max(edge_angstrom, 1e-9), 0.0, 1.0)
-    return (0.5 * (1.0 + np.cos(np.pi * beyond))).astype(np.float32)
+    return soft_extended_mask(sizeable_regions(inside, min_region_fraction), pixel_size_angstrom,
+                              dilate_angstrom, edge_angstrom)

@@ -257,7 +257,8 @@ def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
                 if data.uses_coverage else np.zeros(0, bool))
     inv_sigma2 = (residual_noise(data, state.subsets, refs, found.rotations, found.origins_px, config)
                   if config.noise_from_residuals else state.inv_sigma2)
-    maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both.summed()[1], solvent)
+    maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both.summed()[1], solvent,
+                         np.stack(raw).astype(np.float32))
     return NextReferences(refs, maps, coverage, inv_sigma2)
 
 

@@ -119,7 +119,12 @@ class RefineState:
 @dataclass(frozen=True)
 class IterationMaps:
     """Maps and FSC of a finished iteration, and the Fourier coverage of the combined map
-    (summed insertion weights on the padded half grid, ``[z, y, x >= 0]``)."""
+    (summed insertion weights on the padded half grid, ``[z, y, x >= 0]``).
+
+    ``half1``/``half2``: the next references (Wiener-filtered, masked); ``unfiltered``
+    ``(2, D, D, D)``: both halves divided by their weights only (1e-3 floor), masked by
+    nothing but the box's inscribed sphere (RELION's ``_unfil`` maps, what
+    post-processing takes)."""
 
     full: np.ndarray
     half1: np.ndarray
@@ -127,3 +132,4 @@ class IterationMaps:
     half_fsc: FSCCurve
     coverage: np.ndarray
     solvent_mask: np.ndarray | None = None     # the references' masks (union of the halves')
+    unfiltered: np.ndarray | None = None

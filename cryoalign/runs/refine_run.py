@@ -41,6 +41,8 @@ from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineSta
 from cryoalign.runs.inputs import PathLike, input_identity, particle_data
 from cryoalign.types import FSCCurve, ParticleSet
 
+UNFILTERED_HALVES = ("half1_unfil.mrc", "half2_unfil.mrc")   # RELION's run_half1_class001_unfil.mrc
+
 
 @dataclass(frozen=True)
 class RefineResult:
@@ -52,7 +54,8 @@ class RefineResult:
     the input particles with the refined poses, origins, half sets (``rlnRandomSubset``)
     and scores (``rlnCryoalignScore``); ``history``: one record per iteration;
     ``status``: ``"converged"`` or ``"max_iter"``; ``out``: the run folder (``None``: in
-    memory)."""
+    memory); ``unfiltered_half_maps`` ``(2, D, D, D)``: the halves unfiltered and
+    unmasked (but for the box's inscribed sphere), what ``cryoalign postprocess`` takes."""
 
     map: np.ndarray
     half_maps: np.ndarray
@@ -63,6 +66,7 @@ class RefineResult:
     config: RefineConfig
     out: Path | None = None
     solvent_mask: np.ndarray | None = None
+    unfiltered_half_maps: np.ndarray | None = None
 
     @property
     def resolution_angstrom(self) -> float | None:
@@ -134,6 +138,9 @@ def _write_iteration(folder: Path, state: RefineState, maps: IterationMaps, part
     write_map(folder / "half2.mrc", maps.half2, pixel)
     if maps.solvent_mask is not None:
         write_map(folder / "mask.mrc", maps.solvent_mask, pixel)
+    if maps.unfiltered is not None:
+        for h, volume in zip(UNFILTERED_HALVES, maps.unfiltered):
+            write_map(folder / h, volume, pixel)
     write_fsc_csv(folder / "fsc.csv", {"half maps": maps.half_fsc})
     write_particles(folder / "particles.star", refined_particles(particles, state))
 
@@ -174,9 +181,12 @@ def _maps_from_folder(run: RunDirectory) -> IterationMaps:
     """A finished run's delivered maps, read back (a resumed run with nothing left to do)."""
     maps = {name: read_map(run.path / f"{name}.mrc")[0] for name in ("map", "half1", "half2")}
     mask = run.path / "mask.mrc"
+    unfiltered = [run.path / h for h in UNFILTERED_HALVES]
     return IterationMaps(maps["map"], maps["half1"], maps["half2"],
                          read_fsc_csv(run.path / "fsc.csv")["half maps"], np.zeros(0),
-                         read_map(mask)[0] if mask.exists() else None)
+                         read_map(mask)[0] if mask.exists() else None,
+                         np.stack([read_map(u)[0] for u in unfiltered])
+                         if all(u.exists() for u in unfiltered) else None)
 
 
 def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | None,
@@ -291,7 +301,7 @@ def _result(state: RefineState, maps: IterationMaps, particles: ParticleSet, con
     return RefineResult(map=maps.full, half_maps=np.stack([maps.half1, maps.half2]),
                         half_fsc=maps.half_fsc, particles=refined_particles(particles, state),
                         history=state.history, status=status(state, config), config=config, out=out,
-                        solvent_mask=maps.solvent_mask)
+                        solvent_mask=maps.solvent_mask, unfiltered_half_maps=maps.unfiltered)
 
 
 def _config(config: RefineConfig | None, defaults: RefineConfig, options: dict) -> RefineConfig:
