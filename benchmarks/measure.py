@@ -147,10 +147,10 @@ def spa_workspace(work: Path | None, prefix: str, root: Path,
 
 
 def simulate_spa(work: Path, folder: str, n: int, snr: float, cli: list[str], env: dict,
-                 seed: int = 42) -> None:
-    """Simulate the refinement benchmark's particles into ``work/folder`` unless there
-    (64 px, CTF 1-3 µm, origins ±3 px)."""
+                 seed: int = 42, map_name: str = "truth.mrc") -> None:
+    """Simulate the refinement benchmark's particles of ``work/map_name`` into
+    ``work/folder`` unless there (64 px, CTF 1-3 µm, origins ±3 px)."""
     if not (work / folder / "particles.star").exists():
-        run_measured(cli + ["simulate", "spa", "--map", "truth.mrc", "--out", folder, "--n", str(n),
+        run_measured(cli + ["simulate", "spa", "--map", map_name, "--out", folder, "--n", str(n),
                             "--snr", str(snr), "--max-shift-px", "3", "--defocus-range",
                             "10000,30000", "--seed", str(seed)], work, env)

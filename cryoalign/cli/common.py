@@ -67,22 +67,6 @@ def load_density(args: argparse.Namespace):
     return symmetrise_map(volume, group.operators), pixel, f"map {args.map}, symmetrised {group.name}"
 
 
-def load_map_pair(first: Path, second: Path, angpix: float | None):
-    """Two maps of the same box and pixel size, and that pixel size (Å): ``angpix`` if
-    given, else the first map's header (the second's must agree within 1%)."""
-    from cryoalign.io.mrc import read_map
-    a, pa = read_map(first)
-    b, pb = read_map(second)
-    if a.shape != b.shape:
-        raise InputError(f"{second}: box {b.shape} differs from {first}'s {a.shape}")
-    pixel = angpix or pa
-    if not pixel > 0:
-        raise InputError(f"{first}: header voxel size is 0; give --angpix")
-    if angpix is None and pb > 0 and abs(pa - pb) > 0.01 * pa:
-        raise InputError(f"{second}: pixel size {pb} Å differs from {first}'s {pa} Å")
-    return a, b, pixel
-
-
 def save_figure(fig, path: Path) -> None:
     """Write a matplotlib figure as PNG (150 dpi)."""
     fig.savefig(path, dpi=150)

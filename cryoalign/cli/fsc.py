@@ -23,13 +23,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from cryoalign.cli.common import load_map_pair, save_figure
+    from cryoalign.cli.common import save_figure
     from cryoalign.fourier.filters import soft_sphere_mask
     from cryoalign.io.fsc_table import write_fsc_csv
     from cryoalign.plotting.fsc import fsc_figure
+    from cryoalign.runs.inputs import read_map_pair
     from cryoalign.validate.fsc import fsc
 
-    a, b, pixel = load_map_pair(args.map1, args.map2, args.angpix)
+    a, b, pixel = read_map_pair(args.map1, args.map2, args.angpix)
     mask = soft_sphere_mask(a.shape[0], 0.5 * args.mask_diameter / pixel) if args.mask_diameter else None
     curve = fsc(a, b, pixel, mask)
     print(f"FSC 0.5: {curve.resolution_angstrom(0.5):.2f} Å   "

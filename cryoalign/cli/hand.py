@@ -37,10 +37,10 @@ def main(args: argparse.Namespace) -> int:
     import time
 
     from cryoalign.align.map_alignment import hand_test, mirror_z, rotate_map
-    from cryoalign.cli.common import load_map_pair
     from cryoalign.io.mrc import write_map
+    from cryoalign.runs.inputs import read_map_pair
 
-    a, b, pixel = load_map_pair(args.map, args.reference, args.angpix)
+    a, b, pixel = read_map_pair(args.map, args.reference, args.angpix)
     if not args.lowpass > 0:
         raise InputError(f"--lowpass {args.lowpass}: expected a resolution > 0 Å")
     t0 = time.perf_counter()

@@ -14,6 +14,8 @@ from cryoalign.cli import (
     fsc,
     hand,
     info,
+    mask,
+    postprocess,
     reconstruct,
     refine,
     simulate,
@@ -22,7 +24,8 @@ from cryoalign.cli import (
 )
 
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
-            "sta": sta, "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info,
+            "sta": sta, "mask": mask, "postprocess": postprocess,
+            "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info,
             "workflow": workflow, "demo": demo}
 
 

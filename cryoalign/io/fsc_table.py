@@ -1,4 +1,5 @@
-"""FSC curves as CSV: shell, frequency (1/Å), resolution (Å), one column per curve."""
+"""FSC curves as CSV: shell, frequency (1/Å), resolution (Å), one column per curve; and
+any other per-shell table (:func:`write_columns_csv`)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,15 @@ def write_fsc_csv(path: str | os.PathLike, curves: dict[str, FSCCurve]) -> None:
     first = next(iter(curves.values()))
     f = first.frequency_per_angstrom
     resolution = np.where(f > 0, 1.0 / np.where(f > 0, f, 1.0), np.inf)
-    columns = ["shell", "frequency_per_angstrom", "resolution_angstrom"] + [
-        "fsc_" + label.replace(" ", "_") for label in curves]
-    rows = np.column_stack([np.arange(len(f)), f, resolution] + [c.values for c in curves.values()])
+    write_columns_csv(path, {"shell": np.arange(len(f)), "frequency_per_angstrom": f,
+                             "resolution_angstrom": resolution,
+                             **{"fsc_" + label.replace(" ", "_"): c.values for label, c in curves.items()}})
+
+
+def write_columns_csv(path: str | os.PathLike, columns: dict[str, np.ndarray]) -> None:
+    """Write equal-length columns (atomically) under a header of their names; the first
+    column as integers, the others to 6 significant digits."""
+    rows = np.column_stack([np.asarray(v, dtype=np.float64) for v in columns.values()])
     with atomic_target(path) as tmp:
         np.savetxt(tmp, rows, delimiter=",", header=",".join(columns), comments="",
                    fmt=["%d"] + ["%.6g"] * (rows.shape[1] - 1))

@@ -52,13 +52,17 @@ def sizeable_regions(inside: np.ndarray, min_region_fraction: float = MIN_REGION
 
 def threshold_mask(volume: np.ndarray, pixel_size_angstrom: float, threshold: float,
                    lowpass_angstrom: float | None = None, extend_angstrom: float = 0.0,
-                   soft_edge_angstrom: float = 0.0) -> np.ndarray:
+                   soft_edge_angstrom: float = 0.0, min_region_fraction: float | None = None) -> np.ndarray:
     """``relion_mask_create``: ``volume`` low-passed to ``lowpass_angstrom`` (``None``: as
-    is), the voxels ``>= threshold`` (map units), extended and softened as
-    :func:`soft_extended_mask`. ``(D, D, D)`` float32 in [0, 1]."""
+    is), the voxels ``>= threshold`` (map units) (with ``min_region_fraction``, only their
+    :func:`sizeable_regions`), extended and softened as :func:`soft_extended_mask`.
+    ``(D, D, D)`` float32 in [0, 1]."""
     smooth = (np.asarray(volume, dtype=np.float64) if lowpass_angstrom is None
               else lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom))
-    return soft_extended_mask(smooth >= threshold, pixel_size_angstrom, extend_angstrom, soft_edge_angstrom)
+    inside = smooth >= threshold
+    if min_region_fraction is not None:
+        inside = sizeable_regions(inside, min_region_fraction)
+    return soft_extended_mask(inside, pixel_size_angstrom, extend_angstrom, soft_edge_angstrom)
 
 
 def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstrom: float = 15.0,
@@ -72,8 +76,8 @@ def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstro
     threshold) gets a mask of ones.
     """
     smooth = lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom)
-    inside = smooth >= threshold * smooth.max()
-    if smooth.max() <= 0 or inside.all():          # a flat map has no envelope: mask nothing
+    level = threshold * smooth.max()
+    if smooth.max() <= 0 or smooth.min() >= level:     # a flat map has no envelope: mask nothing
         return np.ones(np.shape(volume), np.float32)
-    return soft_extended_mask(sizeable_regions(inside, min_region_fraction), pixel_size_angstrom,
-                              dilate_angstrom, edge_angstrom)
+    return threshold_mask(smooth, pixel_size_angstrom, level, None, dilate_angstrom, edge_angstrom,
+                          min_region_fraction)

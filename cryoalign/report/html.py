@@ -1,4 +1,5 @@
-"""The one-page HTML report of a refinement run folder (``report.html``).
+"""The one-page HTML report of a run folder (``report.html``): refinement, ab initio or
+post-processing.
 
 :func:`render_report` reads what the run has written (``run.json``, ``metrics.json``,
 ``run.log`` and the PNG plots) and returns the page; :func:`write_report` writes it
@@ -197,13 +198,60 @@ def render_abinitio_report(run_dir: str | os.PathLike) -> str:
     return _page(folder, summary, body + _figures(folder, ABINITIO_FIGURES))
 
 
-def write_report(run_dir: str | os.PathLike, abinitio: bool = False) -> Path:
-    """Write :func:`render_report` (``abinitio``: :func:`render_abinitio_report`) to
-    ``run_dir/report.html`` (a temporary file renamed into place, so a reader never sees
-    half a page); return its path."""
+#: A post-processing folder's figures, in page order.
+POSTPROCESS_FIGURES = (
+    ("fsc.png", "FSC",
+     "Unmasked, masked, phase-randomised masked and corrected FSC of the half maps (Chen et al. 2013)."),
+    ("guinier.png", "Guinier plot",
+     "ln of the mean amplitude against 1/d², with the straight line the B-factor comes from."),
+    ("central_slices.png", "Sharpened map: central slices",
+     "Central xy, xz and yz slices of postprocess_masked.mrc."),
+    ("local_resolution.png", "Local resolution",
+     "Histogram inside the mask and central slices of local_resolution.mrc "
+     "(written with --local-resolution)."),
+)
+
+_POSTPROCESS_ROWS = (("resolution_angstrom", "resolution, FSC 0.143 (Å)"), ("fsc_used", "FSC used"),
+                     ("bfactor", "B-factor (Å²)"), ("bfactor_fitted", "B-factor fitted"),
+                     ("corrected_resolution_angstrom", "corrected masked FSC 0.143 (Å)"),
+                     ("masked_resolution_angstrom", "masked FSC 0.143 (Å)"),
+                     ("unmasked_resolution_angstrom", "unmasked FSC 0.143 (Å)"),
+                     ("randomised_from_angstrom", "phases randomised from (Å)"),
+                     ("mask_volume_fraction", "mask's fraction of the box"), ("mask_sha256", "mask SHA-256"),
+                     ("seed", "seed"), ("cryoalign_version", "cryoalign version"))
+
+
+def render_postprocess_report(run_dir: str | os.PathLike) -> str:
+    """The HTML text of a post-processing folder's report (pure: reads, never writes):
+    the figures of ``postprocess.json``, the Guinier fit, the local resolution and the plots."""
+    folder = Path(run_dir)
+    result = _read_json(folder / "postprocess.json")
+    summary = (f"resolution {_fmt(result.get('resolution_angstrom'), 4)} Å (FSC 0.143, "
+               f"{result.get('fsc_used', '?')}), B-factor {_fmt(result.get('bfactor'), 4)} Å²")
+    rows = [(title, result.get(key)) for key, title in _POSTPROCESS_ROWS]
+    fit = result.get("guinier_fit") or {}
+    rows += [(f"Guinier fit: {k}", v) for k, v in fit.items()]
+    local = result.get("local_resolution") or {}
+    rows += [(f"local resolution: {k}", v) for k, v in local.items()]
+    rows += [(f"input: {k}", v.get("path")) for k, v in (result.get("inputs") or {}).items()]
+    table = ["<h2>Results</h2>", "<table>"] + [
+        f'<tr><td class="k">{_e(k)}</td><td class="k">{_e(_fmt(v, 4))}</td></tr>' for k, v in rows
+        if v is not None] + ["</table>"]
+    return _page(folder, summary, table + _figures(folder, POSTPROCESS_FIGURES))
+
+
+_RENDERERS = {"refine": render_report, "abinitio": render_abinitio_report,
+              "postprocess": render_postprocess_report}
+
+
+def write_report(run_dir: str | os.PathLike, kind: str = "refine") -> Path:
+    """Write the report of the folder ``run_dir`` (``kind``: ``"refine"``, :func:`render_report`;
+    ``"abinitio"``, :func:`render_abinitio_report`; ``"postprocess"``,
+    :func:`render_postprocess_report`) to ``run_dir/report.html`` (a temporary file renamed
+    into place, so a reader never sees half a page); return its path."""
     from cryoalign.io.mrc import atomic_target
     path = Path(run_dir) / REPORT_FILE
-    text = render_abinitio_report(run_dir) if abinitio else render_report(run_dir)
+    text = _RENDERERS[kind](run_dir)
     with atomic_target(path) as tmp:
         Path(tmp).write_text(text, encoding="utf-8")
     return path

@@ -148,7 +148,7 @@ def abinitio_from_data(data: ParticleData, out: PathLike | None, config: Abiniti
                 f"HEALPix order {h.healpix_order}; mean score {h.mean_score:.3f}{held}; {h.seconds:.1f} s")
         if new.iteration % FIGURE_EVERY == 0 or h.held_out_score is not None:
             _figures(run.path, new, pixel)
-            write_report(run.path, abinitio=True)
+            write_report(run.path, kind="abinitio")
 
     state = run_abinitio(data, config, state, checkpoint, bar)
     _figures(run.path, state, pixel)
@@ -161,7 +161,7 @@ def abinitio_from_data(data: ParticleData, out: PathLike | None, config: Abiniti
     run.log(f"finished: start {state.best_start} chosen; initial_model.mrc low-passed to "
             f"{state.history[-1].resolution_angstrom:.1f} Å (its hand is arbitrary)")
     run.log(describe_signal(signal))
-    write_report(run.path, abinitio=True)            # with the verdict and the log's last lines
+    write_report(run.path, kind="abinitio")            # with the verdict and the log's last lines
     return AbinitioResult(state.volume, pixel, state.history, state.best_start, config, signal, run.path)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from cryoalign.errors import InputError
 from cryoalign.fourier.frequencies import rfft_frequencies
+from cryoalign.io.mrc import read_map
 from cryoalign.io.relion import load_fourier_weights, load_particle_images
 from cryoalign.io.rundir import file_identity
 from cryoalign.optics.wedge import fourier_weights
@@ -66,3 +67,42 @@ def input_identity(source) -> dict | None:
     array = np.ascontiguousarray(source)
     digest.update(array.tobytes())
     return {"array": list(array.shape), "sha256": digest.hexdigest()}
+
+
+def read_volume(source, what: str, box_size: int, name: str,
+                boxes: str = "the particles'") -> tuple[np.ndarray, float]:
+    """A volume given as an MRC path or an array, checked to be ``box_size``^3 (the box of
+    ``boxes``, for the message); its voxel size (Å; 0 for an array)."""
+    volume, voxel = read_map(source) if isinstance(source, (str, Path)) else (np.asarray(source), 0.0)
+    if volume.shape != (box_size,) * 3:
+        box = f"{volume.shape[0]} px" if len(set(volume.shape)) == 1 else str(volume.shape)
+        raise InputError(f"{name}: box {box}: expected {boxes} {box_size} px ({what})")
+    return volume, voxel
+
+
+def read_solvent_mask(source, box_size: int, boxes: str = "the particles'") -> np.ndarray | None:
+    """A solvent mask (MRC path or array, ``None``: none) of ``box_size``^3, values in [0, 1]."""
+    if source is None:
+        return None
+    name = str(source) if isinstance(source, (str, Path)) else "solvent mask"
+    mask, _ = read_volume(source, "a solvent mask", box_size, name, boxes)
+    if not np.all(np.isfinite(mask)) or mask.min() < -1e-3 or mask.max() > 1 + 1e-3 or mask.max() <= 0:
+        raise InputError(f"{name}: values {mask.min():g}..{mask.max():g}: expected a solvent mask "
+                         "with values in [0, 1], not all zero")
+    return np.clip(mask, 0.0, 1.0)
+
+
+def read_map_pair(first: PathLike, second: PathLike, angpix: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Two maps of the same box and pixel size, and that pixel size (Å): ``angpix`` if
+    given, else the first map's header (the second's must agree within 1%)."""
+    a, pa = read_map(first)
+    b, pb = read_map(second)
+    if a.shape != b.shape:
+        raise InputError(f"{second}: box {b.shape} differs from {first}'s {a.shape}")
+    pixel = angpix or pa
+    if not pixel > 0:
+        raise InputError(f"{first}: header voxel size is 0; give --angpix")
+    if angpix is None and pb > 0 and abs(pa - pb) > 0.01 * pa:
+        raise InputError(f"{second}: pixel size {pb} Å differs from {first}'s {pa} Å")
+    return a, b, pixel

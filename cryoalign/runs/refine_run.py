@@ -38,7 +38,7 @@ from cryoalign.refinement.memory import chunk_size_for_budget
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.schedule import gold_standard_resolution, run_iterations, status
 from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
-from cryoalign.runs.inputs import PathLike, input_identity, particle_data
+from cryoalign.runs.inputs import PathLike, input_identity, particle_data, read_solvent_mask, read_volume
 from cryoalign.types import FSCCurve, ParticleSet
 
 UNFILTERED_HALVES = ("half1_unfil.mrc", "half2_unfil.mrc")   # RELION's run_half1_class001_unfil.mrc
@@ -87,26 +87,6 @@ def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet
     the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
     posed = with_poses(particles, state)
     return posed.replace(extra=dict(posed.extra, rlnCryoalignScore=state.scores))
-
-
-def _read_volume(source, what: str, box_size: int, name: str) -> tuple[np.ndarray, float]:
-    """A volume given as an MRC path or an array, checked to be ``box_size``^3."""
-    volume, voxel = read_map(source) if isinstance(source, (str, Path)) else (np.asarray(source), 0.0)
-    if volume.shape != (box_size,) * 3:
-        box = f"{volume.shape[0]} px" if len(set(volume.shape)) == 1 else str(volume.shape)
-        raise InputError(f"{name}: box {box}: expected the particles' {box_size} px ({what})")
-    return volume, voxel
-
-
-def _solvent_mask(source, box_size: int) -> np.ndarray | None:
-    if source is None:
-        return None
-    name = str(source) if isinstance(source, (str, Path)) else "solvent mask"
-    mask, _ = _read_volume(source, "a solvent mask", box_size, name)
-    if not np.all(np.isfinite(mask)) or mask.min() < -1e-3 or mask.max() > 1 + 1e-3 or mask.max() <= 0:
-        raise InputError(f"{name}: values {mask.min():g}..{mask.max():g}: expected a solvent mask "
-                         "with values in [0, 1], not all zero")
-    return np.clip(mask, 0.0, 1.0)
 
 
 def _particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
@@ -199,7 +179,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     particles, particles_name = _particles(particles_source, dimensionality, config, images)
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     reference_name = str(reference) if isinstance(reference, (str, Path)) else "reference"
-    volume, voxel = (None, 0.0) if reference is None else _read_volume(reference, "the starting map", d,
+    volume, voxel = (None, 0.0) if reference is None else read_volume(reference, "the starting map", d,
                                                                         reference_name)
     if voxel > 0 and abs(voxel - pixel) > 0.01 * pixel:
         raise InputError(f"{reference_name}: pixel size {voxel} Å: expected the particles' "
@@ -210,10 +190,10 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         config = replace(config, chunk_size=chunk_size_for_budget(memory_budget_bytes, config, d, pixel,
                                                                   dimensionality))
     weight = (None if reference_weight is None else
-              _read_volume(reference_weight, "a Fourier weight, zero frequency at D//2", d,
+              read_volume(reference_weight, "a Fourier weight, zero frequency at D//2", d,
                            str(reference_weight) if isinstance(reference_weight, (str, Path))
                            else "reference weight")[0])
-    mask = _solvent_mask(solvent_mask, d)
+    mask = read_solvent_mask(solvent_mask, d)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     data = particle_data(particles, config, wedge_aware, per_particle, images, weights)
     if out is None:

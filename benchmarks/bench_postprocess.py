@@ -1,0 +1,272 @@
+"""Post-processing beside RELION 3.1: `cryoalign mask` + `cryoalign postprocess` against
+`relion_mask_create`-free `relion_postprocess --mask M --auto_bfac` on the same inputs, and
+`--local-resolution` against `relion_postprocess --locres`.
+
+Datasets (each simulated and refined here unless the folder holds them already; 64 px,
+3 Å/px, SNR 0.05, CTF 1-3 µm, origins ±3 px, refined from the truth low-passed to 40 Å):
+
+- ``cftr``: the shipped CFTR map, 5,000 particles (simulation seed 501, the ab initio
+  benchmark's 5k set);
+- ``domain``: the same map with the domain below z = 28 px (about 40% of the mass)
+  low-passed to 15 Å (a 2-px cosine blend), 5,000 particles (seed 601).
+
+For each: a mask from the refined map (``cryoalign mask --auto --lowpass 15 --extend 3
+--soft-edge 6``) and a tight hard one (the truth above half its maximum, no extension, no
+edge); both programs on the unfiltered half maps. Prints the corrected-FSC RMS difference,
+both resolutions and B-factors, the tight-mask figures, the local-resolution medians inside
+and outside the domain, and wall time and peak RSS of each program.
+
+    python benchmarks/bench_postprocess.py --work /tmp/pp [--cases cftr domain] [--data-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from measure import run_measured, simulate_spa, spa_workspace  # noqa: E402
+
+from cryoalign.fourier.filters import lowpass  # noqa: E402
+from cryoalign.io.mrc import read_map, write_map  # noqa: E402
+
+DOMAIN_BELOW_Z_PX = 28
+DOMAIN_LOWPASS_ANGSTROM = 15.0
+CASES = {"cftr": ("truth.mrc", 501), "domain": ("truth_domain.mrc", 601)}
+
+
+def domain_weight(box: int, below_z_px: float = DOMAIN_BELOW_Z_PX, blend_px: float = 2.0) -> np.ndarray:
+    """``(D, D, D)`` weight of the blurred domain: 1 below z = ``below_z_px``, a raised-cosine
+    blend ``blend_px`` wide, 0 above."""
+    z = np.arange(box, dtype=np.float64)[:, None, None] * np.ones((1, box, box))
+    t = np.clip((z - below_z_px) / blend_px + 0.5, 0.0, 1.0)
+    return 0.5 * (1.0 + np.cos(np.pi * t))
+
+
+def write_domain_truth(work: Path) -> None:
+    """``truth_domain.mrc``: the truth with its domain low-passed, and ``start40_domain.mrc``."""
+    truth, pixel = read_map(work / "truth.mrc")
+    w = domain_weight(truth.shape[0])
+    blurred = w * lowpass(truth, DOMAIN_LOWPASS_ANGSTROM, pixel) + (1.0 - w) * truth
+    write_map(work / "truth_domain.mrc", blurred, pixel)
+    write_map(work / "start40_domain.mrc", lowpass(blurred, 40.0, pixel), pixel)
+    write_map(work / "domain_weight.mrc", w, pixel)
+
+
+def refined_run(work: Path, case: str, cli: list[str], env: dict, n: int) -> Path:
+    """Simulate and refine ``case`` unless done; return the run folder."""
+    truth, seed = CASES[case]
+    sim, run = f"sim_{case}_n{n}", work / f"refine_{case}_n{n}"
+    simulate_spa(work, sim, n, 0.05, cli, env, seed=seed, map_name=truth)
+    if not (run / "particles.star").exists():
+        start = "start40.mrc" if case == "cftr" else "start40_domain.mrc"
+        wall, rss = run_measured(
+            cli
+            + [
+                "-q",
+                "refine",
+                "--particles",
+                f"{sim}/particles.star",
+                "--out",
+                run.name,
+                "--diameter",
+                "160",
+                "--seed",
+                "1",
+                "--threads",
+                "2",
+                "--reference",
+                start,
+            ],
+            work,
+            env,
+        )
+        print(f"{case}: refine {n} particles: {wall:.0f} s, peak {rss:.0f} MiB", flush=True)
+    return run
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--n", type=int, default=5000)
+    ap.add_argument("--cases", nargs="+", choices=tuple(CASES), default=list(CASES))
+    ap.add_argument("--data-only", action="store_true", help="simulate and refine, nothing more")
+    args = ap.parse_args()
+    work, cli, env = spa_workspace(args.work, "bench_postprocess_", ROOT, "cftr")
+    write_domain_truth(work)
+    runs = {case: refined_run(work, case, cli, env, args.n) for case in args.cases}
+    if args.data_only:
+        print(json.dumps({k: str(v) for k, v in runs.items()}))
+        return
+    figures = {case: compare(work, case, run, cli, env) for case, run in runs.items()}
+    (work / "bench_postprocess.json").write_text(json.dumps(figures, indent=2, default=float) + "\n")
+
+
+def relion_postprocess(work: Path, halves: list[str], mask: str, out: str, *extra: str) -> tuple[dict, float]:
+    """Run ``relion_postprocess`` into ``work/out/postprocess``; its STAR blocks and wall time."""
+    from cryoalign.io.star import read_star
+
+    (work / out).mkdir(exist_ok=True)
+    wall, _ = run_measured(
+        [
+            "relion_postprocess",
+            "--i",
+            halves[0],
+            "--i2",
+            halves[1],
+            "--mask",
+            mask,
+            "--o",
+            f"{out}/postprocess",
+            *extra,
+        ],
+        work,
+    )
+    return read_star(work / out / "postprocess.star"), wall
+
+
+def ours(work: Path, halves: list[str], mask: str, out: str, cli: list[str], env: dict, *extra: str):
+    """Run ``cryoalign postprocess`` into ``work/out``; its summary, FSC table, wall time, peak RSS."""
+    from cryoalign.io.fsc_table import read_fsc_csv
+
+    wall, rss = run_measured(
+        cli
+        + [
+            "-q",
+            "postprocess",
+            "--half1",
+            halves[0],
+            "--half2",
+            halves[1],
+            "--mask",
+            mask,
+            "--out",
+            out,
+            *extra,
+        ],
+        work,
+        env,
+    )
+    return (
+        json.loads((work / out / "postprocess.json").read_text()),
+        read_fsc_csv(work / out / "fsc.csv"),
+        wall,
+        rss,
+    )
+
+
+def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict:
+    """Both programs on ``run``'s unfiltered halves with a loose mask and a tight hard one
+    (and local resolution for ``domain``); print and return the figures."""
+    halves = [str(run / f"half{h}_unfil.mrc") for h in (1, 2)]
+    refined, pixel = read_map(run / "map.mrc")
+    length = refined.shape[0] * pixel  # shell i is at length / i Å
+    run_measured(
+        cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"mask_{case}.mrc", "--auto"], work, env
+    )
+    tight_level = 0.3 * float(lowpass(refined, 15.0, pixel).max())
+    run_measured(
+        cli
+        + [
+            "mask",
+            "--map",
+            str(run / "map.mrc"),
+            "--out",
+            f"tight_{case}.mrc",
+            "--threshold",
+            str(tight_level),
+            "--extend",
+            "0",
+            "--soft-edge",
+            "0",
+        ],
+        work,
+        env,
+    )
+    out = {}
+    for label, mask in (("loose", f"mask_{case}.mrc"), ("tight", f"tight_{case}.mrc")):
+        summary, curves, wall, rss = ours(work, halves, mask, f"ours_{case}_{label}", cli, env)
+        star, relion_wall = relion_postprocess(work, halves, mask, f"relion_{case}_{label}", "--auto_bfac")
+        theirs = star["fsc"]["rlnFourierShellCorrelationCorrected"].to_numpy(float)
+        relion_res = float(star["general"]["rlnFinalResolution"][0])
+        row = dict(
+            resolution=summary["resolution_angstrom"],
+            relion_resolution=relion_res,
+            shells_apart=length / summary["resolution_angstrom"] - length / relion_res,
+            bfactor=summary["bfactor"],
+            relion_bfactor=float(star["general"]["rlnBfactorUsedForSharpening"][0]),
+            corrected_rms=float(np.sqrt(np.mean((curves["corrected"].values - theirs) ** 2))),
+            masked_resolution=summary["masked_resolution_angstrom"],
+            unmasked_resolution=summary["unmasked_resolution_angstrom"],
+            wall_s=wall,
+            peak_rss_mib=rss,
+            relion_wall_s=relion_wall,
+        )
+        out[label] = row
+        print(
+            f"{case}, {label} mask: ours {row['resolution']:.2f} Å, B {row['bfactor']:.1f} Å² (masked "
+            f"{row['masked_resolution']:.2f} Å, unmasked {row['unmasked_resolution']:.2f} Å; {wall:.1f} s, "
+            f"{rss:.0f} MiB) | RELION {relion_res:.2f} Å, B {row['relion_bfactor']:.1f} Å² "
+            f"({relion_wall:.1f} s) | "
+            f"{row['shells_apart']:+.2f} shells, corrected-FSC RMS {row['corrected_rms']:.4f}",
+            flush=True,
+        )
+    out["tight_vs_loose_shells"] = length / out["tight"]["resolution"] - length / out["loose"]["resolution"]
+    out["tight_masked_vs_loose_shells"] = (
+        length / out["tight"]["masked_resolution"] - length / out["loose"]["resolution"]
+    )
+    print(
+        f"{case}: tight mask's corrected resolution {out['tight_vs_loose_shells']:+.2f} shells from the "
+        f"loose mask's; its uncorrected masked one {out['tight_masked_vs_loose_shells']:+.2f} shells",
+        flush=True,
+    )
+    if case == "domain":
+        out["local"] = local_figures(work, halves, f"mask_{case}.mrc", cli, env)
+    return out
+
+
+def local_figures(work: Path, halves: list[str], mask_name: str, cli: list[str], env: dict) -> dict:
+    """Local resolution inside and outside the blurred domain: ours and RELION's --locres."""
+    summary, _, wall, rss = ours(
+        work, halves, mask_name, "ours_domain_locres", cli, env, "--local-resolution"
+    )
+    _, relion_wall = relion_postprocess(work, halves, mask_name, "relion_domain_locres", "--locres")
+    mask = read_map(work / mask_name)[0] > 0.5
+    weight = read_map(work / "domain_weight.mrc")[0]
+    parts = {"domain": mask & (weight > 0.99), "elsewhere": mask & (weight < 0.01)}
+    maps = {
+        "ours": read_map(work / "ours_domain_locres" / "local_resolution.mrc")[0],
+        "relion": read_map(work / "relion_domain_locres" / "postprocess_locres.mrc")[0],
+    }
+    row = {
+        f"{who}_{part}_median": float(np.median(m[sel]))
+        for who, m in maps.items()
+        for part, sel in parts.items()
+    }
+    row.update(
+        global_resolution=summary["resolution_angstrom"],
+        wall_s=wall,
+        peak_rss_mib=rss,
+        relion_wall_s=relion_wall,
+        voxels_domain=int(parts["domain"].sum()),
+        voxels_elsewhere=int(parts["elsewhere"].sum()),
+    )
+    print(
+        f"local resolution (median, Å): in the 15-Å domain ours {row['ours_domain_median']:.2f}, RELION "
+        f"{row['relion_domain_median']:.2f}; elsewhere ours {row['ours_elsewhere_median']:.2f}, RELION "
+        f"{row['relion_elsewhere_median']:.2f}; global {row['global_resolution']:.2f} Å; ours {wall:.1f} s, "
+        f"{rss:.0f} MiB, RELION {relion_wall:.1f} s",
+        flush=True,
+    )
+    return row
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""Post-processing: the mask-corrected FSC and resolution, the sharpened map, the local
+resolution (as ``relion_postprocess``).
+
+Example usage:
+  cryoalign mask --map run/map.mrc --out mask.mrc --auto
+  cryoalign postprocess --half1 run/half1_unfil.mrc --half2 run/half2_unfil.mrc --mask mask.mrc --out post
+  cryoalign postprocess ... --out post --bfactor -80 --local-resolution
+
+Takes the **unfiltered, unmasked** half maps (refine and sta write them as
+half1_unfil.mrc and half2_unfil.mrc). Writes in OUT: postprocess.json (resolution_angstrom:
+corrected FSC 0.143; bfactor; the unmasked and masked resolutions; the mask's SHA-256),
+postprocess.star (RELION's labels: --f of relion_ctf_refine and relion_motion_refine),
+fsc.csv and fsc.png (unmasked, masked, phase-randomised masked and corrected FSC),
+guinier.csv and guinier.png, postprocess.mrc (sharpened, FSC-weighted, low-passed at the
+resolution) and postprocess_masked.mrc, central_slices.png, report.html; with
+--local-resolution also local_resolution.mrc and local_resolution.png.
+
+The B-factor (--auto-bfactor, the default) is 4 x the slope of a line through the Guinier
+plot (ln mean amplitude against 1/d^2) of the FSC-weighted map, from --fit-low (10 Å) to
+--fit-high (Nyquist), over the shells the weighting leaves non-zero (RELION's rule).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    from cryoalign.validate.local_resolution import SAMPLING_ANGSTROM
+    from cryoalign.validate.mask_correction import RANDOMISE_AT_FSC
+    from cryoalign.validate.sharpening import FIT_LOW_RESOLUTION_ANGSTROM
+    parser.add_argument("--half1", type=Path, required=True, help="unfiltered, unmasked half map 1 (MRC)")
+    parser.add_argument("--half2", type=Path, required=True, help="unfiltered, unmasked half map 2 (MRC)")
+    parser.add_argument("--mask", type=Path, required=True, help="solvent mask, values in [0, 1] "
+                        "(cryoalign mask)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    b = parser.add_mutually_exclusive_group()
+    b.add_argument("--auto-bfactor", action="store_true", default=True,
+                   help="fit the B-factor to the Guinier plot (the default)")
+    b.add_argument("--bfactor", type=float, default=None, metavar="A2",
+                   help="sharpen with this B-factor (Å², negative sharpens) instead")
+    parser.add_argument("--fit-low", type=float, default=FIT_LOW_RESOLUTION_ANGSTROM, metavar="ANGSTROM",
+                        help=f"lowest resolution in the B-factor fit ({FIT_LOW_RESOLUTION_ANGSTROM:g} Å)")
+    parser.add_argument("--fit-high", type=float, default=None, metavar="ANGSTROM",
+                        help="highest resolution in the B-factor fit (default: Nyquist)")
+    parser.add_argument("--mtf", type=Path, default=None,
+                        help="the detector's MTF, RELION's STAR table "
+                        "(rlnResolutionInversePixel, rlnMtfValue)")
+    parser.add_argument("--mtf-angpix", type=float, default=None, metavar="ANGSTROM",
+                        help="the movies' pixel size the MTF is given in (default: the maps')")
+    parser.add_argument("--randomise-at-fsc", type=float, default=RANDOMISE_AT_FSC,
+                        help="randomise phases from where the unmasked FSC falls below this "
+                        f"({RANDOMISE_AT_FSC:g})")
+    parser.add_argument("--local-resolution", action="store_true",
+                        help="also a local-resolution map (windowed, phase-randomisation corrected FSC)")
+    parser.add_argument("--locres-sampling", type=float, default=SAMPLING_ANGSTROM, metavar="ANGSTROM",
+                        help=f"local resolution: distance between points ({SAMPLING_ANGSTROM:g} Å)")
+    parser.add_argument("--locres-radius", type=float, default=None, metavar="ANGSTROM",
+                        help="local resolution: the window's flat radius (default: half the sampling)")
+    parser.add_argument("--locres-edge", type=float, default=None, metavar="ANGSTROM",
+                        help="local resolution: the window's cosine edge (default: the sampling)")
+    parser.add_argument("--angpix", type=float, default=None,
+                        help="pixel size in Å (default: the maps' header)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random phases (0)")
+
+
+def main(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from cryoalign.cli.common import progress_disabled
+    from cryoalign.io.mtf import read_mtf
+    from cryoalign.runs.postprocess_run import PostprocessConfig, postprocess
+
+    config = PostprocessConfig(
+        bfactor=args.bfactor, fit_low_resolution_angstrom=args.fit_low,
+        fit_high_resolution_angstrom=args.fit_high,
+        randomise_at_fsc=args.randomise_at_fsc, seed=args.seed, local_resolution=args.local_resolution,
+        locres_sampling_angstrom=args.locres_sampling, locres_radius_angstrom=args.locres_radius,
+        locres_edge_angstrom=args.locres_edge, detector_pixel_angstrom=args.mtf_angpix)
+    mtf = None
+    if args.mtf is not None:
+        from cryoalign.io.mrc import read_map
+        mtf = read_mtf(args.mtf, args.mtf_angpix or args.angpix or read_map(args.half1)[1])
+    with tqdm(desc="local resolution", unit="point", disable=progress_disabled() if args.local_resolution
+              else True, leave=False) as bar:
+        result = postprocess(args.half1, args.half2, args.mask, args.out, config, mtf, args.angpix,
+                             progress=bar.update)
+    s = result.summary
+    print(f"{args.out}: resolution {s['resolution_angstrom']:.2f} Å (FSC 0.143, {s['fsc_used']}; unmasked "
+          f"{s['unmasked_resolution_angstrom']:.2f} Å, masked {s['masked_resolution_angstrom']:.2f} Å); "
+          f"B-factor {s['bfactor']:.1f} Å²{' (fitted)' if s['bfactor_fitted'] else ''}")
+    if result.local is not None:
+        print(f"local resolution: median {s['local_resolution']['median_angstrom']:.2f} Å inside the mask "
+              f"({len(result.local.points)} points); {args.out / 'local_resolution.mrc'}")
+    return 0

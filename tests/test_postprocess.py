@@ -1,0 +1,323 @@
+"""Post-processing: phase randomisation, the mask-corrected FSC, the B-factor, local
+resolution, the `mask` and `postprocess` commands, and both against RELION 3.1's
+`relion_postprocess` on the same inputs."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+
+import mrcfile
+import numpy as np
+import pytest
+
+from cryoalign.cli.main import main as cli
+from cryoalign.fourier.filters import lowpass, soft_sphere_mask
+from cryoalign.fourier.frequencies import radial_frequency
+from cryoalign.fourier.transforms import irfft_centered, rfft_centered
+from cryoalign.io.fsc_table import read_fsc_csv
+from cryoalign.io.mrc import read_map, write_map
+from cryoalign.io.star import read_star
+from cryoalign.validate.fsc import fsc
+from cryoalign.validate.local_resolution import local_resolution
+from cryoalign.validate.mask_correction import mask_corrected_fsc, randomise_phases_beyond
+from cryoalign.validate.sharpening import sharpen
+
+
+def blurred(volume: np.ndarray, pixel: float, bfactor: float) -> np.ndarray:
+    """``volume`` with its amplitudes multiplied by ``exp(-B s^2 / 4)``."""
+    s = radial_frequency(volume.shape) / pixel
+    return irfft_centered(
+        rfft_centered(np.asarray(volume, np.float64), 3) * np.exp(-0.25 * bfactor * s**2), volume.shape
+    )
+
+
+def noisy_halves(signal: np.ndarray, noise: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two half maps: ``signal`` plus independent white noise of ``noise`` x its std."""
+    rng = np.random.default_rng(seed)
+    sigma = noise * signal.std()
+    return tuple(signal + sigma * rng.standard_normal(signal.shape) for _ in range(2))
+
+
+def test_phase_randomisation_keeps_amplitudes_and_decorrelates_only_beyond_the_shell(cftr_map):
+    volume, pixel = cftr_map
+    shuffled = randomise_phases_beyond(volume, 10, np.random.default_rng(1))
+    a, b = np.fft.rfftn(volume.astype(np.float64)), np.fft.rfftn(shuffled)  # an independent FFT
+    radius = radial_frequency(volume.shape) * volume.shape[0]
+    inside = radius < 9.5
+    np.testing.assert_allclose(b[inside], a[inside], rtol=1e-6, atol=1e-6 * np.abs(a).max())
+    np.testing.assert_allclose(np.abs(b[~inside]), np.abs(a[~inside]), rtol=1e-5, atol=1e-6 * np.abs(a).max())
+    curve = fsc(volume, shuffled, pixel).values
+    assert np.all(curve[:10] > 0.999) and np.abs(curve[12:]).max() < 0.2
+
+
+def test_the_correction_removes_what_a_tight_hard_mask_adds(cftr_map):
+    """Signal to 20 Å only, independent noise: beyond 20 Å nothing correlates. A hard mask
+    at the density's own edge makes the masked FSC stay high past 20 Å; the corrected one
+    falls where the loosely masked one does."""
+    volume, pixel = cftr_map
+    signal = lowpass(volume, 20.0, pixel)
+    h1, h2 = noisy_halves(signal, 0.3, seed=2)
+    tight = (signal > 0.5 * signal.max()).astype(np.float32)
+    loose = soft_sphere_mask(volume.shape[0], 28.0, 4.0)
+    rng = np.random.default_rng(0)
+    with_tight, with_loose = (mask_corrected_fsc(h1, h2, m, pixel, rng) for m in (tight, loose))
+    shells = np.arange(len(with_tight.masked.values))
+    beyond = shells >= int(volume.shape[0] * pixel / 16.0)  # past 16 Å
+    assert with_tight.masked.values[beyond].mean() > 0.3  # the mask's own correlation
+    assert np.abs(with_tight.corrected.values[beyond]).mean() < 0.05
+    shell = 1.0 / (volume.shape[0] * pixel)
+    tight_res, loose_res = (1 / c.corrected.resolution_angstrom(0.143) for c in (with_tight, with_loose))
+    assert abs(tight_res - loose_res) <= shell
+    assert 1 / with_tight.masked.resolution_angstrom(0.143) > loose_res + 3 * shell
+
+
+def test_the_fitted_bfactor_is_the_one_the_map_was_blurred_with(cftr_map):
+    volume, pixel = cftr_map
+    rng = np.random.default_rng(4)
+    flat = irfft_centered(np.exp(2j * np.pi * rng.random(rfft_centered(volume, 3).shape)), volume.shape)
+    for bfactor in (60.0, 150.0):
+        sharpened = sharpen(
+            blurred(flat, pixel, bfactor), np.ones(volume.shape[0] // 2 + 1), pixel, 2 * pixel
+        )
+        assert sharpened.fit is not None and sharpened.fit.r_squared > 0.99
+        assert sharpened.bfactor == pytest.approx(-bfactor, abs=2.0)
+        slope = np.polyfit(sharpened.s2_per_angstrom2[4:-1], sharpened.guinier_sharpened[4:-1], 1)[0]
+        assert abs(slope) < 1.0  # flat after sharpening (B/4 was 15-38)
+
+
+def domain_halves(cftr_map):
+    """Half maps of the CFTR map with the part below z = 30 px low-passed to 15 Å (the rest
+    sharp to Nyquist, 6 Å), independent noise, a mask, and the z index of every voxel."""
+    volume, pixel = cftr_map
+    box = volume.shape[0]
+    z = np.arange(box)[:, None, None] * np.ones((1, box, box))
+    h1, h2 = noisy_halves(np.where(z < 30, lowpass(volume, 15.0, pixel), volume), 0.5, seed=5)
+    mask = (lowpass(volume, 15.0, pixel) > 0.2 * volume.max()).astype(np.float32)
+    return h1, h2, mask, z
+
+
+def test_local_resolution_tells_a_blurred_domain_from_a_sharp_one(cftr_map):
+    """With RELION's window (25 Å sampling): the sharp part at Nyquist, the blurred domain
+    clearly worse (not 15 Å: the 37.5-Å window spreads its signal by 3-4 shells)."""
+    h1, h2, mask, z = domain_halves(cftr_map)
+    local = local_resolution(h1, h2, cftr_map[1], np.random.default_rng(0), mask)
+    inside = mask > 0.5
+    assert np.median(local.volume[inside & (z < 20)]) > 8.0
+    assert np.median(local.volume[inside & (z > 40)]) < 6.2
+    assert np.all(np.isfinite(local.volume)) and local.volume.min() >= 0
+
+
+@pytest.mark.relion
+def test_local_resolution_agrees_with_relion_locres(tmp_path, cftr_map):
+    h1, h2, mask, z = domain_halves(cftr_map)
+    pixel = cftr_map[1]
+    for name, volume in (("h1", h1), ("h2", h2), ("mask", mask)):
+        write_map(tmp_path / f"{name}.mrc", volume, pixel)
+    (tmp_path / "relion").mkdir()
+    subprocess.run(
+        [
+            "relion_postprocess",
+            "--i",
+            "h1.mrc",
+            "--i2",
+            "h2.mrc",
+            "--mask",
+            "mask.mrc",
+            "--locres",
+            "--angpix",
+            str(pixel),
+            "--o",
+            "relion/postprocess",
+        ],
+        check=True,
+        capture_output=True,
+        cwd=tmp_path,
+    )
+    theirs = read_map(tmp_path / "relion" / "postprocess_locres.mrc")[0]
+    ours = local_resolution(h1, h2, pixel, np.random.default_rng(0), mask).volume
+    inside = mask > 0.5
+    for part in (inside & (z < 20), inside & (z > 40)):
+        assert abs(np.median(ours[part]) - np.median(theirs[part])) < 1.0
+
+
+def _halves_on_disk(tmp_path, cftr_map, noise=2.0):
+    volume, pixel = cftr_map
+    h1, h2 = noisy_halves(blurred(volume, pixel, 100.0), noise, seed=6)
+    for i, h in ((1, h1), (2, h2)):
+        write_map(tmp_path / f"h{i}.mrc", h, pixel)
+    write_map(tmp_path / "sphere.mrc", soft_sphere_mask(volume.shape[0], 27.0), pixel)
+    write_map(tmp_path / "map.mrc", 0.5 * (h1 + h2), pixel)
+    return pixel
+
+
+def test_mask_and_postprocess_commands_write_what_a_user_publishes_from(reconstructed_halves):
+    d = reconstructed_halves
+    out = d / "post"
+    assert (
+        cli(
+            [
+                "-q",
+                "postprocess",
+                "--half1",
+                str(d / "rec_half1.mrc"),
+                "--half2",
+                str(d / "rec_half2.mrc"),
+                "--mask",
+                str(d / "mask.mrc"),
+                "--out",
+                str(out),
+                "--local-resolution",
+            ]
+        )
+        == 0
+    )
+    summary = json.loads((out / "postprocess.json").read_text())
+    pixel = summary["pixel_size_angstrom"]
+    curves = read_fsc_csv(out / "fsc.csv")
+    assert set(curves) == {"corrected", "unmasked", "masked", "phase randomised masked"}
+    assert summary["resolution_angstrom"] == pytest.approx(
+        curves["corrected"].resolution_angstrom(0.143), rel=1e-4
+    )
+    assert 2 * pixel < summary["resolution_angstrom"] < 20  # crosses inside the band
+    assert summary["mask_sha256"] == hashlib.sha256((d / "mask.mrc").read_bytes()).hexdigest()
+    assert summary["bfactor"] < 0 and summary["bfactor_fitted"]
+    for name in ("postprocess.mrc", "postprocess_masked.mrc", "local_resolution.mrc"):
+        assert mrcfile.validate(str(out / name), print_file=open("/dev/null", "w")), name
+        assert read_map(out / name)[1] == pytest.approx(pixel)
+    page = (out / "report.html").read_text()
+    for name in ("fsc.png", "guinier.png", "central_slices.png", "local_resolution.png"):
+        assert (out / name).stat().st_size > 0 and f'src="{name}"' in page
+    sharpened = read_map(out / "postprocess.mrc")[0]
+    # low-passed at the resolution: nothing beyond it but the 1-shell cosine edge
+    spectrum = np.abs(rfft_centered(sharpened, 3))
+    radius = radial_frequency(sharpened.shape) / pixel
+    edge = 1 / summary["resolution_angstrom"] + 1.5 / (sharpened.shape[0] * pixel)
+    assert spectrum[radius > edge].max() < 1e-4 * spectrum.max()
+
+
+def test_postprocess_refuses_bad_input_by_name(tmp_path, cftr_map, capsys):
+    pixel = _halves_on_disk(tmp_path, cftr_map)
+    write_map(tmp_path / "small.mrc", np.zeros((32, 32, 32), np.float32), pixel)
+    write_map(tmp_path / "neg.mrc", -np.ones((64, 64, 64), np.float32), pixel)
+    base = ["postprocess", "--half1", str(tmp_path / "h1.mrc"), "--out", str(tmp_path / "o")]
+    cases = (
+        (["--half2", str(tmp_path / "small.mrc"), "--mask", str(tmp_path / "sphere.mrc")], "small.mrc: box"),
+        (["--half2", str(tmp_path / "h2.mrc"), "--mask", str(tmp_path / "neg.mrc")], "neg.mrc: values"),
+        (["--half2", str(tmp_path / "h1.mrc"), "--mask", str(tmp_path / "sphere.mrc")], "independently"),
+    )
+    for extra, message in cases:
+        assert cli(base + extra) == 2
+        assert message in capsys.readouterr().err
+    assert (
+        cli(
+            [
+                "mask",
+                "--map",
+                str(tmp_path / "map.mrc"),
+                "--out",
+                str(tmp_path / "m.mrc"),
+                "--threshold",
+                "1e9",
+            ]
+        )
+        == 2
+    )
+    assert "threshold 1e+09" in capsys.readouterr().err and not (tmp_path / "m.mrc").exists()
+
+
+@pytest.fixture(scope="module")
+def reconstructed_halves(small_spa_dataset, tmp_path_factory):
+    """Unfiltered half maps as a refinement makes them: 600 simulated particles (64 px,
+    3 Å/px, SNR 0.05, CTF) reconstructed at their true poses without the Wiener filter; a
+    mask made from their average by `cryoalign mask --auto`."""
+    sim = small_spa_dataset(n=600, snr=0.05, seed=11, max_shift_px=2.0, box=64) / "sim"
+    out = tmp_path_factory.mktemp("rec")
+    assert (
+        cli(
+            [
+                "-q",
+                "reconstruct",
+                "--particles",
+                str(sim / "particles.star"),
+                "--out",
+                str(out / "rec.mrc"),
+                "--no-wiener",
+                "--threads",
+                "2",
+            ]
+        )
+        == 0
+    )
+    assert cli(["mask", "--map", str(out / "rec.mrc"), "--out", str(out / "mask.mrc"), "--auto"]) == 0
+    return out
+
+
+@pytest.mark.relion
+def test_postprocess_agrees_with_relion_postprocess(reconstructed_halves):
+    """The same half maps and mask to both: corrected FSC within 0.02 RMS over the shells,
+    the 0.143 resolution within one shell, the B-factor within 10 Å^2, and RELION reads our
+    postprocess.star."""
+    d = reconstructed_halves
+    halves = [str(d / f"rec_half{h}.mrc") for h in (1, 2)]
+    assert (
+        cli(
+            [
+                "-q",
+                "postprocess",
+                "--half1",
+                halves[0],
+                "--half2",
+                halves[1],
+                "--mask",
+                str(d / "mask.mrc"),
+                "--out",
+                str(d / "ours"),
+            ]
+        )
+        == 0
+    )
+    (d / "relion").mkdir()
+    subprocess.run(
+        [
+            "relion_postprocess",
+            "--i",
+            halves[0],
+            "--i2",
+            halves[1],
+            "--mask",
+            str(d / "mask.mrc"),
+            "--auto_bfac",
+            "--o",
+            str(d / "relion" / "postprocess"),
+        ],
+        check=True,
+        capture_output=True,
+        cwd=d,
+    )
+    theirs = read_star(d / "relion" / "postprocess.star")
+    ours = json.loads((d / "ours" / "postprocess.json").read_text())
+    corrected = read_fsc_csv(d / "ours" / "fsc.csv")["corrected"].values
+    relion_fsc = theirs["fsc"]["rlnFourierShellCorrelationCorrected"].to_numpy(float)
+    assert np.sqrt(np.mean((corrected - relion_fsc) ** 2)) < 0.02
+    length = ours["box_size"] * ours["pixel_size_angstrom"]  # Å: shell i is at length / i
+    assert (
+        abs(length / ours["resolution_angstrom"] - length / float(theirs["general"]["rlnFinalResolution"][0]))
+        <= 1
+    )
+    assert ours["bfactor"] == pytest.approx(
+        float(theirs["general"]["rlnBfactorUsedForSharpening"][0]), abs=10
+    )
+    printed = subprocess.run(
+        [
+            "relion_star_printtable",
+            str(d / "ours" / "postprocess.star"),
+            "data_general",
+            "rlnFinalResolution",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    assert float(printed.stdout.split()[0]) == pytest.approx(ours["resolution_angstrom"], rel=1e-6)
