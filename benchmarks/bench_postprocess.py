@@ -129,7 +129,8 @@ def relion_postprocess(work: Path, halves: list[str], mask: str, out: str, *extr
         ],
         work,
     )
-    return read_star(work / out / "postprocess.star"), wall
+    star = work / out / "postprocess.star"            # not written by --locres
+    return (read_star(star) if star.exists() else {}), wall
 
 
 def ours(work: Path, halves: list[str], mask: str, out: str, cli: list[str], env: dict, *extra: str):

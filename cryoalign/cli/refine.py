@@ -9,8 +9,9 @@ searches every particle's orientation and origin against its half's reference
 (noise-whitened, CTF-weighted Fourier cross-correlation: exhaustive on a HEALPix grid in
 the first iterations, then local), rebuilds both half maps, and sets the next resolution
 limit from their FSC at 0.143. Writes into DIR: particles.star (final poses, origins,
-scores, rlnRandomSubset), map.mrc, half1.mrc, half2.mrc, mask.mrc, fsc.csv, metrics.json,
-fsc.png, angular_distribution.png, pose_change.png, coverage.png, central_slices.png,
+scores, rlnRandomSubset), map.mrc, half1.mrc, half2.mrc (filtered, masked: the next
+references), half1_unfil.mrc, half2_unfil.mrc (unfiltered, unmasked: for `cryoalign
+postprocess`), mask.mrc, fsc.csv, metrics.json, fsc.png, angular_distribution.png, pose_change.png, coverage.png, central_slices.png,
 report.html, run.log and iterations/it_NNN/ checkpoints. The same run from Python, in
 memory or into DIR: cryoalign.refine(...) (docs/architecture.md).
 """
