@@ -11,9 +11,10 @@ the first iterations, then local), rebuilds both half maps, and sets the next re
 limit from their FSC at 0.143. Writes into DIR: particles.star (final poses, origins,
 scores, rlnRandomSubset), map.mrc, half1.mrc, half2.mrc (filtered, masked: the next
 references), half1_unfil.mrc, half2_unfil.mrc (unfiltered, unmasked: for `cryoalign
-postprocess`), mask.mrc, fsc.csv, metrics.json, fsc.png, angular_distribution.png, pose_change.png, coverage.png, central_slices.png,
-report.html, run.log and iterations/it_NNN/ checkpoints. The same run from Python, in
-memory or into DIR: cryoalign.refine(...) (docs/architecture.md).
+postprocess`), mask.mrc, fsc.csv, metrics.json, fsc.png, angular_distribution.png,
+pose_change.png, coverage.png, central_slices.png, report.html, run.log and
+iterations/it_NNN/ checkpoints. The same run from Python, in memory or into DIR:
+cryoalign.refine(...) (docs/architecture.md).
 """
 
 from __future__ import annotations
