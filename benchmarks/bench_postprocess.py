@@ -1,14 +1,17 @@
 """Post-processing beside RELION 3.1: `cryoalign mask` + `cryoalign postprocess` against
-`relion_mask_create`-free `relion_postprocess --mask M --auto_bfac` on the same inputs, and
+`relion_postprocess --mask M --auto_bfac` on the same inputs, and
 `--local-resolution` against `relion_postprocess --locres`.
 
 Datasets (each simulated and refined here unless the folder holds them already; 64 px,
-3 Å/px, SNR 0.05, CTF 1-3 µm, origins ±3 px, refined from the truth low-passed to 40 Å):
+3 Å/px, SNR 0.05 unless stated, CTF 1-3 µm, origins ±3 px, refined from the truth
+low-passed to 40 Å):
 
 - ``cftr``: the shipped CFTR map, 5,000 particles (simulation seed 501, the ab initio
   benchmark's 5k set);
 - ``domain``: the same map with the domain below z = 28 px (about 40% of the mass)
-  low-passed to 15 Å (a 2-px cosine blend), 5,000 particles (seed 601).
+  low-passed to 15 Å (a 2-px cosine blend), 5,000 particles (seed 601);
+- ``cftr_snr01``: the CFTR map at SNR 0.01, 5,000 particles (seed 701): a resolution short
+  of Nyquist, where a tight mask's uncorrected FSC can be seen to run past it.
 
 For each: a mask from the refined map (``cryoalign mask --auto --lowpass 15 --extend 3
 --soft-edge 6``) and a tight hard one (the truth above half its maximum, no extension, no
@@ -39,7 +42,8 @@ from cryoalign.io.mrc import read_map, write_map  # noqa: E402
 
 DOMAIN_BELOW_Z_PX = 28
 DOMAIN_LOWPASS_ANGSTROM = 15.0
-CASES = {"cftr": ("truth.mrc", 501), "domain": ("truth_domain.mrc", 601)}
+CASES = {"cftr": ("truth.mrc", 501, 0.05), "domain": ("truth_domain.mrc", 601, 0.05),
+         "cftr_snr01": ("truth.mrc", 701, 0.01)}
 
 
 def domain_weight(box: int, below_z_px: float = DOMAIN_BELOW_Z_PX, blend_px: float = 2.0) -> np.ndarray:
@@ -62,32 +66,14 @@ def write_domain_truth(work: Path) -> None:
 
 def refined_run(work: Path, case: str, cli: list[str], env: dict, n: int) -> Path:
     """Simulate and refine ``case`` unless done; return the run folder."""
-    truth, seed = CASES[case]
+    truth, seed, snr = CASES[case]
     sim, run = f"sim_{case}_n{n}", work / f"refine_{case}_n{n}"
-    simulate_spa(work, sim, n, 0.05, cli, env, seed=seed, map_name=truth)
+    simulate_spa(work, sim, n, snr, cli, env, seed=seed, map_name=truth)
     if not (run / "particles.star").exists():
-        start = "start40.mrc" if case == "cftr" else "start40_domain.mrc"
-        wall, rss = run_measured(
-            cli
-            + [
-                "-q",
-                "refine",
-                "--particles",
-                f"{sim}/particles.star",
-                "--out",
-                run.name,
-                "--diameter",
-                "160",
-                "--seed",
-                "1",
-                "--threads",
-                "2",
-                "--reference",
-                start,
-            ],
-            work,
-            env,
-        )
+        start = "start40_domain.mrc" if case == "domain" else "start40.mrc"
+        args = ["-q", "refine", "--particles", f"{sim}/particles.star", "--out", run.name, "--diameter",
+                "160", "--seed", "1", "--threads", "2", "--reference", start]
+        wall, rss = run_measured(cli + args, work, env)
         print(f"{case}: refine {n} particles: {wall:.0f} s, peak {rss:.0f} MiB", flush=True)
     return run
 
@@ -114,21 +100,8 @@ def relion_postprocess(work: Path, halves: list[str], mask: str, out: str, *extr
     from cryoalign.io.star import read_star
 
     (work / out).mkdir(exist_ok=True)
-    wall, _ = run_measured(
-        [
-            "relion_postprocess",
-            "--i",
-            halves[0],
-            "--i2",
-            halves[1],
-            "--mask",
-            mask,
-            "--o",
-            f"{out}/postprocess",
-            *extra,
-        ],
-        work,
-    )
+    wall, _ = run_measured(["relion_postprocess", "--i", halves[0], "--i2", halves[1], "--mask", mask,
+                            "--o", f"{out}/postprocess", *extra], work)
     star = work / out / "postprocess.star"            # not written by --locres
     return (read_star(star) if star.exists() else {}), wall
 
@@ -137,24 +110,8 @@ def ours(work: Path, halves: list[str], mask: str, out: str, cli: list[str], env
     """Run ``cryoalign postprocess`` into ``work/out``; its summary, FSC table, wall time, peak RSS."""
     from cryoalign.io.fsc_table import read_fsc_csv
 
-    wall, rss = run_measured(
-        cli
-        + [
-            "-q",
-            "postprocess",
-            "--half1",
-            halves[0],
-            "--half2",
-            halves[1],
-            "--mask",
-            mask,
-            "--out",
-            out,
-            *extra,
-        ],
-        work,
-        env,
-    )
+    wall, rss = run_measured(cli + ["-q", "postprocess", "--half1", halves[0], "--half2", halves[1], "--mask",
+                                    mask, "--out", out, *extra], work, env)
     return (
         json.loads((work / out / "postprocess.json").read_text()),
         read_fsc_csv(work / out / "fsc.csv"),
@@ -173,24 +130,8 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
         cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"mask_{case}.mrc", "--auto"], work, env
     )
     tight_level = 0.3 * float(lowpass(refined, 15.0, pixel).max())
-    run_measured(
-        cli
-        + [
-            "mask",
-            "--map",
-            str(run / "map.mrc"),
-            "--out",
-            f"tight_{case}.mrc",
-            "--threshold",
-            str(tight_level),
-            "--extend",
-            "0",
-            "--soft-edge",
-            "0",
-        ],
-        work,
-        env,
-    )
+    run_measured(cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"tight_{case}.mrc", "--threshold",
+                        str(tight_level), "--extend", "0", "--soft-edge", "0"], work, env)
     out = {}
     for label, mask in (("loose", f"mask_{case}.mrc"), ("tight", f"tight_{case}.mrc")):
         summary, curves, wall, rss = ours(work, halves, mask, f"ours_{case}_{label}", cli, env)

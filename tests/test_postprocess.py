@@ -40,6 +40,12 @@ def noisy_halves(signal: np.ndarray, noise: float, seed: int) -> tuple[np.ndarra
     return tuple(signal + sigma * rng.standard_normal(signal.shape) for _ in range(2))
 
 
+def postprocess_cli(half1, half2, mask, out, *extra: str) -> int:
+    """``cryoalign -q postprocess`` on these paths; its exit status."""
+    return cli(["-q", "postprocess", "--half1", str(half1), "--half2", str(half2), "--mask", str(mask),
+                "--out", str(out), *extra])
+
+
 def test_phase_randomisation_keeps_amplitudes_and_decorrelates_only_beyond_the_shell(cftr_map):
     volume, pixel = cftr_map
     shuffled = randomise_phases_beyond(volume, 10, np.random.default_rng(1))
@@ -116,25 +122,9 @@ def test_local_resolution_agrees_with_relion_locres(tmp_path, cftr_map):
     for name, volume in (("h1", h1), ("h2", h2), ("mask", mask)):
         write_map(tmp_path / f"{name}.mrc", volume, pixel)
     (tmp_path / "relion").mkdir()
-    subprocess.run(
-        [
-            "relion_postprocess",
-            "--i",
-            "h1.mrc",
-            "--i2",
-            "h2.mrc",
-            "--mask",
-            "mask.mrc",
-            "--locres",
-            "--angpix",
-            str(pixel),
-            "--o",
-            "relion/postprocess",
-        ],
-        check=True,
-        capture_output=True,
-        cwd=tmp_path,
-    )
+    subprocess.run(["relion_postprocess", "--i", "h1.mrc", "--i2", "h2.mrc", "--mask", "mask.mrc", "--locres",
+                    "--angpix", str(pixel), "--o", "relion/postprocess"], check=True, capture_output=True,
+                   cwd=tmp_path)
     theirs = read_map(tmp_path / "relion" / "postprocess_locres.mrc")[0]
     ours = local_resolution(h1, h2, pixel, np.random.default_rng(0), mask).volume
     inside = mask > 0.5
@@ -155,24 +145,8 @@ def _halves_on_disk(tmp_path, cftr_map, noise=2.0):
 def test_mask_and_postprocess_commands_write_what_a_user_publishes_from(reconstructed_halves):
     d = reconstructed_halves
     out = d / "post"
-    assert (
-        cli(
-            [
-                "-q",
-                "postprocess",
-                "--half1",
-                str(d / "rec_half1.mrc"),
-                "--half2",
-                str(d / "rec_half2.mrc"),
-                "--mask",
-                str(d / "mask.mrc"),
-                "--out",
-                str(out),
-                "--local-resolution",
-            ]
-        )
-        == 0
-    )
+    halves = [d / f"rec_half{h}.mrc" for h in (1, 2)]
+    assert postprocess_cli(*halves, d / "mask.mrc", out, "--local-resolution") == 0
     summary = json.loads((out / "postprocess.json").read_text())
     pixel = summary["pixel_size_angstrom"]
     curves = read_fsc_csv(out / "fsc.csv")
@@ -210,20 +184,8 @@ def test_postprocess_refuses_bad_input_by_name(tmp_path, cftr_map, capsys):
     for extra, message in cases:
         assert cli(base + extra) == 2
         assert message in capsys.readouterr().err
-    assert (
-        cli(
-            [
-                "mask",
-                "--map",
-                str(tmp_path / "map.mrc"),
-                "--out",
-                str(tmp_path / "m.mrc"),
-                "--threshold",
-                "1e9",
-            ]
-        )
-        == 2
-    )
+    assert cli(["mask", "--map", str(tmp_path / "map.mrc"), "--out", str(tmp_path / "m.mrc"),
+                "--threshold", "1e9"]) == 2
     assert "threshold 1e+09" in capsys.readouterr().err and not (tmp_path / "m.mrc").exists()
 
 
@@ -234,22 +196,8 @@ def reconstructed_halves(small_spa_dataset, tmp_path_factory):
     mask made from their average by `cryoalign mask --auto`."""
     sim = small_spa_dataset(n=600, snr=0.05, seed=11, max_shift_px=2.0, box=64) / "sim"
     out = tmp_path_factory.mktemp("rec")
-    assert (
-        cli(
-            [
-                "-q",
-                "reconstruct",
-                "--particles",
-                str(sim / "particles.star"),
-                "--out",
-                str(out / "rec.mrc"),
-                "--no-wiener",
-                "--threads",
-                "2",
-            ]
-        )
-        == 0
-    )
+    assert cli(["-q", "reconstruct", "--particles", str(sim / "particles.star"), "--out",
+                str(out / "rec.mrc"), "--no-wiener", "--threads", "2"]) == 0
     assert cli(["mask", "--map", str(out / "rec.mrc"), "--out", str(out / "mask.mrc"), "--auto"]) == 0
     return out
 
@@ -261,63 +209,20 @@ def test_postprocess_agrees_with_relion_postprocess(reconstructed_halves):
     postprocess.star."""
     d = reconstructed_halves
     halves = [str(d / f"rec_half{h}.mrc") for h in (1, 2)]
-    assert (
-        cli(
-            [
-                "-q",
-                "postprocess",
-                "--half1",
-                halves[0],
-                "--half2",
-                halves[1],
-                "--mask",
-                str(d / "mask.mrc"),
-                "--out",
-                str(d / "ours"),
-            ]
-        )
-        == 0
-    )
+    assert postprocess_cli(*halves, d / "mask.mrc", d / "ours") == 0
     (d / "relion").mkdir()
-    subprocess.run(
-        [
-            "relion_postprocess",
-            "--i",
-            halves[0],
-            "--i2",
-            halves[1],
-            "--mask",
-            str(d / "mask.mrc"),
-            "--auto_bfac",
-            "--o",
-            str(d / "relion" / "postprocess"),
-        ],
-        check=True,
-        capture_output=True,
-        cwd=d,
-    )
+    subprocess.run(["relion_postprocess", "--i", halves[0], "--i2", halves[1], "--mask", str(d / "mask.mrc"),
+                    "--auto_bfac", "--o", str(d / "relion" / "postprocess")], check=True, capture_output=True,
+                   cwd=d)
     theirs = read_star(d / "relion" / "postprocess.star")
     ours = json.loads((d / "ours" / "postprocess.json").read_text())
     corrected = read_fsc_csv(d / "ours" / "fsc.csv")["corrected"].values
     relion_fsc = theirs["fsc"]["rlnFourierShellCorrelationCorrected"].to_numpy(float)
     assert np.sqrt(np.mean((corrected - relion_fsc) ** 2)) < 0.02
     length = ours["box_size"] * ours["pixel_size_angstrom"]  # Å: shell i is at length / i
-    assert (
-        abs(length / ours["resolution_angstrom"] - length / float(theirs["general"]["rlnFinalResolution"][0]))
-        <= 1
-    )
-    assert ours["bfactor"] == pytest.approx(
-        float(theirs["general"]["rlnBfactorUsedForSharpening"][0]), abs=10
-    )
-    printed = subprocess.run(
-        [
-            "relion_star_printtable",
-            str(d / "ours" / "postprocess.star"),
-            "data_general",
-            "rlnFinalResolution",
-        ],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
+    general = theirs["general"]
+    assert abs(length / ours["resolution_angstrom"] - length / float(general["rlnFinalResolution"][0])) <= 1
+    assert ours["bfactor"] == pytest.approx(float(general["rlnBfactorUsedForSharpening"][0]), abs=10)
+    printed = subprocess.run(["relion_star_printtable", str(d / "ours" / "postprocess.star"), "data_general",
+                              "rlnFinalResolution"], check=True, capture_output=True, text=True)
     assert float(printed.stdout.split()[0]) == pytest.approx(ours["resolution_angstrom"], rel=1e-6)

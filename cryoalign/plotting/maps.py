@@ -23,18 +23,25 @@ def map_slices_figure(volume: np.ndarray, title: str = "") -> Figure:
     ``volume[:, D//2]`` and ``volume[:, :, D//2]`` (:func:`central_slices`), one grey
     scale for all three so their densities compare."""
     slices = central_slices(np.asarray(volume)[None])[0]
-    lo, hi = float(slices.min()), float(slices.max())
     fig = Figure(figsize=(9.0, 3.4))
-    for i in range(3):
-        ax = fig.add_subplot(1, 3, i + 1)
-        im = ax.imshow(slices[i], cmap="gray", origin="lower", vmin=lo, vmax=hi)
-        ax.set_title(SLICE_NAMES[i], fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
+    im = draw_slices(fig, slices, 0, 3, "gray", float(slices.min()), float(slices.max()))
     fig.colorbar(im, ax=fig.axes, shrink=0.8, label="density")
     if title:
         fig.suptitle(title, fontsize=9)
     return fig
+
+
+def draw_slices(fig: Figure, slices: np.ndarray, skip: int, columns: int, cmap: str, lo: float, hi: float):
+    """Draw the three central ``slices`` ``(3, D, D)`` on ``fig``'s subplots ``skip + 1 ..
+    skip + 3`` of one row of ``columns``, on one colour scale ``lo .. hi``; return the last
+    image (for a colour bar)."""
+    for i in range(3):
+        ax = fig.add_subplot(1, columns, skip + i + 1)
+        im = ax.imshow(slices[i], cmap=cmap, origin="lower", vmin=lo, vmax=hi)
+        ax.set_title(SLICE_NAMES[i], fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return im
 
 
 def central_slices_png(volume: np.ndarray, path: str | os.PathLike, title: str = "") -> None:

@@ -11,7 +11,7 @@ from matplotlib.figure import Figure
 
 from cryoalign.plotting.fsc import fsc_figure
 from cryoalign.plotting.gallery import central_slices
-from cryoalign.plotting.maps import SLICE_NAMES
+from cryoalign.plotting.maps import draw_slices
 from cryoalign.types import FSCCurve
 from cryoalign.validate.local_resolution import LocalResolution
 from cryoalign.validate.sharpening import Sharpened
@@ -58,12 +58,7 @@ def local_resolution_figure(local: LocalResolution, mask: np.ndarray) -> Figure:
     shown = np.where(inside, local.volume, np.nan)
     slices = central_slices(shown[None])[0]
     lo, hi = (np.nanpercentile(values, [2, 98]) if values.size else (0.0, 1.0))
-    for i in range(3):
-        a = fig.add_subplot(1, 4, i + 2)
-        im = a.imshow(slices[i], cmap="viridis_r", origin="lower", vmin=lo, vmax=hi)
-        a.set_title(SLICE_NAMES[i], fontsize=8)
-        a.set_xticks([])
-        a.set_yticks([])
+    im = draw_slices(fig, slices, 1, 4, "viridis_r", lo, hi)
     fig.colorbar(im, ax=fig.axes[1:], shrink=0.8, label="local resolution (Å)")
     fig.suptitle(f"local resolution: window {local.radius_angstrom:.1f} Å + {local.edge_angstrom:.1f} Å "
                  f"edge, every {local.sampling_angstrom:.1f} Å ({len(local.points)} points)", fontsize=9)
