@@ -14,8 +14,8 @@ low-passed to 40 Å):
   of Nyquist, where a tight mask's uncorrected FSC can be seen to run past it.
 
 For each: a mask from the refined map (``cryoalign mask --auto --lowpass 15 --extend 3
---soft-edge 6``) and a tight hard one (the truth above half its maximum, no extension, no
-edge); both programs on the unfiltered half maps. Prints the corrected-FSC RMS difference,
+--soft-edge 6``) and a tight hard one (the same threshold, no extension, no edge); both
+programs on the unfiltered half maps. Prints the corrected-FSC RMS difference,
 both resolutions and B-factors, the tight-mask figures, the local-resolution medians inside
 and outside the domain, and wall time and peak RSS of each program.
 
@@ -39,9 +39,12 @@ from measure import run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 from cryoalign.fourier.filters import lowpass  # noqa: E402
 from cryoalign.io.mrc import read_map, write_map  # noqa: E402
+from cryoalign.reconstruct.masks import AUTO_THRESHOLD_FRACTION  # noqa: E402
 
 DOMAIN_BELOW_Z_PX = 28
 DOMAIN_LOWPASS_ANGSTROM = 15.0
+#: the B-factor fit's low end (Å) where 10 Å leaves too few shells (a 13-Å map)
+FIT_LOW_ANGSTROM = {"cftr_snr01": 25.0}
 CASES = {"cftr": ("truth.mrc", 501, 0.05), "domain": ("truth_domain.mrc", 601, 0.05),
          "cftr_snr01": ("truth.mrc", 701, 0.01)}
 
@@ -129,13 +132,16 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
     run_measured(
         cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"mask_{case}.mrc", "--auto"], work, env
     )
-    tight_level = 0.3 * float(lowpass(refined, 15.0, pixel).max())
+    tight_level = AUTO_THRESHOLD_FRACTION * float(lowpass(refined, 15.0, pixel).max())   # --auto's level
     run_measured(cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"tight_{case}.mrc", "--threshold",
                         str(tight_level), "--extend", "0", "--soft-edge", "0"], work, env)
     out = {}
+    fit_low = FIT_LOW_ANGSTROM.get(case, 10.0)
     for label, mask in (("loose", f"mask_{case}.mrc"), ("tight", f"tight_{case}.mrc")):
-        summary, curves, wall, rss = ours(work, halves, mask, f"ours_{case}_{label}", cli, env)
-        star, relion_wall = relion_postprocess(work, halves, mask, f"relion_{case}_{label}", "--auto_bfac")
+        summary, curves, wall, rss = ours(work, halves, mask, f"ours_{case}_{label}", cli, env,
+                                          "--fit-low", str(fit_low))
+        star, relion_wall = relion_postprocess(work, halves, mask, f"relion_{case}_{label}", "--auto_bfac",
+                                               "--autob_lowres", str(fit_low))
         theirs = star["fsc"]["rlnFourierShellCorrelationCorrected"].to_numpy(float)
         relion_res = float(star["general"]["rlnFinalResolution"][0])
         row = dict(
@@ -144,8 +150,12 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
             shells_apart=length / summary["resolution_angstrom"] - length / relion_res,
             bfactor=summary["bfactor"],
             relion_bfactor=float(star["general"]["rlnBfactorUsedForSharpening"][0]),
-            corrected_rms=float(np.sqrt(np.mean((curves["corrected"].values - theirs) ** 2))),
+            # the curve each program reads its resolution from (RELION's column holds the
+            # unmasked FSC where that reaches further, as ours does)
+            corrected_rms=float(np.sqrt(np.mean((curves[summary["fsc_used"]].values - theirs) ** 2))),
             masked_resolution=summary["masked_resolution_angstrom"],
+            corrected_resolution=summary["corrected_resolution_angstrom"],
+            fsc_used=summary["fsc_used"],
             unmasked_resolution=summary["unmasked_resolution_angstrom"],
             wall_s=wall,
             peak_rss_mib=rss,
@@ -153,20 +163,21 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
         )
         out[label] = row
         print(
-            f"{case}, {label} mask: ours {row['resolution']:.2f} Å, B {row['bfactor']:.1f} Å² (masked "
+            f"{case}, {label} mask: ours {row['resolution']:.2f} Å ({row['fsc_used']}; corrected "
+            f"{row['corrected_resolution']:.2f} Å), B {row['bfactor']:.1f} Å² (masked "
             f"{row['masked_resolution']:.2f} Å, unmasked {row['unmasked_resolution']:.2f} Å; {wall:.1f} s, "
             f"{rss:.0f} MiB) | RELION {relion_res:.2f} Å, B {row['relion_bfactor']:.1f} Å² "
             f"({relion_wall:.1f} s) | "
             f"{row['shells_apart']:+.2f} shells, corrected-FSC RMS {row['corrected_rms']:.4f}",
             flush=True,
         )
-    out["tight_vs_loose_shells"] = length / out["tight"]["resolution"] - length / out["loose"]["resolution"]
-    out["tight_masked_vs_loose_shells"] = (
-        length / out["tight"]["masked_resolution"] - length / out["loose"]["resolution"]
-    )
+    loose = length / out["loose"]["corrected_resolution"]
+    out["tight_vs_loose_shells"] = length / out["tight"]["corrected_resolution"] - loose
+    out["tight_masked_vs_loose_shells"] = length / out["tight"]["masked_resolution"] - loose
     print(
-        f"{case}: tight mask's corrected resolution {out['tight_vs_loose_shells']:+.2f} shells from the "
-        f"loose mask's; its uncorrected masked one {out['tight_masked_vs_loose_shells']:+.2f} shells",
+        f"{case}: tight mask's corrected FSC crosses 0.143 {out['tight_vs_loose_shells']:+.2f} shells "
+        f"from the loose mask's corrected FSC; its uncorrected masked one "
+        f"{out['tight_masked_vs_loose_shells']:+.2f} shells",
         flush=True,
     )
     if case == "domain":

@@ -17,7 +17,9 @@ resolution) and postprocess_masked.mrc, central_slices.png, report.html; with
 
 The B-factor (--auto-bfactor, the default) is 4 x the slope of a line through the Guinier
 plot (ln mean amplitude against 1/d^2) of the FSC-weighted map, from --fit-low (10 Å) to
---fit-high (Nyquist), over the shells the weighting leaves non-zero (RELION's rule).
+--fit-high (Nyquist), over the shells the weighting leaves non-zero (RELION's rule). With
+fewer than 3 such shells (a map worse than about 10 Å) the map is FSC-weighted but not
+sharpened (B = 0), with a warning and the reason in postprocess.json (bfactor_note).
 """
 
 from __future__ import annotations

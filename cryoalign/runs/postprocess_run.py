@@ -113,11 +113,15 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
     if not np.isfinite(resolution):
         raise InputError(f"{half1}, {half2}: the half maps' FSC is below 0.143 from the first "
                          "shell: no resolution to sharpen to (are they half maps of one structure?)")
+    average = 0.5 * (a + b)
     try:
-        sharpened = sharpen(0.5 * (a + b), curve.values, pixel, resolution, config.bfactor,
+        sharpened = sharpen(average, curve.values, pixel, resolution, config.bfactor,
                             config.fit_low_resolution_angstrom, config.fit_high_resolution_angstrom, mtf)
-    except ValueError as err:
-        raise InputError(f"--auto-bfactor: {err}; give --bfactor, or widen the fit range") from None
+        bfactor_note = None
+    except ValueError as err:          # too few shells in the fit range: FSC-weighted, not sharpened
+        bfactor_note = f"{err}; B = 0 used (give --bfactor, or --fit-low below the resolution)"
+        log.warning("B-factor not fitted: %s", bfactor_note)
+        sharpened = sharpen(average, curve.values, pixel, resolution, 0.0, mtf=mtf)
     local = None
     if config.local_resolution:
         local = local_resolution(a, b, pixel, np.random.default_rng(config.seed + 1), mask,
@@ -125,6 +129,7 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
                                  config.locres_edge_angstrom, progress=progress)
     summary = _summary(fscs, resolution, fsc_used, sharpened, local, mask, pixel, config,
                        {"half1": half1, "half2": half2, "mask": mask_path})
+    summary["bfactor_note"] = bfactor_note
     result = PostprocessResult(fscs, resolution, fsc_used, sharpened, local, summary)
     if out is not None:
         write_outputs(Path(out), result, mask, pixel)
