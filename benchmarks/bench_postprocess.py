@@ -11,7 +11,9 @@ low-passed to 40 Å):
 - ``domain``: the same map with the domain below z = 28 px (about 40% of the mass)
   low-passed to 15 Å (a 2-px cosine blend), 5,000 particles (seed 601);
 - ``cftr_snr01``: the CFTR map at SNR 0.01, 5,000 particles (seed 701): a resolution short
-  of Nyquist, where a tight mask's uncorrected FSC can be seen to run past it.
+  of Nyquist, where a tight mask's uncorrected FSC can be seen to run past it;
+- ``domain_large``: as ``domain`` below z = 36 px (72 Å thick, about 60% of the mass),
+  seed 801: a domain wider than RELION's default local-resolution window (75 Å across).
 
 For each: a mask from the refined map (``cryoalign mask --auto --lowpass 15 --extend 3
 --soft-edge 6``) and a tight hard one (the same threshold, no extension, no edge); both
@@ -19,7 +21,7 @@ programs on the unfiltered half maps. Prints the corrected-FSC RMS difference,
 both resolutions and B-factors, the tight-mask figures, the local-resolution medians inside
 and outside the domain, and wall time and peak RSS of each program.
 
-    python benchmarks/bench_postprocess.py --work /tmp/pp [--cases cftr domain] [--data-only]
+    python benchmarks/bench_postprocess.py --work /tmp/pp [--cases cftr domain ...] [--data-only]
 """
 
 from __future__ import annotations
@@ -41,15 +43,16 @@ from cryoalign.fourier.filters import lowpass  # noqa: E402
 from cryoalign.io.mrc import read_map, write_map  # noqa: E402
 from cryoalign.reconstruct.masks import AUTO_THRESHOLD_FRACTION  # noqa: E402
 
-DOMAIN_BELOW_Z_PX = 28
+#: the blurred domain of each domain case: the map below this z (px) low-passed to 15 Å
+DOMAIN_BELOW_Z_PX = {"domain": 28, "domain_large": 36}
 DOMAIN_LOWPASS_ANGSTROM = 15.0
 #: the B-factor fit's low end (Å) where 10 Å leaves too few shells (a 13-Å map)
 FIT_LOW_ANGSTROM = {"cftr_snr01": 25.0}
 CASES = {"cftr": ("truth.mrc", 501, 0.05), "domain": ("truth_domain.mrc", 601, 0.05),
-         "cftr_snr01": ("truth.mrc", 701, 0.01)}
+         "cftr_snr01": ("truth.mrc", 701, 0.01), "domain_large": ("truth_domain_large.mrc", 801, 0.05)}
 
 
-def domain_weight(box: int, below_z_px: float = DOMAIN_BELOW_Z_PX, blend_px: float = 2.0) -> np.ndarray:
+def domain_weight(box: int, below_z_px: float, blend_px: float = 2.0) -> np.ndarray:
     """``(D, D, D)`` weight of the blurred domain: 1 below z = ``below_z_px``, a raised-cosine
     blend ``blend_px`` wide, 0 above."""
     z = np.arange(box, dtype=np.float64)[:, None, None] * np.ones((1, box, box))
@@ -57,14 +60,15 @@ def domain_weight(box: int, below_z_px: float = DOMAIN_BELOW_Z_PX, blend_px: flo
     return 0.5 * (1.0 + np.cos(np.pi * t))
 
 
-def write_domain_truth(work: Path) -> None:
-    """``truth_domain.mrc``: the truth with its domain low-passed, and ``start40_domain.mrc``."""
+def write_domain_truth(work: Path, case: str) -> None:
+    """``truth_CASE.mrc``: the truth with the case's domain low-passed; ``start40_CASE.mrc``
+    and ``CASE_weight.mrc``."""
     truth, pixel = read_map(work / "truth.mrc")
-    w = domain_weight(truth.shape[0])
+    w = domain_weight(truth.shape[0], DOMAIN_BELOW_Z_PX[case])
     blurred = w * lowpass(truth, DOMAIN_LOWPASS_ANGSTROM, pixel) + (1.0 - w) * truth
-    write_map(work / "truth_domain.mrc", blurred, pixel)
-    write_map(work / "start40_domain.mrc", lowpass(blurred, 40.0, pixel), pixel)
-    write_map(work / "domain_weight.mrc", w, pixel)
+    write_map(work / f"truth_{case}.mrc", blurred, pixel)
+    write_map(work / f"start40_{case}.mrc", lowpass(blurred, 40.0, pixel), pixel)
+    write_map(work / f"{case}_weight.mrc", w, pixel)
 
 
 def refined_run(work: Path, case: str, cli: list[str], env: dict, n: int) -> Path:
@@ -73,7 +77,7 @@ def refined_run(work: Path, case: str, cli: list[str], env: dict, n: int) -> Pat
     sim, run = f"sim_{case}_n{n}", work / f"refine_{case}_n{n}"
     simulate_spa(work, sim, n, snr, cli, env, seed=seed, map_name=truth)
     if not (run / "particles.star").exists():
-        start = "start40_domain.mrc" if case == "domain" else "start40.mrc"
+        start = f"start40_{case}.mrc" if case in DOMAIN_BELOW_Z_PX else "start40.mrc"
         args = ["-q", "refine", "--particles", f"{sim}/particles.star", "--out", run.name, "--diameter",
                 "160", "--seed", "1", "--threads", "2", "--reference", start]
         wall, rss = run_measured(cli + args, work, env)
@@ -89,7 +93,8 @@ def main() -> None:
     ap.add_argument("--data-only", action="store_true", help="simulate and refine, nothing more")
     args = ap.parse_args()
     work, cli, env = spa_workspace(args.work, "bench_postprocess_", ROOT, "cftr")
-    write_domain_truth(work)
+    for case in DOMAIN_BELOW_Z_PX:
+        write_domain_truth(work, case)
     runs = {case: refined_run(work, case, cli, env, args.n) for case in args.cases}
     if args.data_only:
         print(json.dumps({k: str(v) for k, v in runs.items()}))
@@ -180,23 +185,23 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
         f"{out['tight_masked_vs_loose_shells']:+.2f} shells",
         flush=True,
     )
-    if case == "domain":
-        out["local"] = local_figures(work, halves, f"mask_{case}.mrc", cli, env)
+    if case in DOMAIN_BELOW_Z_PX:
+        out["local"] = local_figures(work, case, halves, f"mask_{case}.mrc", cli, env)
     return out
 
 
-def local_figures(work: Path, halves: list[str], mask_name: str, cli: list[str], env: dict) -> dict:
+def local_figures(work: Path, case: str, halves: list[str], mask_name: str, cli: list[str],
+                  env: dict) -> dict:
     """Local resolution inside and outside the blurred domain: ours and RELION's --locres."""
-    summary, _, wall, rss = ours(
-        work, halves, mask_name, "ours_domain_locres", cli, env, "--local-resolution"
-    )
-    _, relion_wall = relion_postprocess(work, halves, mask_name, "relion_domain_locres", "--locres")
+    summary, _, wall, rss = ours(work, halves, mask_name, f"ours_{case}_locres", cli, env,
+                                 "--local-resolution")
+    _, relion_wall = relion_postprocess(work, halves, mask_name, f"relion_{case}_locres", "--locres")
     mask = read_map(work / mask_name)[0] > 0.5
-    weight = read_map(work / "domain_weight.mrc")[0]
+    weight = read_map(work / f"{case}_weight.mrc")[0]
     parts = {"domain": mask & (weight > 0.99), "elsewhere": mask & (weight < 0.01)}
     maps = {
-        "ours": read_map(work / "ours_domain_locres" / "local_resolution.mrc")[0],
-        "relion": read_map(work / "relion_domain_locres" / "postprocess_locres.mrc")[0],
+        "ours": read_map(work / f"ours_{case}_locres" / "local_resolution.mrc")[0],
+        "relion": read_map(work / f"relion_{case}_locres" / "postprocess_locres.mrc")[0],
     }
     row = {
         f"{who}_{part}_median": float(np.median(m[sel]))
@@ -212,9 +217,9 @@ def local_figures(work: Path, halves: list[str], mask_name: str, cli: list[str],
         voxels_elsewhere=int(parts["elsewhere"].sum()),
     )
     print(
-        f"local resolution (median, Å): in the 15-Å domain ours {row['ours_domain_median']:.2f}, RELION "
-        f"{row['relion_domain_median']:.2f}; elsewhere ours {row['ours_elsewhere_median']:.2f}, RELION "
-        f"{row['relion_elsewhere_median']:.2f}; global {row['global_resolution']:.2f} Å; ours {wall:.1f} s, "
+        f"{case}: local resolution (median, Å): in the 15-Å domain ours {row['ours_domain_median']:.2f}, "
+        f"RELION {row['relion_domain_median']:.2f}; elsewhere ours {row['ours_elsewhere_median']:.2f}, "
+        f"RELION {row['relion_elsewhere_median']:.2f}; global {row['global_resolution']:.2f} Å; ours {wall:.1f} s, "
         f"{rss:.0f} MiB, RELION {relion_wall:.1f} s",
         flush=True,
     )
