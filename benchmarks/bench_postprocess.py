@@ -219,8 +219,8 @@ def local_figures(work: Path, case: str, halves: list[str], mask_name: str, cli:
     print(
         f"{case}: local resolution (median, Å): in the 15-Å domain ours {row['ours_domain_median']:.2f}, "
         f"RELION {row['relion_domain_median']:.2f}; elsewhere ours {row['ours_elsewhere_median']:.2f}, "
-        f"RELION {row['relion_elsewhere_median']:.2f}; global {row['global_resolution']:.2f} Å; ours {wall:.1f} s, "
-        f"{rss:.0f} MiB, RELION {relion_wall:.1f} s",
+        f"RELION {row['relion_elsewhere_median']:.2f}; global {row['global_resolution']:.2f} Å; "
+        f"ours {wall:.1f} s, {rss:.0f} MiB, RELION {relion_wall:.1f} s",
         flush=True,
     )
     return row
