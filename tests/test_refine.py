@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import assert_unfiltered_halves
 
 from cryoalign.cli.main import main as cli
 from cryoalign.io.mrc import write_map
@@ -52,32 +53,6 @@ def test_refinement_recovers_the_true_poses(small_dataset, tmp_path):
                                       original)
     assert_unfiltered_halves(out, 170.0)
 
-
-def assert_unfiltered_halves(out, diameter_angstrom: float) -> None:
-    """``half1_unfil.mrc``/``half2_unfil.mrc`` are valid MRC volumes, carry density beyond the
-    particle's sphere (unmasked) and more high-frequency power than the filtered halves,
-    and their FSC inside the sphere is the run's reported half-map FSC."""
-    import mrcfile
-
-    from cryoalign.fourier.filters import soft_sphere_mask
-    from cryoalign.fourier.spectra import power_spectrum
-    from cryoalign.io.fsc_table import read_fsc_csv
-    from cryoalign.io.mrc import read_map
-    from cryoalign.validate.fsc import fsc
-    unfil = [read_map(out / f"half{h}_unfil.mrc") for h in (1, 2)]
-    filtered = read_map(out / "half1.mrc")[0]
-    pixel = unfil[0][1]
-    d = filtered.shape[0]
-    r = np.sqrt(sum(g ** 2 for g in np.meshgrid(*[np.arange(d) - d // 2] * 3, indexing="ij")))
-    ring = (filtered == 0) & (r < d / 2 + 2.5)    # inside the box's soft sphere, beyond the particle's
-    for h in (1, 2):
-        assert mrcfile.validate(str(out / f"half{h}_unfil.mrc"), print_file=open("/dev/null", "w"))
-    assert ring.sum() > 1000 and np.std(unfil[0][0][ring]) > 0.05 * np.std(unfil[0][0])
-    high = slice(d // 4, d // 2)
-    assert power_spectrum(unfil[0][0])[high].sum() > 2 * power_spectrum(filtered)[high].sum()
-    sphere = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel)
-    np.testing.assert_allclose(fsc(unfil[0][0], unfil[1][0], pixel, sphere).values,
-                               read_fsc_csv(out / "fsc.csv")["half maps"].values, atol=2e-4)
 
 
 def test_continue_gives_the_same_result_as_an_uninterrupted_run(small_dataset, tmp_path):

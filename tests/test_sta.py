@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import assert_unfiltered_halves
 
 from cryoalign.cli.main import main as cli
 from cryoalign.fourier.filters import fourier_crop, lowpass
@@ -49,6 +50,7 @@ def test_wedge_aware_sta_recovers_poses(tomo, tmp_path):
     summary = evaluate_poses(refined, truth).summary()
     assert summary["median_angular_error_deg"] < 4.0
     assert summary["median_shift_error_angstrom"] < 6.0                 # one 6-Å voxel
+    assert_unfiltered_halves(out, 160.0)
 
 
 def test_refine_refuses_subtomograms_and_sta_refuses_images(tomo, tmp_path, capsys):
