@@ -226,3 +226,17 @@ def test_postprocess_agrees_with_relion_postprocess(reconstructed_halves):
     printed = subprocess.run(["relion_star_printtable", str(d / "ours" / "postprocess.star"), "data_general",
                               "rlnFinalResolution"], check=True, capture_output=True, text=True)
     assert float(printed.stdout.split()[0]) == pytest.approx(ours["resolution_angstrom"], rel=1e-6)
+
+
+def test_a_map_too_coarse_for_the_bfactor_fit_is_weighted_not_sharpened(tmp_path, cftr_map):
+    """Signal to 20 Å only: no shell between 10 Å and Nyquist for the fit. The run still
+    gives its FSCs and resolution, with B = 0 and the reason in postprocess.json."""
+    volume, pixel = cftr_map
+    h1, h2 = noisy_halves(lowpass(volume, 20.0, pixel), 0.3, seed=7)
+    for name, v in (("h1", h1), ("h2", h2), ("mask", soft_sphere_mask(volume.shape[0], 27.0))):
+        write_map(tmp_path / f"{name}.mrc", v, pixel)
+    names = [tmp_path / f"{name}.mrc" for name in ("h1", "h2", "mask")]
+    assert postprocess_cli(*names, tmp_path / "o") == 0
+    summary = json.loads((tmp_path / "o" / "postprocess.json").read_text())
+    assert summary["bfactor"] == 0.0 and not summary["bfactor_fitted"] and "B = 0" in summary["bfactor_note"]
+    assert 15.0 < summary["resolution_angstrom"] < 25.0
