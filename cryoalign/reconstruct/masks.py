@@ -1,10 +1,11 @@
 """Solvent masks made from a map itself: ``relion_mask_create``'s threshold, extension and
-soft edge (:func:`threshold_mask`), and cryoSPARC's dynamic masking, the same steps at a
-threshold relative to the map's maximum, keeping only sizeable regions (:func:`dynamic_mask`).
+soft edge (:func:`threshold_mask`, ``cryoalign mask``), and cryoSPARC's dynamic masking at a
+threshold relative to the map's maximum, keeping only sizeable regions (:func:`dynamic_mask`,
+refine's references).
 
-Distances follow ``relion_mask_create``: a voxel joins the extended mask when a voxel at or
-above the threshold lies closer than the extension (strictly); outside it, a voxel at
-distance ``d < edge`` from the extended mask gets ``0.5 + 0.5 cos(pi d / edge)``.
+:func:`soft_extended_mask` follows ``relion_mask_create``: a voxel joins the extended mask
+when a voxel at or above the threshold lies closer than the extension (strictly); outside
+it, a voxel at distance ``d < edge`` from the extended mask gets ``0.5 + 0.5 cos(pi d / edge)``.
 """
 
 from __future__ import annotations
@@ -71,13 +72,17 @@ def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstro
     """A soft mask ``(D, D, D)`` in ``[0, 1]`` around the density of ``volume``.
 
     The map is low-passed to ``lowpass_angstrom`` and thresholded at ``threshold`` x its
-    maximum; the :func:`sizeable_regions` are kept, extended by ``dilate_angstrom`` and given
-    a raised-cosine edge ``edge_angstrom`` wide. A flat map (nothing or everything above the
-    threshold) gets a mask of ones.
+    maximum; the :func:`sizeable_regions` are kept. The mask is 1 within ``dilate_angstrom``
+    of them and falls as a raised cosine of that distance over ``edge_angstrom``: one
+    distance, measured continuously, not ``relion_mask_create``'s two strict, whole-voxel
+    steps, which at 6 Å/px make 6 Å of extension and edge no extension and no edge at all (a
+    hard mask). A flat map (nothing or everything above the threshold) gets a mask of ones.
     """
     smooth = lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom)
-    level = threshold * smooth.max()
-    if smooth.max() <= 0 or smooth.min() >= level:     # a flat map has no envelope: mask nothing
+    inside = smooth > threshold * smooth.max()
+    if not inside.any() or inside.all():          # a flat map has no envelope: mask nothing
         return np.ones(np.shape(volume), np.float32)
-    return threshold_mask(smooth, pixel_size_angstrom, level, None, dilate_angstrom, edge_angstrom,
-                          min_region_fraction)
+    inside = sizeable_regions(inside, min_region_fraction)
+    distance = ndimage.distance_transform_edt(~inside) * pixel_size_angstrom   # Å outside the core
+    beyond = np.clip((distance - dilate_angstrom) / max(edge_angstrom, 1e-9), 0.0, 1.0)
+    return (0.5 * (1.0 + np.cos(np.pi * beyond))).astype(np.float32)
