@@ -240,3 +240,26 @@ def test_a_map_too_coarse_for_the_bfactor_fit_is_weighted_not_sharpened(tmp_path
     summary = json.loads((tmp_path / "o" / "postprocess.json").read_text())
     assert summary["bfactor"] == 0.0 and not summary["bfactor_fitted"] and "B = 0" in summary["bfactor_note"]
     assert 15.0 < summary["resolution_angstrom"] < 25.0
+
+
+def test_the_mtf_divides_the_map_and_leaves_the_bfactor(reconstructed_halves, tmp_path):
+    """A flat MTF of 0.5 doubles the sharpened map and changes neither the B-factor nor the
+    resolution; an MTF table with a zero is refused by name."""
+    import pandas as pd
+
+    from cryoalign.io.star import write_star
+    d = reconstructed_halves
+    halves = [d / f"rec_half{h}.mrc" for h in (1, 2)]
+    write_star(tmp_path / "mtf.star", {"": pd.DataFrame({"rlnResolutionInversePixel": np.linspace(0, 0.5, 11),
+                                                          "rlnMtfValue": np.full(11, 0.5)})})
+    assert postprocess_cli(*halves, d / "mask.mrc", tmp_path / "plain") == 0
+    mask = d / "mask.mrc"
+    assert postprocess_cli(*halves, mask, tmp_path / "mtf", "--mtf", str(tmp_path / "mtf.star")) == 0
+    plain, divided = (json.loads((tmp_path / f / "postprocess.json").read_text()) for f in ("plain", "mtf"))
+    assert divided["bfactor"] == pytest.approx(plain["bfactor"], abs=1e-6)
+    assert divided["resolution_angstrom"] == plain["resolution_angstrom"] and "mtf" in divided["inputs"]
+    np.testing.assert_allclose(read_map(tmp_path / "mtf" / "postprocess.mrc")[0],
+                               2 * read_map(tmp_path / "plain" / "postprocess.mrc")[0], rtol=1e-4, atol=1e-6)
+    write_star(tmp_path / "bad.star", {"": pd.DataFrame({"rlnResolutionInversePixel": [0.0, 0.5],
+                                                          "rlnMtfValue": [1.0, 0.0]})})
+    assert postprocess_cli(*halves, mask, tmp_path / "bad", "--mtf", str(tmp_path / "bad.star")) == 2

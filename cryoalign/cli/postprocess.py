@@ -71,7 +71,6 @@ def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from cryoalign.cli.common import progress_disabled
-    from cryoalign.io.mtf import read_mtf
     from cryoalign.runs.postprocess_run import PostprocessConfig, postprocess
 
     config = PostprocessConfig(
@@ -80,13 +79,9 @@ def main(args: argparse.Namespace) -> int:
         randomise_at_fsc=args.randomise_at_fsc, seed=args.seed, local_resolution=args.local_resolution,
         locres_sampling_angstrom=args.locres_sampling, locres_radius_angstrom=args.locres_radius,
         locres_edge_angstrom=args.locres_edge, detector_pixel_angstrom=args.mtf_angpix)
-    mtf = None
-    if args.mtf is not None:
-        from cryoalign.io.mrc import read_map
-        mtf = read_mtf(args.mtf, args.mtf_angpix or args.angpix or read_map(args.half1)[1])
     with tqdm(desc="local resolution", unit="point", disable=progress_disabled() if args.local_resolution
               else True, leave=False) as bar:
-        result = postprocess(args.half1, args.half2, args.mask, args.out, config, mtf, args.angpix,
+        result = postprocess(args.half1, args.half2, args.mask, args.out, config, args.mtf, args.angpix,
                              progress=bar.update)
     s = result.summary
     print(f"{args.out}: resolution {s['resolution_angstrom']:.2f} Å (FSC 0.143, {s['fsc_used']}; unmasked "

@@ -27,6 +27,7 @@ from cryoalign import __version__
 from cryoalign.errors import InputError
 from cryoalign.io.fsc_table import write_columns_csv, write_fsc_csv
 from cryoalign.io.mrc import write_map
+from cryoalign.io.mtf import read_mtf
 from cryoalign.io.rundir import file_identity, write_json
 from cryoalign.runs.inputs import PathLike, read_map_pair, read_solvent_mask
 from cryoalign.validate.local_resolution import SAMPLING_ANGSTROM, LocalResolution, local_resolution
@@ -93,14 +94,16 @@ def _checked_inputs(half1: PathLike, half2: PathLike, mask_path: PathLike, angpi
 
 def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: PathLike | None = None,
                 config: PostprocessConfig = PostprocessConfig(),
-                mtf: tuple[np.ndarray, np.ndarray] | None = None, angpix: float | None = None,
+                mtf: PathLike | None = None, angpix: float | None = None,
                 progress: Callable[[int], None] | None = None) -> PostprocessResult:
     """Post-process the unfiltered, unmasked half maps ``half1``/``half2`` under the mask
     ``mask_path`` (values in [0, 1]); write ``out`` (module docstring) unless ``None``.
 
-    ``mtf``: ``(frequency 1/Å, value)`` of the detector (:func:`cryoalign.io.mtf.read_mtf`);
+    ``mtf``: the detector's MTF table (RELION's STAR, :func:`cryoalign.io.mtf.read_mtf`, in
+    1/pixel of ``config.detector_pixel_angstrom``, default the maps' pixel);
     ``angpix`` overrides the maps' voxel size; ``progress`` counts local-resolution points."""
     a, b, mask, pixel = _checked_inputs(half1, half2, mask_path, angpix)
+    mtf_table = None if mtf is None else read_mtf(mtf, config.detector_pixel_angstrom or pixel)
     rng = np.random.default_rng(config.seed)
     fscs = mask_corrected_fsc(a, b, mask, pixel, rng, config.randomise_at_fsc)
     corrected = fscs.corrected.resolution_angstrom(0.143)
@@ -116,19 +119,21 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
     average = 0.5 * (a + b)
     try:
         sharpened = sharpen(average, curve.values, pixel, resolution, config.bfactor,
-                            config.fit_low_resolution_angstrom, config.fit_high_resolution_angstrom, mtf)
+                            config.fit_low_resolution_angstrom, config.fit_high_resolution_angstrom,
+                            mtf_table)
         bfactor_note = None
     except ValueError as err:          # too few shells in the fit range: FSC-weighted, not sharpened
         bfactor_note = f"{err}; B = 0 used (give --bfactor, or --fit-low below the resolution)"
         log.warning("B-factor not fitted: %s", bfactor_note)
-        sharpened = sharpen(average, curve.values, pixel, resolution, 0.0, mtf=mtf)
+        sharpened = sharpen(average, curve.values, pixel, resolution, 0.0, mtf=mtf_table)
     local = None
     if config.local_resolution:
         local = local_resolution(a, b, pixel, np.random.default_rng(config.seed + 1), mask,
                                  config.locres_sampling_angstrom, config.locres_radius_angstrom,
                                  config.locres_edge_angstrom, progress=progress)
     summary = _summary(fscs, resolution, fsc_used, sharpened, local, mask, pixel, config,
-                       {"half1": half1, "half2": half2, "mask": mask_path})
+                       {"half1": half1, "half2": half2, "mask": mask_path,
+                        **({"mtf": mtf} if mtf is not None else {})})
     summary["bfactor_note"] = bfactor_note
     result = PostprocessResult(fscs, resolution, fsc_used, sharpened, local, summary)
     if out is not None:
