@@ -29,7 +29,7 @@ def fsc_figure(curves: dict[str, FSCCurve], title: str = "") -> Figure:
     top.set_xticks(ticks)
     top.set_xticklabels([f"{1 / t:.1f}" for t in ticks])
     top.set_xlabel("resolution (Å)")
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="best")
     if title:
         ax.set_title(title, fontsize=9, pad=28)
     fig.tight_layout()

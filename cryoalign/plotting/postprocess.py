@@ -62,6 +62,7 @@ def local_resolution_figure(local: LocalResolution, mask: np.ndarray) -> Figure:
     fig.colorbar(im, ax=fig.axes[1:], shrink=0.8, label="local resolution (Å)")
     fig.suptitle(f"local resolution: window {local.radius_angstrom:.1f} Å + {local.edge_angstrom:.1f} Å "
                  f"edge, every {local.sampling_angstrom:.1f} Å ({len(local.points)} points)", fontsize=9)
+    fig.subplots_adjust(bottom=0.16)
     return fig
 
 
