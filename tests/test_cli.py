@@ -136,3 +136,19 @@ def test_demo_refines_and_evaluates(tmp_path, capsys):
     assert evaluation["median_angular_error_deg"] < 20           # far better than random (~126°)
     assert "median angular error" in capsys.readouterr().out
     assert cli(argv) == 0                                        # the demo can be run again
+
+
+@pytest.mark.parametrize("argv, heavy", [
+    (["--help"], ("numpy", "scipy", "numba", "jax", "matplotlib", "pandas")),
+    (["--version"], ("numpy", "scipy", "numba", "jax", "matplotlib", "pandas")),
+    (["refine", "--help"], ("scipy", "numba", "jax", "matplotlib", "pandas")),
+])
+def test_help_imports_only_what_the_command_needs(argv, heavy):
+    """`cryoalign --help` builds no sub-command's arguments, and one command's help only its
+    own: the heavy libraries are not imported (they cost seconds of start-up, issue #21)."""
+    code = ("import sys\nfrom cryoalign.cli.main import main\ntry:\n    main(%r)\n"
+            "except SystemExit:\n    pass\n"
+            "print('IMPORTED:' + ','.join(m for m in %r if m in sys.modules))" % (argv, heavy))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    imported = [line for line in out.splitlines() if line.startswith("IMPORTED:")]
+    assert imported == ["IMPORTED:"], imported

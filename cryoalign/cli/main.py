@@ -44,8 +44,10 @@ def _nested_parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentPa
             for q in a.choices.values()]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser with every sub-command registered."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser with every sub-command registered and (``only=None``) all their
+    arguments; with ``only``, the arguments of that sub-command alone (``""``: none), so
+    that ``cryoalign --help`` and one command's run import nothing the others need."""
     parser = argparse.ArgumentParser(prog="cryoalign", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=f"cryoalign {__version__}")
     _add_output_options(parser, default=False)
@@ -54,18 +56,27 @@ def build_parser() -> argparse.ArgumentParser:
         doc = module.__doc__ or ""
         p = sub.add_parser(name, help=doc.split("\n")[0], description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-        module.add_args(p)
+        if only is None or only == name:
+            module.add_args(p)
         for q in [p] + _nested_parsers(p):
             _add_output_options(q, default=argparse.SUPPRESS)
         p.set_defaults(func=module.main)
     return parser
 
 
+def _command_in(argv: list[str]) -> str:
+    """The sub-command ``argv`` names: its first word that is not an option (the global
+    options take no value), if that is a command; else ``""``."""
+    first = next((a for a in argv if not a.startswith("-")), "")
+    return first if first in COMMANDS else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the sub-command. Bad input (:class:`~cryoalign.errors.InputError`,
     or an argument argparse refuses) exits with status 2 and a message; any other exception
     is a bug and propagates with its traceback (exit status 1)."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=_command_in(argv))
     args = parser.parse_args(argv)
     if args.quiet and args.verbose:
         parser.error("--quiet and --verbose exclude each other")
