@@ -225,8 +225,8 @@ def test_corrupt_star_gives_input_error_or_valid_particles(dataset, mutations):
     try:
         p = read_particles(bad)
         check_particle_files(p)
-    except InputError as e:
-        assert "corrupt.star" in str(e) or "s.mrcs" in str(e), str(e)
+    except InputError as e:      # names the STAR, the stack, or the image name that points nowhere
+        assert any(name in str(e) for name in ("corrupt.star", "s.mrcs", "rlnImageName")), str(e)
     else:                                                 # still a valid table
         assert len(p) >= 1 and np.isfinite(p.euler_deg).all()
         assert p.box_size > 0 and p.pixel_size_angstrom > 0
