@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from cryoalign.fourier.frequencies import radial_frequency, shell_index
@@ -9,11 +11,13 @@ from cryoalign.fourier.transforms import irfft_centered, rfft_centered
 
 
 def soft_sphere_mask(box_size: int, radius_px: float, edge_px: float = 3.0,
-                     ndim: int = 3) -> np.ndarray:
-    """A sphere (or disc, ``ndim=2``) of ``radius_px`` about ``D//2`` with a raised-cosine
-    edge of ``edge_px`` pixels outside it; 1 inside, 0 beyond ``radius + edge``."""
-    g = np.arange(box_size) - box_size // 2
-    r = np.sqrt(sum(a ** 2 for a in np.meshgrid(*([g] * ndim), indexing="ij")))
+                     ndim: int = 3, centre: Sequence[float] | None = None) -> np.ndarray:
+    """A sphere (or disc, ``ndim=2``) of ``radius_px`` about ``centre`` (pixel indices, in
+    array order; default ``D//2`` on every axis) with a raised-cosine edge of ``edge_px``
+    pixels outside it; 1 inside, 0 beyond ``radius + edge``."""
+    centre = (box_size // 2,) * ndim if centre is None else tuple(centre)
+    grids = np.ogrid[tuple(slice(0, box_size) for _ in range(ndim))]
+    r = np.sqrt(sum((g - c) ** 2 for g, c in zip(grids, centre)))
     if edge_px <= 0:
         return (r <= radius_px).astype(np.float32)
     t = np.clip((r - radius_px) / edge_px, 0.0, 1.0)

@@ -77,11 +77,6 @@ class PostprocessResult:
     summary: dict = field(default_factory=dict)
 
 
-def sha256_of(path: PathLike) -> str:
-    """The SHA-256 hex digest of a file."""
-    return file_identity(path)["sha256"]
-
-
 def _checked_inputs(half1: PathLike, half2: PathLike, mask_path: PathLike, angpix: float | None):
     a, b, pixel = read_map_pair(half1, half2, angpix)
     if a.ndim != 3 or len(set(a.shape)) != 1 or a.shape[0] % 2:
@@ -146,6 +141,7 @@ def _summary(fscs: MaskedFSC, resolution: float, fsc_used: str, sharpened: Sharp
              inputs: dict) -> dict:
     shell = fscs.randomised_from_shell
     d = mask.shape[0]
+    identities = {k: file_identity(v) for k, v in inputs.items()}
     summary = {
         "resolution_angstrom": resolution,
         "fsc_used": fsc_used,
@@ -155,14 +151,14 @@ def _summary(fscs: MaskedFSC, resolution: float, fsc_used: str, sharpened: Sharp
         "unmasked_resolution_angstrom": fscs.unmasked.resolution_angstrom(0.143),
         "masked_resolution_angstrom": fscs.masked.resolution_angstrom(0.143),
         "randomised_from_angstrom": d * pixel / shell if shell else None,
-        "mask_sha256": sha256_of(inputs["mask"]),
+        "mask_sha256": identities["mask"]["sha256"],
         "mask_volume_fraction": float(mask.mean()),
         "pixel_size_angstrom": pixel,
         "box_size": d,
         "guinier_fit": asdict(sharpened.fit) if sharpened.fit else None,
         "seed": config.seed,
         "config": asdict(config),
-        "inputs": {k: file_identity(v) for k, v in inputs.items()},
+        "inputs": identities,
         "cryoalign_version": __version__,
     }
     if local is not None:

@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 from scipy import ndimage
 
+from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.types import FSCCurve
 from cryoalign.validate.fsc import fsc
 from cryoalign.validate.mask_correction import corrected_values, randomise_phases_beyond
@@ -44,15 +45,6 @@ class LocalResolution:
     sampling_angstrom: float
     radius_angstrom: float
     edge_angstrom: float
-
-
-def window(shape: tuple[int, int, int], centre: np.ndarray, radius_px: float, edge_px: float) -> np.ndarray:
-    """``(D, D, D)``: 1 within ``radius_px`` of ``centre`` ``[z, y, x]``, a raised cosine to 0
-    at ``radius_px + edge_px``."""
-    grids = np.ogrid[tuple(slice(0, n) for n in shape)]
-    r = np.sqrt(sum((g - c) ** 2 for g, c in zip(grids, centre)))
-    t = np.clip((r - radius_px) / max(edge_px, 1e-9), 0.0, 1.0)
-    return 0.5 * (1.0 + np.cos(np.pi * t))
 
 
 def grid_points(box: int, step_px: int, radius_px: float, mask: np.ndarray | None,
@@ -95,7 +87,7 @@ def local_resolution(half1: np.ndarray, half2: np.ndarray, pixel_size_angstrom: 
     weight_sum = np.zeros(half1.shape)
     resolutions = np.empty(len(points))
     for i, p in enumerate(points):
-        w = window(half1.shape, p, radius_px, edge_px)
+        w = soft_sphere_mask(box, radius_px, edge_px, centre=p)
         masked = fsc(half1, half2, pixel_size_angstrom, w)
         randomised = fsc(random1, random2, pixel_size_angstrom, w)
         curve = FSCCurve(corrected_values(masked.values, randomised.values, shell),
