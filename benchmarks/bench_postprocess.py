@@ -14,12 +14,17 @@ low-passed to 40 Å):
   of Nyquist, where a tight mask's uncorrected FSC can be seen to run past it;
 - ``domain_large``: as ``domain`` below z = 36 px (72 Å thick, about 60% of the mass),
   seed 801: a domain wider than RELION's default local-resolution window (75 Å across).
+- ``blobs_domain``: a second structure (:func:`measure.blob_structure` with 300 blobs of
+  1.2 px, an ellipsoid 154 Å long in z), its part below z = 28 px low-passed to 15 Å,
+  seed 901.
 
 For each: a mask from the refined map (``cryoalign mask --auto --lowpass 15 --extend 3
 --soft-edge 6``) and a tight hard one (the same threshold, no extension, no edge); both
 programs on the unfiltered half maps. Prints the corrected-FSC RMS difference,
-both resolutions and B-factors, the tight-mask figures, the local-resolution medians inside
-and outside the domain, and wall time and peak RSS of each program.
+both resolutions and B-factors, the same against RELION repeated over 10 random seeds
+(its spread from seed to seed), the tight-mask figures, the local-resolution medians
+(ours by the default band method and by the windowed one, and RELION's) inside and outside
+the domain, or inside the mask where there is none, and wall time and peak RSS of each.
 
     python benchmarks/bench_postprocess.py --work /tmp/pp [--cases cftr domain ...] [--data-only]
 """
@@ -37,19 +42,26 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from measure import run_measured, simulate_spa, spa_workspace  # noqa: E402
+from measure import blob_structure, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 from cryoalign.fourier.filters import lowpass  # noqa: E402
+from cryoalign.io.fsc_table import read_fsc_csv  # noqa: E402
 from cryoalign.io.mrc import read_map, write_map  # noqa: E402
 from cryoalign.reconstruct.masks import AUTO_THRESHOLD_FRACTION  # noqa: E402
 
 #: the blurred domain of each domain case: the map below this z (px) low-passed to 15 Å
-DOMAIN_BELOW_Z_PX = {"domain": 28, "domain_large": 36}
+DOMAIN_BELOW_Z_PX = {"domain": 28, "domain_large": 36, "blobs_domain": 28}
+#: the second structure of ``blobs_domain`` (``measure.blob_structure`` arguments)
+BLOBS = dict(n_blobs=300, seed=11, sigma_px=1.2)
 DOMAIN_LOWPASS_ANGSTROM = 15.0
 #: the B-factor fit's low end (Å) where 10 Å leaves too few shells (a 13-Å map)
 FIT_LOW_ANGSTROM = {"cftr_snr01": 25.0}
+#: RELION's loose-mask run is repeated with this many ``--random_seed``s (its one phase
+#: randomisation moves its corrected FSC by a few hundredths per shell)
+RELION_SEEDS = 10
 CASES = {"cftr": ("truth.mrc", 501, 0.05), "domain": ("truth_domain.mrc", 601, 0.05),
-         "cftr_snr01": ("truth.mrc", 701, 0.01), "domain_large": ("truth_domain_large.mrc", 801, 0.05)}
+         "cftr_snr01": ("truth.mrc", 701, 0.01), "domain_large": ("truth_domain_large.mrc", 801, 0.05),
+         "blobs_domain": ("truth_blobs_domain.mrc", 901, 0.05)}
 
 
 def domain_weight(box: int, below_z_px: float, blend_px: float = 2.0) -> np.ndarray:
@@ -64,6 +76,8 @@ def write_domain_truth(work: Path, case: str) -> None:
     """``truth_CASE.mrc``: the truth with the case's domain low-passed; ``start40_CASE.mrc``
     and ``CASE_weight.mrc``."""
     truth, pixel = read_map(work / "truth.mrc")
+    if case == "blobs_domain":
+        truth = blob_structure(truth.shape[0], **BLOBS)
     w = domain_weight(truth.shape[0], DOMAIN_BELOW_Z_PX[case])
     blurred = w * lowpass(truth, DOMAIN_LOWPASS_ANGSTROM, pixel) + (1.0 - w) * truth
     write_map(work / f"truth_{case}.mrc", blurred, pixel)
@@ -116,8 +130,6 @@ def relion_postprocess(work: Path, halves: list[str], mask: str, out: str, *extr
 
 def ours(work: Path, halves: list[str], mask: str, out: str, cli: list[str], env: dict, *extra: str):
     """Run ``cryoalign postprocess`` into ``work/out``; its summary, FSC table, wall time, peak RSS."""
-    from cryoalign.io.fsc_table import read_fsc_csv
-
     wall, rss = run_measured(cli + ["-q", "postprocess", "--half1", halves[0], "--half2", halves[1], "--mask",
                                     mask, "--out", out, *extra], work, env)
     return (
@@ -129,8 +141,8 @@ def ours(work: Path, halves: list[str], mask: str, out: str, cli: list[str], env
 
 
 def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict:
-    """Both programs on ``run``'s unfiltered halves with a loose mask and a tight hard one
-    (and local resolution for ``domain``); print and return the figures."""
+    """Both programs on ``run``'s unfiltered halves with a loose mask and a tight hard one,
+    and local resolution; print and return the figures."""
     halves = [str(run / f"half{h}_unfil.mrc") for h in (1, 2)]
     refined, pixel = read_map(run / "map.mrc")
     length = refined.shape[0] * pixel  # shell i is at length / i Å
@@ -176,6 +188,8 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
             f"{row['shells_apart']:+.2f} shells, corrected-FSC RMS {row['corrected_rms']:.4f}",
             flush=True,
         )
+    out["loose"].update(relion_seed_spread(work, case, halves, f"mask_{case}.mrc", fit_low,
+                                           read_fsc_csv(work / f"ours_{case}_loose" / "fsc.csv")))
     loose = length / out["loose"]["corrected_resolution"]
     out["tight_vs_loose_shells"] = length / out["tight"]["corrected_resolution"] - loose
     out["tight_masked_vs_loose_shells"] = length / out["tight"]["masked_resolution"] - loose
@@ -185,22 +199,79 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
         f"{out['tight_masked_vs_loose_shells']:+.2f} shells",
         flush=True,
     )
-    if case in DOMAIN_BELOW_Z_PX:
-        out["local"] = local_figures(work, case, halves, f"mask_{case}.mrc", cli, env)
+    out["local"] = local_figures(work, case, halves, f"mask_{case}.mrc", cli, env)
     return out
+
+
+def relion_seed_spread(work: Path, case: str, halves: list[str], mask: str, fit_low: float,
+                       curves: dict) -> dict:
+    """RELION's loose-mask run again with ``--random_seed 1..RELION_SEEDS``: the RMS of our
+    corrected FSC against each seed's and against their mean, RELION's seed-to-seed RMS,
+    and the range of its resolution and B-factor. Both corrected FSCs by RELION's formula
+    from the same randomisation shell (RELION's ``Corrected`` column holds the unmasked FSC
+    where it falls back to it)."""
+    from cryoalign.io.star import read_star
+    from cryoalign.validate.mask_correction import corrected_values, randomisation_shell
+
+    shell = randomisation_shell(curves["unmasked"].values)
+    if shell is None:
+        return {}
+    ours = corrected_values(curves["masked"].values, curves["phase randomised masked"].values, shell)
+    theirs, bfactors, resolutions = [], [], []
+    for seed in range(1, RELION_SEEDS + 1):
+        out = f"relion_{case}_seeds/s{seed}"
+        (work / out).parent.mkdir(exist_ok=True)
+        run_measured(["relion_postprocess", "--i", halves[0], "--i2", halves[1], "--mask", mask, "--o", out,
+                      "--auto_bfac", "--autob_lowres", str(fit_low), "--random_seed", str(seed)], work)
+        star = read_star(work / f"{out}.star")
+        fscs = star["fsc"]
+        theirs.append(corrected_values(fscs["rlnFourierShellCorrelationMaskedMaps"].to_numpy(float),
+                                       fscs["rlnCorrectedFourierShellCorrelationPhaseRandomizedMaskedMaps"]
+                                       .to_numpy(float), shell))
+        bfactors.append(float(star["general"]["rlnBfactorUsedForSharpening"][0]))
+        resolutions.append(float(star["general"]["rlnFinalResolution"][0]))
+
+    def rms(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((a - b) ** 2)))
+
+    row = dict(
+        corrected_rms_vs_relion_seed_mean=rms(ours, np.mean(theirs, axis=0)),
+        corrected_rms_vs_relion_seeds_median=float(np.median([rms(ours, t) for t in theirs])),
+        relion_seed_to_seed_rms_median=float(np.median([rms(a, b) for i, a in enumerate(theirs)
+                                                        for b in theirs[i + 1:]])),
+        relion_seed_bfactor_range=[min(bfactors), max(bfactors)],
+        relion_seed_resolution_range=[min(resolutions), max(resolutions)],
+    )
+    print(
+        f"{case}: RELION over {RELION_SEEDS} seeds: corrected-FSC RMS ours vs their mean "
+        f"{row['corrected_rms_vs_relion_seed_mean']:.4f}, vs each (median) "
+        f"{row['corrected_rms_vs_relion_seeds_median']:.4f}; RELION seed vs seed (median) "
+        f"{row['relion_seed_to_seed_rms_median']:.4f}; "
+        f"RELION's B {min(bfactors):.0f} to {max(bfactors):.0f} Å², "
+        f"resolution {min(resolutions):.2f} to {max(resolutions):.2f} Å",
+        flush=True,
+    )
+    return row
 
 
 def local_figures(work: Path, case: str, halves: list[str], mask_name: str, cli: list[str],
                   env: dict) -> dict:
-    """Local resolution inside and outside the blurred domain: ours and RELION's --locres."""
+    """Local resolution by our default (band) and windowed methods and RELION's --locres:
+    medians inside and outside the blurred domain (a domain case), or inside the mask."""
     summary, _, wall, rss = ours(work, halves, mask_name, f"ours_{case}_locres", cli, env,
                                  "--local-resolution")
+    _, _, window_wall, _ = ours(work, halves, mask_name, f"ours_{case}_locres_window", cli, env,
+                                "--local-resolution", "--locres-method", "window")
     _, relion_wall = relion_postprocess(work, halves, mask_name, f"relion_{case}_locres", "--locres")
     mask = read_map(work / mask_name)[0] > 0.5
-    weight = read_map(work / f"{case}_weight.mrc")[0]
-    parts = {"domain": mask & (weight > 0.99), "elsewhere": mask & (weight < 0.01)}
+    if case in DOMAIN_BELOW_Z_PX:
+        weight = read_map(work / f"{case}_weight.mrc")[0]
+        parts = {"domain": mask & (weight > 0.99), "elsewhere": mask & (weight < 0.01)}
+    else:
+        parts = {"mask": mask}
     maps = {
         "ours": read_map(work / f"ours_{case}_locres" / "local_resolution.mrc")[0],
+        "ours_window": read_map(work / f"ours_{case}_locres_window" / "local_resolution.mrc")[0],
         "relion": read_map(work / f"relion_{case}_locres" / "postprocess_locres.mrc")[0],
     }
     row = {
@@ -212,15 +283,19 @@ def local_figures(work: Path, case: str, halves: list[str], mask_name: str, cli:
         global_resolution=summary["resolution_angstrom"],
         wall_s=wall,
         peak_rss_mib=rss,
+        window_wall_s=window_wall,
         relion_wall_s=relion_wall,
-        voxels_domain=int(parts["domain"].sum()),
-        voxels_elsewhere=int(parts["elsewhere"].sum()),
+        **{f"voxels_{part}": int(sel.sum()) for part, sel in parts.items()},
+    )
+    medians = "; ".join(
+        f"{part}: ours {row[f'ours_{part}_median']:.2f}, "
+        f"ours windowed {row[f'ours_window_{part}_median']:.2f}, "
+        f"RELION {row[f'relion_{part}_median']:.2f}"
+        for part in parts
     )
     print(
-        f"{case}: local resolution (median, Å): in the 15-Å domain ours {row['ours_domain_median']:.2f}, "
-        f"RELION {row['relion_domain_median']:.2f}; elsewhere ours {row['ours_elsewhere_median']:.2f}, "
-        f"RELION {row['relion_elsewhere_median']:.2f}; global {row['global_resolution']:.2f} Å; "
-        f"ours {wall:.1f} s, {rss:.0f} MiB, RELION {relion_wall:.1f} s",
+        f"{case}: local resolution (median, Å) {medians}; global {row['global_resolution']:.2f} Å; "
+        f"ours {wall:.1f} s, {rss:.0f} MiB, windowed {window_wall:.1f} s, RELION {relion_wall:.1f} s",
         flush=True,
     )
     return row

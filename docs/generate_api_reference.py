@@ -53,6 +53,7 @@ MODULES = (
     "cryoalign.validate.mask_correction",
     "cryoalign.validate.sharpening",
     "cryoalign.validate.local_resolution",
+    "cryoalign.validate.band_local_resolution",
     "cryoalign.align.scoring",
     "cryoalign.align.search",
     "cryoalign.align.coverage",

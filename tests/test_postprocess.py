@@ -19,6 +19,7 @@ from cryoalign.fourier.transforms import irfft_centered, rfft_centered
 from cryoalign.io.fsc_table import read_fsc_csv
 from cryoalign.io.mrc import read_map, write_map
 from cryoalign.io.star import read_star
+from cryoalign.validate.band_local_resolution import band_local_resolution
 from cryoalign.validate.fsc import fsc
 from cryoalign.validate.local_resolution import local_resolution
 from cryoalign.validate.mask_correction import mask_corrected_fsc, randomise_phases_beyond
@@ -115,6 +116,34 @@ def test_local_resolution_tells_a_blurred_domain_from_a_sharp_one(cftr_map):
     assert np.all(np.isfinite(local.volume)) and local.volume.min() >= 0
 
 
+def test_band_local_resolution_reads_a_blurred_domain_near_its_own_resolution(cftr_map):
+    """The default estimator: the 15-Å domain at 12-18 Å away from its boundary (where the
+    windowed FSC reads 8-12 Å), the sharp part at Nyquist (6 Å)."""
+    h1, h2, mask, z = domain_halves(cftr_map)
+    pixel = cftr_map[1]
+    global_resolution = fsc(h1, h2, pixel, mask).resolution_angstrom(0.143)
+    local = band_local_resolution(h1, h2, pixel, mask, global_resolution).volume
+    inside = mask > 0.5
+    assert 12.0 <= np.median(local[inside & (z < 20)]) <= 18.0
+    assert np.median(local[inside & (z > 40)]) < 6.5
+    assert np.all(np.isfinite(local)) and local.min() >= 2 * pixel and local.max() <= 50.0
+
+
+@pytest.mark.parametrize("bfactor", [300.0, 800.0])
+def test_band_local_resolution_of_a_uniform_map_is_its_global_resolution(cftr_map, bfactor):
+    """A map blurred everywhere by the same B-factor, with white noise: the median inside
+    the mask within one shell of the FSC's 0.143 resolution (validate.fsc, unmasked: the
+    hard mask's FSC would run to Nyquist)."""
+    volume, pixel = cftr_map
+    h1, h2 = noisy_halves(blurred(volume, pixel, bfactor), 0.5, seed=8)
+    mask = (lowpass(volume, 15.0, pixel) > 0.2 * volume.max()).astype(np.float32)
+    global_resolution = fsc(h1, h2, pixel).resolution_angstrom(0.143)
+    assert 8.0 < global_resolution < 25.0                   # short of Nyquist, longer than the mask
+    local = band_local_resolution(h1, h2, pixel, mask, global_resolution).volume
+    length = volume.shape[0] * pixel                        # shell i is at length / i Å
+    assert abs(length / np.median(local[mask > 0.5]) - length / global_resolution) < 1.0
+
+
 @pytest.mark.relion
 def test_local_resolution_agrees_with_relion_locres(tmp_path, cftr_map):
     h1, h2, mask, z = domain_halves(cftr_map)
@@ -157,6 +186,11 @@ def test_mask_and_postprocess_commands_write_what_a_user_publishes_from(reconstr
     assert 2 * pixel < summary["resolution_angstrom"] < 20  # crosses inside the band
     assert summary["mask_sha256"] == hashlib.sha256((d / "mask.mrc").read_bytes()).hexdigest()
     assert summary["bfactor"] < 0 and summary["bfactor_fitted"]
+    local = summary["local_resolution"]
+    # the default method; at the true poses the map's core reaches Nyquist and its rim does
+    # not (both methods read a median 0.9-1.7 Å coarser than the global 6.3 Å)
+    assert local["method"] == "band"
+    assert 0.0 <= local["median_angstrom"] - summary["resolution_angstrom"] < 1.5
     for name in ("postprocess.mrc", "postprocess_masked.mrc", "local_resolution.mrc"):
         assert mrcfile.validate(str(out / name), print_file=open("/dev/null", "w")), name
         assert read_map(out / name)[1] == pytest.approx(pixel)

@@ -20,6 +20,13 @@ plot (ln mean amplitude against 1/d^2) of the FSC-weighted map, from --fit-low (
 --fit-high (Nyquist), over the shells the weighting leaves non-zero (RELION's rule). With
 fewer than 3 such shells (a map worse than about 10 Å) the map is FSC-weighted but not
 sharpened (B = 0), with a warning and the reason in postprocess.json (bfactor_note).
+
+--local-resolution measures, by default (--locres-method band), where the FSC of a band
+of the two halves, its products averaged in a Gaussian window of half a wavelength about
+each voxel, falls below the whole map's at its global resolution: a uniform map reads its
+global resolution, and a blurred domain is told apart from sharp density beside it.
+--locres-method window is RELION's --locres (FSC in soft spheres every 25 Å), whose
+75-Å windows read a 15-Å domain beside 6-Å density as 9-11 Å.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from pathlib import Path
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
+    from cryoalign.validate.band_local_resolution import SMOOTHING_WAVELENGTHS
     from cryoalign.validate.local_resolution import SAMPLING_ANGSTROM
     from cryoalign.validate.mask_correction import RANDOMISE_AT_FSC
     from cryoalign.validate.sharpening import FIT_LOW_RESOLUTION_ANGSTROM
@@ -54,14 +62,20 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--randomise-at-fsc", type=float, default=RANDOMISE_AT_FSC,
                         help="randomise phases from where the unmasked FSC falls below this "
                         f"({RANDOMISE_AT_FSC:g})")
-    parser.add_argument("--local-resolution", action="store_true",
-                        help="also a local-resolution map (windowed, phase-randomisation corrected FSC)")
+    parser.add_argument("--local-resolution", action="store_true", help="also a local-resolution map")
+    parser.add_argument("--locres-method", choices=("band", "window"), default="band",
+                        help="local resolution by band correlation voxel by voxel "
+                        "(band, the default) or RELION's windowed, phase-randomisation "
+                        "corrected FSC (window)")
+    parser.add_argument("--locres-smoothing", type=float, default=SMOOTHING_WAVELENGTHS,
+                        metavar="WAVELENGTHS", help="band: the Gaussian window's standard deviation "
+                        f"in wavelengths of the frequency tested ({SMOOTHING_WAVELENGTHS:g})")
     parser.add_argument("--locres-sampling", type=float, default=SAMPLING_ANGSTROM, metavar="ANGSTROM",
-                        help=f"local resolution: distance between points ({SAMPLING_ANGSTROM:g} Å)")
+                        help=f"window: distance between points ({SAMPLING_ANGSTROM:g} Å)")
     parser.add_argument("--locres-radius", type=float, default=None, metavar="ANGSTROM",
-                        help="local resolution: the window's flat radius (default: half the sampling)")
+                        help="window: the window's flat radius (default: half the sampling)")
     parser.add_argument("--locres-edge", type=float, default=None, metavar="ANGSTROM",
-                        help="local resolution: the window's cosine edge (default: the sampling)")
+                        help="window: the window's cosine edge (default: the sampling)")
     parser.add_argument("--angpix", type=float, default=None,
                         help="pixel size in Å (default: the maps' header)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random phases (0)")
@@ -77,9 +91,10 @@ def main(args: argparse.Namespace) -> int:
         bfactor=args.bfactor, fit_low_resolution_angstrom=args.fit_low,
         fit_high_resolution_angstrom=args.fit_high,
         randomise_at_fsc=args.randomise_at_fsc, seed=args.seed, local_resolution=args.local_resolution,
+        locres_method=args.locres_method, locres_smoothing_wavelengths=args.locres_smoothing,
         locres_sampling_angstrom=args.locres_sampling, locres_radius_angstrom=args.locres_radius,
         locres_edge_angstrom=args.locres_edge, detector_pixel_angstrom=args.mtf_angpix)
-    with tqdm(desc="local resolution", unit="point", disable=progress_disabled() if args.local_resolution
+    with tqdm(desc="local resolution", unit="step", disable=progress_disabled() if args.local_resolution
               else True, leave=False) as bar:
         result = postprocess(args.half1, args.half2, args.mask, args.out, config, args.mtf, args.angpix,
                              progress=bar.update)
@@ -89,5 +104,5 @@ def main(args: argparse.Namespace) -> int:
           f"B-factor {s['bfactor']:.1f} Å²{' (fitted)' if s['bfactor_fitted'] else ''}")
     if result.local is not None:
         print(f"local resolution: median {s['local_resolution']['median_angstrom']:.2f} Å inside the mask "
-              f"({len(result.local.points)} points); {args.out / 'local_resolution.mrc'}")
+              f"({result.local.description}); {args.out / 'local_resolution.mrc'}")
     return 0

@@ -60,8 +60,7 @@ def local_resolution_figure(local: LocalResolution, mask: np.ndarray) -> Figure:
     lo, hi = (np.nanpercentile(values, [2, 98]) if values.size else (0.0, 1.0))
     im = draw_slices(fig, slices, 1, 4, "viridis_r", lo, hi)
     fig.colorbar(im, ax=fig.axes[1:], shrink=0.8, label="local resolution (Å)")
-    fig.suptitle(f"local resolution: window {local.radius_angstrom:.1f} Å + {local.edge_angstrom:.1f} Å "
-                 f"edge, every {local.sampling_angstrom:.1f} Å ({len(local.points)} points)", fontsize=9)
+    fig.suptitle(f"local resolution: {local.description}", fontsize=9)
     fig.subplots_adjust(bottom=0.16)
     return fig
 

@@ -30,11 +30,15 @@ from cryoalign.io.mrc import write_map
 from cryoalign.io.mtf import read_mtf
 from cryoalign.io.rundir import file_identity, write_json
 from cryoalign.runs.inputs import PathLike, read_map_pair, read_solvent_mask
+from cryoalign.validate.band_local_resolution import SMOOTHING_WAVELENGTHS, band_local_resolution
 from cryoalign.validate.local_resolution import SAMPLING_ANGSTROM, LocalResolution, local_resolution
 from cryoalign.validate.mask_correction import RANDOMISE_AT_FSC, MaskedFSC, mask_corrected_fsc
 from cryoalign.validate.sharpening import FIT_LOW_RESOLUTION_ANGSTROM, Sharpened, sharpen
 
 log = logging.getLogger("cryoalign.postprocess")
+
+#: the local-resolution estimators (``PostprocessConfig.locres_method``)
+LOCRES_METHODS = ("band", "window")
 
 RESULT_FILE = "postprocess.json"
 
@@ -46,9 +50,12 @@ class PostprocessConfig:
     ``bfactor`` (Å^2, negative sharpens): ``None`` fits it to the Guinier plot between
     ``fit_low_resolution_angstrom`` and ``fit_high_resolution_angstrom`` (``None``: Nyquist).
     ``randomise_at_fsc``: phases are randomised from where the unmasked FSC falls below it.
-    ``seed``: the random phases. ``local_resolution`` with ``locres_sampling_angstrom``,
-    ``locres_radius_angstrom`` (``None``: half the sampling) and ``locres_edge_angstrom``
-    (``None``: the sampling) as :func:`~cryoalign.validate.local_resolution.local_resolution`.
+    ``seed``: the random phases. ``local_resolution``: also measure it, by ``locres_method``
+    ``"band"`` (:func:`~cryoalign.validate.band_local_resolution.band_local_resolution`,
+    window ``locres_smoothing_wavelengths``) or ``"window"`` (RELION's windowed FSC,
+    :func:`~cryoalign.validate.local_resolution.local_resolution`, with
+    ``locres_sampling_angstrom``, ``locres_radius_angstrom`` (``None``: half the sampling)
+    and ``locres_edge_angstrom`` (``None``: the sampling)).
     ``detector_pixel_angstrom``: the MTF table's pixel (``None``: the maps')."""
 
     bfactor: float | None = None
@@ -57,6 +64,8 @@ class PostprocessConfig:
     randomise_at_fsc: float = RANDOMISE_AT_FSC
     seed: int = 0
     local_resolution: bool = False
+    locres_method: str = "band"
+    locres_smoothing_wavelengths: float = SMOOTHING_WAVELENGTHS
     locres_sampling_angstrom: float = SAMPLING_ANGSTROM
     locres_radius_angstrom: float | None = None
     locres_edge_angstrom: float | None = None
@@ -96,7 +105,11 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
 
     ``mtf``: the detector's MTF table (RELION's STAR, :func:`cryoalign.io.mtf.read_mtf`, in
     1/pixel of ``config.detector_pixel_angstrom``, default the maps' pixel);
-    ``angpix`` overrides the maps' voxel size; ``progress`` counts local-resolution points."""
+    ``angpix`` overrides the maps' voxel size; ``progress`` counts local-resolution steps
+    (frequencies, or points with the windowed method)."""
+    if config.locres_method not in LOCRES_METHODS:
+        raise InputError(f"locres_method {config.locres_method!r}: expected one of "
+                         f"{', '.join(LOCRES_METHODS)}")
     a, b, mask, pixel = _checked_inputs(half1, half2, mask_path, angpix)
     mtf_table = None if mtf is None else read_mtf(mtf, config.detector_pixel_angstrom or pixel)
     rng = np.random.default_rng(config.seed)
@@ -122,7 +135,11 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
         log.warning("B-factor not fitted: %s", bfactor_note)
         sharpened = sharpen(average, curve.values, pixel, resolution, 0.0, mtf=mtf_table)
     local = None
-    if config.local_resolution:
+    if config.local_resolution and config.locres_method == "band":
+        local = band_local_resolution(a, b, pixel, mask, resolution,
+                                          smoothing_wavelengths=config.locres_smoothing_wavelengths,
+                                          progress=progress)
+    elif config.local_resolution:
         local = local_resolution(a, b, pixel, np.random.default_rng(config.seed + 1), mask,
                                  config.locres_sampling_angstrom, config.locres_radius_angstrom,
                                  config.locres_edge_angstrom, progress=progress)
@@ -167,8 +184,7 @@ def _summary(fscs: MaskedFSC, resolution: float, fsc_used: str, sharpened: Sharp
             "median_angstrom": float(np.median(inside)) if inside.size else None,
             "percentiles_5_25_75_95_angstrom": (np.percentile(inside, [5, 25, 75, 95]).tolist()
                                                 if inside.size else None),
-            "points": len(local.points), "sampling_angstrom": local.sampling_angstrom,
-            "window_radius_angstrom": local.radius_angstrom, "window_edge_angstrom": local.edge_angstrom}
+            "method": local.method, "description": local.description, **local.settings}
     return summary
 
 

@@ -1,6 +1,6 @@
-"""Local resolution: the FSC-0.143 resolution of the half maps seen through a small soft
-sphere, at points of a regular grid, spread back onto the voxels (the method and defaults
-of ``relion_postprocess --locres``).
+"""Local resolution by windowed FSC (``--locres-method window``): the FSC-0.143
+resolution of the half maps seen through a small soft sphere, at points of a regular grid,
+spread back onto the voxels (the method and defaults of ``relion_postprocess --locres``).
 
 Each point's window is 1 within ``radius`` of it and falls as a raised cosine to 0 at
 ``radius + edge``; its FSC is corrected for the window by phase randomisation (both halves
@@ -35,16 +35,14 @@ WORST_RESOLUTION_ANGSTROM = 50.0
 
 @dataclass(frozen=True)
 class LocalResolution:
-    """``volume`` ``(D, D, D)``: local resolution (Å) per voxel, 0 where no window reaches;
-    ``points`` ``(P, 3)`` ``[z, y, x]`` px and their ``resolutions`` (Å); the window
-    (``sampling``, ``radius``, ``edge``, Å)."""
+    """``volume`` ``(D, D, D)``: local resolution (Å) per voxel, 0 where none was measured;
+    ``method`` (``"band"`` or ``"window"``), a one-line ``description`` of how it was
+    measured, and its ``settings`` (for ``postprocess.json``)."""
 
     volume: np.ndarray
-    points: np.ndarray
-    resolutions: np.ndarray
-    sampling_angstrom: float
-    radius_angstrom: float
-    edge_angstrom: float
+    method: str
+    description: str
+    settings: dict
 
 
 def grid_points(box: int, step_px: int, radius_px: float, mask: np.ndarray | None,
@@ -99,4 +97,8 @@ def local_resolution(half1: np.ndarray, half2: np.ndarray, pixel_size_angstrom: 
             progress(1)
     reached = weight_sum > 0
     volume = np.where(reached, weight_sum / np.where(reached, weighted_inverse, 1.0), 0.0)
-    return LocalResolution(volume.astype(np.float32), points, resolutions, sampling_angstrom, radius, edge)
+    settings = {"points": len(points), "sampling_angstrom": sampling_angstrom,
+                "window_radius_angstrom": radius, "window_edge_angstrom": edge}
+    description = (f"windowed FSC: window {radius:.1f} Å + {edge:.1f} Å edge, every "
+                   f"{sampling_angstrom:.1f} Å ({len(points)} points)")
+    return LocalResolution(volume.astype(np.float32), "window", description, settings)

@@ -67,10 +67,11 @@ def randomisation_shell(unmasked: np.ndarray, threshold: float = RANDOMISE_AT_FS
 
 def corrected_values(masked: np.ndarray, randomised: np.ndarray, from_shell: int) -> np.ndarray:
     """``FSC_true`` per shell: the masked FSC below ``from_shell + 2`` (RELION's offset, past
-    the artefacts at the randomisation edge), ``(t - n) / (1 - n)`` from there, 0 where the
-    randomised FSC exceeds the masked one."""
+    the artefacts at the randomisation edge), ``(t - n) / (1 - n)`` from there, negative
+    where the randomised FSC exceeds the masked one (as ``relion_postprocess`` 3.0-4.0;
+    RELION's refinement sets those shells to 0)."""
     t, n = np.asarray(masked, dtype=np.float64), np.asarray(randomised, dtype=np.float64)
-    corrected = np.where(n > t, 0.0, (t - n) / np.where(n < 1.0, 1.0 - n, 1.0))
+    corrected = (t - n) / np.where(n < 1.0, 1.0 - n, 1.0)
     keep = np.arange(len(t)) < from_shell + CORRECTION_OFFSET_SHELLS
     return np.where(keep, t, corrected)
 
