@@ -19,7 +19,8 @@ low-passed to 40 Å):
   seed 901.
 
 For each: a mask from the refined map (``cryoalign mask --auto --lowpass 15 --extend 3
---soft-edge 6``) and a tight hard one (the same threshold, no extension, no edge); both
+--soft-edge 6``), a tight hard one (the same threshold, no extension, no edge: it cuts into
+the density) and a hard one on the envelope (0.05 x the maximum, no extension, no edge); both
 programs on the unfiltered half maps. Prints the corrected-FSC RMS difference,
 both resolutions and B-factors, the same against RELION repeated over 10 random seeds
 (its spread from seed to seed), the tight-mask figures, the local-resolution medians
@@ -56,6 +57,9 @@ BLOBS = dict(n_blobs=300, seed=11, sigma_px=1.2)
 DOMAIN_LOWPASS_ANGSTROM = 15.0
 #: the B-factor fit's low end (Å) where 10 Å leaves too few shells (a 13-Å map)
 FIT_LOW_ANGSTROM = {"cftr_snr01": 25.0}
+#: the hard mask on the density's envelope: this fraction of the 15-Å low-passed maximum (the
+#: ``tight`` one is ``--auto``'s 0.2, which cuts into the density)
+ENVELOPE_FRACTION = 0.05
 #: RELION's loose-mask run is repeated with this many ``--random_seed``s (its one phase
 #: randomisation moves its corrected FSC by a few hundredths per shell)
 RELION_SEEDS = 10
@@ -149,12 +153,15 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
     run_measured(
         cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"mask_{case}.mrc", "--auto"], work, env
     )
-    tight_level = AUTO_THRESHOLD_FRACTION * float(lowpass(refined, 15.0, pixel).max())   # --auto's level
-    run_measured(cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"tight_{case}.mrc", "--threshold",
-                        str(tight_level), "--extend", "0", "--soft-edge", "0"], work, env)
+    peak = float(lowpass(refined, 15.0, pixel).max())
+    for label, fraction in (("tight", AUTO_THRESHOLD_FRACTION), ("envelope", ENVELOPE_FRACTION)):
+        hard = ["--threshold", str(fraction * peak), "--extend", "0", "--soft-edge", "0"]
+        run_measured(cli + ["mask", "--map", str(run / "map.mrc"), "--out", f"{label}_{case}.mrc", *hard],
+                     work, env)
     out = {}
     fit_low = FIT_LOW_ANGSTROM.get(case, 10.0)
-    for label, mask in (("loose", f"mask_{case}.mrc"), ("tight", f"tight_{case}.mrc")):
+    for label in ("loose", "tight", "envelope"):
+        mask = f"{'mask' if label == 'loose' else label}_{case}.mrc"
         summary, curves, wall, rss = ours(work, halves, mask, f"ours_{case}_{label}", cli, env,
                                           "--fit-low", str(fit_low))
         star, relion_wall = relion_postprocess(work, halves, mask, f"relion_{case}_{label}", "--auto_bfac",
@@ -191,14 +198,16 @@ def compare(work: Path, case: str, run: Path, cli: list[str], env: dict) -> dict
     out["loose"].update(relion_seed_spread(work, case, halves, f"mask_{case}.mrc", fit_low,
                                            read_fsc_csv(work / f"ours_{case}_loose" / "fsc.csv")))
     loose = length / out["loose"]["corrected_resolution"]
-    out["tight_vs_loose_shells"] = length / out["tight"]["corrected_resolution"] - loose
-    out["tight_masked_vs_loose_shells"] = length / out["tight"]["masked_resolution"] - loose
-    print(
-        f"{case}: tight mask's corrected FSC crosses 0.143 {out['tight_vs_loose_shells']:+.2f} shells "
-        f"from the loose mask's corrected FSC; its uncorrected masked one "
-        f"{out['tight_masked_vs_loose_shells']:+.2f} shells",
-        flush=True,
-    )
+    for label in ("tight", "envelope"):
+        out[f"{label}_vs_loose_shells"] = length / out[label]["corrected_resolution"] - loose
+        out[f"{label}_masked_vs_loose_shells"] = length / out[label]["masked_resolution"] - loose
+        print(
+            f"{case}: {label} mask's corrected FSC crosses 0.143 "
+            f"{out[f'{label}_vs_loose_shells']:+.2f} shells "
+            f"from the loose mask's corrected FSC; its uncorrected masked one "
+            f"{out[f'{label}_masked_vs_loose_shells']:+.2f} shells",
+            flush=True,
+        )
     out["local"] = local_figures(work, case, halves, f"mask_{case}.mrc", cli, env)
     return out
 
@@ -240,6 +249,7 @@ def relion_seed_spread(work: Path, case: str, halves: list[str], mask: str, fit_
         relion_seed_to_seed_rms_median=float(np.median([rms(a, b) for i, a in enumerate(theirs)
                                                         for b in theirs[i + 1:]])),
         relion_seed_bfactor_range=[min(bfactors), max(bfactors)],
+        relion_seed_bfactor_mean=float(np.mean(bfactors)),
         relion_seed_resolution_range=[min(resolutions), max(resolutions)],
     )
     print(
@@ -247,7 +257,7 @@ def relion_seed_spread(work: Path, case: str, halves: list[str], mask: str, fit_
         f"{row['corrected_rms_vs_relion_seed_mean']:.4f}, vs each (median) "
         f"{row['corrected_rms_vs_relion_seeds_median']:.4f}; RELION seed vs seed (median) "
         f"{row['relion_seed_to_seed_rms_median']:.4f}; "
-        f"RELION's B {min(bfactors):.0f} to {max(bfactors):.0f} Å², "
+        f"RELION's B {min(bfactors):.0f} to {max(bfactors):.0f} Å² (mean {np.mean(bfactors):.1f}), "
         f"resolution {min(resolutions):.2f} to {max(resolutions):.2f} Å",
         flush=True,
     )
