@@ -66,7 +66,7 @@ def main() -> None:
 
         env = cryoalign_env(ROOT)
         cryo = [sys.executable, "-m", "cryoalign.cli.main", "simulate", "spa", "--map",
-                "map.mrc", "--poses", "poses.star", "--out", "ours"]
+                "map.mrc", "--poses", "poses.star", "--out", "ours", "--force"]
         relion = ["relion_project", "--i", "map.mrc", "--o", "relion", "--ang",
                   "poses.star", "--ctf"]
         rows = {}

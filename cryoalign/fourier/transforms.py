@@ -6,6 +6,7 @@ array's spectrum at zero shift is real for a centrosymmetric object.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy import fft as sfft
 
@@ -43,14 +44,27 @@ def phase_shift(spectrum: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
     n, ndim = shift_px.shape
     d = spectrum.shape[-2]
     dtype = np.result_type(spectrum, np.complex64)
-    phase = np.ones((n,) + (1,) * ndim, dtype=dtype)
+    factors = []
     for axis in range(ndim):                       # array axes (z,) y, x
         k = np.fft.rfftfreq(d) if axis == ndim - 1 else np.fft.fftfreq(d)
         coord = ndim - 1 - axis                    # coordinate index: x = 0, y = 1, z = 2
-        shape = [n] + [1] * ndim
-        shape[1 + axis] = k.size
-        phase = phase * np.exp(-2j * np.pi * shift_px[:, coord, None] * k).astype(dtype).reshape(shape)
-    return spectrum * phase
+        factors.append(np.exp(-2j * np.pi * shift_px[:, coord, None] * k).astype(dtype))
+    rows = factors[0]
+    for f in factors[1:-1]:                        # (z, y) rows of a 3D spectrum: z-major
+        rows = (rows[:, :, None] * f[:, None, :]).reshape(n, -1)
+    out = np.array(spectrum, dtype=dtype, order="C", copy=True)
+    _multiply_rows_columns(out.reshape(n, rows.shape[1], -1), rows, factors[-1])
+    return out
+
+
+@numba.njit(parallel=True, cache=True)
+def _multiply_rows_columns(spectra, rows, columns):
+    """``spectra[n, r, c] *= rows[n, r] * columns[n, c]`` in place."""
+    for i in numba.prange(spectra.shape[0]):
+        for r in range(spectra.shape[1]):
+            row = rows[i, r]
+            for c in range(spectra.shape[2]):
+                spectra[i, r, c] *= row * columns[i, c]
 
 
 def centered_full_to_rfft(weights: np.ndarray, ndim: int = 3) -> np.ndarray:

@@ -157,10 +157,9 @@ def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float
     v = _check_voxel(path, voxel_size_angstrom)
     with atomic_target(path) as tmp:
         with mrcfile.new(tmp, overwrite=True) as m:
-            m.set_data(np.ascontiguousarray(array, dtype=np.float32))
+            m.set_data(np.ascontiguousarray(array, dtype=np.float32))   # also the header's statistics
             m.set_image_stack() if stack else m.set_volume()
             m.voxel_size = v
-            m.update_header_stats()
             # a fixed label in place of mrcfile's creation time: equal data, equal bytes
             m.header.label[0] = b"Created by cryoalign"
             m.header.nlabl = 1

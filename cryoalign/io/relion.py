@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+from collections.abc import Sequence
 from functools import cached_property
 
 import numpy as np
@@ -461,6 +462,20 @@ def written_name(name: str, root: str, star_path: str, project: str | None = Non
     return new if index is None else f"{name.split('@', 1)[0]}@{new}"
 
 
+def written_names(names: Sequence[str], root: str, star_path: str,
+                  project: PathLike | None = None) -> list[str]:
+    """:func:`written_name` of each of ``names``, each file located once (a stack's
+    particles share one file)."""
+    files: dict[str, str] = {}
+    out = []
+    for name in names:
+        index, rel = split_image_name(name)
+        if rel not in files:
+            files[rel] = written_name(rel, root, star_path, project)
+        out.append(files[rel] if index is None else f"{name.split('@', 1)[0]}@{files[rel]}")
+    return out
+
+
 def _check_shapes(path: str, p: ParticleSet) -> None:
     n, dim = len(p), p.dimensionality
     if dim not in (2, 3):
@@ -510,7 +525,7 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
         "rlnImagePixelSize": float(p.pixel_size_angstrom),
         "rlnImageSize": int(p.box_size), "rlnImageDimensionality": int(dim)})
     cols: dict[str, object] = {
-        "rlnImageName": [written_name(s, p.root, path, project) for s in p.image_names]}
+        "rlnImageName": written_names(p.image_names, p.root, path, project)}
     euler = np.asarray(p.euler_deg, dtype=np.float64)
     origins = np.asarray(p.origins_angstrom, dtype=np.float64)
     for k, (col, _, _) in enumerate(_ANGLES):
@@ -524,7 +539,7 @@ def write_particles(star_path: PathLike, particles: ParticleSet,
     if p.random_subset is not None:
         cols["rlnRandomSubset"] = np.asarray(p.random_subset).astype(np.int64)
     if p.ctf_image_names is not None:
-        cols["rlnCtfImage"] = [written_name(s, p.root, path, project) for s in p.ctf_image_names]
+        cols["rlnCtfImage"] = written_names(p.ctf_image_names, p.root, path, project)
     for key, value in p.extra.items():
         if key in cols:
             raise InputError.at(path, f"extra column {key}",

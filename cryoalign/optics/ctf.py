@@ -30,11 +30,12 @@ def _ctf_kernel(k2, cos2, sin2, mean_df, dev_cos, dev_sin, k1, k2_cs, offset, sc
             q = k2[g]
             defocus = mean_df[n] + dev_cos[n] * cos2[g] + dev_sin[n] * sin2[g]
             gamma = -k1[n] * defocus * q + k2_cs[n] * q * q - offset[n]
-            out[n, g] = -scale[n] * np.exp(-b_quarter[n] * q) * np.sin(gamma)
+            envelope = np.exp(-b_quarter[n] * q) if b_quarter[n] != 0.0 else 1.0
+            out[n, g] = -scale[n] * envelope * np.sin(gamma)
 
 
 def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
-               ctf: CTFParams) -> np.ndarray:
+               ctf: CTFParams, dtype: type = np.float64) -> np.ndarray:
     """CTF of each particle at the given frequencies.
 
     Parameters
@@ -44,7 +45,7 @@ def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
 
     Returns
     -------
-    ``(N, *G)`` float64 CTF values.
+    ``(N, *G)`` CTF values of ``dtype`` (computed in float64).
     """
     kx, ky = np.broadcast_arrays(np.asarray(kx_per_angstrom, dtype=np.float64),
                                  np.asarray(ky_per_angstrom, dtype=np.float64))
@@ -60,7 +61,7 @@ def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
     u, v = f64(ctf.defocus_u_angstrom), f64(ctf.defocus_v_angstrom)
     azimuth = np.deg2rad(f64(ctf.defocus_angle_deg))
     deviation = 0.5 * (u - v)
-    out = np.empty((len(u), kx.size))
+    out: np.ndarray = np.empty((len(u), kx.size), dtype=dtype)
     _ctf_kernel(kx * kx + ky * ky, np.cos(2.0 * theta), np.sin(2.0 * theta), 0.5 * (u + v),
                 deviation * np.cos(2.0 * azimuth), deviation * np.sin(2.0 * azimuth),
                 np.pi * lam, 0.5 * np.pi * f64(ctf.cs_mm) * 1e7 * lam ** 3,
@@ -72,4 +73,4 @@ def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
 def ctf_2d(ctf: CTFParams, box_size: int, pixel_size_angstrom: float) -> np.ndarray:
     """CTFs on the rfft grid of ``D x D`` images: ``(N, D, D//2 + 1)`` float32."""
     ky, kx = rfft_frequencies((box_size, box_size))
-    return ctf_values(kx / pixel_size_angstrom, ky / pixel_size_angstrom, ctf).astype(np.float32)
+    return ctf_values(kx / pixel_size_angstrom, ky / pixel_size_angstrom, ctf, np.float32)

@@ -20,6 +20,14 @@ def noise_sigma_for_snr(clean: np.ndarray, snr: float) -> float:
     return float(np.sqrt(signal_var / snr))
 
 
-def add_noise_at_snr(clean: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """``clean`` plus white Gaussian noise of standard deviation ``sigma``, float32."""
-    return (clean + sigma * rng.standard_normal(clean.shape)).astype(np.float32)
+def add_noise_at_snr(clean: np.ndarray, sigma: float, rng: np.random.Generator,
+                     chunk_size: int = 1024) -> np.ndarray:
+    """``clean`` plus white Gaussian noise of standard deviation ``sigma``, float32.
+
+    The noise is drawn ``chunk_size`` items of the first axis at a time, in order: the
+    same values as one draw of ``clean.shape``, without its float64 temporaries."""
+    out = np.empty(clean.shape, dtype=np.float32)
+    for start in range(0, len(clean), chunk_size):
+        part = clean[start:start + chunk_size]
+        out[start:start + chunk_size] = part + sigma * rng.standard_normal(part.shape)
+    return out
