@@ -17,6 +17,7 @@ the end); axis order ``[z, y, x]``; ``z``, ``y`` in ``fftshift`` order (zero at 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -156,13 +157,52 @@ def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
     insert_spectra(acc, rotations, central_section_points(d), data * mult, weights, r_max)
 
 
+@lru_cache(maxsize=4)
 def shell_of_padded_grid(box_size: int, pad: int) -> np.ndarray:
-    """Unpadded Fourier shell ``round(|k| D)`` of every half-grid voxel, ``(Dp, Dp, Dp//2+1)``."""
+    """Unpadded Fourier shell ``round(|k| D)`` of every half-grid voxel, ``(Dp, Dp, Dp//2+1)``
+    int32 (read-only, cached)."""
     dp = pad * box_size
-    k = np.arange(dp) - dp // 2
-    kx = np.arange(dp // 2 + 1)
-    r = np.sqrt(k[:, None, None] ** 2 + k[None, :, None] ** 2 + kx[None, None, :] ** 2) / pad
-    return np.rint(r).astype(np.int64)
+    k2 = ((np.arange(dp) - dp // 2) ** 2).astype(np.float32)
+    kx2 = (np.arange(dp // 2 + 1) ** 2).astype(np.float32)
+    r = np.sqrt(k2[:, None, None] + k2[None, :, None] + kx2[None, None, :]) / pad
+    shells = np.rint(r).astype(np.int32)
+    shells.setflags(write=False)
+    return shells
+
+
+@lru_cache(maxsize=4)
+def _shell_counts(box_size: int, pad: int) -> np.ndarray:
+    """Voxels of the padded half grid in each shell of :func:`shell_of_padded_grid`."""
+    return np.bincount(shell_of_padded_grid(box_size, pad).ravel())
+
+
+@lru_cache(maxsize=4)
+def _real_space_correction(box_size: int, pad: int) -> np.ndarray:
+    """The soft sphere of radius ``D/2`` (3-px cosine edge) over the ``sinc^2`` gridding
+    correction, ``(D, D, D)`` (read-only, cached)."""
+    factor = soft_sphere_mask(box_size, box_size / 2, 3.0) / gridding_correction(box_size, pad)
+    factor.setflags(write=False)
+    return factor
+
+
+@numba.njit(parallel=True, cache=True)
+def _regularised_quotient(data, weight, shells, reg_shell, max_shell, out):
+    """``out = data / (weight + reg_shell[shell])`` where ``shell <= max_shell`` and the
+    weight is positive, 0 elsewhere, written with ``z`` and ``y`` moved from ``fftshift``
+    to FFT order (``ifftshift``)."""
+    dp = data.shape[0]
+    half = dp // 2
+    for z in numba.prange(dp):
+        zo = (z + half) % dp
+        for y in range(dp):
+            yo = (y + half) % dp
+            for x in range(data.shape[2]):
+                s = shells[z, y, x]
+                w = weight[z, y, x]
+                if s <= max_shell and w > 0.0:
+                    out[zo, yo, x] = data[z, y, x] / (w + reg_shell[s])
+                else:
+                    out[zo, yo, x] = 0.0
 
 
 def reconstruct_map(acc: Accumulator, ssnr: np.ndarray | None = None,
@@ -178,23 +218,22 @@ def reconstruct_map(acc: Accumulator, ssnr: np.ndarray | None = None,
     data, weight = acc.summed()
     shells = shell_of_padded_grid(d, pad)
     n_shells = d // 2 + 1
-    inside = shells < n_shells
-    mean_w = np.bincount(shells[inside], weight[inside], minlength=n_shells) / np.maximum(
-        np.bincount(shells[inside], minlength=n_shells), 1)
+    counts = _shell_counts(d, pad)
+    mean_w = np.bincount(shells.ravel(), weight.ravel())[:n_shells] / np.maximum(counts[:n_shells], 1)
     reg_shell = weight_floor * mean_w
     if ssnr is not None:
         ssnr = np.clip(np.asarray(ssnr, dtype=np.float64)[:n_shells], 1e-6, None)
         reg_shell = np.maximum(reg_shell, mean_w / ssnr)
-    reg = reg_shell[np.minimum(shells, n_shells - 1)]
-    keep = inside & (shells <= r_max * d) & (weight > 0)
-    spectrum = np.where(keep, data / np.where(keep, weight + reg, 1.0), 0.0)
-    spectrum = np.fft.ifftshift(spectrum, axes=(0, 1))
-    padded = np.fft.fftshift(sfft.irfftn(spectrum, s=(dp, dp, dp), workers=-1))
-    lo = dp // 2 - d // 2
-    volume = padded[lo:lo + d, lo:lo + d, lo:lo + d] / gridding_correction(d, pad)
+    spectrum = np.empty(data.shape, np.complex128)
+    _regularised_quotient(data, weight, shells, reg_shell, min(n_shells - 1, int(np.floor(r_max * d))),
+                          spectrum)
+    padded = sfft.irfftn(spectrum, s=(dp, dp, dp), workers=-1)       # centre at index 0
+    # the central D^3 of the fftshift-ed box, read from the unshifted one
+    index = (np.arange(dp // 2 - d // 2, dp // 2 + d // 2) + dp // 2) % dp
+    volume = padded[np.ix_(index, index, index)]
     # outside radius D/2 nothing was measured (the corners of the particle boxes): zero it
     # with a 3-px cosine edge, as RELION does to its reconstructions
-    return (volume * soft_sphere_mask(d, d / 2, 3.0)).astype(np.float32)
+    return (volume * _real_space_correction(d, pad)).astype(np.float32)
 
 
 def insert_volumes(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
@@ -215,9 +254,10 @@ def insert_volumes(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
 
 
 def combine(a: Accumulator, b: Accumulator) -> Accumulator:
-    """The accumulator of both sets (e.g. the two half sets for the final map)."""
-    return Accumulator(np.concatenate([a.data, b.data]), np.concatenate([a.weight, b.weight]),
-                       a.box_size, a.pad)
+    """The accumulator of both sets (e.g. the two half sets for the final map), as one
+    thread copy: the sum of each set's copies (no copy of every thread's grid)."""
+    return Accumulator((a.data.sum(axis=0) + b.data.sum(axis=0))[None],
+                       (a.weight.sum(axis=0) + b.weight.sum(axis=0))[None], a.box_size, a.pad)
 
 
 def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
