@@ -129,7 +129,7 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
                       config: ReconstructConfig, progress: Callable[[int], None] | None = None,
                       poses: WeightedPoses | None = None) -> Accumulator:
     """Insert the 2D particles ``indices`` with their CTFs, at their STAR poses and origins
-    or, with ``poses`` (indexed like ``indices``), at each weighted candidate pose."""
+    or, with ``poses`` (indexed like ``indices``), at each candidate pose of positive weight."""
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     if poses is None:
         poses = WeightedPoses(euler_to_matrix(particles.euler_deg[indices])[:, None],
@@ -142,9 +142,16 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
         spectra = rfft_centered(load_images(chunk).astype(np.float32), 2)
         ctf = ctf_2d(particles.ctf.take(chunk), d, pixel) if config.apply_ctf else None
         for m in range(poses.weights.shape[1]):
+            # candidates of zero posterior weight add nothing: only the others are inserted
+            used = np.flatnonzero(poses.weights[sl, m] > 0)
+            if used.size == 0:
+                continue
+            rows = slice(None) if used.size == len(chunk) else used
             # the particle is the projection translated by -origin: translate back by +origin
-            insert_images(acc, poses.rotations[sl, m], phase_shift(spectra, poses.origins_px[sl, m]),
-                          ctf, r_max=config.max_frequency, particle_weights=poses.weights[sl, m])
+            insert_images(acc, poses.rotations[sl, m][rows],
+                          phase_shift(spectra[rows], poses.origins_px[sl, m][rows]),
+                          None if ctf is None else ctf[rows], r_max=config.max_frequency,
+                          particle_weights=poses.weights[sl, m][rows])
         if progress is not None:
             progress(len(chunk))
     return acc
