@@ -50,7 +50,9 @@ def iterate(state, data, config, global_now, progress=None, *args, **kwargs):
     if state.iteration == 1:                                   # running iteration 2
         def bars(label, total):
             def update(n):
-                marker.write_text(label)
+                written = marker.with_name(marker.name + ".tmp")   # atomic: never seen empty
+                written.write_text(label)
+                written.replace(marker)
                 time.sleep(600)                                # SIGKILLed here
             return update
         progress = bars
