@@ -37,7 +37,7 @@ from pathlib import Path
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     from cryoalign.validate.band_local_resolution import SMOOTHING_WAVELENGTHS
-    from cryoalign.validate.local_resolution import SAMPLING_ANGSTROM
+    from cryoalign.validate.local_resolution import METHODS, SAMPLING_ANGSTROM
     from cryoalign.validate.mask_correction import RANDOMISE_AT_FSC
     from cryoalign.validate.sharpening import FIT_LOW_RESOLUTION_ANGSTROM
     parser.add_argument("--half1", type=Path, required=True, help="unfiltered, unmasked half map 1 (MRC)")
@@ -63,7 +63,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="randomise phases from where the unmasked FSC falls below this "
                         f"({RANDOMISE_AT_FSC:g})")
     parser.add_argument("--local-resolution", action="store_true", help="also a local-resolution map")
-    parser.add_argument("--locres-method", choices=("band", "window"), default="band",
+    parser.add_argument("--locres-method", choices=METHODS, default=METHODS[0],
                         help="local resolution by band correlation voxel by voxel "
                         "(band, the default) or RELION's windowed, phase-randomisation "
                         "corrected FSC (window)")

@@ -31,14 +31,11 @@ from cryoalign.io.mtf import read_mtf
 from cryoalign.io.rundir import file_identity, write_json
 from cryoalign.runs.inputs import PathLike, read_map_pair, read_solvent_mask
 from cryoalign.validate.band_local_resolution import SMOOTHING_WAVELENGTHS, band_local_resolution
-from cryoalign.validate.local_resolution import SAMPLING_ANGSTROM, LocalResolution, local_resolution
+from cryoalign.validate.local_resolution import METHODS, SAMPLING_ANGSTROM, LocalResolution, local_resolution
 from cryoalign.validate.mask_correction import RANDOMISE_AT_FSC, MaskedFSC, mask_corrected_fsc
 from cryoalign.validate.sharpening import FIT_LOW_RESOLUTION_ANGSTROM, Sharpened, sharpen
 
 log = logging.getLogger("cryoalign.postprocess")
-
-#: the local-resolution estimators (``PostprocessConfig.locres_method``)
-LOCRES_METHODS = ("band", "window")
 
 RESULT_FILE = "postprocess.json"
 
@@ -107,9 +104,8 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
     1/pixel of ``config.detector_pixel_angstrom``, default the maps' pixel);
     ``angpix`` overrides the maps' voxel size; ``progress`` counts local-resolution steps
     (frequencies, or points with the windowed method)."""
-    if config.locres_method not in LOCRES_METHODS:
-        raise InputError(f"locres_method {config.locres_method!r}: expected one of "
-                         f"{', '.join(LOCRES_METHODS)}")
+    if config.locres_method not in METHODS:
+        raise InputError(f"locres_method {config.locres_method!r}: expected one of {', '.join(METHODS)}")
     a, b, mask, pixel = _checked_inputs(half1, half2, mask_path, angpix)
     mtf_table = None if mtf is None else read_mtf(mtf, config.detector_pixel_angstrom or pixel)
     rng = np.random.default_rng(config.seed)
@@ -137,8 +133,8 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
     local = None
     if config.local_resolution and config.locres_method == "band":
         local = band_local_resolution(a, b, pixel, mask, resolution,
-                                          smoothing_wavelengths=config.locres_smoothing_wavelengths,
-                                          progress=progress)
+                                      smoothing_wavelengths=config.locres_smoothing_wavelengths,
+                                      progress=progress)
     elif config.local_resolution:
         local = local_resolution(a, b, pixel, np.random.default_rng(config.seed + 1), mask,
                                  config.locres_sampling_angstrom, config.locres_radius_angstrom,

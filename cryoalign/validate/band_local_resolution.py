@@ -31,7 +31,7 @@ import numpy as np
 from scipy import fft as sfft
 
 from cryoalign.fourier.filters import shell_average
-from cryoalign.fourier.frequencies import radial_frequency
+from cryoalign.fourier.frequencies import radial_frequency, shell_index
 from cryoalign.validate.local_resolution import WORST_RESOLUTION_ANGSTROM, LocalResolution
 
 #: the Gaussian window's standard deviation, in wavelengths of the frequency tested
@@ -58,7 +58,7 @@ def band_local_resolution(half1: np.ndarray, half2: np.ndarray, pixel_size_angst
     radius = radial_frequency(shape)                                   # cycles per px
     spectra = [sfft.rfftn(h) for h in (half1, half2)]
     noise = shell_average(np.abs(spectra[0] - spectra[1]) ** 2, shape)
-    shells = np.minimum(np.rint(radius * box).astype(np.int64), noise.size - 1)
+    shells = np.minimum(shell_index(shape), noise.size - 1)
     whitening = 1.0 / np.sqrt(np.maximum(noise[shells], 1e-30 * noise.max()))
     spectra = [s * whitening for s in spectra]
     first_shell = max(1.0, box * pixel_size_angstrom / worst_angstrom)
@@ -100,6 +100,8 @@ def band_local_resolution(half1: np.ndarray, half2: np.ndarray, pixel_size_angst
         previous = local
         if progress is not None:
             progress(1)
+        if not still_above.any():                                      # every voxel has crossed
+            break
     volume = pixel_size_angstrom / crossing
     settings = {"smoothing_wavelengths": smoothing_wavelengths, "band_fraction": band_fraction,
                 "edge_fraction": edge_fraction, "correlation_level": level,

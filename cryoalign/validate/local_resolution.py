@@ -33,6 +33,11 @@ RANDOMISE_AT_ANGSTROM = 25.0
 WORST_RESOLUTION_ANGSTROM = 50.0
 
 
+#: the estimators a :class:`LocalResolution` names as its ``method``: band correlation
+#: (:mod:`~cryoalign.validate.band_local_resolution`, the default) and this windowed FSC
+METHODS = ("band", "window")
+
+
 @dataclass(frozen=True)
 class LocalResolution:
     """``volume`` ``(D, D, D)``: local resolution (Å) per voxel, 0 where none was measured;
