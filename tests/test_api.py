@@ -146,7 +146,8 @@ def test_command_line_defaults_are_the_configs_and_every_option_reaches_it():
     assert {k: getattr(RefineConfig.for_subtomograms(), k) for k in SUBTOMOGRAM_DEFAULTS} \
         == SUBTOMOGRAM_DEFAULTS != {k: getattr(RefineConfig(), k) for k in SUBTOMOGRAM_DEFAULTS}
     # every field is an option but the library-only ones, and each flag sets its own field
-    library_only = {"pad", "resolution_margin_shells", "converge_resolution_fraction", "converge_change_deg"}
+    library_only = {"pad", "resolution_margin_shells", "insert_margin_shells", "converge_resolution_fraction",
+                    "converge_change_deg"}
     assert {name for _, name, _, _ in OPTIONS} | {"chunk_size"} | library_only \
         == {f.name for f in fields(RefineConfig)}
     for flag, name, _, _ in OPTIONS:

@@ -15,7 +15,7 @@ LAYERS = (
     ("refinement", "simulate"),
     ("io", "report", "plotting"),
     ("runs",),
-    ("cli", "workflow"),
+    ("cli", "workflow", "__main__"),
 )
 LAYER = {name: i for i, names in enumerate(LAYERS) for name in names}
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy import fft as sfft
 
+from cryoalign.fourier.cropped import cropped_grid_size, padded_spectrum
 from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.transforms import irfft_centered
 
@@ -29,8 +29,9 @@ from cryoalign.fourier.transforms import irfft_centered
 class PaddedTransform:
     """The centred spectrum of a gridding-corrected, zero-padded map.
 
-    ``data`` is complex64 ``(Dp, Dp, Dp)`` ``[z, y, x]`` with zero frequency at index
-    ``Dp//2`` on every axis (``fftshift`` order), ``Dp = pad * box_size``.
+    ``data`` is complex64 ``(n, n, n)`` ``[z, y, x]`` with zero frequency at index
+    ``n//2`` on every axis (``fftshift`` order): the central block of the padded grid of
+    ``Dp = pad * box_size`` (``n = Dp``: all of it), one voxel per ``1/Dp`` cycles per pixel.
     """
 
     data: np.ndarray
@@ -49,24 +50,25 @@ def gridding_correction(box_size: int, pad: int) -> np.ndarray:
     return s[:, None, None] * s[None, :, None] * s[None, None, :]
 
 
-def prepare_transform(volume: np.ndarray, pad: int = 2) -> PaddedTransform:
+def prepare_transform(volume: np.ndarray, pad: int = 2, max_frequency: float = 0.5) -> PaddedTransform:
     """Gridding-correct, zero-pad and Fourier-transform a map for slice extraction.
 
     Parameters
     ----------
     volume : ``(D, D, D)`` real map, ``[z, y, x]``, rotation centre at ``D//2``.
     pad : padding factor of the transform (RELION's ``--pad``, default 2).
+    max_frequency : the highest frequency (cycles per pixel) that will be sampled; the
+        transform keeps only the padded grid's central block that holds it
+        (:func:`~cryoalign.fourier.cropped.cropped_grid_size`; 0.5: the whole grid), and
+        samples beyond the block read as zero.
     """
     volume = np.asarray(volume, dtype=np.float64)
     d = volume.shape[0]
     if volume.shape != (d, d, d):
         raise ValueError(f"volume shape {volume.shape}: expected a cube (D, D, D)")
-    dp = pad * d
-    padded = np.zeros((dp, dp, dp))
-    lo = dp // 2 - d // 2
-    padded[lo:lo + d, lo:lo + d, lo:lo + d] = volume / gridding_correction(d, pad)
-    spectrum = np.fft.fftshift(sfft.fftn(np.fft.ifftshift(padded).astype(np.float32), workers=-1))
-    return PaddedTransform(data=spectrum.astype(np.complex64), box_size=d, pad=pad)
+    size = cropped_grid_size(d, pad, max_frequency)
+    spectrum = padded_spectrum((volume / gridding_correction(d, pad)).astype(np.float32), pad, size)
+    return PaddedTransform(data=spectrum, box_size=d, pad=pad)
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -163,7 +165,7 @@ def project(volume: np.ndarray, rotations: np.ndarray, pad: int = 2,
     ``image(x, y) = sum_z V(A^T (x, y, z))``, computed by Fourier slicing; the real-space
     convenience wrapper of :func:`extract_slices`.
     """
-    transform = prepare_transform(volume, pad)
+    transform = prepare_transform(volume, pad, r_max)
     d = transform.box_size
     return irfft_centered(extract_slices(transform, rotations, r_max), (d, d))
 
@@ -171,6 +173,6 @@ def project(volume: np.ndarray, rotations: np.ndarray, pad: int = 2,
 def rotate_volume(volume: np.ndarray, rotation: np.ndarray, pad: int = 2,
                   r_max: float = 0.5) -> np.ndarray:
     """The map seen in a particle frame, ``V_p(r) = V(A^T r)``, ``(D, D, D)`` (Fourier method)."""
-    transform = prepare_transform(volume, pad)
+    transform = prepare_transform(volume, pad, r_max)
     d = transform.box_size
     return irfft_centered(rotated_spectra(transform, rotation, r_max)[0], (d, d, d))

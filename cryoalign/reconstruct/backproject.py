@@ -10,8 +10,13 @@ or, without one, a floor of ``1e-3`` of the shell's mean weight (RELION's ``skip
 path), followed by the inverse FFT, cropping, the ``sinc^2`` gridding correction and a
 soft mask at radius ``D/2`` (the unmeasured corners are zeroed, as RELION does).
 
-Shapes: accumulators ``(T, Dp, Dp, Dp//2 + 1)`` with ``T`` per-thread copies (summed at
-the end); axis order ``[z, y, x]``; ``z``, ``y`` in ``fftshift`` order (zero at ``Dp//2``).
+Shapes: accumulators ``(T, n, n, n//2 + 1)`` with ``T`` per-thread copies (summed at
+the end); axis order ``[z, y, x]``; ``z``, ``y`` in ``fftshift`` order (zero at ``n//2``).
+The grid is the central block of the padded ``Dp = pad D`` grid (voxel spacing ``1/Dp``
+cycles per pixel) that holds the frequencies inserted: ``n = Dp`` up to Nyquist, less for
+a reconstruction to a lower ``max_frequency`` (RELION's ``current_size``), whose cost and
+memory then follow the resolution rather than the box
+(:func:`~cryoalign.fourier.cropped.cropped_grid_size`).
 """
 
 from __future__ import annotations
@@ -21,8 +26,8 @@ from functools import lru_cache
 
 import numba
 import numpy as np
-from scipy import fft as sfft
 
+from cryoalign.fourier.cropped import central_inverse, cropped_grid_size
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.frequencies import hermitian_weights
 from cryoalign.fourier.slicing import (
@@ -44,12 +49,20 @@ class Accumulator:
     pad: int
 
     @staticmethod
-    def empty(box_size: int, pad: int = 2, threads: int = 1) -> "Accumulator":
-        """Zeroed accumulators for a ``box_size`` map, one copy per insertion thread."""
-        dp = pad * box_size
-        shape = (max(1, threads), dp, dp, dp // 2 + 1)
+    def empty(box_size: int, pad: int = 2, threads: int = 1, max_frequency: float = 0.5) -> "Accumulator":
+        """Zeroed accumulators for a ``box_size`` map, one copy per insertion thread, on the
+        padded grid's block that holds frequencies up to ``max_frequency`` (cycles per pixel)."""
+        n = cropped_grid_size(box_size, pad, max_frequency)
+        shape = (max(1, threads), n, n, n // 2 + 1)
         return Accumulator(np.zeros(shape, np.complex128), np.zeros(shape, np.float64),
                            box_size, pad)
+
+    @property
+    def max_frequency(self) -> float:
+        """The highest frequency (cycles per pixel) the grid holds with its interpolation
+        neighbours: Nyquist (0.5) on the whole padded grid."""
+        n, dp = self.data.shape[1], self.pad * self.box_size
+        return 0.5 if n >= dp else (n - 4) / (2 * dp)
 
     def summed(self) -> tuple[np.ndarray, np.ndarray]:
         """Data and weight summed over threads, with the ``k_x = 0`` plane made Hermitian."""
@@ -123,9 +136,11 @@ def insert_spectra(acc: Accumulator, rotations: np.ndarray, frequencies_xyz: np.
         unpadded box (half-spectrum points only; see :func:`slice_insertion_weights`).
     data : ``(N, P)`` complex, already CTF-weighted (``c X``) and re-centred.
     weights : ``(N, P)`` real (``c^2``, times any Hermitian multiplicity factor).
-    r_max : coefficients beyond this radius (cycles per pixel) are skipped.
+    r_max : coefficients beyond this radius (cycles per pixel), or beyond the
+        accumulator's :attr:`~Accumulator.max_frequency`, are skipped.
     """
     scale = acc.pad * acc.box_size
+    r_max = min(r_max, acc.max_frequency)
     _insert(acc.data, acc.weight, np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3),
             np.ascontiguousarray(frequencies_xyz * scale, dtype=np.float64),
             np.ascontiguousarray(data, dtype=np.complex64),
@@ -157,23 +172,25 @@ def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
     insert_spectra(acc, rotations, central_section_points(d), data * mult, weights, r_max)
 
 
-@lru_cache(maxsize=4)
-def shell_of_padded_grid(box_size: int, pad: int) -> np.ndarray:
-    """Unpadded Fourier shell ``round(|k| D)`` of every half-grid voxel, ``(Dp, Dp, Dp//2+1)``
-    int32 (read-only, cached)."""
-    dp = pad * box_size
-    k2 = ((np.arange(dp) - dp // 2) ** 2).astype(np.float32)
-    kx2 = (np.arange(dp // 2 + 1) ** 2).astype(np.float32)
+@lru_cache(maxsize=8)
+def shell_of_padded_grid(box_size: int, pad: int, size: int | None = None) -> np.ndarray:
+    """Unpadded Fourier shell ``round(|k| D)`` of every voxel of the half grid of ``size``
+    (default: the whole padded grid, ``pad D``), ``(n, n, n//2+1)`` int32 (read-only, cached)."""
+    n = pad * box_size if size is None else size
+    k2 = ((np.arange(n) - n // 2) ** 2).astype(np.float32)
+    kx2 = (np.arange(n // 2 + 1) ** 2).astype(np.float32)
     r = np.sqrt(k2[:, None, None] + k2[None, :, None] + kx2[None, None, :]) / pad
     shells = np.rint(r).astype(np.int32)
     shells.setflags(write=False)
     return shells
 
 
-@lru_cache(maxsize=4)
-def _shell_counts(box_size: int, pad: int) -> np.ndarray:
-    """Voxels of the padded half grid in each shell of :func:`shell_of_padded_grid`."""
-    return np.bincount(shell_of_padded_grid(box_size, pad).ravel())
+@lru_cache(maxsize=8)
+def _shell_counts(box_size: int, pad: int, size: int) -> np.ndarray:
+    """Voxels of the padded half grid of ``size`` in each shell of :func:`shell_of_padded_grid`,
+    ``(D//2 + 1,)`` (the shells to Nyquist)."""
+    return np.bincount(shell_of_padded_grid(box_size, pad, size).ravel(), minlength=box_size // 2 + 1
+                       )[:box_size // 2 + 1]
 
 
 @lru_cache(maxsize=4)
@@ -186,23 +203,19 @@ def _real_space_correction(box_size: int, pad: int) -> np.ndarray:
 
 
 @numba.njit(parallel=True, cache=True)
-def _regularised_quotient(data, weight, shells, reg_shell, max_shell, out):
+def _regularised_quotient(data, weight, shells, reg_shell, max_shell, min_weight, out):
     """``out = data / (weight + reg_shell[shell])`` where ``shell <= max_shell`` and the
-    weight is positive, 0 elsewhere, written with ``z`` and ``y`` moved from ``fftshift``
-    to FFT order (``ifftshift``)."""
-    dp = data.shape[0]
-    half = dp // 2
-    for z in numba.prange(dp):
-        zo = (z + half) % dp
-        for y in range(dp):
-            yo = (y + half) % dp
+    weight exceeds ``min_weight``, 0 elsewhere."""
+    n = data.shape[0]
+    for z in numba.prange(n):
+        for y in range(n):
             for x in range(data.shape[2]):
                 s = shells[z, y, x]
                 w = weight[z, y, x]
-                if s <= max_shell and w > 0.0:
-                    out[zo, yo, x] = data[z, y, x] / (w + reg_shell[s])
+                if s <= max_shell and w > min_weight:
+                    out[z, y, x] = data[z, y, x] / (w + reg_shell[s])
                 else:
-                    out[zo, yo, x] = 0.0
+                    out[z, y, x] = 0.0
 
 
 def reconstruct_map(acc: Accumulator, ssnr: np.ndarray | None = None,
@@ -211,29 +224,32 @@ def reconstruct_map(acc: Accumulator, ssnr: np.ndarray | None = None,
 
     ``ssnr`` : per-shell spectral SNR ``(D//2 + 1,)`` for a Wiener filter (e.g.
     ``FSC / (1 - FSC)`` from half maps); ``None`` divides by the weights with only the
-    ``weight_floor`` (fraction of each shell's mean weight) as regulariser.
+    ``weight_floor`` (fraction of each shell's mean weight) as regulariser. Shells beyond
+    ``r_max`` or the grid's :attr:`~Accumulator.max_frequency` (cycles per pixel) are zero.
     """
     d, pad = acc.box_size, acc.pad
-    dp = pad * d
     data, weight = acc.summed()
-    shells = shell_of_padded_grid(d, pad)
+    size = data.shape[0]
+    shells = shell_of_padded_grid(d, pad, size)
     n_shells = d // 2 + 1
-    counts = _shell_counts(d, pad)
-    mean_w = np.bincount(shells.ravel(), weight.ravel())[:n_shells] / np.maximum(counts[:n_shells], 1)
+    counts = _shell_counts(d, pad, size)
+    shell_weight = np.bincount(shells.ravel(), weight.ravel(), minlength=n_shells)[:n_shells]
+    mean_w = shell_weight / np.maximum(counts, 1)
     reg_shell = weight_floor * mean_w
     if ssnr is not None:
         ssnr = np.clip(np.asarray(ssnr, dtype=np.float64)[:n_shells], 1e-6, None)
         reg_shell = np.maximum(reg_shell, mean_w / ssnr)
-    spectrum = np.empty(data.shape, np.complex128)
-    _regularised_quotient(data, weight, shells, reg_shell, min(n_shells - 1, int(np.floor(r_max * d))),
-                          spectrum)
-    padded = sfft.irfftn(spectrum, s=(dp, dp, dp), workers=-1)       # centre at index 0
-    # the central D^3 of the fftshift-ed box, read from the unshifted one
-    index = (np.arange(dp // 2 - d // 2, dp // 2 + d // 2) + dp // 2) % dp
-    volume = padded[np.ix_(index, index, index)]
+    spectrum = np.empty(data.shape, np.complex64)
+    # shells past the grid's max_frequency are incomplete (in a cropped grid's corners): left out
+    max_shell = min(n_shells - 1, int(np.floor(min(r_max, acc.max_frequency) * d)))
+    # weights at rounding level (e.g. left by the symmetrisation's resampling) are no measurement
+    min_weight = 1e-12 * max(float(mean_w.max()), 0.0)
+    _regularised_quotient(data, weight, shells, reg_shell, max_shell, min_weight, spectrum)
+    # the central D^3 of the padded box's inverse (its centre at the padded origin);
     # outside radius D/2 nothing was measured (the corners of the particle boxes): zero it
     # with a 3-px cosine edge, as RELION does to its reconstructions
-    return (volume * _real_space_correction(d, pad)).astype(np.float32)
+    volume = central_inverse(spectrum, pad, d)
+    return volume * _real_space_correction(d, pad).astype(np.float32)
 
 
 def insert_volumes(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
@@ -251,6 +267,22 @@ def insert_volumes(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
     n = len(spectra)
     insert_spectra(acc, rotations, points, spectra.reshape(n, -1) * mult,
                    weights.reshape(n, -1) * mult, r_max)
+
+
+def on_grid(acc: Accumulator, size: int) -> Accumulator:
+    """``acc`` on the padded grid's central block of ``size`` (at least its own, even): the
+    same sums, zero in the added border (e.g. to add an accumulator of a lower resolution)."""
+    n = acc.data.shape[1]
+    if size == n:
+        return acc
+    if size < n or size % 2 or size > acc.pad * acc.box_size:
+        raise ValueError(f"grid size {size}: expected an even size from {n} to {acc.pad * acc.box_size}")
+    lo = size // 2 - n // 2
+    block = (slice(None), slice(lo, lo + n), slice(lo, lo + n), slice(0, n // 2 + 1))
+    data = np.zeros((len(acc.data), size, size, size // 2 + 1), acc.data.dtype)
+    weight = np.zeros(data.shape, acc.weight.dtype)
+    data[block], weight[block] = acc.data, acc.weight
+    return Accumulator(data, weight, acc.box_size, acc.pad)
 
 
 def combine(a: Accumulator, b: Accumulator) -> Accumulator:
@@ -274,10 +306,10 @@ def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
     if len(operators) == 1 and np.array_equal(operators[0], np.eye(3)):
         return acc
     data, weight = acc.summed()
-    dp = acc.pad * acc.box_size
+    n, dp = data.shape[0], acc.pad * acc.box_size
     full_data = PaddedTransform(_hermitian_full_grid(data), acc.box_size, acc.pad)
     full_weight = PaddedTransform(_hermitian_full_grid(weight.astype(np.complex128)), acc.box_size, acc.pad)
-    kz, ky, kx = np.meshgrid(np.arange(dp) - dp // 2, np.arange(dp) - dp // 2, np.arange(dp // 2 + 1),
+    kz, ky, kx = np.meshgrid(np.arange(n) - n // 2, np.arange(n) - n // 2, np.arange(n // 2 + 1),
                              indexing="ij")
     points = np.stack([kx.ravel(), ky.ravel(), kz.ravel()], axis=1) / dp   # cycles per unpadded pixel
     sym_data = np.zeros(data.shape, np.complex128)

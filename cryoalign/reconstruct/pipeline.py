@@ -41,8 +41,9 @@ class ReconstructConfig:
     otherwise divide by the weights with a 1e-3 floor (``relion_reconstruct``'s default).
     ``mask_diameter_angstrom``: soft spherical mask for the FSC and the output maps.
     ``max_frequency``: image coefficients beyond this frequency (cycles per pixel) are not
-    inserted (0.5: all; e.g. the current resolution of an ab initio run, to insert only what
-    is used). ``symmetry``: a point group (RELION's name, :func:`~cryoalign.geometry.symmetry.point_group`);
+    inserted, and the accumulators hold only the padded grid's block it needs (0.5: all;
+    e.g. the current resolution of a refinement iteration, to insert only what is used).
+    ``symmetry``: a point group (RELION's name, :func:`~cryoalign.geometry.symmetry.point_group`);
     each half's accumulator is summed over it before the division (RELION's ``--sym``).
     """
 
@@ -135,7 +136,7 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
         poses = WeightedPoses(euler_to_matrix(particles.euler_deg[indices])[:, None],
                               particles.origins_angstrom[indices, None, :2] / pixel,
                               np.ones((len(indices), 1)))
-    acc = Accumulator.empty(d, config.pad, config.threads)
+    acc = Accumulator.empty(d, config.pad, config.threads, config.max_frequency)
     for start in range(0, len(indices), config.chunk_size):
         sl = slice(start, start + config.chunk_size)
         chunk = indices[sl]

@@ -39,7 +39,7 @@ from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid
 from cryoalign.geometry.symmetry import asymmetric_unit, point_group
-from cryoalign.reconstruct.backproject import Accumulator, reconstruct_map, symmetrised
+from cryoalign.reconstruct.backproject import Accumulator, on_grid, reconstruct_map, symmetrised
 from cryoalign.reconstruct.pipeline import ReconstructConfig
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.estep import posterior_weights
@@ -288,6 +288,8 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
     poses, best, beta, order = _search(data, volume, idx, resolution, config, inv_sigma2,
                                        config.candidates, rng)
     new = data.accumulate(idx, poses, rconf)          # raw sums (over threads), blended
+    size = max(acc.data.shape[1], new.data.shape[1])  # the grid grows with the resolution
+    acc, new = on_grid(acc, size), on_grid(new, size)
     acc = Accumulator((memory * acc.data.sum(0) + new.data.sum(0))[None],
                       (memory * acc.weight.sum(0) + new.weight.sum(0))[None], d, config.pad)
     volume = _map(acc, resolution, mask, pixel, config.symmetry)

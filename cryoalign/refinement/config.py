@@ -15,7 +15,7 @@ _EXPECTED = {"max_iter": ">= 1", "min_local_iterations": ">= 1", "global_step_de
              "finest_step_deg": "0 < finest step <= global_step_deg",
              "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0",
              "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
-             "top_k": ">= 1", "marginal_poses": ">= 1",
+             "top_k": ">= 1", "marginal_poses": ">= 1", "insert_margin_shells": ">= 0",
              "chunk_size": ">= 1", "threads": ">= 1",
              "image_mask_diameter_angstrom": "> 0 Å, or None (the box's inscribed disc)"}
 
@@ -52,6 +52,9 @@ class RefineConfig:
     ``marginal_poses``: the M-step inserts each particle at its best ``marginal_poses``
     candidates of the last local pass, weighted by their posterior ``exp(beta s^2/2)``
     (RELION's marginalisation over the significant poses; 1: the best pose only).
+    ``insert_margin_shells``: the M-step inserts and reconstructs out to this many Fourier
+    shells past the current resolution (RELION's ``incr_size``, 10), so the cost of an
+    iteration follows its resolution; the final iteration inserts to Nyquist.
     ``dynamic_mask``: each half's next reference is masked by a soft envelope of its own
     map (:func:`cryoalign.reconstruct.masks.dynamic_mask`) inside the sphere, which
     removes the solvent noise around the particle; False keeps the sphere only.
@@ -86,6 +89,7 @@ class RefineConfig:
     global_settled_fraction: float = 0.05
     top_k: int = 3
     resolution_margin_shells: int = 4
+    insert_margin_shells: int = 10
     converge_resolution_fraction: float = 0.01
     converge_change_deg: float = 1.0
     min_local_iterations: int = 2
@@ -119,6 +123,7 @@ class RefineConfig:
             "shift_step_px": self.shift_step_px > 0,
             "top_k": self.top_k >= 1,
             "marginal_poses": self.marginal_poses >= 1,
+            "insert_margin_shells": self.insert_margin_shells >= 0,
             "chunk_size": self.chunk_size >= 1,
             "threads": self.threads >= 1,
         }

@@ -148,7 +148,7 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
     evaluated = flop = 0.0
     candidates = {}
     pending = []
-    transforms = [prepare_transform(r, config.pad) for r in state.references]
+    transforms = [prepare_transform(r, config.pad, plan.radius_shells / d) for r in state.references]
     coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
     scales = []
     for h in (1, 2):
@@ -186,22 +186,26 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
 
 @dataclass(frozen=True)
 class MStepResult:
-    """Each half's accumulator, its raw (unfiltered, unmasked) map, and their FSC inside
-    the particle's sphere ``mask``."""
+    """Each half's accumulator, its raw (unfiltered, unmasked) map, their FSC inside the
+    particle's sphere ``mask`` (0 past ``max_frequency``), and the highest frequency
+    inserted (cycles per pixel)."""
 
     halves: tuple[Accumulator, Accumulator]
     raw: tuple[np.ndarray, np.ndarray]
     half_fsc: FSCCurve
     mask: np.ndarray
+    max_frequency: float = 0.5
 
 
 def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepResult,
-           config: RefineConfig, backend: Backend) -> MStepResult:
-    """Insert each half's particles at their new (weighted) poses, in groups that
-    ``backend`` sums in a fixed tree; reconstruct both halves and their masked FSC."""
+           config: RefineConfig, backend: Backend, max_frequency: float = 0.5) -> MStepResult:
+    """Insert each half's particles at their new (weighted) poses out to ``max_frequency``
+    (cycles per pixel), in groups that ``backend`` sums in a fixed tree; reconstruct both
+    halves and their masked FSC, which is 0 past the shells inserted whole (the mask's
+    spread of the inner shells is no measurement there)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
-                              chunk_size=config.chunk_size)
+                              chunk_size=config.chunk_size, max_frequency=max_frequency)
     group = backend.mstep_group_size(config.chunk_size)
     partial = []
     for h in (1, 2):
@@ -215,8 +219,11 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
     operators = point_group(config.symmetry).operators
     halves = [symmetrised(backend.sum_accumulators(handles), operators) for handles in partial]
     mask = particle_mask(d, pixel, config)
-    raw = [reconstruct_map(a) for a in halves]
-    return MStepResult((halves[0], halves[1]), (raw[0], raw[1]), fsc(raw[0], raw[1], pixel, mask), mask)
+    raw = [reconstruct_map(a, r_max=max_frequency) for a in halves]
+    half_fsc = fsc(raw[0], raw[1], pixel, mask)
+    measured = np.arange(len(half_fsc.values)) <= np.floor(max_frequency * d)
+    half_fsc = replace(half_fsc, values=np.where(measured, half_fsc.values, 0.0))
+    return MStepResult((halves[0], halves[1]), (raw[0], raw[1]), half_fsc, mask, max_frequency)
 
 
 @dataclass(frozen=True)
@@ -238,10 +245,12 @@ def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
     the combined map; each half's coverage; the noise re-estimated at the new poses."""
     pixel = data.particles.pixel_size_angstrom
     halves, raw, mask = built.halves, built.raw, built.mask
+    r_max = built.max_frequency
     half_ssnr = ssnr_from_half_fsc(built.half_fsc.values, full_map=False)
-    filtered = np.stack([reconstruct_map(a, half_ssnr) * mask for a in halves]).astype(np.float32)
+    filtered = np.stack([reconstruct_map(a, half_ssnr, r_max=r_max) * mask
+                         for a in halves]).astype(np.float32)
     both = combine(*halves)
-    full = reconstruct_map(both, ssnr_from_half_fsc(built.half_fsc.values)) * mask
+    full = reconstruct_map(both, ssnr_from_half_fsc(built.half_fsc.values), r_max=r_max) * mask
     refs, solvent = filtered, None
     if solvent_mask is not None or config.dynamic_mask:
         # each half masked by its own map's envelope (the halves stay apart), or by the user's
@@ -251,11 +260,11 @@ def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
         # a masked reference holds the noise of the mask's volume only: its Wiener filter
         # takes the SNR from the FSC inside the mask (shared by both halves, as the FSC is)
         inside = fsc(raw[0], raw[1], pixel, solvent).values
-        refs = np.stack([reconstruct_map(a, ssnr_from_half_fsc(inside, full_map=False)) * m
+        refs = np.stack([reconstruct_map(a, ssnr_from_half_fsc(inside, full_map=False), r_max=r_max) * m
                          for a, m in zip(halves, masks)]).astype(np.float32)
     coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
                 if data.uses_coverage else np.zeros(0, bool))
-    inv_sigma2 = (residual_noise(data, state.subsets, refs, found.rotations, found.origins_px, config)
+    inv_sigma2 = (residual_noise(data, state.subsets, refs, found.rotations, found.origins_px, config, r_max)
                   if config.noise_from_residuals else state.inv_sigma2)
     maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both.summed()[1], solvent,
                          np.stack(raw).astype(np.float32))
@@ -306,7 +315,7 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
     shared_data = backend.share(data)
     found = e_step(state, data, shared_data, config, plan, backend, has_previous, progress)
     t1 = time.perf_counter()
-    built = m_step(data, shared_data, state.subsets, found, config, backend)
+    built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d))
     resolution = built.half_fsc.resolution_angstrom(0.143)
     nxt = next_references(data, built, found, state, config, solvent_mask)
     t2 = time.perf_counter()

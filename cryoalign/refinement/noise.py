@@ -81,15 +81,17 @@ def residual_whitening(model: ParticleData, indices: np.ndarray, transform: Padd
 
 
 def residual_noise(model: ParticleData, subsets: np.ndarray, references: np.ndarray, rotations: np.ndarray,
-                   origins_px: np.ndarray, config: RefineConfig) -> np.ndarray:
+                   origins_px: np.ndarray, config: RefineConfig, max_frequency: float = 0.5) -> np.ndarray:
     """The next iteration's ``1/sigma^2`` per shell: the first ``model.noise_sample / 2``
     particles of each half against that half's next reference ``references[h - 1]`` at
     their new poses (:func:`residual_whitening`); the two halves'
-    noise powers are averaged (a pooled 1D spectrum, shared as the FSC is)."""
+    noise powers are averaged (a pooled 1D spectrum, shared as the FSC is). The references
+    are read out to ``max_frequency`` (cycles per pixel; what they were reconstructed to):
+    beyond it they are taken as zero, and the noise is the particles' power."""
     sigma2 = []
     for h in (1, 2):
         idx = np.nonzero(subsets == h)[0][:max(1, model.noise_sample // 2)]
-        transform = prepare_transform(references[h - 1], config.pad)
+        transform = prepare_transform(references[h - 1], config.pad, max_frequency)
         sigma2.append(1.0 / residual_whitening(model, idx, transform, rotations[idx],
                                                origins_px[idx], config.chunk_size))
     return 1.0 / np.mean(sigma2, axis=0)

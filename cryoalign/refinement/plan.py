@@ -1,4 +1,4 @@
-"""What one iteration's E-step searches: the plan of passes from the current resolution.
+"""What one iteration searches and inserts: the plan of passes from the current resolution.
 
 A :class:`SearchPlan` says what one iteration does: an optional exhaustive pass over the
 HEALPix grid at a capped radius (keeping ``top_k`` candidates), then local passes whose
@@ -6,7 +6,9 @@ angular step halves down to the finest step, each with a ball of half-width 1.8 
 (27 rotations: the previous pass's covering radius) and an origin grid out to 1.5 origin
 steps (3 x 3 in 2D; 3 steps in the first pass of a local-only iteration) whose step halves
 with it. Every pass uses the Fourier coefficients inside the current resolution radius
-(frequency marching). :func:`plan_iteration` makes it from the run's options.
+(frequency marching); the M-step inserts the images out to a wider radius, so that the
+half-map FSC can find a better resolution, and reconstructs on the grid that radius needs
+(RELION's ``current_size``). :func:`plan_iteration` makes it from the run's options.
 """
 
 from __future__ import annotations
@@ -43,6 +45,11 @@ class SearchPlan:
     prior_width_deg: float = 0.0
     posterior_mean: bool = False
     symmetry: str = "C1"
+    insert_radius_shells: float = float("inf")
+
+    def insertion_frequency(self, box_size: int) -> float:
+        """The M-step's highest inserted frequency (cycles per pixel, at most Nyquist)."""
+        return float(min(0.5, self.insert_radius_shells / box_size))
 
     def describe(self) -> str:
         """One line for the log."""
@@ -52,7 +59,9 @@ class SearchPlan:
         steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
         prior = f", prior width {self.prior_width_deg:g} deg" if self.prior_width_deg > 0 else ""
         mean = ", posterior-mean poses" if self.posterior_mean else ""
-        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}"
+        insert = (f"; insert to r {self.insert_radius_shells:.0f}" if np.isfinite(self.insert_radius_shells)
+                  else "; insert to Nyquist")
+        return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}{insert}"
 
 
 def healpix_order(step_deg: float) -> int:
@@ -76,10 +85,15 @@ def plan_iteration(config: RefineConfig, global_search_now: bool, resolution_ang
     ``posterior_mean`` makes the last pass return the posterior-mean pose
     (:func:`~cryoalign.align.search.local_search`) over a ball of 4 steps and 3 origin steps,
     which holds the posterior's tails that the 1.8-step ball would cut off.
+    The M-step inserts out to the resolution's shell plus ``config.insert_margin_shells``
+    (RELION's ``incr_size``), so the resolution can grow by that much per iteration; the
+    final iteration (``posterior_mean``) inserts everything, to Nyquist, as RELION's does.
     """
     nyquist = box_size // 2
-    radius = float(min(nyquist, box_size * pixel_size_angstrom / resolution_angstrom
-                       + config.resolution_margin_shells))
+    shell = box_size * pixel_size_angstrom / resolution_angstrom
+    radius = float(min(nyquist, shell + config.resolution_margin_shells))
+    insert = (float("inf") if posterior_mean
+              else float(min(nyquist, max(radius, shell + config.insert_margin_shells))))
     order = healpix_order(config.global_step_deg)
     step = 60.0 / 2 ** order
     coarse_res = step / 360.0 * np.pi * config.diameter_angstrom / 1.2
@@ -99,4 +113,4 @@ def plan_iteration(config: RefineConfig, global_search_now: bool, resolution_ang
     return SearchPlan(radius, order if global_search_now else None, global_radius, config.max_shift_px,
                       config.shift_step_px, config.top_k, tuple(passes),
                       0.0 if global_search_now else config.prior_width_deg, posterior_mean,
-                      config.symmetry)
+                      config.symmetry, insert)
