@@ -6,6 +6,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from cryoalign.fourier.filters import lowpass
 from cryoalign.io.mrc import read_map, write_map
@@ -91,3 +92,17 @@ def test_threshold_mask_equals_relion_mask_create(tmp_path):
         differ = np.abs(ours - theirs) > 1e-3
         allowed = 0.002 if lowpass_angstrom else 1e-6            # the low-pass's rounding of its edge
         assert theirs.max() == 1.0 and differ.mean() < allowed, (extend_px, differ.sum())
+
+
+def test_a_finely_sampled_map_gets_the_mask_of_the_direct_computation():
+    """At 0.75 Å/px the envelope is found on a 4x binned grid: it matches the low-pass,
+    threshold and distance transform done at the map's own sampling (written out here)."""
+    box, pixel = 96, 0.75
+    volume = (_ball(box, (48, 48, 48), 16.0) + 0.6 * _ball(box, (48, 48, 72), 8.0)).astype(np.float32)
+    mask = dynamic_mask(volume, pixel)
+    smooth = lowpass(volume, 15.0, pixel)
+    core = smooth > 0.2 * smooth.max()
+    distance = ndimage.distance_transform_edt(~core) * pixel
+    expected = 0.5 * (1 + np.cos(np.pi * np.clip((distance - 6.0) / 6.0, 0, 1)))
+    assert np.mean(np.abs(mask - expected) > 0.25) < 0.01
+    assert mask.sum() == pytest.approx(expected.sum(), rel=0.03)

@@ -6,6 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
+from cryoalign.fourier.cropped import padded_spectrum
 from cryoalign.fourier.frequencies import radial_frequency, shell_index
 from cryoalign.fourier.transforms import irfft_centered, rfft_centered
 
@@ -58,8 +59,6 @@ def fourier_crop(volume: np.ndarray, new_box: int) -> np.ndarray:
     d = volume.shape[0]
     if new_box % 2 or not 0 < new_box <= d:
         raise ValueError(f"new box {new_box}: expected an even size <= {d}")
-    spectrum = np.fft.fftshift(np.fft.fftn(np.fft.ifftshift(volume)))
-    lo = d // 2 - new_box // 2
-    cropped = spectrum[lo:lo + new_box, lo:lo + new_box, lo:lo + new_box]
+    cropped = padded_spectrum(np.asarray(volume, np.float32), 1, new_box)     # the central block
     out = np.fft.fftshift(np.fft.ifftn(np.fft.ifftshift(cropped))).real
     return (out * (new_box / d) ** 3).astype(np.float32)

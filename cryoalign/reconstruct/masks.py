@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from cryoalign.fourier.filters import lowpass
+from cryoalign.fourier.filters import fourier_crop, lowpass
 
 #: ``cryoalign mask --auto``'s threshold, as a fraction of the low-passed map's maximum
 #: (cryoSPARC's dynamic-mask default), and the smallest region kept (of the largest's size)
@@ -77,12 +77,52 @@ def dynamic_mask(volume: np.ndarray, pixel_size_angstrom: float, lowpass_angstro
     distance, measured continuously, not ``relion_mask_create``'s two strict, whole-voxel
     steps, which at 6 Å/px make 6 Å of extension and edge no extension and no edge at all (a
     hard mask). A flat map (nothing or everything above the threshold) gets a mask of ones.
+
+    A map sampled much finer than the low-pass needs is binned first (Fourier crop to
+    pixels of about ``lowpass_angstrom / 5``, which hold the low-passed map exactly), and
+    the signed distance to the envelope (its boundary midway between inside and outside
+    coarse voxels) is interpolated back to the map's voxels: the envelope of a 256-px box
+    costs little more than that of a 64-px one.
     """
-    smooth = lowpass(np.asarray(volume, dtype=np.float64), lowpass_angstrom, pixel_size_angstrom)
+    box = volume.shape[0]
+    coarse = _coarse_box(box, pixel_size_angstrom, lowpass_angstrom)
+    pixel = pixel_size_angstrom * box / coarse
+    small = np.asarray(volume, dtype=np.float64) if coarse == box else fourier_crop(volume, coarse)
+    smooth = lowpass(np.asarray(small, dtype=np.float64), lowpass_angstrom, pixel)
     inside = smooth > threshold * smooth.max()
     if not inside.any() or inside.all():          # a flat map has no envelope: mask nothing
         return np.ones(np.shape(volume), np.float32)
     inside = sizeable_regions(inside, min_region_fraction)
-    distance = ndimage.distance_transform_edt(~inside) * pixel_size_angstrom   # Å outside the core
+    distance = ndimage.distance_transform_edt(~inside) * pixel   # Å outside the core
+    if coarse != box:
+        # signed distance to the boundary midway between inside and outside voxels, so
+        # that its interpolation between coarse voxels places the boundary without bias;
+        # plus half a voxel of the map, as the distance to the nearest inside voxel is there
+        depth = ndimage.distance_transform_edt(inside) * pixel
+        signed = np.where(inside, 0.5 * pixel - depth, distance - 0.5 * pixel)
+        distance = np.maximum(_interpolated(signed.astype(np.float32), box) + 0.5 * pixel_size_angstrom, 0.0)
     beyond = np.clip((distance - dilate_angstrom) / max(edge_angstrom, 1e-9), 0.0, 1.0)
     return (0.5 * (1.0 + np.cos(np.pi * beyond))).astype(np.float32)
+
+
+def _coarse_box(box_size: int, pixel_size_angstrom: float, lowpass_angstrom: float) -> int:
+    """The even box whose pixels are about ``lowpass_angstrom / 5`` (at most ``box_size``)."""
+    factor = int(np.floor(lowpass_angstrom / 5.0 / pixel_size_angstrom))
+    if factor <= 1:
+        return box_size
+    return max(2, 2 * int(round(box_size / factor / 2)))
+
+
+def _interpolated(coarse: np.ndarray, box_size: int) -> np.ndarray:
+    """A ``(n, n, n)`` field resampled (trilinear, separable) onto a ``(D, D, D)`` box of the
+    same extent, centre ``n//2`` on centre ``D//2`` (clamped at the edges)."""
+    n = coarse.shape[0]
+    position = np.clip((np.arange(box_size) - box_size // 2) * n / box_size + n // 2, 0, n - 1)
+    low = np.minimum(np.floor(position).astype(int), n - 2)
+    frac = (position - low).astype(np.float32)
+    weights = np.zeros((box_size, n), np.float32)                 # (D, n) interpolation matrix
+    weights[np.arange(box_size), low] = 1 - frac
+    weights[np.arange(box_size), low + 1] += frac
+    along_z = np.tensordot(weights, coarse, axes=(1, 0))                     # (D, n, n)
+    along_y = np.einsum("bj,ajk->abk", weights, along_z, optimize=True)      # (D, D, n)
+    return (along_y.reshape(-1, n) @ weights.T).reshape(box_size, box_size, box_size)
