@@ -105,4 +105,8 @@ def test_a_finely_sampled_map_gets_the_mask_of_the_direct_computation():
     distance = ndimage.distance_transform_edt(~core) * pixel
     expected = 0.5 * (1 + np.cos(np.pi * np.clip((distance - 6.0) / 6.0, 0, 1)))
     assert np.mean(np.abs(mask - expected) > 0.25) < 0.01
-    assert mask.sum() == pytest.approx(expected.sum(), rel=0.03)
+
+    def radius_px(m):                       # of the ball with the mask's volume
+        return (3 * m.sum() / (4 * np.pi)) ** (1 / 3)
+
+    assert abs(radius_px(mask) - radius_px(expected)) < 0.5    # within half a voxel of the map
