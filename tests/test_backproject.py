@@ -100,3 +100,17 @@ def test_half_subsets_refuse_what_cannot_be_split(subset, words):
         half_subsets(p.replace(random_subset=subset), 0)
     with pytest.raises(InputError, match="at least 2"):
         half_subsets(p.take(slice(0, 1)), 0)
+
+
+def test_the_sums_do_not_depend_on_the_number_of_insertion_threads(phantom_48):
+    """Each thread owns a slab of z planes and adds the particles in order: the same
+    float operations in the same order for any thread count."""
+    rots = Rotation.random(200, random_state=5).as_matrix()
+    spectra = extract_slices(prepare_transform(phantom_48), rots)
+    sums = []
+    for threads in (1, 2, 3, 7):
+        acc = Accumulator.empty(D, 2, threads)
+        insert_images(acc, rots, spectra, None)
+        sums.append(acc)
+    for acc in sums[1:]:
+        assert np.array_equal(acc.data, sums[0].data) and np.array_equal(acc.weight, sums[0].weight)

@@ -36,7 +36,8 @@ def test_padded_spectrum_is_the_full_padded_fft_cropped(rng, d, pad, size):
 
 @pytest.mark.parametrize("d, pad, size", [(16, 2, 12), (16, 2, 32), (12, 3, 20)])
 def test_central_inverse_is_the_full_padded_irfftn_at_the_box(rng, d, pad, size):
-    half = rng.standard_normal((size, size, size // 2 + 1)) + 1j * rng.standard_normal((size, size, size // 2 + 1))
+    shape = (size, size, size // 2 + 1)
+    half = rng.standard_normal(shape) + 1j * rng.standard_normal(shape)
     dp = pad * d
     c = dp // 2
     grid = np.zeros((dp, dp, dp // 2 + 1), complex)
@@ -86,13 +87,13 @@ def test_a_cropped_accumulator_reconstructs_what_the_whole_grid_does(phantom_48,
 
 def test_on_grid_keeps_the_sums_and_refuses_a_smaller_grid(rng):
     small = Accumulator.empty(16, 2, 1, 0.15)
-    n = small.data.shape[1]
+    n = small.data.shape[0]
     small.data[:] = rng.standard_normal(small.data.shape)
     small.weight[:] = rng.uniform(size=small.weight.shape)
     grown = on_grid(small, 32)
-    assert grown.data.shape == (1, 32, 32, 17)
+    assert grown.data.shape == (32, 32, 17)
     lo = 16 - n // 2
-    assert np.array_equal(grown.data[0, lo:lo + n, lo:lo + n, :n // 2 + 1], small.data[0])
+    assert np.array_equal(grown.data[lo:lo + n, lo:lo + n, :n // 2 + 1], small.data)
     assert grown.weight.sum() == pytest.approx(small.weight.sum())
     with pytest.raises(ValueError, match="grid size"):
         on_grid(grown, n)

@@ -10,13 +10,14 @@ or, without one, a floor of ``1e-3`` of the shell's mean weight (RELION's ``skip
 path), followed by the inverse FFT, cropping, the ``sinc^2`` gridding correction and a
 soft mask at radius ``D/2`` (the unmeasured corners are zeroed, as RELION does).
 
-Shapes: accumulators ``(T, n, n, n//2 + 1)`` with ``T`` per-thread copies (summed at
-the end); axis order ``[z, y, x]``; ``z``, ``y`` in ``fftshift`` order (zero at ``n//2``).
-The grid is the central block of the padded ``Dp = pad D`` grid (voxel spacing ``1/Dp``
-cycles per pixel) that holds the frequencies inserted: ``n = Dp`` up to Nyquist, less for
-a reconstruction to a lower ``max_frequency`` (RELION's ``current_size``), whose cost and
-memory then follow the resolution rather than the box
-(:func:`~cryoalign.fourier.cropped.cropped_grid_size`).
+Shapes: accumulators ``(n, n, n//2 + 1)``, axis order ``[z, y, x]``; ``z``, ``y`` in
+``fftshift`` order (zero at ``n//2``). The grid is the central block of the padded
+``Dp = pad D`` grid (voxel spacing ``1/Dp`` cycles per pixel) that holds the frequencies
+inserted: ``n = Dp`` up to Nyquist, less for a reconstruction to a lower ``max_frequency``
+(RELION's ``current_size``), whose cost and memory then follow the resolution rather than
+the box (:func:`~cryoalign.fourier.cropped.cropped_grid_size`). Insertion threads each
+own a slab of ``z`` planes and add every particle's share to it in particle order, so
+there is one grid per half set whatever the thread count, and the sums do not depend on it.
 """
 
 from __future__ import annotations
@@ -41,74 +42,87 @@ from cryoalign.fourier.slicing import (
 
 @dataclass
 class Accumulator:
-    """Running sums of one reconstruction (one half set): CTF-weighted data and weights."""
+    """Running sums of one reconstruction (one half set): CTF-weighted data and weights,
+    filled by ``threads`` insertion threads (one slab of ``z`` planes each)."""
 
     data: np.ndarray
     weight: np.ndarray
     box_size: int
     pad: int
+    threads: int = 1
 
     @staticmethod
     def empty(box_size: int, pad: int = 2, threads: int = 1, max_frequency: float = 0.5) -> "Accumulator":
-        """Zeroed accumulators for a ``box_size`` map, one copy per insertion thread, on the
-        padded grid's block that holds frequencies up to ``max_frequency`` (cycles per pixel)."""
+        """Zeroed accumulators for a ``box_size`` map on the padded grid's block that holds
+        frequencies up to ``max_frequency`` (cycles per pixel), filled by ``threads``."""
         n = cropped_grid_size(box_size, pad, max_frequency)
-        shape = (max(1, threads), n, n, n // 2 + 1)
+        shape = (n, n, n // 2 + 1)
         return Accumulator(np.zeros(shape, np.complex128), np.zeros(shape, np.float64),
-                           box_size, pad)
+                           box_size, pad, max(1, threads))
 
     @property
     def max_frequency(self) -> float:
         """The highest frequency (cycles per pixel) the grid holds with its interpolation
         neighbours: Nyquist (0.5) on the whole padded grid."""
-        n, dp = self.data.shape[1], self.pad * self.box_size
+        n, dp = self.data.shape[0], self.pad * self.box_size
         return 0.5 if n >= dp else (n - 4) / (2 * dp)
 
-    def summed(self) -> tuple[np.ndarray, np.ndarray]:
-        """Data and weight summed over threads, with the ``k_x = 0`` plane made Hermitian."""
-        data = self.data.sum(axis=0)
-        weight = self.weight.sum(axis=0)
+    def hermitian_plane(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k_x = 0`` plane of data and weight ``(n, n)`` made Hermitian: each of its
+        points holds the sum of what went in at ``k`` and, conjugated, at ``-k``."""
         mirror = (slice(None, None, -1), slice(None, None, -1))
-        # index Dp//2 is zero; reversing an even-length fftshift axis maps i -> Dp-1-i, so roll by 1
-        plane_d = np.roll(data[..., 0][mirror], 1, axis=(0, 1))
-        plane_w = np.roll(weight[..., 0][mirror], 1, axis=(0, 1))
-        data[..., 0] = data[..., 0] + np.conj(plane_d)
-        weight[..., 0] = weight[..., 0] + plane_w
+        # index n//2 is zero; reversing an even-length fftshift axis maps i -> n-1-i, so roll by 1
+        data, weight = self.data[..., 0], self.weight[..., 0]
+        return (data + np.conj(np.roll(data[mirror], 1, axis=(0, 1))),
+                weight + np.roll(weight[mirror], 1, axis=(0, 1)))
+
+    def summed(self) -> tuple[np.ndarray, np.ndarray]:
+        """Data and weight (new arrays) with the :meth:`hermitian_plane` in place."""
+        data, weight = self.data.copy(), self.weight.copy()
+        data[..., 0], weight[..., 0] = self.hermitian_plane()
         return data, weight
 
 
 @numba.njit(parallel=True, cache=True)
-def _insert(data, weight, rot, points, values, weights, r2_max):
-    """Scatter ``values[n, p]`` (and ``weights[n, p]``) at ``rot[n].T @ points[p]``."""
-    n_threads, n, _, nh = data.shape
+def _insert(data, weight, rot, points, values, weights, r2_max, n_slabs):
+    """Scatter ``values[n, p]`` (and ``weights[n, p]``) at ``rot[n].T @ points[p]``; thread
+    ``t`` of ``n_slabs`` writes the ``z`` planes of its slab only."""
+    n, _, nh = data.shape
     c = n // 2
     n_particles = rot.shape[0]
-    for t in numba.prange(n_threads):
-        for m in range(t, n_particles, n_threads):
+    for t in numba.prange(n_slabs):
+        z_lo = t * n // n_slabs
+        z_hi = (t + 1) * n // n_slabs
+        for m in range(n_particles):
             a = rot[m]
             for p in range(points.shape[0]):
                 px, py, pz = points[p, 0], points[p, 1], points[p, 2]
                 if px * px + py * py + pz * pz > r2_max:
                     continue
                 x = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz
-                y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz
+                flip = x < 0
                 z = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz
+                if flip:
+                    z = -z
+                z += c
+                z0 = int(np.floor(z))
+                if z0 + 1 < z_lo or z0 >= z_hi:
+                    continue
+                y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz
                 v = values[m, p]
                 w = weights[m, p]
-                if x < 0:
-                    x, y, z = -x, -y, -z
+                if flip:
+                    x, y = -x, -y
                     v = np.conj(v)
                 y += c
-                z += c
-                x0 = int(np.floor(x))
                 y0 = int(np.floor(y))
-                z0 = int(np.floor(z))
+                x0 = int(np.floor(x))
                 fx = x - x0
                 fy = y - y0
                 fz = z - z0
                 for dz in range(2):
                     zi = z0 + dz
-                    if zi < 0 or zi >= n:
+                    if zi < z_lo or zi >= z_hi:
                         continue
                     wz = fz if dz else 1.0 - fz
                     for dy in range(2):
@@ -121,8 +135,8 @@ def _insert(data, weight, rot, points, values, weights, r2_max):
                             if xi >= nh:
                                 continue
                             f = wz * wy * (fx if dx else 1.0 - fx)
-                            data[t, zi, yi, xi] += v * f
-                            weight[t, zi, yi, xi] += w * f
+                            data[zi, yi, xi] += v * f
+                            weight[zi, yi, xi] += w * f
 
 
 def insert_spectra(acc: Accumulator, rotations: np.ndarray, frequencies_xyz: np.ndarray,
@@ -144,7 +158,8 @@ def insert_spectra(acc: Accumulator, rotations: np.ndarray, frequencies_xyz: np.
     _insert(acc.data, acc.weight, np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3),
             np.ascontiguousarray(frequencies_xyz * scale, dtype=np.float64),
             np.ascontiguousarray(data, dtype=np.complex64),
-            np.ascontiguousarray(weights, dtype=np.float32), float((r_max * scale) ** 2))
+            np.ascontiguousarray(weights, dtype=np.float32), float((r_max * scale) ** 2),
+            min(acc.threads, acc.data.shape[0]))
 
 
 def slice_multiplicity(box_size: int) -> np.ndarray:
@@ -203,17 +218,22 @@ def _real_space_correction(box_size: int, pad: int) -> np.ndarray:
 
 
 @numba.njit(parallel=True, cache=True)
-def _regularised_quotient(data, weight, shells, reg_shell, max_shell, min_weight, out):
+def _regularised_quotient(data, weight, plane_data, plane_weight, shells, reg_shell, max_shell,
+                          min_weight, out):
     """``out = data / (weight + reg_shell[shell])`` where ``shell <= max_shell`` and the
-    weight exceeds ``min_weight``, 0 elsewhere."""
+    weight exceeds ``min_weight``, 0 elsewhere; the ``k_x = 0`` plane read from
+    ``plane_data`` / ``plane_weight``."""
     n = data.shape[0]
     for z in numba.prange(n):
         for y in range(n):
             for x in range(data.shape[2]):
                 s = shells[z, y, x]
-                w = weight[z, y, x]
+                if x == 0:
+                    d, w = plane_data[z, y], plane_weight[z, y]
+                else:
+                    d, w = data[z, y, x], weight[z, y, x]
                 if s <= max_shell and w > min_weight:
-                    out[z, y, x] = data[z, y, x] / (w + reg_shell[s])
+                    out[z, y, x] = d / (w + reg_shell[s])
                 else:
                     out[z, y, x] = 0.0
 
@@ -228,23 +248,27 @@ def reconstruct_map(acc: Accumulator, ssnr: np.ndarray | None = None,
     ``r_max`` or the grid's :attr:`~Accumulator.max_frequency` (cycles per pixel) are zero.
     """
     d, pad = acc.box_size, acc.pad
-    data, weight = acc.summed()
-    size = data.shape[0]
+    plane_data, plane_weight = acc.hermitian_plane()
+    size = acc.data.shape[0]
     shells = shell_of_padded_grid(d, pad, size)
     n_shells = d // 2 + 1
     counts = _shell_counts(d, pad, size)
-    shell_weight = np.bincount(shells.ravel(), weight.ravel(), minlength=n_shells)[:n_shells]
+    # shell sums of the weights, with the k_x = 0 plane's Hermitian sums in place of its own
+    shell_weight = (np.bincount(shells.ravel(), acc.weight.ravel(), minlength=n_shells)[:n_shells]
+                    + np.bincount(shells[..., 0].ravel(), (plane_weight - acc.weight[..., 0]).ravel(),
+                                  minlength=n_shells)[:n_shells])
     mean_w = shell_weight / np.maximum(counts, 1)
     reg_shell = weight_floor * mean_w
     if ssnr is not None:
         ssnr = np.clip(np.asarray(ssnr, dtype=np.float64)[:n_shells], 1e-6, None)
         reg_shell = np.maximum(reg_shell, mean_w / ssnr)
-    spectrum = np.empty(data.shape, np.complex64)
+    spectrum = np.empty(acc.data.shape, np.complex64)
     # shells past the grid's max_frequency are incomplete (in a cropped grid's corners): left out
     max_shell = min(n_shells - 1, int(np.floor(min(r_max, acc.max_frequency) * d)))
     # weights at rounding level (e.g. left by the symmetrisation's resampling) are no measurement
     min_weight = 1e-12 * max(float(mean_w.max()), 0.0)
-    _regularised_quotient(data, weight, shells, reg_shell, max_shell, min_weight, spectrum)
+    _regularised_quotient(acc.data, acc.weight, plane_data, plane_weight, shells, reg_shell, max_shell,
+                          min_weight, spectrum)
     # the central D^3 of the padded box's inverse (its centre at the padded origin);
     # outside radius D/2 nothing was measured (the corners of the particle boxes): zero it
     # with a 3-px cosine edge, as RELION does to its reconstructions
@@ -272,24 +296,22 @@ def insert_volumes(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
 def on_grid(acc: Accumulator, size: int) -> Accumulator:
     """``acc`` on the padded grid's central block of ``size`` (at least its own, even): the
     same sums, zero in the added border (e.g. to add an accumulator of a lower resolution)."""
-    n = acc.data.shape[1]
+    n = acc.data.shape[0]
     if size == n:
         return acc
     if size < n or size % 2 or size > acc.pad * acc.box_size:
         raise ValueError(f"grid size {size}: expected an even size from {n} to {acc.pad * acc.box_size}")
     lo = size // 2 - n // 2
-    block = (slice(None), slice(lo, lo + n), slice(lo, lo + n), slice(0, n // 2 + 1))
-    data = np.zeros((len(acc.data), size, size, size // 2 + 1), acc.data.dtype)
+    block = (slice(lo, lo + n), slice(lo, lo + n), slice(0, n // 2 + 1))
+    data = np.zeros((size, size, size // 2 + 1), acc.data.dtype)
     weight = np.zeros(data.shape, acc.weight.dtype)
     data[block], weight[block] = acc.data, acc.weight
-    return Accumulator(data, weight, acc.box_size, acc.pad)
+    return Accumulator(data, weight, acc.box_size, acc.pad, acc.threads)
 
 
 def combine(a: Accumulator, b: Accumulator) -> Accumulator:
-    """The accumulator of both sets (e.g. the two half sets for the final map), as one
-    thread copy: the sum of each set's copies (no copy of every thread's grid)."""
-    return Accumulator((a.data.sum(axis=0) + b.data.sum(axis=0))[None],
-                       (a.weight.sum(axis=0) + b.weight.sum(axis=0))[None], a.box_size, a.pad)
+    """The accumulator of both sets (e.g. the two half sets for the final map)."""
+    return Accumulator(a.data + b.data, a.weight + b.weight, a.box_size, a.pad, a.threads)
 
 
 def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
@@ -298,9 +320,9 @@ def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
     RELION's ``BackProjector::symmetrise`` does before its reconstruction.
 
     Each image counts once for each symmetry mate ``A @ S`` of its pose, up to one trilinear
-    resampling of the accumulated grid. The result has one thread copy whose ``k_x = 0``
-    plane holds half the (Hermitian) sums, so that :meth:`Accumulator.summed` folds it back
-    to the whole; the identity alone returns ``acc`` itself.
+    resampling of the accumulated grid. The result's ``k_x = 0`` plane holds half the
+    (Hermitian) sums, so that :meth:`Accumulator.summed` folds it back to the whole; the
+    identity alone returns ``acc`` itself.
     """
     operators = np.asarray(operators, np.float64).reshape(-1, 3, 3)
     if len(operators) == 1 and np.array_equal(operators[0], np.eye(3)):
@@ -319,7 +341,7 @@ def symmetrised(acc: Accumulator, operators: np.ndarray) -> Accumulator:
         sym_weight += sample_rotated(full_weight, operator[None], points)[0].real.reshape(weight.shape)
     sym_data[..., 0] *= 0.5
     sym_weight[..., 0] *= 0.5
-    return Accumulator(sym_data[None], sym_weight[None], acc.box_size, acc.pad)
+    return Accumulator(sym_data, sym_weight, acc.box_size, acc.pad, acc.threads)
 
 
 def _hermitian_full_grid(half: np.ndarray) -> np.ndarray:

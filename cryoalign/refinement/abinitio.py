@@ -253,7 +253,7 @@ def initial_abinitio_state(data: ParticleData, config: AbinitioConfig) -> Abinit
     first iteration)."""
     d = data.particles.box_size
     dp = config.pad * d
-    empty = np.zeros((1, dp, dp, dp // 2 + 1))
+    empty = np.zeros((dp, dp, dp // 2 + 1))
     volume = np.zeros((d, d, d), np.float32)
     return AbinitioState(0, empty.astype(np.complex128), empty, volume, -1, -np.inf,
                          empty.astype(np.complex128), empty, volume)
@@ -273,7 +273,7 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size,
                               max_frequency=min(0.5, pixel / resolution + 2.0 / d))
-    acc = Accumulator(state.data, state.weight, d, config.pad)
+    acc = Accumulator(state.data, state.weight, d, config.pad, config.threads)
     volume = state.volume
     if start >= 0 and it % config.start_iterations == 0:          # a new start: a random blob
         idx = np.sort(rng.choice(pool, batch, replace=False))
@@ -282,16 +282,16 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
         acc = data.accumulate(idx, blob, rconf)
         volume = _map(acc, resolution, mask, pixel, config.symmetry)
     if start < 0 and state.best_start >= 0 and it == config.starts * config.start_iterations:
-        acc = Accumulator(state.best_data, state.best_weight, d, config.pad)   # the chosen start
+        acc = Accumulator(state.best_data, state.best_weight, d, config.pad, config.threads)  # chosen start
         volume = state.best_volume
     idx = np.sort(rng.choice(pool, min(batch, len(pool)), replace=False))
     poses, best, beta, order = _search(data, volume, idx, resolution, config, inv_sigma2,
                                        config.candidates, rng)
     new = data.accumulate(idx, poses, rconf)          # raw sums (over threads), blended
-    size = max(acc.data.shape[1], new.data.shape[1])  # the grid grows with the resolution
+    size = max(acc.data.shape[0], new.data.shape[0])  # the grid grows with the resolution
     acc, new = on_grid(acc, size), on_grid(new, size)
-    acc = Accumulator((memory * acc.data.sum(0) + new.data.sum(0))[None],
-                      (memory * acc.weight.sum(0) + new.weight.sum(0))[None], d, config.pad)
+    acc = Accumulator(memory * acc.data + new.data, memory * acc.weight + new.weight, d, config.pad,
+                      config.threads)
     volume = _map(acc, resolution, mask, pixel, config.symmetry)
     held_score = None
     best_state = (state.best_start, state.best_score, state.best_data, state.best_weight, state.best_volume)

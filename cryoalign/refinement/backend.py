@@ -65,7 +65,7 @@ class Backend(Protocol):
 
 def add_accumulators(a: Accumulator, b: Accumulator) -> Accumulator:
     """The sum of two accumulators of the same box (a new one)."""
-    return Accumulator(a.data + b.data, a.weight + b.weight, a.box_size, a.pad)
+    return Accumulator(a.data + b.data, a.weight + b.weight, a.box_size, a.pad, a.threads)
 
 
 def tree_sum(items: Sequence, add: Callable[[Any, Any], Any]):
