@@ -41,8 +41,8 @@ def test_bigger_particles_and_subtomograms_take_more_memory():
     assert bytes_per_particle(config, 64, 3.0, 3) > 30 * bytes_per_particle(config, 64, 3.0, 2)
     subtomograms = chunk_size_for_budget(2 * GIB, config, 64, 3.0, 3)
     assert subtomograms < chunk_size_for_budget(2 * GIB, config, 64, 3.0, 2) / 10
-    # the insertion threads' accumulators are part of the M-step's peak
-    assert mstep_bytes(RefineConfig(threads=4), 64, 3.0, 2) > mstep_bytes(config, 64, 3.0, 2)
+    # one accumulator per half whatever the number of insertion threads
+    assert mstep_bytes(RefineConfig(threads=4), 64, 3.0, 2) == mstep_bytes(config, 64, 3.0, 2)
 
 
 def test_a_budget_below_one_particle_names_the_smallest_that_fits():

@@ -5,7 +5,7 @@ holds, whatever the number of particles (they are streamed from memory-mapped st
 
 - fixed: the interpreter with its libraries (``RUNTIME_BYTES``, measured), both halves'
   references and search setups (padded transforms, global grid projections), and the
-  larger of the M-step's accumulators and map reconstruction (subtomograms are inserted
+  larger of the M-step's accumulators and map reconstruction at Nyquist (subtomograms are inserted
   in blocks of at most :data:`cryoalign.refinement.particle_data.INSERT_BYTES`) and the E-step's
   transform preparation;
 - per particle of an E-step chunk: its image or volume, spectrum and Fourier weights, its
@@ -70,15 +70,16 @@ def _setups_bytes(config: RefineConfig, box_size: int, pixel_size_angstrom: floa
 
 
 def mstep_bytes(config: RefineConfig, box_size: int, pixel_size_angstrom: float, ndim: int) -> float:
-    """Peak of the M-step (bytes), which does not depend on the chunk size: the
-    accumulators (complex128 data + float64 weights; one per insertion thread and half,
-    their sum, a Hermitian-completed copy) and map reconstruction (shell indices, masks,
-    the filtered spectrum and the padded inverse FFT with shifted copies), beside the
-    E-step's setups, which are still held (calibrated at 64 px: 647 MiB measured)."""
+    """Peak of the M-step (bytes) at Nyquist (the final iteration; earlier ones insert to
+    their resolution, on a smaller grid), which depends neither on the chunk size nor on
+    the thread count: both halves' accumulators (complex128 data + float64 weights, one
+    grid each) and their sum for the full map, and one map reconstruction (shell indices,
+    the filtered spectrum and the cropped inverse's stages, complex64), beside the E-step's
+    setups, which are still held."""
     d, dp = box_size, config.pad * box_size
     half_grid = dp ** 2 * (dp // 2 + 1)
-    accumulators = half_grid * 24 * (2 * config.threads + 2)
-    reconstruction = half_grid * 160 + 2 * dp ** 3 * 8
+    accumulators = half_grid * 24 * 3
+    reconstruction = half_grid * 48
     insertion = INSERT_BYTES if ndim == 3 else 0       # subtomograms go in blocks of this
     return (RUNTIME_BYTES + 6 * d ** 3 * 4 + _setups_bytes(config, box_size, pixel_size_angstrom, ndim)
             + accumulators + reconstruction + insertion)
@@ -87,12 +88,12 @@ def mstep_bytes(config: RefineConfig, box_size: int, pixel_size_angstrom: float,
 def estep_base_bytes(config: RefineConfig, box_size: int, pixel_size_angstrom: float,
                      ndim: int) -> float:
     """The E-step's peak before its chunk data (bytes): the setups, a transform being
-    prepared (complex128) and a local pass's block at its limit
-    (:data:`cryoalign.align.search.LOCAL_BLOCK_COEFFICIENTS` projected coefficients with
-    their powers and products)."""
+    prepared (its last axis's zero-padded input and transform, complex64) and a local
+    pass's block at its limit (:data:`cryoalign.align.search.LOCAL_BLOCK_COEFFICIENTS`
+    projected coefficients with their powers and products)."""
     dp = config.pad * box_size
     return (RUNTIME_BYTES + 6 * box_size ** 3 * 4 + _setups_bytes(config, box_size, pixel_size_angstrom, ndim)
-            + 2 * dp ** 3 * 16 + LOCAL_BLOCK_COEFFICIENTS * 16)
+            + 2 * dp ** 3 * 8 + LOCAL_BLOCK_COEFFICIENTS * 16)
 
 
 def bytes_per_particle(config: RefineConfig, box_size: int, pixel_size_angstrom: float,
