@@ -35,6 +35,33 @@ def _centred_positions(size: int, period: int) -> np.ndarray:
     return (np.arange(size) - size // 2) % period
 
 
+#: Complex values a zero-padded block of columns holds at once (128 MB of complex64).
+BLOCK_VALUES = 2 ** 24
+
+
+def _padded_transform(values: np.ndarray, axis: int, place: np.ndarray, keep: np.ndarray, period: int,
+                      transform) -> np.ndarray:
+    """``transform`` (``fft`` or ``ifft``) along ``axis`` (0 or 1) of ``values`` set at the
+    indices ``place`` of a zero axis of ``period`` samples, keeping the indices ``keep``;
+    done in blocks of columns of the last axis, so the padded axis never exists whole."""
+    shape = list(values.shape)
+    shape[axis] = len(keep)
+    out = np.empty(shape, np.complex64)
+    other = values.shape[1 - axis]
+    step = max(1, BLOCK_VALUES // (period * other))
+    index: list = [slice(None)] * 3
+    index[axis] = place
+    for start in range(0, values.shape[2], step):
+        block = values[:, :, start:start + step]
+        padded_shape = list(block.shape)
+        padded_shape[axis] = period
+        padded = np.zeros(padded_shape, np.complex64)
+        padded[tuple(index)] = block
+        out[:, :, start:start + step] = np.take(transform(padded, axis=axis, workers=-1, overwrite_x=True),
+                                                keep, axis=axis)
+    return out
+
+
 def padded_spectrum(volume: np.ndarray, pad: int, size: int) -> np.ndarray:
     """The central ``(size, size, size)`` complex64 block of the ``fftshift``-ed spectrum of
     ``volume`` ``(D, D, D)`` zero-padded to ``pad D`` on every axis (centre to centre).
@@ -56,14 +83,7 @@ def padded_spectrum(volume: np.ndarray, pad: int, size: int) -> np.ndarray:
     spectrum[:, :, ~non_negative] = np.conj(half[:, :, dp - keep[~non_negative]])
     del half
     for axis in (1, 0):
-        shape = list(spectrum.shape)
-        shape[axis] = dp
-        padded = np.zeros(shape, np.complex64)
-        index = [slice(None)] * 3
-        index[axis] = place
-        padded[tuple(index)] = spectrum
-        transformed = sfft.fft(padded, axis=axis, workers=-1, overwrite_x=True)
-        spectrum = np.take(transformed, keep, axis=axis)
+        spectrum = _padded_transform(spectrum, axis, place, keep, dp, sfft.fft)
     return spectrum
 
 
@@ -80,12 +100,6 @@ def central_inverse(spectrum_half: np.ndarray, pad: int, box_size: int) -> np.nd
     keep = _centred_positions(box_size, dp)
     values = np.asarray(spectrum_half, np.complex64)
     for axis in (0, 1):
-        shape = list(values.shape)
-        shape[axis] = dp
-        padded = np.zeros(shape, np.complex64)
-        index = [slice(None)] * 3
-        index[axis] = place
-        padded[tuple(index)] = values
-        values = np.take(sfft.ifft(padded, axis=axis, workers=-1, overwrite_x=True), keep, axis=axis)
+        values = _padded_transform(values, axis, place, keep, dp, sfft.ifft)
     lines = sfft.irfft(values, n=dp, axis=2, workers=-1)
     return np.ascontiguousarray(lines[:, :, keep], dtype=np.float32)

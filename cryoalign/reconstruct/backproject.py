@@ -70,17 +70,26 @@ class Accumulator:
     def hermitian_plane(self) -> tuple[np.ndarray, np.ndarray]:
         """The ``k_x = 0`` plane of data and weight ``(n, n)`` made Hermitian: each of its
         points holds the sum of what went in at ``k`` and, conjugated, at ``-k``."""
-        mirror = (slice(None, None, -1), slice(None, None, -1))
-        # index n//2 is zero; reversing an even-length fftshift axis maps i -> n-1-i, so roll by 1
         data, weight = self.data[..., 0], self.weight[..., 0]
-        return (data + np.conj(np.roll(data[mirror], 1, axis=(0, 1))),
-                weight + np.roll(weight[mirror], 1, axis=(0, 1)))
+        return data + np.conj(_at_minus_k(data)), weight + _at_minus_k(weight)
 
     def summed(self) -> tuple[np.ndarray, np.ndarray]:
         """Data and weight (new arrays) with the :meth:`hermitian_plane` in place."""
         data, weight = self.data.copy(), self.weight.copy()
         data[..., 0], weight[..., 0] = self.hermitian_plane()
         return data, weight
+
+    def summed_weight(self) -> np.ndarray:
+        """The weight of :meth:`summed` alone (a new array; the data are not copied)."""
+        weight = self.weight.copy()
+        weight[..., 0] += _at_minus_k(self.weight[..., 0])
+        return weight
+
+
+def _at_minus_k(plane: np.ndarray) -> np.ndarray:
+    """A centred ``(n, n)`` plane (zero at ``n//2``, ``n`` even) read at ``-k``: reversing
+    maps index ``i`` to ``n-1-i``, and the roll by 1 makes it ``n-i``."""
+    return np.roll(plane[::-1, ::-1], 1, axis=(0, 1))
 
 
 @numba.njit(parallel=True, cache=True)

@@ -19,4 +19,4 @@ def fourier_coverage(rotations: np.ndarray, box_size: int, r_max: float = 0.5) -
     weights = np.broadcast_to(slice_multiplicity(box_size), (len(rotations), box_size * (box_size // 2 + 1)))
     insert_spectra(acc, rotations, central_section_points(box_size),
                    np.zeros(weights.shape, np.complex64), weights, r_max)
-    return acc.summed()[1]
+    return acc.summed_weight()

@@ -229,20 +229,18 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
 @dataclass(frozen=True)
 class NextReferences:
     """The next iteration's half references ``(2, D, D, D)``, the maps this iteration
-    delivers, where each reference is measured, and the noise model."""
+    delivers, and where each reference is measured."""
 
     references: np.ndarray
     maps: IterationMaps
     coverage: np.ndarray
-    inv_sigma2: np.ndarray
 
 
-def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
-                    state: RefineState, config: RefineConfig,
+def next_references(data: ParticleData, built: MStepResult, config: RefineConfig,
                     solvent_mask: np.ndarray | None = None) -> NextReferences:
     """Each half Wiener-filtered by the half-map FSC and masked by the sphere, then (with
     ``config.dynamic_mask`` or a ``solvent_mask``) by its own envelope or the user's mask;
-    the combined map; each half's coverage; the noise re-estimated at the new poses."""
+    the combined map; each half's coverage."""
     pixel = data.particles.pixel_size_angstrom
     halves, raw, mask = built.halves, built.raw, built.mask
     r_max = built.max_frequency
@@ -251,6 +249,8 @@ def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
                          for a in halves]).astype(np.float32)
     both = combine(*halves)
     full = reconstruct_map(both, ssnr_from_half_fsc(built.half_fsc.values), r_max=r_max) * mask
+    both_weight = both.summed_weight()
+    del both
     refs, solvent = filtered, None
     if solvent_mask is not None or config.dynamic_mask:
         # each half masked by its own map's envelope (the halves stay apart), or by the user's
@@ -262,13 +262,11 @@ def next_references(data: ParticleData, built: MStepResult, found: EStepResult,
         inside = fsc(raw[0], raw[1], pixel, solvent).values
         refs = np.stack([reconstruct_map(a, ssnr_from_half_fsc(inside, full_map=False), r_max=r_max) * m
                          for a, m in zip(halves, masks)]).astype(np.float32)
-    coverage = (np.stack([coverage_from_weights(a.summed()[1]) for a in halves])
+    coverage = (np.stack([coverage_from_weights(a.summed_weight()) for a in halves])
                 if data.uses_coverage else np.zeros(0, bool))
-    inv_sigma2 = (residual_noise(data, state.subsets, refs, found.rotations, found.origins_px, config, r_max)
-                  if config.noise_from_residuals else state.inv_sigma2)
-    maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both.summed()[1], solvent,
+    maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both_weight, solvent,
                          np.stack(raw).astype(np.float32))
-    return NextReferences(refs, maps, coverage, inv_sigma2)
+    return NextReferences(refs, maps, coverage)
 
 
 def iteration_record(state: RefineState, found: EStepResult, plan: SearchPlan, config: RefineConfig,
@@ -317,13 +315,19 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
     t1 = time.perf_counter()
     built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d))
     resolution = built.half_fsc.resolution_angstrom(0.143)
-    nxt = next_references(data, built, found, state, config, solvent_mask)
+    nxt = next_references(data, built, config, solvent_mask)
+    r_max = built.max_frequency
+    del built                       # the accumulators: the noise estimate needs room at Nyquist
+    # the noise at the new poses and references (no iteration follows the final one)
+    inv_sigma2 = (residual_noise(data, state.subsets, nxt.references, found.rotations, found.origins_px,
+                                 config, r_max)
+                  if config.noise_from_residuals and not final else state.inv_sigma2)
     t2 = time.perf_counter()
     record = iteration_record(state, found, plan, config, resolution, global_now, has_previous, final,
                               t1 - t0, t2 - t1)
     new = RefineState(iteration=state.iteration + 1, rotations=found.rotations,
                       origins_px=found.origins_px, scores=found.scores, subsets=state.subsets,
                       references=nxt.references, resolution_angstrom=resolution,
-                      inv_sigma2=nxt.inv_sigma2, reference_coverage=nxt.coverage,
+                      inv_sigma2=inv_sigma2, reference_coverage=nxt.coverage,
                       history=state.history + (record,))
     return new, nxt.maps

@@ -94,4 +94,5 @@ def residual_noise(model: ParticleData, subsets: np.ndarray, references: np.ndar
         transform = prepare_transform(references[h - 1], config.pad, max_frequency)
         sigma2.append(1.0 / residual_whitening(model, idx, transform, rotations[idx],
                                                origins_px[idx], config.chunk_size))
+        del transform                   # before the other half's (a whole padded grid at Nyquist)
     return 1.0 / np.mean(sigma2, axis=0)
