@@ -2,10 +2,12 @@
 
 Run from the repository root (RELION 3.1 and mpirun on PATH):
 
-    python benchmarks/bench_refine.py [--n 5000] [--snr 0.05] [--work DIR] [--skip-relion]
+    python benchmarks/bench_refine.py [--n 5000] [--snr 0.05] [--box 64] [--work DIR] [--skip-relion]
 
 It simulates the issue's dataset from the shipped CFTR map (64 px, 3 Å/px, defocus
 1-3 µm, origins up to ±3 px, SNR 0.05), writes the truth low-passed to 40 Å as the start,
+(``--box D``: the map made from the atomic model ``synthetic/6msm.pdb`` in the same 192-Å
+box at ``192/D`` Å/px, origins, both programs' origin searches scaled by ``D/64``)
 and runs, each in its own process (wall time and peak RSS from ``os.wait4``; RELION's
 MPI ranks are summed):
 
@@ -46,17 +48,31 @@ from cryoalign.validate.fsc import fsc  # noqa: E402
 from cryoalign.validate.poses import evaluate_poses  # noqa: E402
 
 
-def relion_command(diameter: float) -> list[str]:
+def relion_command(diameter: float, scale: float = 1.0) -> list[str]:
     """RELION 3.1 auto-refine with gold-standard halves, as a user would run it; run in the
-    dataset's folder (RELION resolves image names against the working directory)."""
+    dataset's folder (RELION resolves image names against the working directory). ``scale``:
+    the box over 64 px, which scales the origin search (pixels)."""
     return ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", "3", "relion_refine_mpi",
             "--o", "../relion/run", "--auto_refine", "--split_random_halves",
             "--i", "particles.star", "--ref", "../start40.mrc", "--ini_high", "40",
             "--firstiter_cc", "--dont_combine_weights_via_disc", "--pool", "30", "--pad", "2",
             "--ctf", "--particle_diameter", str(diameter), "--flatten_solvent", "--zero_mask",
             "--oversampling", "1", "--healpix_order", "2", "--auto_local_healpix_order", "4",
-            "--offset_range", "5", "--offset_step", "2", "--sym", "C1",
+            "--offset_range", f"{5 * scale:g}", "--offset_step", f"{2 * scale:g}", "--sym", "C1",
             "--low_resol_join_halves", "40", "--norm", "--scale", "--j", "1"]
+
+
+def model_map(work: Path, box: int) -> tuple[np.ndarray, float]:
+    """The CFTR map made from ``synthetic/6msm.pdb`` in the 192-Å box at ``box`` px as
+    ``truth.mrc``, and it low-passed to 40 Å as ``start40.mrc``; returns (map, Å/px)."""
+    from cryoalign.density.atomic import density_from_model
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.io.mrc import write_map
+    pixel = 192.0 / box
+    volume = density_from_model(ROOT / "synthetic" / "6msm.pdb", box, pixel)
+    write_map(work / "truth.mrc", volume, pixel)
+    write_map(work / "start40.mrc", lowpass(volume, 40.0, pixel), pixel)
+    return volume, pixel
 
 
 def summarise(label, wall, rss, star, mapfile, truth, volume, pixel, half_res=None):
@@ -81,10 +97,15 @@ def main() -> None:
     ap.add_argument("--relion-simulated", action="store_true",
                     help="also refine particles made by relion_project (same poses, CTFs and "
                          "noise sigma) with cryoalign")
+    ap.add_argument("--box", type=int, default=64, help="box size in pixels (64: the shipped map)")
     args = ap.parse_args()
     work, cli, env = spa_workspace(args.work, "bench_refine_", ROOT)
     volume, pixel = load_phantom()
-    simulate_spa(work, "sim", args.n, args.snr, cli, env)
+    scale = args.box / 64
+    if args.box != 64:
+        volume, pixel = model_map(work, args.box)
+        args.refine_args += f" --shift-range {4 * scale:g} --shift-step {scale:g}"
+    simulate_spa(work, "sim", args.n, args.snr, cli, env, max_shift_px=3 * scale)
     truth = read_particles(work / "sim" / "particles.star")
     rows = []
     wall, rss = run_measured(cli + ["reconstruct", "--particles", "sim/particles.star", "--out",
@@ -107,15 +128,16 @@ def main() -> None:
         shutil.rmtree(work / "relion", ignore_errors=True)
         (work / "relion").mkdir()
         try:
-            wall, rss = run_measured(relion_command(args.diameter), work / "sim",
+            wall, rss = run_measured(relion_command(args.diameter, scale), work / "sim",
                                      timeout=args.relion_timeout)
             rows.append(summarise("RELION 3.1 auto-refine", wall, rss, work / "relion" / "run_data.star",
                                   work / "relion" / "run_class001.mrc", truth, volume, pixel,
                                   relion_resolution(work / "relion" / "run_model.star")))
         except TimeoutError:
             rows.append(relion_unfinished(work / "relion", args.relion_timeout, truth, volume, pixel))
-    print(f"# refinement benchmark: {args.n} particles, 64 px, 3 Å/px, SNR {args.snr}, "
-          f"CTF 1-3 µm, origins ±3 px, start = truth low-passed to 40 Å; {os.cpu_count()} cores")
+        print_relion_iterations(work / "relion", truth)
+    print(f"# refinement benchmark: {args.n} particles, {args.box} px, {pixel:.3g} Å/px, SNR {args.snr}, "
+          f"CTF 1-3 µm, origins ±{3 * scale:g} px, start = truth low-passed to 40 Å; {os.cpu_count()} cores")
     cols = ["wall_s", "cpu_s", "peak_rss_mib", "median_angular_error_deg", "p90_angular_error_deg",
             "fsc_truth_0.5_angstrom", "half_map_fsc_0.143_angstrom"]
     print(f"{'run':<26}" + "".join(f"{c:>16}" for c in ["wall s", "CPU s", "peak MiB", "median err°",
@@ -169,6 +191,21 @@ def relion_unfinished(folder: Path, wall: float, truth, volume, pixel) -> dict:
     return summarise(f"RELION 3.1 (stopped, {it})", wall, float("nan"), last,
                      folder / f"run_{it}_halves_average.mrc", truth, volume, pixel,
                      relion_resolution(folder / f"run_{it}_half1_model.star"))
+
+
+def print_relion_iterations(folder: Path, truth) -> None:
+    """Each finished RELION iteration: when it was written (s after iteration 0's files),
+    its half-map resolution and the median angular error of its poses."""
+    files = sorted(folder.glob("run_it*_optimiser.star"))
+    if not files:
+        return
+    start = files[0].stat().st_mtime
+    for f in files[1:]:
+        it = f.name.split("_")[1]
+        errors = evaluate_poses(read_particles(folder / f"run_{it}_data.star"), truth).summary()
+        print(f"RELION {it}: written at {f.stat().st_mtime - start:7.0f} s, resolution "
+              f"{relion_resolution(folder / f'run_{it}_half1_model.star'):.2f} Å, median error "
+              f"{errors['median_angular_error_deg']:.2f}°")
 
 
 def relion_resolution(model_star: Path) -> float | None:

@@ -147,10 +147,10 @@ def spa_workspace(work: Path | None, prefix: str, root: Path,
 
 
 def simulate_spa(work: Path, folder: str, n: int, snr: float, cli: list[str], env: dict,
-                 seed: int = 42, map_name: str = "truth.mrc") -> None:
+                 seed: int = 42, map_name: str = "truth.mrc", max_shift_px: float = 3.0) -> None:
     """Simulate the refinement benchmark's particles of ``work/map_name`` into
-    ``work/folder`` unless there (64 px, CTF 1-3 µm, origins ±3 px)."""
+    ``work/folder`` unless there (CTF 1-3 µm, origins up to ``max_shift_px``)."""
     if not (work / folder / "particles.star").exists():
         run_measured(cli + ["simulate", "spa", "--map", map_name, "--out", folder, "--n", str(n),
-                            "--snr", str(snr), "--max-shift-px", "3", "--defocus-range",
+                            "--snr", str(snr), "--max-shift-px", f"{max_shift_px:g}", "--defocus-range",
                             "10000,30000", "--seed", str(seed)], work, env)
