@@ -24,6 +24,7 @@ MODULES = (
     "cryoalign.geometry.directions",
     "cryoalign.geometry.symmetry",
     "cryoalign.fourier.slicing",
+    "cryoalign.fourier.cropped",
     "cryoalign.fourier.transforms",
     "cryoalign.fourier.frequencies",
     "cryoalign.optics.ctf",

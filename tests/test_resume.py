@@ -217,18 +217,14 @@ def test_same_seed_and_threads_give_identical_files(runs):
 
 
 def test_one_and_two_threads_agree(runs):
-    """Measured on this dataset: identical poses, scores and maps (max abs difference 0).
-    The two insertion threads sum into separate float64 accumulators that are added at the
-    end, so the order of the additions differs from one thread's; the maps are float32
-    and the difference did not survive the rounding here. The tolerance below allows a
-    last-bit difference of the map without allowing a changed pose."""
+    """Each insertion thread owns a slab of z planes and adds the particles in order, so
+    one thread and two make the same sums: identical maps, poses and scores."""
     straight, two = runs["straight"], runs["two_threads"]
     d = differences(straight, two)
     print("threads 1 vs 2:", d)
-    peak = float(np.abs(mrcfile.read(straight / "map.mrc")).max())
-    assert d["map"] <= 1e-5 * peak, d
+    assert d["map"] == 0, d
     for c in POSE_COLUMNS[:5]:
-        assert d[c] <= 1e-6, d
+        assert d[c] == 0, d
 
 
 def test_a_failed_iteration_commit_leaves_no_folder_and_keeps_latest(tmp_path):
