@@ -182,18 +182,22 @@ def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
                   particle_weights: np.ndarray | None = None) -> None:
     """Insert re-centred 2D rfft spectra ``(N, D, D//2 + 1)`` with CTFs ``(N, D, D//2 + 1)``
     (``None``: no CTF) as central sections; ``particle_weights`` ``(N,)`` scale each
-    particle's data and weight (posterior weights of a pose; default 1)."""
+    particle's data and weight (posterior weights of a pose; default 1). Only the
+    coefficients within ``r_max`` and the grid's reach go to the insertion kernel."""
     d = acc.box_size
-    mult = slice_multiplicity(d)[None]
+    r_max = min(r_max, acc.max_frequency)
+    points = central_section_points(d)
+    used = np.flatnonzero(np.einsum("pi,pi->p", points, points) <= r_max ** 2)
+    mult = slice_multiplicity(d)[used][None]
     if particle_weights is not None:
         mult = mult * np.asarray(particle_weights, dtype=np.float64)[:, None]
-    flat = spectra.reshape(len(spectra), -1)
+    flat = spectra.reshape(len(spectra), -1)[:, used]
     if ctf is None:
         data, weights = flat, np.broadcast_to(mult, flat.shape)
     else:
-        c = ctf.reshape(len(ctf), -1)
+        c = ctf.reshape(len(ctf), -1)[:, used]
         data, weights = flat * c, c * c * mult
-    insert_spectra(acc, rotations, central_section_points(d), data * mult, weights, r_max)
+    insert_spectra(acc, rotations, points[used], data * mult, weights, r_max)
 
 
 @lru_cache(maxsize=8)
