@@ -4,10 +4,13 @@
 
 1. :func:`e_step`: the pose search of each half against its own reference
    (:mod:`cryoalign.refinement.estep`, planned by :mod:`cryoalign.refinement.plan`);
-2. :func:`m_step`: Fourier insertion of each half with its new poses (and CTFs), the raw
-   half maps and their masked FSC, whose 0.143 crossing is the new resolution;
+2. :func:`m_step`: Fourier insertion of each half with its new poses (and CTFs) out to
+   the plan's insertion radius, the raw half maps and their masked FSC, whose 0.143
+   crossing is the new resolution;
 3. :func:`next_references`: the halves, Wiener-filtered by their FSC and masked, become
-   the next references; their coverage and the noise per shell are updated;
+   the next references, and their coverage is updated;
+4. the noise per shell is re-estimated at the new poses and references
+   (:func:`~cryoalign.refinement.noise.residual_noise`; not after the final iteration);
 
 and records the iteration (:class:`~cryoalign.refinement.state.IterationRecord`). The
 halves are split once (``rlnRandomSubset`` if present, else seeded) and never see each
