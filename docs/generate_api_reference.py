@@ -96,6 +96,7 @@ MODULES = (
 #: Modules deliberately left out of the API reference (internal, or reached through the CLI).
 #: ``tests/test_docs.py`` fails when a module of the package is in neither tuple.
 EXCLUDED = (
+    "cryoalign.__main__",
     "cryoalign.cli",
     "cryoalign.data",
     "cryoalign.density.phantom",
