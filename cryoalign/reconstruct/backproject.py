@@ -201,10 +201,11 @@ def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
 
 
 @lru_cache(maxsize=8)
-def shell_of_padded_grid(box_size: int, pad: int, size: int | None = None) -> np.ndarray:
-    """Unpadded Fourier shell ``round(|k| D)`` of every voxel of the half grid of ``size``
-    (default: the whole padded grid, ``pad D``), ``(n, n, n//2+1)`` int32 (read-only, cached)."""
-    n = pad * box_size if size is None else size
+def shell_of_padded_grid(box_size: int, pad: int, size: int) -> np.ndarray:
+    """Unpadded Fourier shell ``round(|k| D)`` of every voxel of the padded half grid's
+    central block of ``size`` (``pad D``: all of it), ``(n, n, n//2+1)`` int32 (read-only,
+    cached)."""
+    n = size
     k2 = ((np.arange(n) - n // 2) ** 2).astype(np.float32)
     kx2 = (np.arange(n // 2 + 1) ** 2).astype(np.float32)
     r = np.sqrt(k2[:, None, None] + k2[None, :, None] + kx2[None, None, :]) / pad
