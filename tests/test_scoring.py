@@ -11,6 +11,7 @@ from cryoalign.align.scoring import (
     particle_terms,
     reference_block,
     score_against_set,
+    score_per_particle,
     shift_phases,
     shifted_particles,
 )
@@ -33,6 +34,8 @@ def test_gemm_score_equals_direct_sum(rng):
     terms = particle_terms(spectra, ctf, inv, f)
     got = score_against_set(terms, shifted_particles(terms, shift_phases(f, origins)),
                             reference_block(refs)).transpose(1, 2, 0)            # (B, S, M)
+    own = np.ascontiguousarray(np.broadcast_to(refs, (3,) + refs.shape), dtype=np.complex64)
+    per_particle = score_per_particle(terms, shift_phases(f, origins), own)    # (B, S, K)
     for b in range(3):
         x = spectra[b].ravel()[f.flat_index]
         c = ctf[b].ravel()[f.flat_index]
@@ -43,6 +46,7 @@ def test_gemm_score_equals_direct_sum(rng):
                 num = np.real(np.sum(c * x * ph * np.conj(refs[m]) * w))
                 den = np.sqrt(np.sum(c * c * np.abs(refs[m]) ** 2 * w))
                 assert abs(got[b, s, m] - num / den) < 1e-3 * abs(num / den) + 1e-4
+                assert abs(per_particle[b, s, m] - num / den) < 1e-3 * abs(num / den) + 1e-4
 
 
 def test_frequency_set_has_no_hermitian_duplicates():
@@ -184,7 +188,6 @@ def _noisy_sections(phantom, n: int, noise: float, seed: int):
 def _every_candidate(terms, transform, freqs, start, origins, rot_offsets, shift_offsets, prior_mean):
     """Candidates ``(B, K, 3, 3)``, their scores ``(B, S, K)`` computed one by one, and each
     candidate's angle from ``prior_mean`` ``(B, K)`` by scipy."""
-    from cryoalign.align.scoring import score_per_particle
     candidates = np.einsum("bij,kjl->bkil", start, rot_offsets)
     refs = project_set(transform, candidates.reshape(-1, 3, 3), freqs).reshape(len(start), len(rot_offsets),
                                                                                -1)

@@ -224,6 +224,22 @@ def _max_over_last(values, scale):
     return best, arg
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _weighted_power(references, weights):
+    """``sum_p weights[b, p] |references[b, k, p]|^2``, ``(B, K)`` float32, in one pass
+    over ``(B, K, P)`` complex references (no ``|Y|^2`` temporary)."""
+    b, k, p = references.shape
+    out = np.empty((b, k), np.float32)
+    for i in numba.prange(b):
+        for j in range(k):
+            acc = 0.0
+            for q in range(p):
+                v = references[i, j, q]
+                acc += weights[i, q] * (v.real * v.real + v.imag * v.imag)
+            out[i, j] = acc
+    return out
+
+
 def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.ndarray,
                        coverage: np.ndarray | None = None) -> np.ndarray:
     """Scores ``(B, S, K)`` against each particle's own ``K`` projections ``(B, K, P)``
@@ -235,10 +251,11 @@ def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.
         phases = np.broadcast_to(phases[None], (len(terms.data),) + phases.shape)
     shifted = stack_real(terms.data[:, None, :] * phases)              # (B, S, 2P)
     cross = np.matmul(shifted, np.swapaxes(stack_real(references), 1, 2))  # (B, S, K)
-    norms = np.einsum("bp,bkp->bk", terms.ctf2, (np.abs(references) ** 2).astype(np.float32))
+    norms = _weighted_power(references, terms.ctf2)                    # (B, K)
     scores = cross / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
     if coverage is None:
         return scores
     assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
     seen = np.einsum("bp,bkp->bk", terms.energy, coverage)
     return np.swapaxes(_over_region(np.swapaxes(scores, 1, 2), terms.energy.sum(1)[:, None], seen), 1, 2)
+
