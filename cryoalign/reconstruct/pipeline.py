@@ -142,17 +142,16 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
         chunk = indices[sl]
         spectra = rfft_centered(load_images(chunk).astype(np.float32), 2)
         ctf = ctf_2d(particles.ctf.take(chunk), d, pixel) if config.apply_ctf else None
-        for m in range(poses.weights.shape[1]):
-            # candidates of zero posterior weight add nothing: only the others are inserted
-            used = np.flatnonzero(poses.weights[sl, m] > 0)
-            if used.size == 0:
-                continue
-            rows = slice(None) if used.size == len(chunk) else used
+        # candidates of zero posterior weight add nothing: only the others are inserted, each
+        # particle's candidates in a row (nearby planes, whose grid voxels are still in cache)
+        pairs = np.argwhere(poses.weights[sl] > 0)                      # (particle, candidate)
+        for first in range(0, len(pairs), config.chunk_size):
+            row, m = pairs[first:first + config.chunk_size].T
             # the particle is the projection translated by -origin: translate back by +origin
-            insert_images(acc, poses.rotations[sl, m][rows],
-                          phase_shift(spectra[rows], poses.origins_px[sl, m][rows]),
-                          None if ctf is None else ctf[rows], r_max=config.max_frequency,
-                          particle_weights=poses.weights[sl, m][rows])
+            insert_images(acc, poses.rotations[sl][row, m],
+                          phase_shift(spectra[row], poses.origins_px[sl][row, m]),
+                          None if ctf is None else ctf[row], r_max=config.max_frequency,
+                          particle_weights=poses.weights[sl][row, m])
         if progress is not None:
             progress(len(chunk))
     return acc
