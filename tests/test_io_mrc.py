@@ -47,6 +47,19 @@ def test_write_map_header(tmp_path):
         assert m.data[1, 2, 3] == 1 * 16 + 2 * 4 + 3  # [z, y, x] order kept
 
 
+def test_header_statistics_equal_numpy_and_mrcfile_s(tmp_path):
+    # an offset mean and more than one statistics chunk: sums must not lose the spread
+    stack = (np.random.default_rng(3).standard_normal((40, 64, 64)) * 0.01 + 1e3).astype(np.float32)
+    write_stack(tmp_path / "s.mrcs", stack, 1.0)
+    with mrcfile.open(tmp_path / "s.mrcs", mode="r+") as m:
+        ours = [float(getattr(m.header, f)) for f in ("dmin", "dmax", "dmean", "rms")]
+        m.update_header_stats()                     # mrcfile's own computation
+        theirs = [float(getattr(m.header, f)) for f in ("dmin", "dmax", "dmean", "rms")]
+    x = stack.astype(np.float64)
+    assert ours == pytest.approx([x.min(), x.max(), x.mean(), x.std()], rel=1e-6)
+    assert ours == pytest.approx(theirs, rel=1e-4)
+
+
 def test_zero_voxel_size_is_returned(tmp_path):
     _raw_mrc(tmp_path / "z.mrc", np.zeros((4, 4, 4)), voxel=0.0)
     assert read_map(tmp_path / "z.mrc")[1] == 0.0
@@ -71,7 +84,7 @@ def test_atomic_write_replaces_and_leaves_no_temp(tmp_path, monkeypatch):
 
     def boom(*a, **k):
         raise RuntimeError("disk full")
-    monkeypatch.setattr(mrc_module.mrcfile, "new", boom)
+    monkeypatch.setattr(mrc_module.mrcfile, "new_mmap", boom)
     with pytest.raises(RuntimeError):
         write_map(path, np.full((4, 4, 4), 7.0), 1.0)
     assert read_map(path)[0].max() == 1.0 and os.listdir(tmp_path) == ["v.mrc"]

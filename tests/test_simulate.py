@@ -23,6 +23,23 @@ def test_measured_snr_is_the_requested_one(phantom_48):
     assert abs(clean.var(axis=(1, 2)).mean() / noise.var() - 0.05) / 0.05 < 0.03
 
 
+def test_noise_is_the_same_for_any_thread_count_and_white_across_blocks():
+    from cryoalign.optics.noise import NOISE_BLOCK_VALUES, add_noise_at_snr
+    clean = np.zeros((3 * NOISE_BLOCK_VALUES // 4096 + 5, 64, 64), np.float32)    # 3+ blocks
+    one = add_noise_at_snr(clean, 2.0, np.random.default_rng(4), threads=1)
+    two = add_noise_at_snr(clean, 2.0, np.random.default_rng(4), threads=2)
+    assert np.array_equal(one, two)
+    assert not np.array_equal(one, add_noise_at_snr(clean, 2.0, np.random.default_rng(5), threads=2))
+    flat = one.reshape(-1)
+    blocks = [flat[i:i + NOISE_BLOCK_VALUES] for i in range(0, flat.size, NOISE_BLOCK_VALUES)]
+    for block in blocks:                                    # each block: N(0, 2^2)
+        assert abs(block.mean()) < 5 * 2.0 / np.sqrt(block.size)
+        assert abs(block.std() - 2.0) < 0.01
+    # the blocks' streams are independent: no correlation between neighbouring blocks
+    n = min(len(blocks[0]), len(blocks[1]))
+    assert abs(np.corrcoef(blocks[0][:n], blocks[1][:n])[0, 1]) < 5 / np.sqrt(n)
+
+
 def test_origin_translates_particle_by_minus_origin(phantom_48):
     rng = np.random.default_rng(1)
     particles = random_particle_set(SPAConfig(n_particles=1, max_shift_px=0.0), 48, 2.0, rng)

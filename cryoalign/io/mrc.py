@@ -9,6 +9,7 @@ import warnings
 from typing import Iterator, Sequence
 
 import mrcfile
+import numba
 import numpy as np
 
 from .errors import InputError
@@ -155,14 +156,67 @@ def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float
                    stack: bool) -> None:
     """Atomically write ``array`` as float32 (mode 2), as an image stack or a volume."""
     v = _check_voxel(path, voxel_size_angstrom)
+    data = np.ascontiguousarray(array, dtype=np.float32)
     with atomic_target(path) as tmp:
-        with mrcfile.new(tmp, overwrite=True) as m:
-            m.set_data(np.ascontiguousarray(array, dtype=np.float32))   # also the header's statistics
+        # mrcfile writes the header (sized for the data, native byte order); the data go in
+        # with one plain write, faster than through the memory map or mrcfile's statistics
+        with mrcfile.new_mmap(tmp, shape=data.shape, mrc_mode=2, overwrite=True) as m:
             m.set_image_stack() if stack else m.set_volume()
+            m.header.dmin, m.header.dmax, m.header.dmean, m.header.rms = data_statistics(data)
             m.voxel_size = v
             # a fixed label in place of mrcfile's creation time: equal data, equal bytes
             m.header.label[0] = b"Created by cryoalign"
             m.header.nlabl = 1
+            offset = m.header.nbytes + m.extended_header.nbytes
+        with open(tmp, "r+b") as f:
+            f.seek(offset)
+            f.write(memoryview(data).cast("B"))
+
+
+def data_statistics(data: np.ndarray) -> tuple[float, float, float, float]:
+    """Minimum, maximum, mean and standard deviation of ``data`` (the MRC header's ``dmin``,
+    ``dmax``, ``dmean``, ``rms``, as :meth:`mrcfile.mrcobject.MrcObject.update_header_stats`
+    defines them), in one parallel pass with float64 sums and no temporaries."""
+    flat = data.reshape(-1)
+    if flat.size == 0:
+        return 0.0, -1.0, -2.0, -1.0                   # mrcfile's "not set" values
+    low, high, mean, m2, count = _chunk_moments(flat, _STATISTICS_CHUNK)
+    total = count.sum()
+    overall = float(np.sum(mean * count) / total)
+    # Chan et al.'s merge of the chunks' sums of squared deviations
+    spread = float(np.sum(m2) + np.sum(count * (mean - overall) ** 2))
+    return float(low.min()), float(high.max()), overall, float(np.sqrt(spread / total))
+
+
+_STATISTICS_CHUNK = 2 ** 16
+
+
+@numba.njit(parallel=True, cache=True)
+def _chunk_moments(flat, chunk):
+    """Per chunk of ``flat``: min, max, mean and sum of squared deviations (two passes over
+    the chunk, which stays in cache), and its length."""
+    n = (flat.size + chunk - 1) // chunk
+    low = np.empty(n)
+    high = np.empty(n)
+    mean = np.empty(n)
+    m2 = np.empty(n)
+    count = np.empty(n)
+    for c in numba.prange(n):
+        start = c * chunk
+        stop = min(start + chunk, flat.size)
+        lo, hi, total = np.inf, -np.inf, 0.0
+        for i in range(start, stop):
+            x = np.float64(flat[i])
+            lo = min(lo, x)
+            hi = max(hi, x)
+            total += x
+        mu = total / (stop - start)
+        sq = 0.0
+        for i in range(start, stop):
+            dx = flat[i] - mu
+            sq += dx * dx
+        low[c], high[c], mean[c], m2[c], count[c] = lo, hi, mu, sq, stop - start
+    return low, high, mean, m2, count
 
 
 def write_stack(path: PathLike, stack: np.ndarray, voxel_size_angstrom: float) -> None:
