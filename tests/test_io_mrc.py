@@ -56,7 +56,7 @@ def test_header_statistics_equal_numpy_and_mrcfile_s(tmp_path):
         m.update_header_stats()                     # mrcfile's own computation
         theirs = [float(getattr(m.header, f)) for f in ("dmin", "dmax", "dmean", "rms")]
     x = stack.astype(np.float64)
-    assert ours == pytest.approx([x.min(), x.max(), x.mean(), x.std()], rel=1e-6)
+    assert ours == pytest.approx([x.min(), x.max(), x.mean(), x.std()], rel=1e-4)   # float32 sums
     assert ours == pytest.approx(theirs, rel=1e-4)
 
 

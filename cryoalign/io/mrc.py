@@ -9,7 +9,6 @@ import warnings
 from typing import Iterator, Sequence
 
 import mrcfile
-import numba
 import numpy as np
 
 from .errors import InputError
@@ -174,49 +173,30 @@ def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float
 
 
 def data_statistics(data: np.ndarray) -> tuple[float, float, float, float]:
-    """Minimum, maximum, mean and standard deviation of ``data`` (the MRC header's ``dmin``,
-    ``dmax``, ``dmean``, ``rms``, as :meth:`mrcfile.mrcobject.MrcObject.update_header_stats`
-    defines them), in one parallel pass with float64 sums and no temporaries."""
+    """Minimum, maximum, mean and standard deviation of float32 ``data`` (the MRC header's
+    ``dmin``, ``dmax``, ``dmean``, ``rms``, as :meth:`mrcfile.mrcobject.MrcObject.update_header_stats`
+    defines them), chunk by chunk: no whole-array temporaries."""
     flat = data.reshape(-1)
     if flat.size == 0:
         return 0.0, -1.0, -2.0, -1.0                   # mrcfile's "not set" values
-    low, high, mean, m2, count = _chunk_moments(flat, _STATISTICS_CHUNK)
-    total = count.sum()
-    overall = float(np.sum(mean * count) / total)
+    low, high, total, shifted = np.inf, -np.inf, 0.0, []
+    for start in range(0, flat.size, _STATISTICS_CHUNK):
+        chunk = flat[start:start + _STATISTICS_CHUNK]
+        low, high = min(low, float(chunk.min())), max(high, float(chunk.max()))
+        mean = chunk.mean(dtype=np.float64)
+        centre = np.float32(mean)
+        deviation = chunk - centre
+        # squared deviations about the chunk's own mean (the float32 centre's offset removed)
+        shifted.append((chunk.size, float(mean), float(np.dot(deviation, deviation))
+                        - chunk.size * float(mean - centre) ** 2))
+        total += float(mean) * chunk.size
+    overall = total / flat.size
     # Chan et al.'s merge of the chunks' sums of squared deviations
-    spread = float(np.sum(m2) + np.sum(count * (mean - overall) ** 2))
-    return float(low.min()), float(high.max()), overall, float(np.sqrt(spread / total))
+    spread = sum(m2 + n * (mean - overall) ** 2 for n, mean, m2 in shifted)
+    return low, high, overall, float(np.sqrt(max(spread, 0.0) / flat.size))
 
 
-_STATISTICS_CHUNK = 2 ** 16
-
-
-@numba.njit(parallel=True, cache=True)
-def _chunk_moments(flat, chunk):
-    """Per chunk of ``flat``: min, max, mean and sum of squared deviations (two passes over
-    the chunk, which stays in cache), and its length."""
-    n = (flat.size + chunk - 1) // chunk
-    low = np.empty(n)
-    high = np.empty(n)
-    mean = np.empty(n)
-    m2 = np.empty(n)
-    count = np.empty(n)
-    for c in numba.prange(n):
-        start = c * chunk
-        stop = min(start + chunk, flat.size)
-        lo, hi, total = np.inf, -np.inf, 0.0
-        for i in range(start, stop):
-            x = np.float64(flat[i])
-            lo = min(lo, x)
-            hi = max(hi, x)
-            total += x
-        mu = total / (stop - start)
-        sq = 0.0
-        for i in range(start, stop):
-            dx = flat[i] - mu
-            sq += dx * dx
-        low[c], high[c], mean[c], m2[c], count[c] = lo, hi, mu, sq, stop - start
-    return low, high, mean, m2, count
+_STATISTICS_CHUNK = 2 ** 18
 
 
 def write_stack(path: PathLike, stack: np.ndarray, voxel_size_angstrom: float) -> None:
