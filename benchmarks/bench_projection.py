@@ -9,7 +9,8 @@ file. Each run is a separate process (wall time and peak RSS from ``os.wait4``):
 ``relion_project --ang --ctf`` and ``cryoalign simulate spa --poses`` (end to end,
 including start-up and I/O), plus cryoalign's in-process projection kernel alone. The
 machine's float32 GEMM rate is measured in the same run; the projector is a gather, not a
-GEMM, so its share of that peak is printed only as context.
+GEMM, so its share of that peak is printed only as context. The accuracy lines compare
+both projectors with exact line integrals (:func:`line_integral_error`).
 """
 
 from __future__ import annotations
@@ -31,9 +32,10 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 from cryoalign.density.atomic import density_from_model  # noqa: E402
-from cryoalign.io.mrc import write_map  # noqa: E402
+from cryoalign.geometry.rotations import euler_to_matrix  # noqa: E402
+from cryoalign.io.mrc import read_images, write_map  # noqa: E402
 from cryoalign.io.relion import write_particles  # noqa: E402
-from cryoalign.simulate.particles2d import SPAConfig, random_particle_set  # noqa: E402
+from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set  # noqa: E402
 
 KERNEL_SCRIPT = """
 import sys, time, numpy as np
@@ -45,6 +47,39 @@ vol, _ = read_map("map.mrc"); p = read_particles("poses.star")
 clean_images(vol, p.take(slice(0, 8)))             # compile the numba kernel first
 t = time.perf_counter(); clean_images(vol, p); print(time.perf_counter() - t)
 """
+
+
+def line_integral_error(box: int, pad: int | None, work: Path, n: int = 200, seed: int = 3
+                        ) -> tuple[float, float]:
+    """Median and largest relative L2 error of ``clean_images`` with ``pad`` (no CTF, no
+    shift; ``None``: ``relion_project --ang`` with its default padding) against the exact line
+    integrals of a map of 12 Gaussian blobs (sigma 2 px, centres within a cube of half-width
+    ``box * 14/64``): a blob ``a exp(-r^2 / 2 s^2)`` projects to ``a sqrt(2 pi) s
+    exp(-rho^2 / 2 s^2)`` at its rotated centre."""
+    rng = np.random.default_rng(seed)
+    sigma = 2.0
+    centres = rng.uniform(-box * 14 / 64, box * 14 / 64, (12, 3))
+    amplitudes = rng.uniform(0.5, 1.5, 12)
+    z, y, x = np.meshgrid(*(np.arange(box) - box // 2,) * 3, indexing="ij")
+    volume = sum(a * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / (2 * sigma ** 2))
+                 for a, c in zip(amplitudes, centres))
+    particles = random_particle_set(SPAConfig(n_particles=n, max_shift_px=0.0), box, 1.0, rng)
+    if pad is None:
+        write_map(work / "blobs.mrc", volume, 1.0)
+        write_particles(work / "blob_poses.star", particles.replace(root=str(work)))
+        subprocess.run(["relion_project", "--i", "blobs.mrc", "--o", "blobs_relion", "--ang",
+                        "blob_poses.star"], cwd=work, capture_output=True, check=True)
+        ours = read_images(work / "blobs_relion.mrcs", np.arange(n))
+    else:
+        ours = clean_images(volume.astype(np.float32), particles, apply_ctf=False, pad=pad)
+    yy, xx = np.meshgrid(np.arange(box) - box // 2, np.arange(box) - box // 2, indexing="ij")
+    errors = []
+    for image, rotation in zip(ours, euler_to_matrix(particles.euler_deg)):
+        exact = sum(a * np.sqrt(2 * np.pi) * sigma
+                    * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * sigma ** 2))
+                    for a, c in zip(amplitudes, centres @ rotation.T))     # particle frame: A r
+        errors.append(np.linalg.norm(image - exact) / np.linalg.norm(exact))
+    return float(np.median(errors)), float(np.max(errors))
 
 
 def main() -> None:
@@ -82,6 +117,7 @@ def main() -> None:
                                           check=True).stdout.split()[-1])
                      for _ in range(args.repeats)]
             kernel[threads] = min(times)
+        accuracy = {pad: line_integral_error(args.box, pad, work) for pad in (None, 2, 3)}
     peak = gemm_gflops()
 
     print(f"# projection benchmark: {args.n} projections, {args.box} px, pad 2, trilinear, CTF + shifts")
@@ -100,6 +136,10 @@ def main() -> None:
         print(f"{f'cryoalign kernel only ({threads} thread(s))':<44}{t:>9.2f}{args.n / t:>11.0f}"
               f"{'':>14}  ~{flop / t / 1e9:.2f} GFLOP/s = {100 * flop / t / 1e9 / peak:.1f}% of sgemm peak")
     (r_wall, _), (c_wall, _) = rows.values()
+    for pad, errors in accuracy.items():
+        name = "relion_project" if pad is None else f"cryoalign, pad {pad}{' (default)' if pad == 2 else ''}"
+        print(f"error against exact line integrals, {name}: median {100 * errors[0]:.2f}%, "
+              f"max {100 * errors[1]:.2f}%")
     print(f"ratio cryoalign/relion (end to end, proj/s): {r_wall / c_wall:.2f}x")
     print(f"ratio cryoalign kernel ({max(kernel)} threads)/relion end to end: "
           f"{r_wall / kernel[max(kernel)]:.2f}x")
