@@ -114,3 +114,23 @@ def test_the_sums_do_not_depend_on_the_number_of_insertion_threads(phantom_48):
         sums.append(acc)
     for acc in sums[1:]:
         assert np.array_equal(acc.data, sums[0].data) and np.array_equal(acc.weight, sums[0].weight)
+
+
+@pytest.mark.parametrize("max_frequency", [0.5, 0.3])
+def test_jax_insertion_equals_the_numba_kernel(rng, max_frequency):
+    """The XLA insertion (float32 sums, shapes padded to buckets) must give the numba
+    kernel's sums, on the whole padded grid and on a cropped one, CTFs and weights included."""
+    d, n = 24, 37
+    rots = Rotation.random(n, random_state=6).as_matrix()
+    spectra = (rng.standard_normal((n, d, d // 2 + 1)) + 1j * rng.standard_normal((n, d, d // 2 + 1)))
+    ctf = rng.uniform(-1, 1, (n, d, d // 2 + 1)).astype(np.float32)
+    weights = rng.uniform(0.2, 1, n)
+    sums = {}
+    for kernel in ("numpy", "jax"):
+        acc = Accumulator.empty(d, 2, 2, max_frequency)
+        insert_images(acc, rots, spectra.astype(np.complex64), ctf, max_frequency, weights, kernel=kernel)
+        sums[kernel] = acc
+    a, b = sums["numpy"], sums["jax"]
+    assert a.data.shape == b.data.shape and np.count_nonzero(a.weight) > 0.2 * a.weight.size
+    np.testing.assert_allclose(b.data, a.data, rtol=0, atol=1e-5 * np.abs(a.data).max())
+    np.testing.assert_allclose(b.weight, a.weight, rtol=0, atol=1e-5 * a.weight.max())

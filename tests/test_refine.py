@@ -91,8 +91,9 @@ def test_relion_reconstructs_from_the_refined_star(small_dataset, tmp_path):
 
 
 def test_jax_kernel_refines_to_the_numpy_kernels_poses(small_dataset, tmp_path):
-    """One global iteration with the XLA kernel picks the BLAS kernel's poses (float32
-    rounding may flip a near-tie; at most 1% of the particles)."""
+    """One global iteration with the XLA kernels (global search, local passes, insertion)
+    picks the numpy kernels' poses (float32 rounding may flip a near-tie; at most 1% of the
+    particles)."""
     assert refine(small_dataset, tmp_path / "np", "--max-iter", "1") == 0
     assert refine(small_dataset, tmp_path / "jax", "--max-iter", "1", "--kernel", "jax") == 0
     from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg

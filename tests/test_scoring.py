@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cryoalign.align.scoring import (
+    ParticleTerms,
     frequency_set,
     particle_terms,
     reference_block,
@@ -155,6 +156,38 @@ def test_jax_kernel_equals_the_numpy_kernel(rng, with_coverage):
     jvalue, jarg = best_origin_scores_jax(terms, shifted, block)
     np.testing.assert_allclose(jvalue, value, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(jarg, arg)
+
+
+@pytest.mark.parametrize("with_coverage", [False, True])
+def test_jax_local_scores_equal_the_numpy_path(rng, with_coverage):
+    """Each particle's own candidates, sampled and scored by the XLA kernel, must score as
+    project_set + score_per_particle do (subtomograms: restricted to a wedge's coverage);
+    sizes are deliberately off the buckets."""
+    from cryoalign.align.coverage import coverage_from_centered_volume, coverage_transform, sample_coverage
+    from cryoalign.align.jax_scoring import local_scores_jax
+    from cryoalign.fourier.frequencies import centered_frequencies
+    from cryoalign.optics.wedge import wedge_mask
+    from cryoalign.types import TiltGeometry
+    d, b, k = 16, 7, 5
+    ndim = 3 if with_coverage else 2
+    transform = prepare_transform(rng.standard_normal((d, d, d)), 2)
+    freqs = frequency_set(d, 6, ndim)
+    p = len(freqs.flat_index)
+    rotations = Rotation.random(b * k, random_state=rng).as_matrix().reshape(b, k, 3, 3)
+    data = (rng.standard_normal((b, p)) + 1j * rng.standard_normal((b, p))).astype(np.complex64)
+    terms = ParticleTerms(data, *rng.uniform(0.1, 1, (2, b, p)).astype(np.float32))
+    phases = shift_phases(freqs, shift_grid(1.5, 1.0, ndim))
+    coverage = seen = None
+    if with_coverage:
+        wedge = wedge_mask(centered_frequencies((d, d, d)), TiltGeometry(-50.0, 40.0, axis_angle_deg=20.0))
+        coverage = coverage_transform(coverage_from_centered_volume(wedge, 2), 2)
+        seen = sample_coverage(coverage, rotations.reshape(-1, 3, 3), freqs.points).reshape(b, k, p)
+        assert 0.2 < seen.mean() < 0.9                      # the wedge removes part of each candidate
+    expected = score_per_particle(terms, phases, project_set(transform, rotations.reshape(-1, 3, 3), freqs)
+                                  .reshape(b, k, p), seen)
+    got = local_scores_jax(terms, phases, transform, rotations, freqs, coverage)
+    assert got.shape == expected.shape == (b, len(phases), k)
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
 
 
 def test_best_origin_scores_is_the_max_of_the_full_score_tensor(rng):

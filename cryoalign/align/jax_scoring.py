@@ -1,6 +1,8 @@
-"""The global-search scoring kernel in JAX: the same GEMMs as
-:func:`cryoalign.align.scoring.best_origin_scores`, compiled by XLA for the CPU or, when
-JAX has one, a GPU.
+"""The E-step's scoring kernels in JAX, compiled by XLA for the CPU or, when JAX has one, a
+GPU: the global search's GEMMs (:func:`best_origin_scores_jax`, as
+:func:`cryoalign.align.scoring.best_origin_scores`) and the local passes' sampling and
+scoring (:func:`local_scores_jax`, as :func:`cryoalign.align.scoring.score_per_particle` on
+the references :func:`cryoalign.align.search.project_set` makes).
 
 Shapes are padded to buckets before the call so that a refinement compiles a handful of
 kernels, not one per chunk: particles to multiples of 32, reference blocks to multiples
@@ -11,9 +13,12 @@ and its index) runs on the device; only ``(M, B)`` results come back.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
-from cryoalign.align.scoring import ParticleTerms, ReferenceBlock
+from cryoalign.align.scoring import FrequencySet, ParticleTerms, ReferenceBlock
+from cryoalign.fourier.slicing import PaddedTransform
 
 PARTICLE_BUCKET = 32
 REFERENCE_BUCKET = 256
@@ -75,3 +80,74 @@ def best_origin_scores_jax(terms: ParticleTerms, shifted: np.ndarray, references
         coverage, energy = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.float32)
     value, arg = _kernel(with_coverage)(stacked, power, rows, ctf2, coverage, energy, n_origins=s)
     return np.asarray(value)[:m, :b], np.asarray(arg)[:m, :b]
+
+
+_DEVICE_ARRAYS: dict[int, tuple] = {}
+
+
+def on_device(array: np.ndarray):
+    """``array`` on JAX's default device, copied there once while it lives (a reference
+    transform is used by every chunk of an E-step)."""
+    import jax
+    for key in [k for k, (ref, _) in _DEVICE_ARRAYS.items() if ref() is None]:
+        del _DEVICE_ARRAYS[key]
+    hit = _DEVICE_ARRAYS.get(id(array))
+    if hit is None or hit[0]() is not array:
+        hit = _DEVICE_ARRAYS[id(array)] = (weakref.ref(array), jax.device_put(array))
+    return hit[1]
+
+
+_LOCAL_KERNELS: dict[bool, object] = {}
+
+
+def _local_kernel(with_coverage: bool):
+    """The jitted local-pass kernel: sample each particle's own references and score them."""
+    if with_coverage not in _LOCAL_KERNELS:
+        import jax
+        import jax.numpy as jnp
+
+        from cryoalign.fourier.jax_slicing import sample_trilinear
+
+        def scores(grid, coverage_grid, rotations, points, r2_max, data, phases, ctf2, energy):
+            refs = sample_trilinear(grid, rotations, points, r2_max)                  # (B, K, P)
+            shifted = data[:, None, :] * phases[None]                                  # (B, S, P)
+            if with_coverage:
+                seen = (sample_trilinear(coverage_grid, rotations, points, r2_max).real >= 0.5
+                        ).astype(jnp.float32)
+                refs = refs * seen
+            cross = (jnp.einsum("bsp,bkp->bsk", shifted.real, refs.real)
+                     + jnp.einsum("bsp,bkp->bsk", shifted.imag, refs.imag))
+            norms = jnp.einsum("bp,bkp->bk", ctf2, refs.real ** 2 + refs.imag ** 2)
+            scale = 1.0 / jnp.sqrt(jnp.maximum(norms, 1e-30))
+            if with_coverage:
+                region = jnp.einsum("bp,bkp->bk", energy, seen)
+                scale = scale * jnp.sqrt(energy.sum(1)[:, None] / jnp.maximum(region, 1e-30))
+            return cross * scale[:, None, :]
+
+        _LOCAL_KERNELS[with_coverage] = jax.jit(scores)
+    return _LOCAL_KERNELS[with_coverage]
+
+
+def local_scores_jax(terms: ParticleTerms, phases: np.ndarray, transform: PaddedTransform,
+                     rotations: np.ndarray, freqs: FrequencySet,
+                     coverage: PaddedTransform | None = None) -> np.ndarray:
+    """Scores ``(B, S, K)`` of each particle at its own rotations ``(B, K, 3, 3)`` and the
+    shared origin ``phases`` ``(S, P)``: :func:`~cryoalign.align.scoring.score_per_particle`
+    against the projections :func:`~cryoalign.align.search.project_set` (restricted to the
+    ``coverage``, if given) would make, sampled on the device."""
+    b, k = rotations.shape[:2]
+    p = len(freqs.flat_index)
+    bp, pp = _bucket(b, PARTICLE_BUCKET), _bucket(p, COEFFICIENT_BUCKET)
+    scale = transform.pad * transform.box_size
+    rot = np.broadcast_to(np.eye(3, dtype=np.float32), (bp, k, 3, 3)).copy()
+    rot[:b] = rotations
+    energy = terms.energy if terms.energy is not None else np.zeros_like(terms.ctf2)
+    if coverage is not None:
+        assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
+    out = _local_kernel(coverage is not None)(
+        on_device(transform.data), on_device(coverage.data) if coverage is not None else None,
+        rot, _padded((freqs.points * scale).astype(np.float32), (pp, 3)), np.float32((0.5 * scale) ** 2),
+        _padded(terms.data.astype(np.complex64), (bp, pp)),
+        _padded(phases.astype(np.complex64), (len(phases), pp)),
+        _padded(terms.ctf2, (bp, pp)), _padded(energy.astype(np.float32), (bp, pp)))
+    return np.asarray(out)[:b]

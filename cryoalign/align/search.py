@@ -115,7 +115,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                  coverage: PaddedTransform | None = None,
                  max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
                  prior: tuple[np.ndarray, float] | None = None,
-                 posterior_mean: bool = False, likelihood_scale: float = 1.0) -> PoseEstimate:
+                 posterior_mean: bool = False, likelihood_scale: float = 1.0,
+                 kernel: str = "numpy") -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
 
@@ -138,6 +139,9 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     candidates instead of the best one: weights ``exp(rank)`` (the log-posterior above, or
     ``beta s^2/2`` without a prior), the weighted chordal mean of the rotations and the weighted
     mean origin (an MMSE estimate; the score returned is still the best candidate's).
+
+    ``kernel`` samples and scores the candidates with numba and BLAS (``"numpy"``) or on
+    JAX's device (``"jax"``, :func:`cryoalign.align.jax_scoring.local_scores_jax`).
     """
     b = len(centers)
     k = len(rotation_offsets)
@@ -146,14 +150,20 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     phases = shift_phases(freqs, origin_offsets_px)
     step = max(1, max_coefficients // (k * p))
     blocks = []
+    if kernel not in ("numpy", "jax"):
+        raise ValueError(f"scoring kernel {kernel!r}: expected 'numpy' or 'jax'")
     for start in range(0, b, step):
         sl = slice(start, start + step)
-        rot = rotations[sl].reshape(-1, 3, 3)
-        refs = project_set(transform, rot, freqs).reshape(-1, k, p)
-        seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points).reshape(-1, k, p)
         part = ParticleTerms(terms.data[sl], terms.ctf2[sl],
                              None if terms.energy is None else terms.energy[sl])
         centred = part.recentred(shift_phases(freqs, center_origins_px[sl]))
+        if kernel == "jax":
+            from cryoalign.align.jax_scoring import local_scores_jax
+            blocks.append(local_scores_jax(centred, phases, transform, rotations[sl], freqs, coverage))
+            continue
+        rot = rotations[sl].reshape(-1, 3, 3)
+        refs = project_set(transform, rot, freqs).reshape(-1, k, p)
+        seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points).reshape(-1, k, p)
         blocks.append(score_per_particle(centred, phases, refs, seen))
     scores = np.concatenate(blocks)
     flat = scores.reshape(b, -1)

@@ -51,8 +51,8 @@ OPTIONS = (
      "has settled"),
     ("--top-k", "top_k", None, "global candidates refined locally ({default}; 10 keeps more particles "
      "from landing far off on weak data, SNR 0.02, at about 30%% more time)"),
-    ("--kernel", "kernel", None, "scoring kernel of the global search: numpy (BLAS) or jax (XLA; "
-     "uses a GPU when JAX has one)"),
+    ("--kernel", "kernel", None, "kernels of the global search, the local passes and the insertion: "
+     "numpy (BLAS and numba) or jax (XLA; uses a GPU when JAX has one)"),
     ("--sym", "symmetry", "GROUP", "point group, RELION's names and axes (C1, Cn, Dn, T, O, I = I2, "
      "I1-I4; {default}): the global search covers its asymmetric unit, the maps are symmetrised"),
     ("--marginal-poses", "marginal_poses", None,

@@ -14,7 +14,6 @@ import numpy as np
 
 from cryoalign.errors import InputError
 
-
 #: Noise values drawn from one random stream: value block ``i`` of a dataset (in C order)
 #: comes from the ``i``-th child stream of the run's generator
 #: (:meth:`numpy.random.Generator.spawn`), so the noise does not depend on how many

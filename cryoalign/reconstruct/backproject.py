@@ -149,7 +149,8 @@ def _insert(data, weight, rot, points, values, weights, r2_max, n_slabs):
 
 
 def insert_spectra(acc: Accumulator, rotations: np.ndarray, frequencies_xyz: np.ndarray,
-                   data: np.ndarray, weights: np.ndarray, r_max: float = 0.5) -> None:
+                   data: np.ndarray, weights: np.ndarray, r_max: float = 0.5,
+                   kernel: str = "numpy") -> None:
     """Insert particle-frame coefficients into ``acc`` (in place).
 
     Parameters
@@ -161,14 +162,23 @@ def insert_spectra(acc: Accumulator, rotations: np.ndarray, frequencies_xyz: np.
     weights : ``(N, P)`` real (``c^2``, times any Hermitian multiplicity factor).
     r_max : coefficients beyond this radius (cycles per pixel), or beyond the
         accumulator's :attr:`~Accumulator.max_frequency`, are skipped.
+    kernel : ``"numpy"`` (the numba kernel) or ``"jax"`` (on JAX's device,
+        :func:`cryoalign.reconstruct.jax_insertion.insert_spectra_jax`).
     """
     scale = acc.pad * acc.box_size
     r_max = min(r_max, acc.max_frequency)
-    _insert(acc.data, acc.weight, np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3),
-            np.ascontiguousarray(frequencies_xyz * scale, dtype=np.float64),
-            np.ascontiguousarray(data, dtype=np.complex64),
-            np.ascontiguousarray(weights, dtype=np.float32), float((r_max * scale) ** 2),
-            min(acc.threads, acc.data.shape[0]))
+    rotations = np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    points = np.ascontiguousarray(frequencies_xyz * scale, dtype=np.float64)
+    r2_max = float((r_max * scale) ** 2)
+    if kernel == "jax":
+        from cryoalign.reconstruct.jax_insertion import insert_spectra_jax
+        insert_spectra_jax(acc.data, acc.weight, rotations, points, np.asarray(data), np.asarray(weights),
+                           r2_max)
+        return
+    if kernel != "numpy":
+        raise ValueError(f"insertion kernel {kernel!r}: expected 'numpy' or 'jax'")
+    _insert(acc.data, acc.weight, rotations, points, np.ascontiguousarray(data, dtype=np.complex64),
+            np.ascontiguousarray(weights, dtype=np.float32), r2_max, min(acc.threads, acc.data.shape[0]))
 
 
 def slice_multiplicity(box_size: int) -> np.ndarray:
@@ -179,11 +189,12 @@ def slice_multiplicity(box_size: int) -> np.ndarray:
 
 def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
                   ctf: np.ndarray | None, r_max: float = 0.5,
-                  particle_weights: np.ndarray | None = None) -> None:
+                  particle_weights: np.ndarray | None = None, kernel: str = "numpy") -> None:
     """Insert re-centred 2D rfft spectra ``(N, D, D//2 + 1)`` with CTFs ``(N, D, D//2 + 1)``
     (``None``: no CTF) as central sections; ``particle_weights`` ``(N,)`` scale each
     particle's data and weight (posterior weights of a pose; default 1). Only the
-    coefficients within ``r_max`` and the grid's reach go to the insertion kernel."""
+    coefficients within ``r_max`` and the grid's reach go to the insertion ``kernel``
+    (:func:`insert_spectra`)."""
     d = acc.box_size
     r_max = min(r_max, acc.max_frequency)
     points = central_section_points(d)
@@ -197,7 +208,7 @@ def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
     else:
         c = ctf.reshape(len(ctf), -1)[:, used]
         data, weights = flat * c, c * c * mult
-    insert_spectra(acc, rotations, points[used], data * mult, weights, r_max)
+    insert_spectra(acc, rotations, points[used], data * mult, weights, r_max, kernel)
 
 
 @lru_cache(maxsize=8)

@@ -45,6 +45,8 @@ class ReconstructConfig:
     e.g. the current resolution of a refinement iteration, to insert only what is used).
     ``symmetry``: a point group (RELION's name, :func:`~cryoalign.geometry.symmetry.point_group`);
     each half's accumulator is summed over it before the division (RELION's ``--sym``).
+    ``kernel``: the insertion kernel of 2D images, ``"numpy"`` (numba) or ``"jax"``
+    (:func:`~cryoalign.reconstruct.backproject.insert_spectra`).
     """
 
     apply_ctf: bool = True
@@ -56,6 +58,7 @@ class ReconstructConfig:
     seed: int = 0
     max_frequency: float = 0.5
     symmetry: str = "C1"
+    kernel: str = "numpy"
 
 
 @dataclass(frozen=True)
@@ -151,7 +154,7 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
             insert_images(acc, poses.rotations[sl][row, m],
                           phase_shift(spectra[row], poses.origins_px[sl][row, m]),
                           None if ctf is None else ctf[row], r_max=config.max_frequency,
-                          particle_weights=poses.weights[sl][row, m])
+                          particle_weights=poses.weights[sl][row, m], kernel=config.kernel)
         if progress is not None:
             progress(len(chunk))
     return acc

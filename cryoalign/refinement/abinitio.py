@@ -272,7 +272,7 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
     rng = np.random.default_rng([config.seed, start + 1, it])
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size,
-                              max_frequency=min(0.5, pixel / resolution + 2.0 / d))
+                              max_frequency=min(0.5, pixel / resolution + 2.0 / d), kernel=config.kernel)
     acc = Accumulator(state.data, state.weight, d, config.pad, config.threads)
     volume = state.volume
     if start >= 0 and it % config.start_iterations == 0:          # a new start: a random blob

@@ -65,8 +65,9 @@ class RefineConfig:
     at the new poses (:func:`cryoalign.refinement.noise.residual_whitening`, as RELION updates
     ``sigma2_noise``); False keeps the first estimate, the particles' mean power (which
     counts the signal as noise and so under-weights the low frequencies).
-    ``kernel``: the global search's scoring kernel, ``"numpy"`` (BLAS) or ``"jax"`` (XLA,
-    on a GPU when JAX has one; same scores within float32 rounding).
+    ``kernel``: the kernels of the global search, the local passes and the insertion,
+    ``"numpy"`` (BLAS and numba) or ``"jax"`` (XLA, on a GPU when JAX has one; same scores
+    and sums within float32 rounding).
     ``symmetry``: the specimen's point group (RELION's names and axes,
     :func:`cryoalign.geometry.symmetry.point_group`; the reference must have its symmetry
     axes there): the exhaustive search covers the asymmetric unit only (``|G|`` times fewer

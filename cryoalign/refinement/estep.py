@@ -170,7 +170,7 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
         rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
         est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
                            cand.origins_px.reshape(-1, ndim), rot_off, shift_off,
-                           coverage=coverage)
+                           coverage=coverage, kernel=setup.kernel)
         pick = np.argmax(est.scores.reshape(-1, k), axis=1)
         flat = np.arange(n) * k + pick
         rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]
@@ -188,7 +188,7 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
         keep = marginal_poses if last and not plan.posterior_mean else 1
         est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage,
                            prior=prior, posterior_mean=last and plan.posterior_mean,
-                           likelihood_scale=setup.likelihood_scale)
+                           likelihood_scale=setup.likelihood_scale, kernel=setup.kernel)
         if keep > 1:
             assert candidates is not None            # keep > 1 only with marginal_poses > 1
             candidates.rotations[:] = est.rotations

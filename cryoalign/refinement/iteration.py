@@ -208,7 +208,8 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
     spread of the inner shells is no measurement there)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
-                              chunk_size=config.chunk_size, max_frequency=max_frequency)
+                              chunk_size=config.chunk_size, max_frequency=max_frequency,
+                              kernel=config.kernel)
     group = backend.mstep_group_size(config.chunk_size)
     partial = []
     for h in (1, 2):
