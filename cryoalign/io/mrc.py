@@ -169,7 +169,7 @@ def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float
             offset = m.header.nbytes + m.extended_header.nbytes
         with open(tmp, "r+b") as f:
             f.seek(offset)
-            f.write(memoryview(data).cast("B"))
+            f.write(data.data)                          # C-contiguous float32
 
 
 def data_statistics(data: np.ndarray) -> tuple[float, float, float, float]:
