@@ -82,3 +82,21 @@ def test_batched_equals_one_by_one(phantom_48):
     batch = project(phantom_48, rots)
     single = np.stack([project(phantom_48, r[None])[0] for r in rots])
     np.testing.assert_allclose(batch, single, rtol=1e-5, atol=1e-5 * np.abs(single).max())
+
+
+def test_grouped_sampling_equals_one_pose_at_a_time(phantom_48):
+    """Groups of nearby poses (a particle's local candidates) are sampled point by point
+    within the group; each pose's samples must equal those of the pose alone."""
+    from cryoalign.align.scoring import frequency_set
+    from cryoalign.fourier.slicing import prepare_transform, sample_rotated
+    transform = prepare_transform(phantom_48, 2, 0.3)
+    points = frequency_set(48, 16).points
+    centres = Rotation.random(3, random_state=8)
+    turns = Rotation.from_rotvec(np.random.default_rng(8).normal(0, 0.03, (3 * 5, 3)))
+    grouped = (centres[np.repeat(np.arange(3), 5)] * turns).as_matrix().reshape(3, 5, 3, 3)
+    together = sample_rotated(transform, grouped, points)
+    assert together.shape == (3, 5, len(points))
+    for b in range(3):
+        for k in range(5):
+            alone = sample_rotated(transform, grouped[b, k][None], points)[0]
+            np.testing.assert_array_equal(together[b, k], alone)

@@ -62,5 +62,6 @@ def coverage_transform(coverage: np.ndarray, pad: int) -> PaddedTransform:
 def sample_coverage(transform: PaddedTransform, rotations: np.ndarray, points: np.ndarray
                     ) -> np.ndarray:
     """``(M, P)`` float32 0/1: whether the reference is measured at particle-frame
-    frequencies ``points`` ``(P, 3)`` for each pose ``(M, 3, 3)`` (trilinear, then >= 0.5)."""
+    frequencies ``points`` ``(P, 3)`` for each pose ``(M, 3, 3)`` (trilinear, then >= 0.5);
+    ``(B, K, P)`` for grouped poses ``(B, K, 3, 3)`` (:func:`~cryoalign.fourier.slicing.sample_rotated`)."""
     return (sample_rotated(transform, rotations, points).real >= 0.5).astype(np.float32)

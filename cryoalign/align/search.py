@@ -54,7 +54,9 @@ def shift_grid(max_shift_px: float, step_px: float, ndim: int = 2) -> np.ndarray
 
 def project_set(transform: PaddedTransform, rotations: np.ndarray, freqs: FrequencySet
                 ) -> np.ndarray:
-    """Reference coefficients ``(M, P)`` complex64 for ``M`` rotations at the scored points."""
+    """Reference coefficients ``(M, P)`` complex64 for ``M`` rotations ``(M, 3, 3)`` at the
+    scored points (``(B, K, P)`` for ``B`` groups of ``K`` nearby rotations ``(B, K, 3, 3)``:
+    :func:`~cryoalign.fourier.slicing.sample_rotated`)."""
     return sample_rotated(transform, rotations, freqs.points)
 
 
@@ -161,9 +163,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
             from cryoalign.align.jax_scoring import local_scores_jax
             blocks.append(local_scores_jax(centred, phases, transform, rotations[sl], freqs, coverage))
             continue
-        rot = rotations[sl].reshape(-1, 3, 3)
-        refs = project_set(transform, rot, freqs).reshape(-1, k, p)
-        seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points).reshape(-1, k, p)
+        refs = project_set(transform, rotations[sl], freqs)                    # (b, K, P)
+        seen = None if coverage is None else sample_coverage(coverage, rotations[sl], freqs.points)
         blocks.append(score_per_particle(centred, phases, refs, seen))
     scores = np.concatenate(blocks)
     flat = scores.reshape(b, -1)

@@ -73,36 +73,40 @@ def prepare_transform(volume: np.ndarray, pad: int = 2, max_frequency: float = 0
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def _sample_trilinear(grid, rot, points, r2_max, out):
-    """out[m, p] = trilinear sample of ``grid`` at ``rot[m].T @ points[p]`` (grid units)."""
+    """out[b, k, p] = trilinear sample of ``grid`` at ``rot[b, k].T @ points[p]`` (grid
+    units). For each point the ``K`` rotations of a group are sampled in turn: a particle's
+    nearby candidates read the same grid neighbourhood from cache."""
     n = grid.shape[0]
     c = n // 2
-    for m in numba.prange(rot.shape[0]):
-        a = rot[m]
+    for b in numba.prange(rot.shape[0]):
         for p in range(points.shape[0]):
             px, py, pz = points[p, 0], points[p, 1], points[p, 2]
-            if px * px + py * py + pz * pz > r2_max:
-                out[m, p] = 0.0
-                continue
-            # A^T k: column j of A dotted with k
-            x = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz + c
-            y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz + c
-            z = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz + c
-            x0 = int(np.floor(x))
-            y0 = int(np.floor(y))
-            z0 = int(np.floor(z))
-            if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= n - 1 or y0 >= n - 1 or z0 >= n - 1:
-                out[m, p] = 0.0
-                continue
-            fx = x - x0
-            fy = y - y0
-            fz = z - z0
-            v00 = grid[z0, y0, x0] * (1 - fx) + grid[z0, y0, x0 + 1] * fx
-            v01 = grid[z0, y0 + 1, x0] * (1 - fx) + grid[z0, y0 + 1, x0 + 1] * fx
-            v10 = grid[z0 + 1, y0, x0] * (1 - fx) + grid[z0 + 1, y0, x0 + 1] * fx
-            v11 = grid[z0 + 1, y0 + 1, x0] * (1 - fx) + grid[z0 + 1, y0 + 1, x0 + 1] * fx
-            v0 = v00 * (1 - fy) + v01 * fy
-            v1 = v10 * (1 - fy) + v11 * fy
-            out[m, p] = v0 * (1 - fz) + v1 * fz
+            inside = px * px + py * py + pz * pz <= r2_max
+            for k in range(rot.shape[1]):
+                if not inside:
+                    out[b, k, p] = 0.0
+                    continue
+                a = rot[b, k]
+                # A^T k: column j of A dotted with k
+                x = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz + c
+                y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz + c
+                z = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz + c
+                x0 = int(np.floor(x))
+                y0 = int(np.floor(y))
+                z0 = int(np.floor(z))
+                if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= n - 1 or y0 >= n - 1 or z0 >= n - 1:
+                    out[b, k, p] = 0.0
+                    continue
+                fx = x - x0
+                fy = y - y0
+                fz = z - z0
+                v00 = grid[z0, y0, x0] * (1 - fx) + grid[z0, y0, x0 + 1] * fx
+                v01 = grid[z0, y0 + 1, x0] * (1 - fx) + grid[z0, y0 + 1, x0 + 1] * fx
+                v10 = grid[z0 + 1, y0, x0] * (1 - fx) + grid[z0 + 1, y0, x0 + 1] * fx
+                v11 = grid[z0 + 1, y0 + 1, x0] * (1 - fx) + grid[z0 + 1, y0 + 1, x0 + 1] * fx
+                v0 = v00 * (1 - fy) + v01 * fy
+                v1 = v10 * (1 - fy) + v11 * fy
+                out[b, k, p] = v0 * (1 - fz) + v1 * fz
 
 
 def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,
@@ -112,22 +116,26 @@ def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,
     Parameters
     ----------
     transform : from :func:`prepare_transform`.
-    rotations : ``(M, 3, 3)`` poses ``A`` (map to particle coordinates).
+    rotations : ``(M, 3, 3)`` poses ``A`` (map to particle coordinates), or ``(B, K, 3, 3)``:
+        ``B`` groups of ``K`` nearby poses (a particle's local candidates), sampled point by
+        point within each group, which reads the grid from cache.
     frequencies_xyz : ``(P, 3)`` particle-frame frequencies ``(kx, ky, kz)`` in cycles
         per pixel of the unpadded box.
     r_max : coefficients with ``|k| > r_max`` (cycles per pixel) are returned as zero.
 
     Returns
     -------
-    ``(M, P)`` complex64: the DFT coefficients (unnormalised, centre ``D//2`` at index 0)
-    of the map rotated into each particle frame.
+    ``(M, P)`` (or ``(B, K, P)``) complex64: the DFT coefficients (unnormalised, centre
+    ``D//2`` at index 0) of the map rotated into each particle frame.
     """
-    rot = np.ascontiguousarray(np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3))
+    rotations = np.asarray(rotations, dtype=np.float64)
+    grouped = rotations.ndim == 4
+    rot = np.ascontiguousarray(rotations if grouped else rotations.reshape(-1, 1, 3, 3))
     scale = transform.pad * transform.box_size          # cycles/pixel -> padded grid index
     points = np.ascontiguousarray(np.asarray(frequencies_xyz, dtype=np.float64) * scale)
-    out = np.empty((rot.shape[0], points.shape[0]), dtype=np.complex64)
+    out = np.empty(rot.shape[:2] + (points.shape[0],), dtype=np.complex64)
     _sample_trilinear(transform.data, rot, points, float((r_max * scale) ** 2), out)
-    return out
+    return out if grouped else out.reshape(-1, points.shape[0])
 
 
 def central_section_points(box_size: int) -> np.ndarray:
