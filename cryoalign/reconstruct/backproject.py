@@ -187,6 +187,53 @@ def slice_multiplicity(box_size: int) -> np.ndarray:
     return (hermitian_weights((box_size, box_size)) / 2.0).ravel()
 
 
+@dataclass(frozen=True)
+class CentralSection:
+    """The coefficients of a ``D x D`` image's rfft half plane that are inserted: their flat
+    indices ``(U,)`` within the radius ``r_max`` (cycles per pixel), frequencies ``(U, 3)``
+    ``(kx, ky, 0)`` and Hermitian multiplicities ``(U,)`` (:func:`slice_multiplicity`)."""
+
+    index: np.ndarray
+    points: np.ndarray
+    multiplicity: np.ndarray
+    r_max: float
+
+
+@lru_cache(maxsize=8)
+def central_section(box_size: int, r_max: float) -> CentralSection:
+    """The :class:`CentralSection` of the coefficients with ``|k| <= r_max`` (cycles per
+    pixel; cached, read-only arrays)."""
+    points = central_section_points(box_size)
+    index = np.flatnonzero(np.einsum("pi,pi->p", points, points) <= r_max ** 2)
+    section = CentralSection(index, points[index], slice_multiplicity(box_size)[index], r_max)
+    for a in (section.index, section.points, section.multiplicity):
+        a.setflags(write=False)
+    return section
+
+
+def insert_sections(acc: Accumulator, rotations: np.ndarray, section: CentralSection,
+                    coefficients: np.ndarray, ctf: np.ndarray | None,
+                    particle_weights: np.ndarray | None = None,
+                    origins_px: np.ndarray | None = None, kernel: str = "numpy") -> None:
+    """Insert images given by their coefficients on ``section`` ``(N, U)`` complex, with
+    CTFs there ``(N, U)`` (``None``: no CTF) at poses ``(N, 3, 3)``. ``particle_weights``
+    ``(N,)`` scale each image's data and weight (default 1); ``origins_px`` ``(N, 2)``
+    translate each image back by its RELION origin first (the particle is the projection
+    translated by minus the origin), on these coefficients only."""
+    mult = section.multiplicity[None]
+    if particle_weights is not None:
+        mult = mult * np.asarray(particle_weights, dtype=np.float64)[:, None]
+    data = coefficients
+    if origins_px is not None:
+        phase = np.asarray(origins_px, dtype=np.float64) @ section.points[:, :2].T
+        data = data * np.exp(-2j * np.pi * phase).astype(np.complex64)
+    if ctf is None:
+        weights = np.broadcast_to(mult, data.shape)
+    else:
+        data, weights = data * ctf, ctf * ctf * mult
+    insert_spectra(acc, rotations, section.points, data * mult, weights, section.r_max, kernel)
+
+
 def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
                   ctf: np.ndarray | None, r_max: float = 0.5,
                   particle_weights: np.ndarray | None = None, kernel: str = "numpy") -> None:
@@ -194,21 +241,12 @@ def insert_images(acc: Accumulator, rotations: np.ndarray, spectra: np.ndarray,
     (``None``: no CTF) as central sections; ``particle_weights`` ``(N,)`` scale each
     particle's data and weight (posterior weights of a pose; default 1). Only the
     coefficients within ``r_max`` and the grid's reach go to the insertion ``kernel``
-    (:func:`insert_spectra`)."""
-    d = acc.box_size
-    r_max = min(r_max, acc.max_frequency)
-    points = central_section_points(d)
-    used = np.flatnonzero(np.einsum("pi,pi->p", points, points) <= r_max ** 2)
-    mult = slice_multiplicity(d)[used][None]
-    if particle_weights is not None:
-        mult = mult * np.asarray(particle_weights, dtype=np.float64)[:, None]
-    flat = spectra.reshape(len(spectra), -1)[:, used]
-    if ctf is None:
-        data, weights = flat, np.broadcast_to(mult, flat.shape)
-    else:
-        c = ctf.reshape(len(ctf), -1)[:, used]
-        data, weights = flat * c, c * c * mult
-    insert_spectra(acc, rotations, points[used], data * mult, weights, r_max, kernel)
+    (:func:`insert_sections`)."""
+    section = central_section(acc.box_size, min(r_max, acc.max_frequency))
+    n = len(spectra)
+    insert_sections(acc, rotations, section, spectra.reshape(n, -1)[:, section.index],
+                    None if ctf is None else ctf.reshape(n, -1)[:, section.index], particle_weights,
+                    kernel=kernel)
 
 
 @lru_cache(maxsize=8)

@@ -16,14 +16,15 @@ import numpy as np
 
 from cryoalign.errors import InputError
 from cryoalign.fourier.filters import soft_sphere_mask
-from cryoalign.fourier.transforms import phase_shift, rfft_centered
+from cryoalign.fourier.transforms import rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.geometry.symmetry import point_group
-from cryoalign.optics.ctf import ctf_2d
+from cryoalign.optics.ctf import ctf_values
 from cryoalign.reconstruct.backproject import (
     Accumulator,
+    central_section,
     combine,
-    insert_images,
+    insert_sections,
     reconstruct_map,
     symmetrised,
 )
@@ -140,21 +141,23 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
                               particles.origins_angstrom[indices, None, :2] / pixel,
                               np.ones((len(indices), 1)))
     acc = Accumulator.empty(d, config.pad, config.threads, config.max_frequency)
+    # only the coefficients inserted are kept, shifted and CTF-weighted
+    section = central_section(d, min(config.max_frequency, acc.max_frequency))
     for start in range(0, len(indices), config.chunk_size):
         sl = slice(start, start + config.chunk_size)
         chunk = indices[sl]
-        spectra = rfft_centered(load_images(chunk).astype(np.float32), 2)
-        ctf = ctf_2d(particles.ctf.take(chunk), d, pixel) if config.apply_ctf else None
+        coefficients = rfft_centered(load_images(chunk).astype(np.float32), 2).reshape(len(chunk), -1)
+        coefficients = coefficients[:, section.index]
+        ctf = (ctf_values(section.points[:, 0] / pixel, section.points[:, 1] / pixel,
+                          particles.ctf.take(chunk), np.float32) if config.apply_ctf else None)
         # candidates of zero posterior weight add nothing: only the others are inserted, each
         # particle's candidates in a row (nearby planes, whose grid voxels are still in cache)
         pairs = np.argwhere(poses.weights[sl] > 0)                      # (particle, candidate)
         for first in range(0, len(pairs), config.chunk_size):
             row, m = pairs[first:first + config.chunk_size].T
-            # the particle is the projection translated by -origin: translate back by +origin
-            insert_images(acc, poses.rotations[sl][row, m],
-                          phase_shift(spectra[row], poses.origins_px[sl][row, m]),
-                          None if ctf is None else ctf[row], r_max=config.max_frequency,
-                          particle_weights=poses.weights[sl][row, m], kernel=config.kernel)
+            insert_sections(acc, poses.rotations[sl][row, m], section, coefficients[row],
+                            None if ctf is None else ctf[row], poses.weights[sl][row, m],
+                            poses.origins_px[sl][row, m], config.kernel)
         if progress is not None:
             progress(len(chunk))
     return acc
