@@ -285,3 +285,23 @@ def test_local_search_posterior_mean_is_the_weighted_mean_of_the_candidates(phan
     assert np.all(geodesic_distance_deg(est.rotations, best.rotations) > 1e-3)   # not the argmax
     with pytest.raises(ValueError, match="keep == 1"):
         local_search(*args, keep=2, posterior_mean=True)
+
+
+def test_top_k_merge_keeps_the_order_of_a_stable_sort_of_all_scores(rng):
+    """The global search's running top-K over blocks of orientations must be what one
+    stable sort of every score would keep (ties included: scores rounded to 0.1)."""
+    from cryoalign.align.search import _merge_top_k
+    for _ in range(30):
+        b, k, n_blocks, mb = 7, int(rng.integers(1, 6)), 4, int(rng.integers(3, 20))
+        values = [np.round(rng.normal(size=(mb, b)), 1).astype(np.float32) for _ in range(n_blocks)]
+        origins = [rng.integers(0, 9, (mb, b)) for _ in range(n_blocks)]
+        best = np.full((b, k), -np.inf)
+        best_m, best_s = np.zeros((b, k), np.int64), np.zeros((b, k), np.int64)
+        for t in range(n_blocks):
+            _merge_top_k(best, best_m, best_s, values[t], origins[t], t * mb)
+        every = np.concatenate([v.T for v in values], 1).astype(np.float64)
+        order = np.argsort(-every, axis=1, kind="stable")[:, :k]
+        np.testing.assert_array_equal(best_m, order)
+        np.testing.assert_array_equal(best, np.take_along_axis(every, order, 1))
+        every_origin = np.concatenate([o.T for o in origins], 1)
+        np.testing.assert_array_equal(best_s, np.take_along_axis(every_origin, order, 1))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
@@ -81,15 +82,31 @@ def global_search(terms: ParticleTerms, grid_rotations: np.ndarray, grid_project
     best_s = np.zeros((b, top_k), dtype=np.int64)
     for start in range(0, len(grid_projections), block):
         value, arg = best(terms, shifted, grid_projections.slice(slice(start, start + block)))
-        value, s_arg = value.T, arg.T                                   # (B, Mb)
-        cand = np.concatenate([best_value, value], axis=1)
-        cand_m = np.concatenate([best_m, start + np.arange(value.shape[1])[None].repeat(b, 0)], axis=1)
-        cand_s = np.concatenate([best_s, s_arg], axis=1)
-        keep = np.argsort(-cand, axis=1, kind="stable")[:, :top_k]
-        best_value = np.take_along_axis(cand, keep, 1)
-        best_m = np.take_along_axis(cand_m, keep, 1)
-        best_s = np.take_along_axis(cand_s, keep, 1)
+        _merge_top_k(best_value, best_m, best_s, np.asarray(value), np.asarray(arg), start)
     return PoseEstimate(grid_rotations[best_m], origins_px[best_s], best_value)
+
+
+@numba.njit(parallel=True, cache=True)
+def _merge_top_k(best_value, best_m, best_s, value, origin, start):
+    """Merge a block's scores ``value`` ``(Mb, B)`` (orientations ``start + j``, best origin
+    ``origin``) into each particle's ``K`` best, kept sorted, in place. A score enters only
+    if it beats the ``K``-th, and goes after equal ones: the order of a stable sort of all
+    scores seen, best first, earlier orientations first among ties."""
+    k = best_value.shape[1]
+    for i in numba.prange(best_value.shape[0]):
+        for j in range(value.shape[0]):
+            v = value[j, i]
+            if not v > best_value[i, k - 1]:
+                continue
+            q = k - 1
+            while q > 0 and best_value[i, q - 1] < v:
+                best_value[i, q] = best_value[i, q - 1]
+                best_m[i, q] = best_m[i, q - 1]
+                best_s[i, q] = best_s[i, q - 1]
+                q -= 1
+            best_value[i, q] = v
+            best_m[i, q] = start + j
+            best_s[i, q] = origin[j, i]
 
 
 def score_kernel(name: str):
