@@ -71,3 +71,21 @@ def test_astigmatism_axis_uses_defocus_u():
     along_u = ctf_values(np.array([k * np.cos(a)]), np.array([k * np.sin(a)]), p)[0]
     iso_u = ctf_values(np.array([k]), np.array([0.0]), CTFParams.constant(1, defocus_u_angstrom=10000.0))[0]
     np.testing.assert_allclose(along_u, iso_u, atol=1e-12)
+
+
+def test_ctf_2d_within_a_radius_is_the_full_ctf_there_and_zero_beyond(rng):
+    from cryoalign.fourier.frequencies import rfft_frequencies
+    from cryoalign.optics.ctf import ctf_2d
+    n = 3
+    params = CTFParams(defocus_u_angstrom=rng.uniform(8000, 30000, n),
+                       defocus_v_angstrom=rng.uniform(8000, 30000, n),
+                       defocus_angle_deg=rng.uniform(0, 180, n), voltage_kv=np.full(n, 300.0),
+                       cs_mm=np.full(n, 2.7), amplitude_contrast=np.full(n, 0.1),
+                       phase_shift_deg=np.zeros(n), bfactor_angstrom2=np.zeros(n), scale=np.ones(n))
+    full = ctf_2d(params, 64, 1.5)
+    cut = ctf_2d(params, 64, 1.5, max_frequency=0.2)
+    ky, kx = rfft_frequencies((64, 64))
+    inside = np.broadcast_to(kx ** 2 + ky ** 2 <= 0.04, full.shape)
+    assert 0.1 < inside.mean() < 0.2                       # pi 0.2^2 of the half plane
+    np.testing.assert_array_equal(cut[inside], full[inside])
+    assert not cut[~inside].any() and np.abs(full[~inside]).max() > 0.5

@@ -70,7 +70,15 @@ def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,
     return out.reshape((len(u),) + grid_shape)
 
 
-def ctf_2d(ctf: CTFParams, box_size: int, pixel_size_angstrom: float) -> np.ndarray:
-    """CTFs on the rfft grid of ``D x D`` images: ``(N, D, D//2 + 1)`` float32."""
+def ctf_2d(ctf: CTFParams, box_size: int, pixel_size_angstrom: float,
+           max_frequency: float = 1.0) -> np.ndarray:
+    """CTFs on the rfft grid of ``D x D`` images: ``(N, D, D//2 + 1)`` float32, computed
+    out to ``max_frequency`` (cycles per pixel; 0 beyond it, default: everywhere)."""
     ky, kx = rfft_frequencies((box_size, box_size))
-    return ctf_values(kx / pixel_size_angstrom, ky / pixel_size_angstrom, ctf, np.float32)
+    if max_frequency >= 1.0:                     # past the grid's corner (sqrt(2)/2)
+        return ctf_values(kx / pixel_size_angstrom, ky / pixel_size_angstrom, ctf, np.float32)
+    inside = kx ** 2 + ky ** 2 <= max_frequency ** 2
+    out = np.zeros((len(ctf.defocus_u_angstrom),) + kx.shape, np.float32)
+    out[:, inside] = ctf_values(kx[inside] / pixel_size_angstrom, ky[inside] / pixel_size_angstrom,
+                                ctf, np.float32)
+    return out

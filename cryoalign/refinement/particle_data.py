@@ -36,7 +36,8 @@ class ParticleData(Protocol):
     ``particles``: the metadata; ``ndim``: 2 (images) or 3 (subtomograms);
     ``uses_coverage``: scores run over where the reference is measured (its coverage);
     ``noise_sample``: particles that estimate the noise per shell. ``prepare(indices)``
-    gives a chunk's spectra and weights for scoring; ``accumulate(indices, poses,
+    gives a chunk's spectra and weights for scoring (``max_frequency``, cycles per pixel:
+    images' CTFs may be 0 past it, where nothing is scored); ``accumulate(indices, poses,
     config)`` inserts the particles at their weighted poses for the M-step."""
 
     particles: ParticleSet
@@ -46,7 +47,7 @@ class ParticleData(Protocol):
     mask: np.ndarray                 # the real-space window applied before scoring
     load: Loader                     # indices -> images or volumes
 
-    def prepare(self, chunk: np.ndarray) -> PreparedChunk: ...
+    def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk: ...
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator: ...
@@ -79,10 +80,11 @@ class SingleParticleData:
         d, pixel = particles.box_size, particles.pixel_size_angstrom
         self.mask = image_window(d, pixel, mask_diameter_angstrom)
 
-    def prepare(self, chunk: np.ndarray) -> PreparedChunk:
+    def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk:
         d, p = self.particles.box_size, self.particles
         spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 2)
-        ctf = ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom) if self.apply_ctf else None
+        ctf = (ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom, max_frequency) if self.apply_ctf
+               else None)
         return PreparedChunk(spectra, ctf)
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
@@ -112,7 +114,7 @@ class SubtomogramData:
         d, pixel = particles.box_size, particles.pixel_size_angstrom
         self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=3)
 
-    def prepare(self, chunk: np.ndarray) -> PreparedChunk:
+    def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk:
         spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 3)
         weights = self.load_weights(chunk).astype(np.float32)
         norm = None if self.wedge_aware else np.ones((1,) + weights.shape[1:], np.float32)
