@@ -248,11 +248,17 @@ def test_a_converged_run_ends_with_a_final_iteration_whose_halves_stay_apart(sma
     last = out / "iterations" / f"it_{n:03d}"
     for name in ("half1.mrc", "half2.mrc", "map.mrc", "fsc.csv"):
         assert (out / name).read_bytes() == (last / name).read_bytes(), name
-    assert history[-1]["resolution_angstrom"] != history[-2]["resolution_angstrom"]
+    # ... a new FSC, not the one before (the resolution itself, a whole number of shells,
+    # may well repeat)
+    before = out / "iterations" / f"it_{n - 1:03d}"
+    assert (last / "fsc.csv").read_bytes() != (before / "fsc.csv").read_bytes()
     table = np.genfromtxt(out / "fsc.csv", delimiter=",", names=True)
     below = np.nonzero(table["fsc_half_maps"][1:] < 0.143)[0]
-    crossing = table["resolution_angstrom"][1:][below[0] - 1 : below[0] + 1] if below.size else []
-    assert len(crossing) == 2 and crossing[1] <= history[-1]["resolution_angstrom"] <= crossing[0]
+    if below.size:                  # the reported resolution is where the FSC crosses 0.143 ...
+        crossing = table["resolution_angstrom"][1:][below[0] - 1 : below[0] + 1]
+        assert len(crossing) == 2 and crossing[1] <= history[-1]["resolution_angstrom"] <= crossing[0]
+    else:                           # ... or Nyquist, if it stays above
+        assert history[-1]["resolution_angstrom"] == pytest.approx(table["resolution_angstrom"][1:].min())
     truth = euler_to_matrix(read_particles(small_dataset / "sim" / "particles.star").euler_deg)
 
     def median_error(rotations):
