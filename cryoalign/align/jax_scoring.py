@@ -25,13 +25,15 @@ REFERENCE_BUCKET = 256
 COEFFICIENT_BUCKET = 64
 
 
-def _padded(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+def padded_to(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` zero-padded at the end of each axis to ``shape`` (a kernel's shape bucket)."""
     out = np.zeros(shape, a.dtype)
     out[tuple(slice(0, n) for n in a.shape)] = a
     return out
 
 
-def _bucket(n: int, size: int) -> int:
+def bucket_size(n: int, size: int) -> int:
+    """``n`` rounded up to a multiple of ``size``."""
     return -(-n // size) * size
 
 
@@ -66,16 +68,16 @@ def best_origin_scores_jax(terms: ParticleTerms, shifted: np.ndarray, references
     m, b = len(references), len(terms.data)
     s = len(shifted) // b
     p = terms.ctf2.shape[1]
-    pp = _bucket(p, COEFFICIENT_BUCKET)
-    mp, bp = _bucket(m, REFERENCE_BUCKET), _bucket(b, PARTICLE_BUCKET)
-    stacked = _padded(references.stacked.reshape(m, p, 2), (mp, pp, 2)).reshape(mp, 2 * pp)
-    rows = _padded(shifted.reshape(b * s, p, 2), (bp * s, pp, 2)).reshape(bp * s, 2 * pp)
-    power = _padded(references.power, (mp, pp))
-    ctf2 = _padded(terms.ctf2, (bp, pp))
+    pp = bucket_size(p, COEFFICIENT_BUCKET)
+    mp, bp = bucket_size(m, REFERENCE_BUCKET), bucket_size(b, PARTICLE_BUCKET)
+    stacked = padded_to(references.stacked.reshape(m, p, 2), (mp, pp, 2)).reshape(mp, 2 * pp)
+    rows = padded_to(shifted.reshape(b * s, p, 2), (bp * s, pp, 2)).reshape(bp * s, 2 * pp)
+    power = padded_to(references.power, (mp, pp))
+    ctf2 = padded_to(terms.ctf2, (bp, pp))
     with_coverage = references.coverage is not None
     if references.coverage is not None:
         assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
-        coverage, energy = _padded(references.coverage, (mp, pp)), _padded(terms.energy, (bp, pp))
+        coverage, energy = padded_to(references.coverage, (mp, pp)), padded_to(terms.energy, (bp, pp))
     else:
         coverage, energy = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.float32)
     value, arg = _kernel(with_coverage)(stacked, power, rows, ctf2, coverage, energy, n_origins=s)
@@ -137,7 +139,7 @@ def local_scores_jax(terms: ParticleTerms, phases: np.ndarray, transform: Padded
     ``coverage``, if given) would make, sampled on the device."""
     b, k = rotations.shape[:2]
     p = len(freqs.flat_index)
-    bp, pp = _bucket(b, PARTICLE_BUCKET), _bucket(p, COEFFICIENT_BUCKET)
+    bp, pp = bucket_size(b, PARTICLE_BUCKET), bucket_size(p, COEFFICIENT_BUCKET)
     scale = transform.pad * transform.box_size
     rot = np.broadcast_to(np.eye(3, dtype=np.float32), (bp, k, 3, 3)).copy()
     rot[:b] = rotations
@@ -146,8 +148,8 @@ def local_scores_jax(terms: ParticleTerms, phases: np.ndarray, transform: Padded
         assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"
     out = _local_kernel(coverage is not None)(
         on_device(transform.data), on_device(coverage.data) if coverage is not None else None,
-        rot, _padded((freqs.points * scale).astype(np.float32), (pp, 3)), np.float32((0.5 * scale) ** 2),
-        _padded(terms.data.astype(np.complex64), (bp, pp)),
-        _padded(phases.astype(np.complex64), (len(phases), pp)),
-        _padded(terms.ctf2, (bp, pp)), _padded(energy.astype(np.float32), (bp, pp)))
+        rot, padded_to((freqs.points * scale).astype(np.float32), (pp, 3)), np.float32((0.5 * scale) ** 2),
+        padded_to(terms.data.astype(np.complex64), (bp, pp)),
+        padded_to(phases.astype(np.complex64), (len(phases), pp)),
+        padded_to(terms.ctf2, (bp, pp)), padded_to(energy.astype(np.float32), (bp, pp)))
     return np.asarray(out)[:b]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cryoalign.align.jax_scoring import COEFFICIENT_BUCKET, PARTICLE_BUCKET, _bucket, _padded
+from cryoalign.align.jax_scoring import COEFFICIENT_BUCKET, PARTICLE_BUCKET, bucket_size, padded_to
 
 _KERNEL: list = []
 
@@ -34,11 +34,11 @@ def insert_spectra_jax(data_grid: np.ndarray, weight_grid: np.ndarray, rotations
     """Add ``values`` and ``weights`` ``(N, P)`` inserted at ``A^T k`` (``points`` ``(P, 3)``
     in grid units, rotations ``(N, 3, 3)``) into the half grids ``(n, n, n//2+1)`` in place."""
     n_images, p = values.shape
-    bn, bp = _bucket(n_images, PARTICLE_BUCKET), _bucket(p, COEFFICIENT_BUCKET)
+    bn, bp = bucket_size(n_images, PARTICLE_BUCKET), bucket_size(p, COEFFICIENT_BUCKET)
     rot = np.broadcast_to(np.eye(3, dtype=np.float32), (bn, 3, 3)).copy()
     rot[:n_images] = rotations
-    data, weight = _kernel()(data_grid.shape[0], rot, _padded(points.astype(np.float32), (bp, 3)),
-                             _padded(values.astype(np.complex64), (bn, bp)),
-                             _padded(weights.astype(np.float32), (bn, bp)), np.float32(r2_max))
+    data, weight = _kernel()(data_grid.shape[0], rot, padded_to(points.astype(np.float32), (bp, 3)),
+                             padded_to(values.astype(np.complex64), (bn, bp)),
+                             padded_to(weights.astype(np.float32), (bn, bp)), np.float32(r2_max))
     data_grid += np.asarray(data)
     weight_grid += np.asarray(weight)
