@@ -64,6 +64,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     cli, env = [sys.executable, "-m", "cryoalign.cli.main"], cryoalign_env(ROOT)
     rows = []
+    before = gemm_gflops()          # the VM's speed may change during the runs: measured on both sides
     for box in args.boxes:
         star = prepare(work, box, args.n, cli, env)
         out = f"refine_{box}_n{args.n}_it{args.max_iter}"
@@ -80,9 +81,11 @@ def main() -> None:
                          radius_shells=[it["radius_shells"] for it in iterations],
                          resolution_angstrom=iterations[-1]["resolution_angstrom"]))
         print(json.dumps(rows[-1]), flush=True)
-    peak = gemm_gflops()
+    after = gemm_gflops()
+    peak = 0.5 * (before + after)
     print(f"# {args.n} particles per box, {BOX_ANGSTROM:g}-Å box, refine --max-iter {args.max_iter} "
-          f"{args.refine_args}; sgemm {peak:.1f} GFLOP/s measured in this run")
+          f"{args.refine_args}; sgemm {before:.1f} GFLOP/s before the runs, {after:.1f} after "
+          f"(GEMM % against their mean, {peak:.1f})")
     print(f"{'box':>5}{'Å/px':>7}{'wall s':>9}{'peak MiB':>10}{'E-step s':>10}{'M-step s':>10}"
           f"{'GEMM %':>8}{'wall x':>8}{'E x':>6}{'M x':>6}{'RSS x':>7}")
     base = rows[0]

@@ -115,9 +115,11 @@ def main() -> None:
     rows.append(summarise("oracle (true poses)", wall, rss, None, work / "oracle" / "map.mrc",
                           truth, volume, pixel, oracle["half_map_resolution_0.143_angstrom"]))
     shutil.rmtree(work / "ours", ignore_errors=True)
+    before = gemm_gflops()          # the VM's speed may change during the run: measured on both sides
     wall, rss = run_measured(cli + ["refine", "--particles", "sim/particles.star", "--reference",
                                     "start40.mrc", "--out", "ours", "--diameter", str(args.diameter)]
                              + args.refine_args.split(), work, env)
+    after = gemm_gflops()
     metrics = read_metrics(work / "ours" / "metrics.json")[1]
     rows.append(summarise("cryoalign refine", wall, rss, work / "ours" / "particles.star",
                           work / "ours" / "map.mrc", truth, volume, pixel,
@@ -152,10 +154,10 @@ def main() -> None:
     scores = sum(h.scores_evaluated for h in metrics)
     estep = sum(h.estep_seconds for h in metrics)
     gflops = sum(h.estep_flop for h in metrics) / estep / 1e9
-    peak = gemm_gflops()
+    peak = 0.5 * (before + after)
     print(f"cryoalign E-step: {scores:.3g} particle x orientation x shift scores in {estep:.1f} s = "
           f"{scores / estep:.3g} scores/s; {gflops:.2f} GFLOP/s in GEMMs = {100 * gflops / peak:.0f}% "
-          f"of this machine's sgemm {peak:.1f} GFLOP/s")
+          f"of this machine's sgemm, {before:.1f} GFLOP/s before the run and {after:.1f} after")
     (work / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
     print(f"runs kept in {work}")
 
