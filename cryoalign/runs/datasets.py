@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -60,9 +61,12 @@ def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size
         particles = particles.replace(image_names=names, root=str(out),
                                       pixel_size_angstrom=pixel_size_angstrom, box_size=d)
     images, sigma = simulate_images(volume, particles, config.snr, rng, config.apply_ctf)
-    write_stack(out / "particles.mrcs", images, pixel_size_angstrom)
-    write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
-    write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
+    # the stack goes to disk in a thread (I/O, no GIL) while the STAR file is formatted here
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        stack = pool.submit(write_stack, out / "particles.mrcs", images, pixel_size_angstrom)
+        write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
+        write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
+        stack.result()
     record = {"kind": "spa", "cryoalign_version": __version__, "seed": config.seed,
               "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
               "n_particles": len(particles), "box_size": d,
