@@ -141,8 +141,7 @@ def local_scores_jax(terms: ParticleTerms, phases: np.ndarray, transform: Padded
     p = len(freqs.flat_index)
     bp, pp = bucket_size(b, PARTICLE_BUCKET), bucket_size(p, COEFFICIENT_BUCKET)
     scale = transform.pad * transform.box_size
-    rot = np.broadcast_to(np.eye(3, dtype=np.float32), (bp, k, 3, 3)).copy()
-    rot[:b] = rotations
+    rot = padded_to(rotations.astype(np.float32), (bp, k, 3, 3))     # padded rows are dropped
     energy = terms.energy if terms.energy is not None else np.zeros_like(terms.ctf2)
     if coverage is not None:
         assert terms.energy is not None, "scoring with a coverage needs ParticleTerms.energy"

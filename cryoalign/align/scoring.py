@@ -54,6 +54,12 @@ class FrequencySet:
     box_size: int
     radius_shells: float
 
+    @property
+    def reach(self) -> float:
+        """A frequency (cycles per pixel) beyond every point, by one shell: how far data
+        weights (CTFs) must be known to score these points, free of rounding at the edge."""
+        return (self.radius_shells + 1.0) / self.box_size
+
 
 def frequency_set(box_size: int, radius_shells: float, ndim: int = 2) -> FrequencySet:
     """Half-space rfft coefficients of a ``D^ndim`` box with ``0 < |k| D <= radius_shells``,

@@ -20,6 +20,16 @@ def map_frame(rotations, points):
     return jnp.einsum("...ji,pj->...pi", rotations, points)
 
 
+def corners(frac):
+    """The eight trilinear neighbours of points with fractional offsets ``frac`` ``(..., 3)``
+    ``(x, y, z)``: ``(dx, dy, dz, weight)`` for each."""
+    fx, fy, fz = frac[..., 0], frac[..., 1], frac[..., 2]
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                yield dx, dy, dz, (fz if dz else 1 - fz) * (fy if dy else 1 - fy) * (fx if dx else 1 - fx)
+
+
 def sample_trilinear(grid, rotations, points, r2_max):
     """``(..., P)`` trilinear samples of the centred ``(n, n, n)`` ``grid`` ``[z, y, x]`` at
     ``A^T k`` for rotations ``(..., 3, 3)`` and points ``(P, 3)`` ``(kx, ky, kz)``."""
@@ -33,13 +43,9 @@ def sample_trilinear(grid, rotations, points, r2_max):
               & (x0 >= 0) & (y0 >= 0) & (z0 >= 0) & (x0 < n - 1) & (y0 < n - 1) & (z0 < n - 1))
     x0, y0, z0 = (jnp.where(inside, a, 0) for a in (x0, y0, z0))
     flat = grid.reshape(-1)
-    fx, fy, fz = frac[..., 0], frac[..., 1], frac[..., 2]
     value = 0.0
-    for dz in (0, 1):
-        for dy in (0, 1):
-            for dx in (0, 1):
-                w = ((fz if dz else 1 - fz) * (fy if dy else 1 - fy) * (fx if dx else 1 - fx))
-                value = value + w * flat[((z0 + dz) * n + y0 + dy) * n + x0 + dx]
+    for dx, dy, dz, w in corners(frac):
+        value = value + w * flat[((z0 + dz) * n + y0 + dy) * n + x0 + dx]
     return jnp.where(inside, value, 0.0).astype(grid.dtype)
 
 
@@ -59,15 +65,11 @@ def insert_trilinear(n, rotations, points, values, weights, r2_max):
     i0 = base.astype(jnp.int32)
     data = jnp.zeros(n * n * nh, values.dtype)
     weight = jnp.zeros(n * n * nh, weights.dtype)
-    for dz in (0, 1):
-        for dy in (0, 1):
-            for dx in (0, 1):
-                x, y, z = i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz
-                ok = keep & (x < nh) & (y >= 0) & (y < n) & (z >= 0) & (z < n)
-                w = ((frac[..., 2] if dz else 1 - frac[..., 2]) * (frac[..., 1] if dy else 1 - frac[..., 1])
-                     * (frac[..., 0] if dx else 1 - frac[..., 0]))
-                w = jnp.where(ok, w, 0.0)
-                index = jnp.where(ok, (z * n + y) * nh + x, 0).reshape(-1)
-                data = data.at[index].add((values * w).reshape(-1))
-                weight = weight.at[index].add((weights * w).reshape(-1))
+    for dx, dy, dz, w in corners(frac):
+        x, y, z = i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz
+        ok = keep & (x < nh) & (y >= 0) & (y < n) & (z >= 0) & (z < n)
+        w = jnp.where(ok, w, 0.0)
+        index = jnp.where(ok, (z * n + y) * nh + x, 0).reshape(-1)
+        data = data.at[index].add((values * w).reshape(-1))
+        weight = weight.at[index].add((weights * w).reshape(-1))
     return data.reshape(n, n, nh), weight.reshape(n, n, nh)

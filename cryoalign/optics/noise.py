@@ -20,7 +20,7 @@ from cryoalign.errors import InputError
 #: threads draw it.
 NOISE_BLOCK_VALUES = 2 ** 22
 
-#: Items of the first axis whose variances are taken at once (bounds the temporaries).
+#: Values whose per-item variances are taken at once (whole items; bounds the temporaries).
 _VARIANCE_CHUNK_VALUES = 2 ** 22
 
 

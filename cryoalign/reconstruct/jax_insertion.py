@@ -35,8 +35,7 @@ def insert_spectra_jax(data_grid: np.ndarray, weight_grid: np.ndarray, rotations
     in grid units, rotations ``(N, 3, 3)``) into the half grids ``(n, n, n//2+1)`` in place."""
     n_images, p = values.shape
     bn, bp = bucket_size(n_images, PARTICLE_BUCKET), bucket_size(p, COEFFICIENT_BUCKET)
-    rot = np.broadcast_to(np.eye(3, dtype=np.float32), (bn, 3, 3)).copy()
-    rot[:n_images] = rotations
+    rot = padded_to(rotations.astype(np.float32), (bn, 3, 3))        # padded rows insert zeros
     data, weight = _kernel()(data_grid.shape[0], rot, padded_to(points.astype(np.float32), (bp, 3)),
                              padded_to(values.astype(np.complex64), (bn, bp)),
                              padded_to(weights.astype(np.float32), (bn, bp)), np.float32(r2_max))

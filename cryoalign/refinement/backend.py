@@ -240,9 +240,7 @@ def estep_task(item, model, setup):
     """One E-step chunk on a worker: ``item = (indices, previous poses or None)``."""
     from cryoalign.refinement.estep import search_chunk
     chunk, previous = item
-    # the CTFs are needed out to the scored radius only (one shell more: no rounding at its edge)
-    scored = (setup.plan.radius_shells + 1.0) / model.particles.box_size
-    return search_chunk(setup, model.prepare(chunk, scored), previous)
+    return search_chunk(setup, model.prepare(chunk, setup.freqs.reach), previous)   # CTFs to where scored
 
 
 def mstep_task(item, model, config):

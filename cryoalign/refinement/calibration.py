@@ -57,7 +57,7 @@ def likelihood_scale(model, transform: PaddedTransform, freqs: FrequencySet, inv
         chunk = indices[start:start + chunk_size]
         boxes = noise_like_particles(d, ndim, model.mask, inv_sigma2, len(chunk), rng)
         noisy.load = lambda idx, boxes=boxes: boxes          # prepare() loads the chunk once
-        data = noisy.prepare(chunk, (freqs.radius_shells + 1.0) / d)   # CTFs to the scored radius
+        data = noisy.prepare(chunk, freqs.reach)                 # CTFs only where scored
         terms = particle_terms(data.spectra, data.weights, inv_sigma2, freqs, data.norm_weights)
         rot = rotations[start:start + chunk_size]
         refs = project_set(transform, rot, freqs)[:, None]
