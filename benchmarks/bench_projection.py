@@ -32,10 +32,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from measure import cryoalign_env, gemm_gflops, run_measured  # noqa: E402
 
 from cryoalign.density.atomic import density_from_model  # noqa: E402
+from cryoalign.density.blobs import GaussianBlobs  # noqa: E402
+from cryoalign.fourier.slicing import project  # noqa: E402
 from cryoalign.geometry.rotations import euler_to_matrix  # noqa: E402
 from cryoalign.io.mrc import read_images, write_map  # noqa: E402
 from cryoalign.io.relion import write_particles  # noqa: E402
-from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set  # noqa: E402
+from cryoalign.simulate.particles2d import SIMULATION_PAD, SPAConfig, clean_images, random_particle_set  # noqa: E402
 
 KERNEL_SCRIPT = """
 import sys, time, numpy as np
@@ -49,36 +51,32 @@ t = time.perf_counter(); clean_images(vol, p); print(time.perf_counter() - t)
 """
 
 
-def line_integral_error(box: int, pad: int | None, work: Path, n: int = 200, seed: int = 3
+def line_integral_error(box: int, projector: str, pad: int, work: Path, n: int = 200, seed: int = 3
                         ) -> tuple[float, float]:
-    """Median and largest relative L2 error of ``clean_images`` with ``pad`` (no CTF, no
-    shift; ``None``: ``relion_project --ang`` with its default padding) against the exact line
-    integrals of a map of 12 Gaussian blobs (sigma 2 px, centres within a cube of half-width
-    ``box * 14/64``): a blob ``a exp(-r^2 / 2 s^2)`` projects to ``a sqrt(2 pi) s
-    exp(-rho^2 / 2 s^2)`` at its rotated centre."""
+    """Median and largest relative L2 error against the exact line integrals of 12 Gaussian
+    blobs (:class:`~cryoalign.density.blobs.GaussianBlobs`, sigma 2 px, centres within a
+    cube of half-width ``box * 14/64``), no CTF, no shift, of ``projector``: "relion"
+    (``relion_project --ang``, its default padding), "simulator" (``clean_images`` with
+    ``pad``: the compact grid) or "full grid" (:func:`cryoalign.fourier.slicing.project`:
+    complex64, the refinement's projector)."""
     rng = np.random.default_rng(seed)
-    sigma = 2.0
-    centres = rng.uniform(-box * 14 / 64, box * 14 / 64, (12, 3))
-    amplitudes = rng.uniform(0.5, 1.5, 12)
-    z, y, x = np.meshgrid(*(np.arange(box) - box // 2,) * 3, indexing="ij")
-    volume = sum(a * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / (2 * sigma ** 2))
-                 for a, c in zip(amplitudes, centres))
+    blobs = GaussianBlobs.random(box, rng)
+    volume = blobs.volume(box)
     particles = random_particle_set(SPAConfig(n_particles=n, max_shift_px=0.0), box, 1.0, rng)
-    if pad is None:
+    rotations = euler_to_matrix(particles.euler_deg)
+    if projector == "relion":
         write_map(work / "blobs.mrc", volume, 1.0)
         write_particles(work / "blob_poses.star", particles.replace(root=str(work)))
         subprocess.run(["relion_project", "--i", "blobs.mrc", "--o", "blobs_relion", "--ang",
                         "blob_poses.star"], cwd=work, capture_output=True, check=True)
         ours = read_images(work / "blobs_relion.mrcs", np.arange(n))
-    else:
+    elif projector == "simulator":
         ours = clean_images(volume.astype(np.float32), particles, apply_ctf=False, pad=pad)
-    yy, xx = np.meshgrid(np.arange(box) - box // 2, np.arange(box) - box // 2, indexing="ij")
-    errors = []
-    for image, rotation in zip(ours, euler_to_matrix(particles.euler_deg)):
-        exact = sum(a * np.sqrt(2 * np.pi) * sigma
-                    * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * sigma ** 2))
-                    for a, c in zip(amplitudes, centres @ rotation.T))     # particle frame: A r
-        errors.append(np.linalg.norm(image - exact) / np.linalg.norm(exact))
+    else:
+        ours = project(volume, rotations, pad=pad)
+    exact = blobs.projections(rotations, box)
+    errors = (np.linalg.norm((ours - exact).reshape(n, -1), axis=1)
+              / np.linalg.norm(exact.reshape(n, -1), axis=1))
     return float(np.median(errors)), float(np.max(errors))
 
 
@@ -117,10 +115,13 @@ def main() -> None:
                                           check=True).stdout.split()[-1])
                      for _ in range(args.repeats)]
             kernel[threads] = min(times)
-        accuracy = {pad: line_integral_error(args.box, pad, work) for pad in (None, 2, 3)}
+        accuracy = {(name, pad): line_integral_error(args.box, name, pad, work)
+                    for name, pad in [("relion", 2), ("full grid", 2), ("full grid", 3),
+                                      ("simulator", 2), ("simulator", SIMULATION_PAD)]}
     peak = gemm_gflops()
 
-    print(f"# projection benchmark: {args.n} projections, {args.box} px, pad 2, trilinear, CTF + shifts")
+    print(f"# projection benchmark: {args.n} projections, {args.box} px, CTF + shifts; the simulator "
+          f"slices a compact (half, bfloat16) grid padded {SIMULATION_PAD}x, trilinear")
     print(f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
           f"numpy sgemm peak {peak:.1f} GFLOP/s (measured in this run)")
     print(f"{'run':<44}{'wall s':>9}{'proj/s':>11}{'peak RSS MiB':>14}")
@@ -136,9 +137,10 @@ def main() -> None:
         print(f"{f'cryoalign kernel only ({threads} thread(s))':<44}{t:>9.2f}{args.n / t:>11.0f}"
               f"{'':>14}  ~{flop / t / 1e9:.2f} GFLOP/s = {100 * flop / t / 1e9 / peak:.1f}% of sgemm peak")
     (r_wall, _), (c_wall, _) = rows.values()
-    for pad, errors in accuracy.items():
-        name = "relion_project" if pad is None else f"cryoalign, pad {pad}{' (default)' if pad == 2 else ''}"
-        print(f"error against exact line integrals, {name}: median {100 * errors[0]:.2f}%, "
+    for (name, pad), errors in accuracy.items():
+        default = " (default)" if name == "simulator" and pad == SIMULATION_PAD else ""
+        label = "relion_project" if name == "relion" else f"cryoalign {name}, pad {pad}{default}"
+        print(f"error against exact line integrals, {label}: median {100 * errors[0]:.2f}%, "
               f"max {100 * errors[1]:.2f}%")
     print(f"ratio cryoalign/relion (end to end, proj/s): {r_wall / c_wall:.2f}x")
     print(f"ratio cryoalign kernel ({max(kernel)} threads)/relion end to end: "

@@ -293,7 +293,7 @@ def tripwires(monkeypatch):
     import cryoalign.runs.datasets as dataset
     import cryoalign.runs.refine_run as driver
     for module, name in ((driver, "initial_state"), (driver, "run_iterations"),
-                         (pipeline, "reconstruct_particles"), (dataset, "simulate_images"),
+                         (pipeline, "reconstruct_particles"), (dataset, "clean_image_chunks"),
                          (dataset, "simulate_subtomograms")):
         monkeypatch.setattr(module, name, tripwire)
 

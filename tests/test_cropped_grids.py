@@ -97,3 +97,15 @@ def test_on_grid_keeps_the_sums_and_refuses_a_smaller_grid(rng):
     assert grown.weight.sum() == pytest.approx(small.weight.sum())
     with pytest.raises(ValueError, match="grid size"):
         on_grid(grown, n)
+
+
+@pytest.mark.parametrize("d, pad, size", [(16, 2, 12), (16, 2, 32), (12, 3, 20)])
+def test_half_padded_spectrum_is_the_non_negative_x_of_the_whole(rng, d, pad, size):
+    volume = rng.standard_normal((d, d, d)).astype(np.float32)
+    c = pad * d // 2
+    block = slice(c - size // 2, c + size // 2)
+    x = np.arange(c, c + size // 2 + 1) % (pad * d)             # +pad D/2 is -pad D/2: periodic
+    expected = full_padded_spectrum(volume, pad)[block, block][:, :, x]
+    got = padded_spectrum(volume, pad, size, half=True)
+    assert got.shape == (size, size, size // 2 + 1)
+    assert np.abs(got - expected).max() < 1e-5 * np.abs(expected).max()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from cryoalign.optics.ctf import ctf_2d, ctf_values, electron_wavelength_angstrom
@@ -89,3 +90,17 @@ def test_ctf_2d_within_a_radius_is_the_full_ctf_there_and_zero_beyond(rng):
     assert 0.1 < inside.mean() < 0.2                       # pi 0.2^2 of the half plane
     np.testing.assert_array_equal(cut[inside], full[inside])
     assert not cut[~inside].any() and np.abs(full[~inside]).max() > 0.5
+
+
+def test_polynomial_sine_is_numpys_sine():
+    from cryoalign.optics.ctf import _sin
+
+    @numba.njit
+    def sines(angles):
+        out = np.empty_like(angles)
+        for i in range(angles.size):
+            out[i] = _sin(angles[i])
+        return out
+    angles = np.concatenate([np.linspace(-7.0, 7.0, 100_001), np.linspace(-2e4, 2e4, 400_001),
+                             np.pi / 2 * np.arange(-40, 41)])
+    assert np.all(np.abs(sines(angles) - np.sin(angles)) <= 1e-15 + 2e-16 * np.abs(angles))

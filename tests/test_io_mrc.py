@@ -175,3 +175,42 @@ def test_relion_reads_our_stack(tmp_path):
     np.testing.assert_allclose(out, 2 * stack, rtol=1e-6)
     with open_stack(tmp_path / "out.mrcs") as s:
         assert s.voxel_size_angstrom == pytest.approx(1.3, rel=1e-4)
+
+
+def test_pieces_in_any_order_and_updated_blocks_make_the_whole_stack(tmp_path, rng):
+    from cryoalign.io.mrc import float32_pieces
+    stack = rng.standard_normal((37, 16, 16)).astype(np.float32)
+    with float32_pieces(tmp_path / "p.mrcs", stack.shape, 1.5, stack=True) as pieces:
+        for start in (20, 0, 9):                    # out of order, unequal pieces
+            stop = {20: 37, 0: 9, 9: 20}[start]
+            pieces.write(start, stack[start:stop])
+        assert not (tmp_path / "p.mrcs").exists()   # nothing at the path until it is whole
+        pieces.update_blocks(lambda i, values: values.__imul__(np.float32(i + 2)), 1000, threads=2)
+    expected = stack.reshape(-1).copy()
+    for i in range(0, expected.size, 1000):
+        expected[i:i + 1000] *= np.float32(i // 1000 + 2)
+    with mrcfile.open(tmp_path / "p.mrcs") as m:
+        np.testing.assert_array_equal(m.data, expected.reshape(stack.shape))
+        assert m.header.ispg == 0 and float(m.voxel_size.x) == pytest.approx(1.5)
+        ours = [float(getattr(m.header, f)) for f in ("dmin", "dmax", "dmean", "rms")]
+    x = expected.astype(np.float64)
+    assert ours == pytest.approx([x.min(), x.max(), x.mean(), x.std()], rel=1e-5)
+
+
+def test_pieces_left_incomplete_or_failing_leave_nothing(tmp_path, rng):
+    from cryoalign.io.mrc import float32_pieces
+    stack = rng.standard_normal((6, 8, 8)).astype(np.float32)
+    with pytest.raises(ValueError, match="not every item"):
+        with float32_pieces(tmp_path / "a.mrcs", stack.shape, 1.0, stack=True) as pieces:
+            pieces.write(0, stack[:4])
+    with pytest.raises(ValueError, match="outside"):
+        with float32_pieces(tmp_path / "b.mrcs", stack.shape, 1.0, stack=True) as pieces:
+            pieces.write(4, stack[:4])
+    write_stack(tmp_path / "c.mrcs", stack, 1.0)
+    before = (tmp_path / "c.mrcs").read_bytes()
+    with pytest.raises(RuntimeError):
+        with float32_pieces(tmp_path / "c.mrcs", stack.shape, 1.0, stack=True) as pieces:
+            pieces.write(0, 2 * stack)
+            raise RuntimeError("interrupted")
+    assert (tmp_path / "c.mrcs").read_bytes() == before
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["c.mrcs"]

@@ -95,3 +95,33 @@ def test_subtomograms_have_no_signal_or_noise_in_their_missing_wedge():
         assert np.abs(spec[missing]).max() < 1e-5 * np.abs(spec).max()
         np.testing.assert_array_equal(weights[i], wedge_mask(freqs, tilts[i]))
     assert sigma > 0
+
+
+def test_dataset_on_disk_is_the_in_memory_simulation(phantom_48, tmp_path):
+    import json
+
+    from cryoalign.io.mrc import read_images
+    from cryoalign.runs.datasets import write_spa_dataset
+    from cryoalign.simulate.particles2d import SIMULATION_PAD
+    # more images than one chunk of the projector and one block of noise values
+    config = SPAConfig(n_particles=1900, snr=0.05, seed=7)
+    record = write_spa_dataset(tmp_path, phantom_48, 2.0, config)
+    rng = np.random.default_rng(7)
+    particles = random_particle_set(config, 48, 2.0, rng)
+    in_memory, sigma = simulate_images(phantom_48, particles, 0.05, rng)
+    assert record["noise_sigma"] == sigma
+    np.testing.assert_array_equal(read_images(tmp_path / "particles.mrcs", np.arange(1900)), in_memory)
+    saved = json.loads((tmp_path / "simulation.json").read_text())
+    assert saved["projector"] == {"interpolation": "trilinear", "pad": SIMULATION_PAD}
+
+
+def test_shifted_real_is_the_inverse_of_the_shifted_weighted_spectrum(rng):
+    from cryoalign.fourier.transforms import irfft_centered, phase_shift, shifted_real
+    for shape in ((5, 16, 9), (3, 12, 12, 7)):
+        spectrum = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
+        shift = rng.uniform(-4, 4, (shape[0], len(shape) - 1))
+        weights = rng.uniform(-1, 1, shape).astype(np.float32)
+        expected = irfft_centered(phase_shift(spectrum, shift) * weights, shape[1:-1] + (shape[-2],))
+        got = shifted_real(spectrum, shift, weights)
+        assert np.abs(got - expected).max() < 1e-5 * np.abs(expected).max()
+        assert np.array_equal(phase_shift(spectrum, shift, weights), phase_shift(spectrum, shift) * weights)

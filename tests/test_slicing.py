@@ -100,3 +100,51 @@ def test_grouped_sampling_equals_one_pose_at_a_time(phantom_48):
         for k in range(5):
             alone = sample_rotated(transform, grouped[b, k][None], points)[0]
             np.testing.assert_array_equal(together[b, k], alone)
+
+
+def test_gaussian_blob_projections_are_the_volume_summed_along_z():
+    from cryoalign.density.blobs import GaussianBlobs
+    blobs = GaussianBlobs.random(32, np.random.default_rng(0), count=5)
+    # identity pose: the line integral along z is (to the sampling of a 2-px Gaussian) the sum
+    summed = blobs.volume(32).sum(axis=0)
+    exact = blobs.projections(np.eye(3)[None], 32)[0]
+    assert np.abs(summed - exact).max() < 1e-6 * exact.max()
+    # any pose: the projection of the rotated map (scipy, cubic splines) along z
+    a = relion_matrix([30.0, 70.0, -40.0])
+    rotated = real_space_rotate(blobs.volume(32), a).sum(axis=0)
+    assert ncc(rotated, blobs.projections(a[None], 32)[0]) > 0.999
+
+
+def test_compact_slices_are_the_full_grid_slices_to_bfloat16_rounding(phantom_48):
+    from cryoalign.fourier.compact_slicing import compact_slices, compact_transform
+    from cryoalign.fourier.slicing import central_section_points, extract_slices, prepare_transform
+    rotations = Rotation.random(40, random_state=1).as_matrix()
+    for pad, r_max in ((2, 0.5), (3, 0.5), (3, 0.3)):
+        full = extract_slices(prepare_transform(phantom_48, pad, r_max), rotations, r_max).reshape(40, -1)
+        compact = compact_slices(compact_transform(phantom_48, pad, r_max), rotations, r_max).reshape(40, -1)
+        # away from the rims, where the full grid reads zero on one side (see the module)
+        n = pad * 48
+        grid = np.einsum("mji,pj->mpi", rotations, central_section_points(48) * n)
+        interior = (np.abs(grid) < n / 2 - 1).all(axis=-1)
+        error = np.abs(compact - full)[interior]
+        # bfloat16 keeps 8 significant bits: each corner within 2^-9 of itself (real, imag)
+        assert error.max() <= 2.0 ** -8 * np.abs(full).max()
+        assert 0 < np.linalg.norm(error) < 3e-3 * np.linalg.norm(full[interior])
+
+
+def test_simulated_projections_are_within_one_percent_of_exact_line_integrals():
+    from cryoalign.density.blobs import GaussianBlobs
+    from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set
+    rng = np.random.default_rng(3)
+    blobs = GaussianBlobs.random(64, rng)
+    particles = random_particle_set(SPAConfig(n_particles=60, max_shift_px=0.0), 64, 1.0, rng)
+    rotations = np.stack([relion_matrix(e) for e in particles.euler_deg])
+    exact = blobs.projections(rotations, 64)
+
+    def errors(images):
+        return (np.linalg.norm((images - exact).reshape(60, -1), axis=1)
+                / np.linalg.norm(exact.reshape(60, -1), axis=1))
+    simulated = errors(clean_images(blobs.volume(64), particles, apply_ctf=False))
+    assert np.median(simulated) < 0.01 and simulated.max() < 0.015
+    # the refinement's projector (pad 2, RELION's) is measurably less exact on the same blobs
+    assert np.median(errors(project(blobs.volume(64), rotations, pad=2))) > 1.5 * np.median(simulated)

@@ -62,12 +62,14 @@ def _padded_transform(values: np.ndarray, axis: int, place: np.ndarray, keep: np
     return out
 
 
-def padded_spectrum(volume: np.ndarray, pad: int, size: int) -> np.ndarray:
+def padded_spectrum(volume: np.ndarray, pad: int, size: int, half: bool = False) -> np.ndarray:
     """The central ``(size, size, size)`` complex64 block of the ``fftshift``-ed spectrum of
     ``volume`` ``(D, D, D)`` zero-padded to ``pad D`` on every axis (centre to centre).
 
     Equals ``fftshift(fftn(ifftshift(padded)))[c - size/2 : c + size/2]`` on each axis
-    (``c = pad D / 2``) to float32 rounding."""
+    (``c = pad D / 2``) to float32 rounding. ``half``: only the ``k_x >= 0`` half,
+    ``(size, size, size/2 + 1)`` with ``x`` from 0 to ``size/2`` (the rest is its Hermitian
+    mirror), in half the time."""
     d = volume.shape[0]
     dp = pad * d
     place = _centred_positions(d, dp)
@@ -75,13 +77,16 @@ def padded_spectrum(volume: np.ndarray, pad: int, size: int) -> np.ndarray:
     # x: a real axis, so the rfft gives k >= 0 and k < 0 is its conjugate
     line = np.zeros((d, d, dp), np.float32)
     line[:, :, place] = volume
-    half = sfft.rfft(line, axis=2, workers=-1)
+    rfft_x = sfft.rfft(line, axis=2, workers=-1)
     del line
-    spectrum = np.empty((d, d, size), np.complex64)
-    non_negative = keep <= dp // 2
-    spectrum[:, :, non_negative] = half[:, :, keep[non_negative]]
-    spectrum[:, :, ~non_negative] = np.conj(half[:, :, dp - keep[~non_negative]])
-    del half
+    if half:
+        spectrum = np.ascontiguousarray(rfft_x[:, :, :size // 2 + 1], np.complex64)
+    else:
+        spectrum = np.empty((d, d, size), np.complex64)
+        non_negative = keep <= dp // 2
+        spectrum[:, :, non_negative] = rfft_x[:, :, keep[non_negative]]
+        spectrum[:, :, ~non_negative] = np.conj(rfft_x[:, :, dp - keep[~non_negative]])
+    del rfft_x
     for axis in (1, 0):
         spectrum = _padded_transform(spectrum, axis, place, keep, dp, sfft.fft)
     return spectrum

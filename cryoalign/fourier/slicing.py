@@ -50,6 +50,15 @@ def gridding_correction(box_size: int, pad: int) -> np.ndarray:
     return s[:, None, None] * s[None, :, None] * s[None, None, :]
 
 
+def gridding_corrected(volume: np.ndarray, pad: int) -> np.ndarray:
+    """A cubic map ``(D, D, D)`` divided by :func:`gridding_correction`, float32."""
+    volume = np.asarray(volume, dtype=np.float64)
+    d = volume.shape[0]
+    if volume.shape != (d, d, d):
+        raise ValueError(f"volume shape {volume.shape}: expected a cube (D, D, D)")
+    return (volume / gridding_correction(d, pad)).astype(np.float32)
+
+
 def prepare_transform(volume: np.ndarray, pad: int = 2, max_frequency: float = 0.5) -> PaddedTransform:
     """Gridding-correct, zero-pad and Fourier-transform a map for slice extraction.
 
@@ -62,16 +71,34 @@ def prepare_transform(volume: np.ndarray, pad: int = 2, max_frequency: float = 0
         (:func:`~cryoalign.fourier.cropped.cropped_grid_size`; 0.5: the whole grid), and
         samples beyond the block read as zero.
     """
-    volume = np.asarray(volume, dtype=np.float64)
-    d = volume.shape[0]
-    if volume.shape != (d, d, d):
-        raise ValueError(f"volume shape {volume.shape}: expected a cube (D, D, D)")
-    size = cropped_grid_size(d, pad, max_frequency)
-    spectrum = padded_spectrum((volume / gridding_correction(d, pad)).astype(np.float32), pad, size)
+    corrected = gridding_corrected(volume, pad)
+    d = corrected.shape[0]
+    spectrum = padded_spectrum(corrected, pad, cropped_grid_size(d, pad, max_frequency))
     return PaddedTransform(data=spectrum, box_size=d, pad=pad)
 
 
-@numba.njit(parallel=True, fastmath=True, cache=True)
+@numba.njit(inline="always")
+def rotated_back(a, px, py, pz):
+    """``A^T k`` for a pose ``A`` (3, 3) and a particle-frame point ``k``: column ``j`` of
+    ``A`` dotted with ``k``."""
+    return (a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz,
+            a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz,
+            a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz)
+
+
+@numba.njit(inline="always")
+def trilinear(v000, v001, v010, v011, v100, v101, v110, v111, fx, fy, fz):
+    """Trilinear blend of the corners ``v[z][y][x]`` of a cell at fractions ``fx, fy, fz``."""
+    v00 = v000 * (1 - fx) + v001 * fx
+    v01 = v010 * (1 - fx) + v011 * fx
+    v10 = v100 * (1 - fx) + v101 * fx
+    v11 = v110 * (1 - fx) + v111 * fx
+    v0 = v00 * (1 - fy) + v01 * fy
+    v1 = v10 * (1 - fy) + v11 * fy
+    return v0 * (1 - fz) + v1 * fz
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _sample_trilinear(grid, rot, points, r2_max, out):
     """out[b, k, p] = trilinear sample of ``grid`` at ``rot[b, k].T @ points[p]`` (grid
     units). For each point the ``K`` rotations of a group are sampled in turn: a particle's
@@ -86,27 +113,19 @@ def _sample_trilinear(grid, rot, points, r2_max, out):
                 if not inside:
                     out[b, k, p] = 0.0
                     continue
-                a = rot[b, k]
-                # A^T k: column j of A dotted with k
-                x = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz + c
-                y = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz + c
-                z = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz + c
+                x, y, z = rotated_back(rot[b, k], px, py, pz)
+                x, y, z = x + c, y + c, z + c
                 x0 = int(np.floor(x))
                 y0 = int(np.floor(y))
                 z0 = int(np.floor(z))
                 if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= n - 1 or y0 >= n - 1 or z0 >= n - 1:
                     out[b, k, p] = 0.0
                     continue
-                fx = x - x0
-                fy = y - y0
-                fz = z - z0
-                v00 = grid[z0, y0, x0] * (1 - fx) + grid[z0, y0, x0 + 1] * fx
-                v01 = grid[z0, y0 + 1, x0] * (1 - fx) + grid[z0, y0 + 1, x0 + 1] * fx
-                v10 = grid[z0 + 1, y0, x0] * (1 - fx) + grid[z0 + 1, y0, x0 + 1] * fx
-                v11 = grid[z0 + 1, y0 + 1, x0] * (1 - fx) + grid[z0 + 1, y0 + 1, x0 + 1] * fx
-                v0 = v00 * (1 - fy) + v01 * fy
-                v1 = v10 * (1 - fy) + v11 * fy
-                out[b, k, p] = v0 * (1 - fz) + v1 * fz
+                out[b, k, p] = trilinear(grid[z0, y0, x0], grid[z0, y0, x0 + 1],
+                                         grid[z0, y0 + 1, x0], grid[z0, y0 + 1, x0 + 1],
+                                         grid[z0 + 1, y0, x0], grid[z0 + 1, y0, x0 + 1],
+                                         grid[z0 + 1, y0 + 1, x0], grid[z0 + 1, y0 + 1, x0 + 1],
+                                         x - x0, y - y0, z - z0)
 
 
 def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,

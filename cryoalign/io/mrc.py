@@ -6,7 +6,8 @@ import contextlib
 import os
 import tempfile
 import warnings
-from typing import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Callable, Iterator, Sequence
 
 import mrcfile
 import numpy as np
@@ -154,49 +155,150 @@ def write_map(path: PathLike, volume: np.ndarray, voxel_size_angstrom: float) ->
 def _write_float32(path: PathLike, array: np.ndarray, voxel_size_angstrom: float,
                    stack: bool) -> None:
     """Atomically write ``array`` as float32 (mode 2), as an image stack or a volume."""
-    v = _check_voxel(path, voxel_size_angstrom)
-    data = np.ascontiguousarray(array, dtype=np.float32)
-    with atomic_target(path) as tmp:
-        # mrcfile writes the header (sized for the data, native byte order); the data go in
-        # with one plain write, faster than through the memory map or mrcfile's statistics
-        with mrcfile.new_mmap(tmp, shape=data.shape, mrc_mode=2, overwrite=True) as m:
-            m.set_image_stack() if stack else m.set_volume()
-            m.header.dmin, m.header.dmax, m.header.dmean, m.header.rms = data_statistics(data)
-            m.voxel_size = v
-            # a fixed label in place of mrcfile's creation time: equal data, equal bytes
-            m.header.label[0] = b"Created by cryoalign"
-            m.header.nlabl = 1
-            offset = m.header.nbytes + m.extended_header.nbytes
-        with open(tmp, "r+b") as f:
-            f.seek(offset)
-            f.write(data.data)                          # C-contiguous float32
+    data = np.asarray(array)
+    with float32_pieces(path, data.shape, voxel_size_angstrom, stack) as pieces:
+        pieces.write(0, data)
+
+
+#: The per-chunk moments the header statistics merge: (values, min, max, mean, sum of
+#: squared deviations from the mean).
+_Moments = tuple[int, float, float, float, float]
+
+#: Values whose moments are taken at once.
+_STATISTICS_CHUNK = 2 ** 18
+
+
+def _chunk_moments(chunk: np.ndarray) -> _Moments:
+    """The :data:`_Moments` of a flat float32 chunk (float64 sums)."""
+    mean = chunk.mean(dtype=np.float64)
+    centre = np.float32(mean)
+    deviation = chunk - centre
+    # squared deviations about the chunk's own mean (the float32 centre's offset removed)
+    m2 = float(np.dot(deviation, deviation)) - chunk.size * float(mean - centre) ** 2
+    return chunk.size, float(chunk.min()), float(chunk.max()), float(mean), m2
+
+
+def _moments(flat: np.ndarray) -> list[_Moments]:
+    return [_chunk_moments(flat[i:i + _STATISTICS_CHUNK]) for i in range(0, flat.size, _STATISTICS_CHUNK)]
+
+
+def _merged_statistics(moments: Sequence[_Moments]) -> tuple[float, float, float, float]:
+    """Minimum, maximum, mean and standard deviation of the chunks together (Chan et al.'s
+    merge of their sums of squared deviations); mrcfile's "not set" values if empty."""
+    count = sum(m[0] for m in moments)
+    if count == 0:
+        return 0.0, -1.0, -2.0, -1.0
+    overall = sum(n * mean for n, _, _, mean, _ in moments) / count
+    spread = sum(m2 + n * (mean - overall) ** 2 for n, _, _, mean, m2 in moments)
+    return (min(m[1] for m in moments), max(m[2] for m in moments), overall,
+            float(np.sqrt(max(spread, 0.0) / count)))
 
 
 def data_statistics(data: np.ndarray) -> tuple[float, float, float, float]:
     """Minimum, maximum, mean and standard deviation of float32 ``data`` (the MRC header's
     ``dmin``, ``dmax``, ``dmean``, ``rms``, as :meth:`mrcfile.mrcobject.MrcObject.update_header_stats`
     defines them), chunk by chunk: no whole-array temporaries."""
-    flat = data.reshape(-1)
-    if flat.size == 0:
-        return 0.0, -1.0, -2.0, -1.0                   # mrcfile's "not set" values
-    low, high, total, shifted = np.inf, -np.inf, 0.0, []
-    for start in range(0, flat.size, _STATISTICS_CHUNK):
-        chunk = flat[start:start + _STATISTICS_CHUNK]
-        low, high = min(low, float(chunk.min())), max(high, float(chunk.max()))
-        mean = chunk.mean(dtype=np.float64)
-        centre = np.float32(mean)
-        deviation = chunk - centre
-        # squared deviations about the chunk's own mean (the float32 centre's offset removed)
-        shifted.append((chunk.size, float(mean), float(np.dot(deviation, deviation))
-                        - chunk.size * float(mean - centre) ** 2))
-        total += float(mean) * chunk.size
-    overall = total / flat.size
-    # Chan et al.'s merge of the chunks' sums of squared deviations
-    spread = sum(m2 + n * (mean - overall) ** 2 for n, mean, m2 in shifted)
-    return low, high, overall, float(np.sqrt(max(spread, 0.0) / flat.size))
+    return _merged_statistics(_moments(np.ascontiguousarray(data, dtype=np.float32).reshape(-1)))
 
 
-_STATISTICS_CHUNK = 2 ** 18
+class Float32Pieces:
+    """A float32 MRC file being written piece by piece (see :func:`float32_pieces`).
+
+    :meth:`write` hands a piece to a background thread (file writes release the GIL, so
+    the caller computes the next piece meanwhile; at most two pieces wait); the header
+    statistics are taken from the pieces as they are written.
+    """
+
+    def __init__(self, path: str, shape: tuple[int, ...], voxel_size: float, stack: bool):
+        with mrcfile.new_mmap(path, shape=shape, mrc_mode=2, overwrite=True) as m:
+            m.set_image_stack() if stack else m.set_volume()
+            m.voxel_size = voxel_size
+            # a fixed label in place of mrcfile's creation time: equal data, equal bytes
+            m.header.label[0] = b"Created by cryoalign"
+            m.header.nlabl = 1
+            self._header = m.header.copy()
+            self._offset = int(m.header.nbytes + m.extended_header.nbytes)
+        self.shape = tuple(shape)
+        self._item_values = int(np.prod(self.shape[1:], dtype=np.int64))
+        self._fd = os.open(path, os.O_RDWR)
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._pending: list[Future] = []
+        self._moments: dict[int, list[_Moments]] = {}
+
+    def _put(self, start_value: int, flat: np.ndarray) -> None:
+        data, position = memoryview(flat).cast("B"), self._offset + 4 * start_value
+        while len(data):                             # a write may take fewer bytes
+            written = os.pwrite(self._fd, data, position)
+            data, position = data[written:], position + written
+        self._moments[start_value] = _moments(flat)
+
+    def write(self, first_item: int, items: np.ndarray) -> None:
+        """Queue ``items`` ``(m, *shape[1:])`` for the file, from item ``first_item`` on."""
+        flat = np.ascontiguousarray(items, dtype=np.float32).reshape(-1)
+        if flat.size != len(items) * self._item_values or first_item + len(items) > self.shape[0]:
+            raise ValueError(f"items {np.shape(items)} from {first_item}: outside the file's {self.shape}")
+        while len(self._pending) >= 2:
+            self._pending.pop(0).result()
+        self._pending.append(self._pool.submit(self._put, first_item * self._item_values, flat))
+
+    def _flush(self) -> None:
+        for future in self._pending:
+            future.result()
+        self._pending.clear()
+
+    def update_blocks(self, update: Callable[[int, np.ndarray], None], block_values: int,
+                      threads: int = 1) -> None:
+        """Read the file back in blocks of ``block_values`` values (C order), call
+        ``update(block index, values)`` to change each in place, and write it back;
+        ``threads`` blocks at a time. The statistics are taken again from the new values."""
+        self._flush()
+        total = int(np.prod(self.shape, dtype=np.int64))
+        self._moments = {}
+
+        def one(block: int) -> None:
+            start = block * block_values
+            values = np.empty(min(block_values, total - start), np.float32)
+            if os.preadv(self._fd, [values.data], self._offset + 4 * start) != values.nbytes:
+                raise OSError(f"short read of block {block}")
+            update(block, values)
+            self._put(start, values)
+
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+            list(pool.map(one, range(-(-total // block_values))))
+
+    def finish(self) -> None:
+        """Wait for the pieces and write the header with the data's statistics."""
+        self._flush()
+        moments = [m for start in sorted(self._moments) for m in self._moments[start]]
+        if sum(m[0] for m in moments) != int(np.prod(self.shape, dtype=np.int64)):
+            raise ValueError(f"{self.shape}: not every item was written")
+        header = self._header
+        header.dmin, header.dmax, header.dmean, header.rms = _merged_statistics(moments)
+        if os.pwrite(self._fd, header.tobytes(), 0) != header.nbytes:
+            raise OSError("short write of the MRC header")
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        os.close(self._fd)
+
+
+@contextlib.contextmanager
+def float32_pieces(path: PathLike, shape: tuple[int, ...], voxel_size_angstrom: float,
+                   stack: bool) -> Iterator[Float32Pieces]:
+    """Write a float32 (mode 2) MRC image stack or volume of ``shape`` piece by piece, atomically.
+
+    The pieces go to a temporary file beside ``path``, moved onto ``path`` once the block
+    ends with every item written (its header statistics set); on an error the temporary file
+    is removed and ``path`` is left as it was.
+    """
+    voxel = _check_voxel(path, voxel_size_angstrom)
+    with atomic_target(path) as tmp:
+        pieces = Float32Pieces(tmp, tuple(int(n) for n in shape), voxel, stack)
+        try:
+            yield pieces
+            pieces.finish()
+        finally:
+            pieces.close()
 
 
 def write_stack(path: PathLike, stack: np.ndarray, voxel_size_angstrom: float) -> None:

@@ -7,6 +7,7 @@ the whole dataset.
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -24,15 +25,39 @@ NOISE_BLOCK_VALUES = 2 ** 22
 _VARIANCE_CHUNK_VALUES = 2 ** 22
 
 
-def noise_sigma_for_snr(clean: np.ndarray, snr: float) -> float:
-    """Noise standard deviation giving ``snr`` for the particles ``clean`` ``(N, ...)``."""
-    if not np.isfinite(snr) or snr <= 0:
-        raise InputError(f"snr {snr}: expected a positive finite number")
+def item_variances(clean: np.ndarray) -> np.ndarray:
+    """The variance of each item of ``clean`` ``(N, ...)``, ``(N,)`` float64 (chunk by chunk)."""
     flat = clean.reshape(len(clean), -1)
     step = max(1, _VARIANCE_CHUNK_VALUES // max(1, flat.shape[1]))
-    variance_sum = sum(float(np.var(flat[i:i + step], axis=1, dtype=np.float64).sum())
-                       for i in range(0, len(flat), step))
-    return float(np.sqrt(variance_sum / len(flat) / snr))
+    return np.concatenate([np.var(flat[i:i + step], axis=1, dtype=np.float64)
+                           for i in range(0, len(flat), step)] or [np.zeros(0)])
+
+
+def sigma_for_snr(mean_signal_variance: float, snr: float) -> float:
+    """Noise standard deviation that gives ``snr`` for the mean per-item signal variance
+    (sum the :func:`item_variances` with :func:`math.fsum`: exactly rounded, so the same for
+    any split of the items)."""
+    if not np.isfinite(snr) or snr <= 0:
+        raise InputError(f"snr {snr}: expected a positive finite number")
+    return float(np.sqrt(mean_signal_variance / snr))
+
+
+def noise_sigma_for_snr(clean: np.ndarray, snr: float) -> float:
+    """Noise standard deviation giving ``snr`` for the particles ``clean`` ``(N, ...)``."""
+    return sigma_for_snr(math.fsum(item_variances(clean).tolist()) / len(clean), snr)
+
+
+def noise_streams(rng: np.random.Generator, n_values: int) -> list[np.random.Generator]:
+    """One child stream of ``rng`` per :data:`NOISE_BLOCK_VALUES` values of a dataset of
+    ``n_values`` values (block ``i`` holds the C-order values ``i B .. (i+1) B - 1``)."""
+    return rng.spawn(-(-n_values // NOISE_BLOCK_VALUES))
+
+
+def add_noise_block(values: np.ndarray, sigma: float, stream: np.random.Generator) -> None:
+    """Add ``sigma`` times white Gaussian noise from ``stream`` to a float32 block in place."""
+    noise = stream.standard_normal(values.size, dtype=np.float32)
+    noise *= np.float32(sigma)
+    values += noise.reshape(values.shape)
 
 
 def add_noise_at_snr(clean: np.ndarray, sigma: float, rng: np.random.Generator,
@@ -41,19 +66,15 @@ def add_noise_at_snr(clean: np.ndarray, sigma: float, rng: np.random.Generator,
 
     The noise is drawn in float32 by ``threads`` threads (default: numba's thread count),
     block by block of :data:`NOISE_BLOCK_VALUES` values, each block from its own child
-    stream of ``rng``: the same values for any number of threads."""
-    source = np.ascontiguousarray(clean, dtype=np.float32).reshape(-1)
-    out = np.empty(clean.shape, dtype=np.float32)
+    stream of ``rng`` (:func:`noise_streams`): the same values for any number of threads."""
+    out = np.array(clean, dtype=np.float32, order="C", copy=True)
     flat = out.reshape(-1)
-    starts = range(0, flat.size, NOISE_BLOCK_VALUES)
-    streams = rng.spawn(len(starts))
+    streams = noise_streams(rng, flat.size)
 
     def fill(block: int) -> None:
-        sl = slice(starts[block], starts[block] + NOISE_BLOCK_VALUES)
-        streams[block].standard_normal(out=flat[sl], dtype=np.float32)
-        flat[sl] *= np.float32(sigma)
-        flat[sl] += source[sl]
+        start = block * NOISE_BLOCK_VALUES
+        add_noise_block(flat[start:start + NOISE_BLOCK_VALUES], sigma, streams[block])
 
     with ThreadPoolExecutor(max_workers=threads or numba.get_num_threads()) as pool:
-        list(pool.map(fill, range(len(starts))))
+        list(pool.map(fill, range(len(streams))))
     return out

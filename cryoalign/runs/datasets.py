@@ -11,20 +11,28 @@ the folder can be moved or copied whole (RELION reads it run from inside that fo
 from __future__ import annotations
 
 import json
+import math
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from cryoalign import __version__
 from cryoalign.fourier.frequencies import centered_frequencies
-from cryoalign.io.mrc import atomic_target, write_map, write_stack
+from cryoalign.io.mrc import atomic_target, float32_pieces, write_map
 from cryoalign.io.relion import write_particles
 from cryoalign.io.tomograms import write_tomogram_table
+from cryoalign.optics.noise import (
+    NOISE_BLOCK_VALUES,
+    add_noise_block,
+    item_variances,
+    noise_streams,
+    sigma_for_snr,
+)
 from cryoalign.optics.wedge import fourier_weights
-from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
+from cryoalign.simulate.particles2d import SIMULATION_PAD, SPAConfig, clean_image_chunks, random_particle_set
 from cryoalign.simulate.subtomograms import SubtomoConfig, random_subtomo_set, simulate_subtomograms
 from cryoalign.types import ParticleSet
 
@@ -39,6 +47,12 @@ TRUTH_MAP = "truth.mrc"
 def _write_record(out_dir: Path, record: dict) -> None:
     with atomic_target(out_dir / "simulation.json") as tmp:
         Path(tmp).write_text(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def _write_tables(out: Path, volume: np.ndarray, pixel_size_angstrom: float,
+                  particles: ParticleSet) -> None:
+    write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
+    write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
 
 
 def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size_angstrom: float,
@@ -60,18 +74,28 @@ def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size
         names = tuple(f"{i + 1:06d}@particles.mrcs" for i in range(len(particles)))
         particles = particles.replace(image_names=names, root=str(out),
                                       pixel_size_angstrom=pixel_size_angstrom, box_size=d)
-    images, sigma = simulate_images(volume, particles, config.snr, rng, config.apply_ctf)
-    # the stack goes to disk in a thread (I/O, no GIL) while the STAR file is formatted here
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        stack = pool.submit(write_stack, out / "particles.mrcs", images, pixel_size_angstrom)
-        write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
-        write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
-        stack.result()
+    # the tables first: formatted in a thread beside the image kernels, they would hold the
+    # GIL the kernels' Python glue waits for (10^5 particles: 14 s instead of 11 s)
+    _write_tables(out, volume, pixel_size_angstrom, particles)
+    sigma = 0.0
+    with float32_pieces(out / "particles.mrcs", (len(particles), d, d), pixel_size_angstrom,
+                        stack=True) as stack:
+        variances = []
+        for sl, images in clean_image_chunks(volume, particles, config.apply_ctf):
+            stack.write(sl.start, images)           # to disk in a thread (no GIL), memory flat in N
+            if config.snr is not None:
+                variances.extend(item_variances(images).tolist())
+        if config.snr is not None:
+            sigma = sigma_for_snr(math.fsum(variances) / len(particles), config.snr)
+            streams = noise_streams(rng, len(particles) * d * d)
+            stack.update_blocks(lambda i, values: add_noise_block(values, sigma, streams[i]),
+                                NOISE_BLOCK_VALUES, numba.get_num_threads())
     record = {"kind": "spa", "cryoalign_version": __version__, "seed": config.seed,
               "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
               "n_particles": len(particles), "box_size": d,
               "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
-              "truth_map": TRUTH_MAP, "config": asdict(config)}
+              "truth_map": TRUTH_MAP, "projector": {"interpolation": "trilinear", "pad": SIMULATION_PAD},
+              "config": asdict(config)}
     _write_record(out, record)
     return record
 

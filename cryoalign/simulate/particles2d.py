@@ -2,18 +2,20 @@
 
 ``image = F^-1[ CTF(k) * exp(+2 pi i k . origin_px) * V^(A^T k) ] + noise``: the projection
 of the map along the particle's z axis, CTF-modulated, and translated by **minus** the
-RELION origin (``rlnOriginXAngst/YAngst``), as RELION's ``relion_project --ang`` makes it.
+RELION origin (``rlnOriginXAngst/YAngst``), as RELION's ``relion_project --ang`` makes it,
+by Fourier slicing of the map padded :data:`SIMULATION_PAD` times (a compact grid).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
 from cryoalign.errors import InputError
-from cryoalign.fourier.slicing import extract_slices, prepare_transform
-from cryoalign.fourier.transforms import irfft_centered, phase_shift
+from cryoalign.fourier.compact_slicing import compact_slices, compact_transform
+from cryoalign.fourier.transforms import shifted_real
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.optics.noise import add_noise_at_snr, noise_sigma_for_snr
@@ -24,6 +26,12 @@ from cryoalign.simulate.poses import (
     random_origins_angstrom,
 )
 from cryoalign.types import ParticleSet
+
+#: The projector's padding for simulated images. Trilinear slices of a 3x padded map are
+#: within 1% of exact line integrals (``benchmarks/bench_projection.py``: 0.76% median),
+#: where pad 2, RELION's projector (and the refinement's), is at 1.7%; the compact grid
+#: (:mod:`cryoalign.fourier.compact_slicing`) makes pad 3 cheaper than a full pad-2 grid.
+SIMULATION_PAD = 3
 
 
 @dataclass(frozen=True)
@@ -62,20 +70,28 @@ def random_particle_set(config: SPAConfig, box_size: int, pixel_size_angstrom: f
                        pixel_size_angstrom=pixel_size_angstrom, box_size=box_size)
 
 
-def clean_images(volume: np.ndarray, particles: ParticleSet, apply_ctf: bool = True,
-                 pad: int = 2, chunk_size: int = 512) -> np.ndarray:
-    """Noise-free particle images ``(N, D, D)`` float32 for the poses, origins and CTFs given."""
+def clean_image_chunks(volume: np.ndarray, particles: ParticleSet, apply_ctf: bool = True,
+                       pad: int = SIMULATION_PAD, chunk_size: int = 512
+                       ) -> Iterator[tuple[slice, np.ndarray]]:
+    """Noise-free particle images, ``chunk_size`` at a time: ``(slice of particles, images
+    (n, D, D) float32)`` for the poses, origins and CTFs given."""
     d = volume.shape[0]
-    transform = prepare_transform(volume, pad)
-    out = np.empty((len(particles), d, d), dtype=np.float32)
+    transform = compact_transform(volume, pad)
     rotations = euler_to_matrix(particles.euler_deg)
     for start in range(0, len(particles), chunk_size):
         sl = slice(start, min(start + chunk_size, len(particles)))
-        spectra = extract_slices(transform, rotations[sl])
-        if apply_ctf:
-            spectra = spectra * ctf_2d(particles.ctf.take(sl), d, particles.pixel_size_angstrom)
+        ctf = ctf_2d(particles.ctf.take(sl), d, particles.pixel_size_angstrom) if apply_ctf else None
         shift_px = -particles.origins_angstrom[sl, :2] / particles.pixel_size_angstrom
-        out[sl] = irfft_centered(phase_shift(spectra, shift_px), (d, d))
+        yield sl, shifted_real(compact_slices(transform, rotations[sl]), shift_px, ctf)
+
+
+def clean_images(volume: np.ndarray, particles: ParticleSet, apply_ctf: bool = True,
+                 pad: int = SIMULATION_PAD, chunk_size: int = 512) -> np.ndarray:
+    """Noise-free particle images ``(N, D, D)`` float32 (:func:`clean_image_chunks`)."""
+    d = volume.shape[0]
+    out = np.empty((len(particles), d, d), dtype=np.float32)
+    for sl, images in clean_image_chunks(volume, particles, apply_ctf, pad, chunk_size):
+        out[sl] = images
     return out
 
 

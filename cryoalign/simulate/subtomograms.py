@@ -16,7 +16,7 @@ import numpy as np
 from cryoalign.errors import InputError
 from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.slicing import prepare_transform, rotated_spectra
-from cryoalign.fourier.transforms import irfft_centered, phase_shift, rfft_centered
+from cryoalign.fourier.transforms import irfft_centered, rfft_centered, shifted_real
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.noise import noise_sigma_for_snr
 from cryoalign.optics.wedge import fourier_weights
@@ -85,8 +85,7 @@ def simulate_subtomograms(volume: np.ndarray, particles: ParticleSet, tilts: lis
     for i in range(len(particles)):
         spectrum = rotated_spectra(transform, rotations[i:i + 1])
         shift_px = -particles.origins_angstrom[i:i + 1] / particles.pixel_size_angstrom
-        spectrum = phase_shift(spectrum, shift_px)[0] * weights[i]
-        clean[i] = irfft_centered(spectrum, shape)
+        clean[i] = shifted_real(spectrum, shift_px, weights[i:i + 1])[0]
     if snr is None:
         return clean, weights, 0.0
     sigma = noise_sigma_for_snr(clean, snr)
