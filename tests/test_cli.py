@@ -53,10 +53,12 @@ def test_simulate_without_snr_adds_no_noise(tmp_path, phantom_48):
     assert record["noise_sigma"] == 0 and record["snr"] is None
     from cryoalign.fourier.slicing import project
     from cryoalign.geometry.rotations import euler_to_matrix
+    from cryoalign.simulate.particles2d import SIMULATION_PAD
     p = read_particles(tmp_path / "a" / "particles.star")
-    expected = project(phantom_48, euler_to_matrix(p.euler_deg))
+    # the full complex64 grid at the simulator's padding: equal to the compact grid's bfloat16 rounding
+    expected = project(phantom_48, euler_to_matrix(p.euler_deg), pad=SIMULATION_PAD)
     np.testing.assert_allclose(mrcfile.read(tmp_path / "a" / "particles.mrcs"), expected,
-                               atol=1e-4 * np.abs(expected).max())
+                               atol=3e-3 * np.abs(expected).max())
     # the dataset is not overwritten unless asked
     again = ["simulate", "spa", "--map", str(tmp_path / "m.mrc"), "--out", str(tmp_path / "a"),
              "--n", "2", "--no-ctf"]
