@@ -26,7 +26,13 @@ from numba import types
 from numba.extending import intrinsic
 
 from cryoalign.fourier.cropped import cropped_grid_size, padded_spectrum
-from cryoalign.fourier.slicing import central_section_points, gridding_corrected, rotated_back, trilinear
+from cryoalign.fourier.slicing import (
+    central_section_points,
+    gridding_corrected,
+    rotated_back,
+    sample_grid,
+    trilinear,
+)
 
 
 @dataclass(frozen=True)
@@ -79,34 +85,47 @@ def _unpack(value):
 
 @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _sample_compact(grid, rot, points, r2_max, out):
-    """out[b, p] = trilinear sample of the Hermitian spectrum stored in ``grid`` at
-    ``rot[b].T @ points[p]`` (padded-grid units); ``k_x < 0`` reads the conjugate at ``-k``."""
+    """out[b, k, p] = trilinear sample of the Hermitian spectrum stored in ``grid`` at
+    ``rot[b, k].T @ points[p]`` (padded-grid units); ``k_x < 0`` reads the conjugate at
+    ``-k``. A group's ``K`` rotations are sampled point by point, as in
+    :func:`cryoalign.fourier.slicing.sample_rotated`."""
     n = grid.shape[0]
     c = (n - 1) // 2
     nx = grid.shape[2]
     for b in numba.prange(rot.shape[0]):
         for p in range(points.shape[0]):
             px, py, pz = points[p, 0], points[p, 1], points[p, 2]
-            if px * px + py * py + pz * pz > r2_max:
-                out[b, p] = 0.0
-                continue
-            x, y, z = rotated_back(rot[b], px, py, pz)
-            mirrored = x < 0
-            if mirrored:
-                x, y, z = -x, -y, -z
-            y, z = y + c, z + c
-            x0 = int(x)
-            y0 = int(np.floor(y))
-            z0 = int(np.floor(z))
-            if y0 < 0 or z0 < 0 or x0 >= nx - 1 or y0 >= n - 1 or z0 >= n - 1:
-                out[b, p] = 0.0
-                continue
-            v = trilinear(_unpack(grid[z0, y0, x0]), _unpack(grid[z0, y0, x0 + 1]),
-                          _unpack(grid[z0, y0 + 1, x0]), _unpack(grid[z0, y0 + 1, x0 + 1]),
-                          _unpack(grid[z0 + 1, y0, x0]), _unpack(grid[z0 + 1, y0, x0 + 1]),
-                          _unpack(grid[z0 + 1, y0 + 1, x0]), _unpack(grid[z0 + 1, y0 + 1, x0 + 1]),
-                          np.float32(x - x0), np.float32(y - y0), np.float32(z - z0))
-            out[b, p] = np.conj(v) if mirrored else v
+            inside = px * px + py * py + pz * pz <= r2_max
+            for k in range(rot.shape[1]):
+                if not inside:
+                    out[b, k, p] = 0.0
+                    continue
+                x, y, z = rotated_back(rot[b, k], px, py, pz)
+                mirrored = x < 0
+                if mirrored:
+                    x, y, z = -x, -y, -z
+                y, z = y + c, z + c
+                x0 = int(x)
+                y0 = int(np.floor(y))
+                z0 = int(np.floor(z))
+                if y0 < 0 or z0 < 0 or x0 >= nx - 1 or y0 >= n - 1 or z0 >= n - 1:
+                    out[b, k, p] = 0.0
+                    continue
+                v = trilinear(_unpack(grid[z0, y0, x0]), _unpack(grid[z0, y0, x0 + 1]),
+                              _unpack(grid[z0, y0 + 1, x0]), _unpack(grid[z0, y0 + 1, x0 + 1]),
+                              _unpack(grid[z0 + 1, y0, x0]), _unpack(grid[z0 + 1, y0, x0 + 1]),
+                              _unpack(grid[z0 + 1, y0 + 1, x0]), _unpack(grid[z0 + 1, y0 + 1, x0 + 1]),
+                              np.float32(x - x0), np.float32(y - y0), np.float32(z - z0))
+                out[b, k, p] = np.conj(v) if mirrored else v
+
+
+def sample_compact(transform: CompactTransform, rotations: np.ndarray,
+                   frequencies_xyz: np.ndarray, r_max: float = 0.5) -> np.ndarray:
+    """:func:`cryoalign.fourier.slicing.sample_rotated` on a compact grid: the map's
+    spectrum at particle-frame frequencies ``(P, 3)`` (cycles per pixel) for poses ``(M, 3, 3)``
+    (``(M, P)`` complex64) or groups of nearby poses ``(B, K, 3, 3)`` (``(B, K, P)``)."""
+    return sample_grid(_sample_compact, transform.data, transform.pad * transform.box_size,
+                       rotations, frequencies_xyz, r_max)
 
 
 def compact_slices(transform: CompactTransform, rotations: np.ndarray,
@@ -114,9 +133,4 @@ def compact_slices(transform: CompactTransform, rotations: np.ndarray,
     """Central sections for ``M`` poses ``A`` ``(M, 3, 3)`` (map to particle) as rfft spectra
     ``(M, D, D//2 + 1)`` complex64, zero beyond ``r_max`` cycles per pixel."""
     d = transform.box_size
-    scale = transform.pad * d                       # cycles/pixel -> padded grid index
-    points = np.ascontiguousarray(central_section_points(d) * scale)
-    rot = np.ascontiguousarray(np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3))
-    out = np.empty((len(rot), len(points)), dtype=np.complex64)
-    _sample_compact(transform.data, rot, points, float((r_max * scale) ** 2), out)
-    return out.reshape(-1, d, d // 2 + 1)
+    return sample_compact(transform, rotations, central_section_points(d), r_max).reshape(-1, d, d // 2 + 1)

@@ -16,6 +16,7 @@ RELION's projector does.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numba
 import numpy as np
@@ -147,13 +148,21 @@ def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,
     ``(M, P)`` (or ``(B, K, P)``) complex64: the DFT coefficients (unnormalised, centre
     ``D//2`` at index 0) of the map rotated into each particle frame.
     """
+    return sample_grid(_sample_trilinear, transform.data, transform.pad * transform.box_size,
+                       rotations, frequencies_xyz, r_max)
+
+
+def sample_grid(kernel: Callable[..., None], grid: np.ndarray, scale: float, rotations: np.ndarray,
+                frequencies_xyz: np.ndarray, r_max: float) -> np.ndarray:
+    """Run a sampling kernel ``kernel(grid, rotations (B, K, 3, 3), points (P, 3), r2_max,
+    out (B, K, P))`` (points and ``r2_max`` in grid units: ``scale`` per cycle per pixel) on
+    poses ``(M, 3, 3)`` (returns ``(M, P)``) or groups ``(B, K, 3, 3)`` (returns ``(B, K, P)``)."""
     rotations = np.asarray(rotations, dtype=np.float64)
     grouped = rotations.ndim == 4
     rot = np.ascontiguousarray(rotations if grouped else rotations.reshape(-1, 1, 3, 3))
-    scale = transform.pad * transform.box_size          # cycles/pixel -> padded grid index
     points = np.ascontiguousarray(np.asarray(frequencies_xyz, dtype=np.float64) * scale)
     out = np.empty(rot.shape[:2] + (points.shape[0],), dtype=np.complex64)
-    _sample_trilinear(transform.data, rot, points, float((r_max * scale) ** 2), out)
+    kernel(grid, rot, points, float((r_max * scale) ** 2), out)
     return out if grouped else out.reshape(-1, points.shape[0])
 
 
