@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -80,6 +81,14 @@ def line_integral_error(box: int, projector: str, pad: int, work: Path, n: int =
     return float(np.median(errors)), float(np.max(errors))
 
 
+def remove(path: Path) -> None:
+    """Delete a file or folder if it is there."""
+    if path.is_dir():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=2000, help="number of projections (2000)")
@@ -102,11 +111,14 @@ def main() -> None:
                 "map.mrc", "--poses", "poses.star", "--out", "ours", "--force"]
         relion = ["relion_project", "--i", "map.mrc", "--o", "relion", "--ang",
                   "poses.star", "--ctf"]
-        rows = {}
-        for name, cmd, e in [("relion_project --ctf (1 thread)", relion, None),
-                             ("cryoalign simulate spa --poses", cryo, env)]:
-            runs = [run_measured(cmd, work, e) for _ in range(args.repeats)]
-            rows[name] = (min(r[0] for r in runs), max(r[1] for r in runs))
+        rows: dict[str, list[tuple[float, float]]] = {}
+        tools = [("relion_project --ctf (1 thread)", relion, None, ["relion.mrcs", "relion.star"]),
+                 ("cryoalign simulate spa --poses", cryo, env, ["ours"])]
+        for _ in range(args.repeats):            # interleaved: the machine's speed drifts
+            for name, cmd, e, outputs in tools:
+                for output in outputs:           # not timed: a rerun would first delete them
+                    remove(work / output)
+                rows.setdefault(name, []).append(run_measured(cmd, work, e))
         kernel = {}
         for threads in (1, os.cpu_count() or 1):
             e = cryoalign_env(ROOT, threads)
@@ -126,17 +138,19 @@ def main() -> None:
           f"numpy sgemm peak {peak:.1f} GFLOP/s (measured in this run)")
     print(f"{'run':<44}{'wall s':>9}{'proj/s':>11}{'peak RSS MiB':>14}")
     base = None
-    for name, (wall, rss) in rows.items():
+    for name, runs in rows.items():
+        wall, rss = min(r[0] for r in runs), max(r[1] for r in runs)
         rate = args.n / wall
         base = base or rate
-        print(f"{name:<44}{wall:>9.2f}{rate:>11.0f}{rss:>14.0f}")
+        print(f"{name:<44}{wall:>9.2f}{rate:>11.0f}{rss:>14.0f}   (all runs: "
+              f"{', '.join(f'{r[0]:.2f}' for r in runs)} s)")
     d = args.box
     samples = args.n * d * (d // 2 + 1)
     for threads, t in kernel.items():
         flop = samples * (8 * 8 + 20)                      # 8 complex taps + coordinates
         print(f"{f'cryoalign kernel only ({threads} thread(s))':<44}{t:>9.2f}{args.n / t:>11.0f}"
               f"{'':>14}  ~{flop / t / 1e9:.2f} GFLOP/s = {100 * flop / t / 1e9 / peak:.1f}% of sgemm peak")
-    (r_wall, _), (c_wall, _) = rows.values()
+    r_wall, c_wall = (min(r[0] for r in runs) for runs in rows.values())
     for (name, pad), errors in accuracy.items():
         default = " (default)" if name == "simulator" and pad == SIMULATION_PAD else ""
         label = "relion_project" if name == "relion" else f"cryoalign {name}, pad {pad}{default}"
