@@ -25,6 +25,7 @@ MODULES = (
     "cryoalign.geometry.symmetry",
     "cryoalign.fourier.slicing",
     "cryoalign.fourier.compact_slicing",
+    "cryoalign.fourier.trilinear",
     "cryoalign.fourier.jax_slicing",
     "cryoalign.fourier.cropped",
     "cryoalign.fourier.transforms",

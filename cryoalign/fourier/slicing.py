@@ -16,14 +16,13 @@ RELION's projector does.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
 
-import numba
 import numpy as np
 
 from cryoalign.fourier.cropped import cropped_grid_size, padded_spectrum
 from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.transforms import irfft_centered
+from cryoalign.fourier.trilinear import sample_grid
 
 
 @dataclass(frozen=True)
@@ -78,57 +77,6 @@ def prepare_transform(volume: np.ndarray, pad: int = 2, max_frequency: float = 0
     return PaddedTransform(data=spectrum, box_size=d, pad=pad)
 
 
-@numba.njit(inline="always")
-def rotated_back(a, px, py, pz):
-    """``A^T k`` for a pose ``A`` (3, 3) and a particle-frame point ``k``: column ``j`` of
-    ``A`` dotted with ``k``."""
-    return (a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz,
-            a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz,
-            a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz)
-
-
-@numba.njit(inline="always")
-def trilinear(v000, v001, v010, v011, v100, v101, v110, v111, fx, fy, fz):
-    """Trilinear blend of the corners ``v[z][y][x]`` of a cell at fractions ``fx, fy, fz``."""
-    v00 = v000 * (1 - fx) + v001 * fx
-    v01 = v010 * (1 - fx) + v011 * fx
-    v10 = v100 * (1 - fx) + v101 * fx
-    v11 = v110 * (1 - fx) + v111 * fx
-    v0 = v00 * (1 - fy) + v01 * fy
-    v1 = v10 * (1 - fy) + v11 * fy
-    return v0 * (1 - fz) + v1 * fz
-
-
-@numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
-def _sample_trilinear(grid, rot, points, r2_max, out):
-    """out[b, k, p] = trilinear sample of ``grid`` at ``rot[b, k].T @ points[p]`` (grid
-    units). For each point the ``K`` rotations of a group are sampled in turn: a particle's
-    nearby candidates read the same grid neighbourhood from cache."""
-    n = grid.shape[0]
-    c = n // 2
-    for b in numba.prange(rot.shape[0]):
-        for p in range(points.shape[0]):
-            px, py, pz = points[p, 0], points[p, 1], points[p, 2]
-            inside = px * px + py * py + pz * pz <= r2_max
-            for k in range(rot.shape[1]):
-                if not inside:
-                    out[b, k, p] = 0.0
-                    continue
-                x, y, z = rotated_back(rot[b, k], px, py, pz)
-                x, y, z = x + c, y + c, z + c
-                x0 = int(np.floor(x))
-                y0 = int(np.floor(y))
-                z0 = int(np.floor(z))
-                if x0 < 0 or y0 < 0 or z0 < 0 or x0 >= n - 1 or y0 >= n - 1 or z0 >= n - 1:
-                    out[b, k, p] = 0.0
-                    continue
-                out[b, k, p] = trilinear(grid[z0, y0, x0], grid[z0, y0, x0 + 1],
-                                         grid[z0, y0 + 1, x0], grid[z0, y0 + 1, x0 + 1],
-                                         grid[z0 + 1, y0, x0], grid[z0 + 1, y0, x0 + 1],
-                                         grid[z0 + 1, y0 + 1, x0], grid[z0 + 1, y0 + 1, x0 + 1],
-                                         x - x0, y - y0, z - z0)
-
-
 def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,
                    frequencies_xyz: np.ndarray, r_max: float = 0.5) -> np.ndarray:
     """Sample the map's spectrum at particle-frame frequencies for many poses.
@@ -148,22 +96,8 @@ def sample_rotated(transform: PaddedTransform, rotations: np.ndarray,
     ``(M, P)`` (or ``(B, K, P)``) complex64: the DFT coefficients (unnormalised, centre
     ``D//2`` at index 0) of the map rotated into each particle frame.
     """
-    return sample_grid(_sample_trilinear, transform.data, transform.pad * transform.box_size,
-                       rotations, frequencies_xyz, r_max)
-
-
-def sample_grid(kernel: Callable[..., None], grid: np.ndarray, scale: float, rotations: np.ndarray,
-                frequencies_xyz: np.ndarray, r_max: float) -> np.ndarray:
-    """Run a sampling kernel ``kernel(grid, rotations (B, K, 3, 3), points (P, 3), r2_max,
-    out (B, K, P))`` (points and ``r2_max`` in grid units: ``scale`` per cycle per pixel) on
-    poses ``(M, 3, 3)`` (returns ``(M, P)``) or groups ``(B, K, 3, 3)`` (returns ``(B, K, P)``)."""
-    rotations = np.asarray(rotations, dtype=np.float64)
-    grouped = rotations.ndim == 4
-    rot = np.ascontiguousarray(rotations if grouped else rotations.reshape(-1, 1, 3, 3))
-    points = np.ascontiguousarray(np.asarray(frequencies_xyz, dtype=np.float64) * scale)
-    out = np.empty(rot.shape[:2] + (points.shape[0],), dtype=np.complex64)
-    kernel(grid, rot, points, float((r_max * scale) ** 2), out)
-    return out if grouped else out.reshape(-1, points.shape[0])
+    return sample_grid(transform.data, transform.pad * transform.box_size, rotations,
+                       frequencies_xyz, r_max)
 
 
 def central_section_points(box_size: int) -> np.ndarray:
