@@ -26,6 +26,7 @@ MODULES = (
     "cryoalign.fourier.slicing",
     "cryoalign.fourier.compact_slicing",
     "cryoalign.fourier.trilinear",
+    "cryoalign.fourier.phasors",
     "cryoalign.fourier.jax_slicing",
     "cryoalign.fourier.cropped",
     "cryoalign.fourier.transforms",

@@ -92,15 +92,20 @@ def test_ctf_2d_within_a_radius_is_the_full_ctf_there_and_zero_beyond(rng):
     assert not cut[~inside].any() and np.abs(full[~inside]).max() > 0.5
 
 
-def test_polynomial_sine_is_numpys_sine():
-    from cryoalign.optics.ctf import _sin
+def test_polynomial_sine_and_phasors_are_numpys():
+    from cryoalign.fourier.phasors import phasors, sine
 
     @numba.njit
     def sines(angles):
         out = np.empty_like(angles)
         for i in range(angles.size):
-            out[i] = _sin(angles[i])
+            out[i] = sine(angles[i])
         return out
     angles = np.concatenate([np.linspace(-7.0, 7.0, 100_001), np.linspace(-2e4, 2e4, 400_001),
                              np.pi / 2 * np.arange(-40, 41)])
     assert np.all(np.abs(sines(angles) - np.sin(angles)) <= 1e-15 + 2e-16 * np.abs(angles))
+    turns = np.random.default_rng(0).uniform(-300, 300, (7, 1000))
+    expected = np.exp(-2j * np.pi * turns)
+    got = phasors(turns)
+    assert got.shape == turns.shape and got.dtype == np.complex64
+    assert np.abs(got - expected).max() < 2e-7          # complex64 rounding of the exact value

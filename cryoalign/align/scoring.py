@@ -38,6 +38,7 @@ import numba
 import numpy as np
 
 from cryoalign.fourier.frequencies import rfft_frequencies
+from cryoalign.fourier.phasors import phasors
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,7 @@ def shift_phases(freqs: FrequencySet, origins_px: np.ndarray) -> np.ndarray:
     """``(S, P)`` complex64 factors ``exp(-2 pi i k . o_s)`` that re-centre a particle whose
     RELION origin is ``o_s`` (pixels, ``(S, 2)`` as ``(x, y)`` or ``(S, 3)`` with ``z``)."""
     o = np.asarray(origins_px, dtype=np.float64)
-    phase = o @ freqs.points[:, :o.shape[1]].T
-    return np.exp(-2j * np.pi * phase).astype(np.complex64)
+    return phasors(o @ freqs.points[:, :o.shape[1]].T)
 
 
 def stack_real(z: np.ndarray) -> np.ndarray:

@@ -10,6 +10,8 @@ import numba
 import numpy as np
 from scipy import fft as sfft
 
+from cryoalign.fourier.phasors import phasors
+
 
 def rfft_centered(x: np.ndarray, ndim: int, workers: int = -1) -> np.ndarray:
     """``rfftn`` over the last ``ndim`` axes of ``x`` after moving centre ``D//2`` to 0.
@@ -54,7 +56,7 @@ def phase_shift(spectrum: np.ndarray, shift_px: np.ndarray,
     for axis in range(ndim):                       # array axes (z,) y, x
         k = np.fft.rfftfreq(d) if axis == ndim - 1 else np.fft.fftfreq(d)
         coord = ndim - 1 - axis                    # coordinate index: x = 0, y = 1, z = 2
-        factors.append(np.exp(-2j * np.pi * shift_px[:, coord, None] * k).astype(dtype))
+        factors.append(phasors(shift_px[:, coord, None] * k).astype(dtype))
     rows = factors[0]
     for f in factors[1:-1]:                        # (z, y) rows of a 3D spectrum: z-major
         rows = (rows[:, :, None] * f[:, None, :]).reshape(n, -1)

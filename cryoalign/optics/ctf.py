@@ -13,6 +13,7 @@ import numba
 import numpy as np
 
 from cryoalign.fourier.frequencies import rfft_frequencies
+from cryoalign.fourier.phasors import sine
 from cryoalign.types import CTFParams
 
 
@@ -20,22 +21,6 @@ def electron_wavelength_angstrom(voltage_kv: np.ndarray | float) -> np.ndarray:
     """Relativistic electron wavelength in Å for an accelerating voltage in kV."""
     v = np.asarray(voltage_kv, dtype=np.float64) * 1e3
     return 12.2643247 / np.sqrt(v * (1.0 + v * 0.978466e-6))
-
-
-#: Taylor coefficients of ``sin`` up to ``x^19``: error below 1e-15 on ``[-pi/2, pi/2]``.
-_SIN_TAYLOR = tuple((-1) ** k / float(np.prod(np.arange(1.0, 2 * k + 2))) for k in range(10))
-
-
-@numba.njit(inline="always", fastmath=True)
-def _sin(angle):
-    """``sin(angle)`` (radians, float64) by range reduction and a polynomial: within
-    ``1e-15 + |angle| 2e-16`` of ``np.sin``, and vectorisable (no library call)."""
-    c1, c3, c5, c7, c9, c11, c13, c15, c17, c19 = _SIN_TAYLOR
-    r = angle - 2 * np.pi * np.round(angle * (0.5 / np.pi))        # [-pi, pi]
-    r = np.pi - r if r > 0.5 * np.pi else (-np.pi - r if r < -0.5 * np.pi else r)
-    r2 = r * r
-    high = c11 + r2 * (c13 + r2 * (c15 + r2 * (c17 + r2 * c19)))
-    return r * (c1 + r2 * (c3 + r2 * (c5 + r2 * (c7 + r2 * (c9 + r2 * high)))))
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
@@ -47,7 +32,7 @@ def _ctf_kernel(k2, cos2, sin2, mean_df, dev_cos, dev_sin, k1, k2_cs, offset, sc
             defocus = mean_df[n] + dev_cos[n] * cos2[g] + dev_sin[n] * sin2[g]
             gamma = -k1[n] * defocus * q + k2_cs[n] * q * q - offset[n]
             envelope = np.exp(-b_quarter[n] * q) if b_quarter[n] != 0.0 else 1.0
-            out[n, g] = -scale[n] * envelope * _sin(gamma)
+            out[n, g] = -scale[n] * envelope * sine(gamma)
 
 
 def ctf_values(kx_per_angstrom: np.ndarray, ky_per_angstrom: np.ndarray,

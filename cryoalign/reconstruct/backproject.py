@@ -31,6 +31,7 @@ import numpy as np
 from cryoalign.fourier.cropped import central_inverse, cropped_grid_size
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.frequencies import hermitian_weights
+from cryoalign.fourier.phasors import phasors
 from cryoalign.fourier.slicing import (
     PaddedTransform,
     central_section_points,
@@ -225,8 +226,7 @@ def insert_sections(acc: Accumulator, rotations: np.ndarray, section: CentralSec
         mult = mult * np.asarray(particle_weights, dtype=np.float64)[:, None]
     data = coefficients
     if origins_px is not None:
-        phase = np.asarray(origins_px, dtype=np.float64) @ section.points[:, :2].T
-        data = data * np.exp(-2j * np.pi * phase).astype(np.complex64)
+        data = data * phasors(np.asarray(origins_px, dtype=np.float64) @ section.points[:, :2].T)
     if ctf is None:
         weights = np.broadcast_to(mult, data.shape)
     else:
