@@ -183,8 +183,10 @@ def _moments(flat: np.ndarray) -> list[_Moments]:
 
 
 def _merged_statistics(moments: Sequence[_Moments]) -> tuple[float, float, float, float]:
-    """Minimum, maximum, mean and standard deviation of the chunks together (Chan et al.'s
-    merge of their sums of squared deviations); mrcfile's "not set" values if empty."""
+    """Minimum, maximum, mean and standard deviation of the chunks together (the MRC
+    header's ``dmin``, ``dmax``, ``dmean``, ``rms``, as
+    :meth:`mrcfile.mrcobject.MrcObject.update_header_stats` defines them; Chan et al.'s merge
+    of the chunks' sums of squared deviations); mrcfile's "not set" values if empty."""
     count = sum(m[0] for m in moments)
     if count == 0:
         return 0.0, -1.0, -2.0, -1.0
@@ -192,13 +194,6 @@ def _merged_statistics(moments: Sequence[_Moments]) -> tuple[float, float, float
     spread = sum(m2 + n * (mean - overall) ** 2 for n, _, _, mean, m2 in moments)
     return (min(m[1] for m in moments), max(m[2] for m in moments), overall,
             float(np.sqrt(max(spread, 0.0) / count)))
-
-
-def data_statistics(data: np.ndarray) -> tuple[float, float, float, float]:
-    """Minimum, maximum, mean and standard deviation of float32 ``data`` (the MRC header's
-    ``dmin``, ``dmax``, ``dmean``, ``rms``, as :meth:`mrcfile.mrcobject.MrcObject.update_header_stats`
-    defines them), chunk by chunk: no whole-array temporaries."""
-    return _merged_statistics(_moments(np.ascontiguousarray(data, dtype=np.float32).reshape(-1)))
 
 
 class Float32Pieces:
