@@ -28,9 +28,10 @@ from cryoalign.simulate.poses import (
 from cryoalign.types import ParticleSet
 
 #: The projector's padding for simulated images. Trilinear slices of a 3x padded map are
-#: within 1% of exact line integrals (``benchmarks/bench_projection.py``: 0.76% median),
-#: where pad 2, RELION's projector (and the refinement's), is at 1.7%; the compact grid
-#: (:mod:`cryoalign.fourier.compact_slicing`) makes pad 3 about as cheap as a full pad-2 grid.
+#: within 1% of exact line integrals (``benchmarks/bench_projection.py``: 0.81% median on the
+#: compact grid, 0.76% on the complex64 one), where pad 2, RELION's projector (and the
+#: refinement's), is at 1.7%; the compact grid (:mod:`cryoalign.fourier.compact_slicing`)
+#: makes pad 3 about as cheap as a full pad-2 grid.
 SIMULATION_PAD = 3
 
 
