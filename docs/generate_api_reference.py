@@ -63,6 +63,7 @@ MODULES = (
     "cryoalign.validate.band_local_resolution",
     "cryoalign.align.scoring",
     "cryoalign.align.search",
+    "cryoalign.align.oversampling",
     "cryoalign.align.coverage",
     "cryoalign.align.map_alignment",
     "cryoalign.align.jax_scoring",

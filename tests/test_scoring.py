@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from cryoalign.align.oversampling import oversampled_lattice, oversampled_posterior_mean, significant_cells
 from cryoalign.align.scoring import (
     ParticleTerms,
     frequency_set,
@@ -258,33 +259,73 @@ def test_local_search_prior_ranks_by_likelihood_minus_the_vmf_penalty(phantom_48
     np.testing.assert_allclose(tight.rotations, mean, atol=1e-9)
 
 
-def test_local_search_posterior_mean_is_the_weighted_mean_of_the_candidates(phantom_48):
-    """``posterior_mean`` returns scipy's weighted rotation mean and the weighted mean
-    origin, with weights ``exp(s^2/2)`` (times the prior's ``exp(-kappa (1 - cos theta))``)
-    computed here from every candidate's score; ``keep > 1`` is refused."""
+def test_oversampled_posterior_mean_is_the_weighted_mean_of_every_fine_candidate(phantom_48):
+    """With ``fraction = 1`` the oversampled pass weighs every child of every coarse cell:
+    its pose is scipy's weighted rotation mean and the weighted mean origin of all fine
+    candidates x fine origins, with weights ``exp(s^2/2)`` (times the prior's
+    ``exp(-kappa (1 - cos theta))``) from scores computed here one candidate at a time.
+    With RELION's 0.999 it scores fewer candidates and lands within 0.05 deg of that."""
     transform, freqs, terms, truth, rng = _noisy_sections(phantom_48, 5, 4.0, 9)
-    rot_offsets, shift_offsets = local_grid(np.eye(3), 6.0, 2.0), shift_grid(0.6, 0.3)
+    lattice = oversampled_lattice(Rotation.from_rotvec([0.01, -0.02, 0.015]).as_matrix(), 2.0, 6.0, 0.3, 0.6)
+    fine = lattice.children.reshape(-1, 3, 3)
     start = truth @ Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=(5, 3))).as_matrix()
     origins = rng.uniform(-0.5, 0.5, (5, 2))
-    args = (terms, transform, freqs, start, origins, rot_offsets, shift_offsets)
-    candidates, s, theta = _every_candidate(*args, start)                 # s: (B, S, K)
+    args = (terms, transform, freqs, start, origins)
+    candidates, s, theta = _every_candidate(*args, fine, lattice.fine_origins, start)     # s: (B, S, K)
     for kappa in (None, 1.0 / np.radians(1.5) ** 2):
         prior = 0.0 if kappa is None else kappa * (1 - np.cos(theta))[:, None, :]
         log_w = 0.5 * np.maximum(s, 0) ** 2 - prior
         w = np.exp(log_w - log_w.max(axis=(1, 2), keepdims=True))
         w /= w.sum(axis=(1, 2), keepdims=True)
-        est = local_search(*args, prior=None if kappa is None else (start, kappa), posterior_mean=True)
+        given = None if kappa is None else (start, kappa)
+        mean = oversampled_posterior_mean(*args, lattice, fraction=1.0, prior=given)
         for b in range(5):
             expect = Rotation.from_matrix(candidates[b]).mean(weights=w[b].sum(axis=0)).as_matrix()
-            np.testing.assert_allclose(est.rotations[b], expect, atol=1e-6)
-        mean_shift = np.einsum("bs,sd->bd", w.sum(axis=2), shift_offsets)
-        np.testing.assert_allclose(est.origins_px, origins + mean_shift,
-                                   atol=1e-6)
-        np.testing.assert_allclose(est.scores, s.reshape(5, -1).max(axis=1), rtol=1e-6)
-    best = local_search(*args)
-    assert np.all(geodesic_distance_deg(est.rotations, best.rotations) > 1e-3)   # not the argmax
-    with pytest.raises(ValueError, match="keep == 1"):
-        local_search(*args, keep=2, posterior_mean=True)
+            np.testing.assert_allclose(mean.estimate.rotations[b], expect, atol=1e-6)
+        mean_shift = np.einsum("bs,sd->bd", w.sum(axis=2), lattice.fine_origins)
+        np.testing.assert_allclose(mean.estimate.origins_px, origins + mean_shift, atol=1e-6)
+        np.testing.assert_allclose(mean.estimate.scores, s.reshape(5, -1).max(axis=1), rtol=1e-6)
+    sharp = {"likelihood_scale": 1000.0}                 # a posterior narrower than the ball
+    full = oversampled_posterior_mean(*args, lattice, fraction=1.0, **sharp)
+    adaptive = oversampled_posterior_mean(*args, lattice, fraction=0.999, **sharp)
+    assert sum(n * k for n, _, k in adaptive.blocks[1:]) < 0.5 * 5 * len(fine)
+    assert np.all(geodesic_distance_deg(adaptive.estimate.rotations, full.estimate.rotations) < 0.05)
+    np.testing.assert_allclose(adaptive.estimate.origins_px, full.estimate.origins_px, atol=0.01)
+    best = candidates[np.arange(5), np.argmax(s.max(axis=1), axis=1)]
+    assert np.all(geodesic_distance_deg(mean.estimate.rotations, best) > 1e-3)     # not the argmax
+
+
+def test_oversampled_lattice_children_tile_the_fine_lattice():
+    """The children of the coarse cells are the fine lattice of spacing ``h`` (nearest
+    neighbours ``h`` apart, none closer), inside the ball plus half a cell diagonal; each
+    child is nearer its own coarse cell's centre than any other's; the origin children
+    likewise lie ``h_o`` apart."""
+    lattice = oversampled_lattice(np.eye(3), 1.0, 4.0, 0.25, 0.75)
+    coarse = Rotation.from_matrix(lattice.coarse).as_rotvec()
+    child = Rotation.from_matrix(lattice.children.reshape(-1, 3, 3)).as_rotvec()
+    assert len(coarse) == 33 and len(child) == 8 * 33
+    gaps = np.linalg.norm(child[:, None] - child[None], axis=2) + np.eye(len(child))
+    np.testing.assert_allclose(gaps.min(axis=1), np.radians(1.0), rtol=1e-9)
+    assert np.linalg.norm(child, axis=1).max() <= np.radians(4.0 + np.sqrt(3) / 2) + 1e-12
+    nearest = np.argmin(np.linalg.norm(child[:, None] - coarse[None], axis=2), axis=1)
+    np.testing.assert_array_equal(nearest, np.repeat(np.arange(33), 8))
+    o = lattice.fine_origins
+    assert o.shape == (4 * len(lattice.coarse_origins), 2)
+    og = np.linalg.norm(o[:, None] - o[None], axis=2) + np.eye(len(o))
+    np.testing.assert_allclose(og.min(axis=1), 0.25, rtol=1e-9)
+
+
+def test_significant_cells_are_the_fewest_largest_holding_the_fraction(rng):
+    """Against a direct count: sorted descending, cells are kept until their running sum
+    first reaches the fraction."""
+    mass = rng.dirichlet(np.full(12, 0.3), size=40)
+    for fraction in (0.5, 0.9, 0.999, 1.0):
+        keep = significant_cells(mass, fraction)
+        for m, k in zip(mass, keep):
+            ranked = np.sort(m)[::-1]
+            n = min(int(np.searchsorted(np.cumsum(ranked), fraction)) + 1, len(m))
+            assert k.sum() == n
+            assert m[k].min() >= m[~k].max(initial=0.0)
 
 
 def test_top_k_merge_keeps_the_order_of_a_stable_sort_of_all_scores(rng):

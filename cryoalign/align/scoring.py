@@ -115,6 +115,11 @@ class ParticleTerms:
         return ParticleTerms(np.repeat(self.data, k, 0), np.repeat(self.ctf2, k, 0),
                              None if self.energy is None else np.repeat(self.energy, k, 0))
 
+    def take(self, index: slice | np.ndarray) -> "ParticleTerms":
+        """The terms of the particles ``index`` (a slice or indices)."""
+        return ParticleTerms(self.data[index], self.ctf2[index],
+                             None if self.energy is None else self.energy[index])
+
     def recentred(self, phases: np.ndarray) -> "ParticleTerms":
         """The terms of the particles multiplied by per-particle phases ``(B, P)``."""
         return ParticleTerms(self.data * phases, self.ctf2, self.energy)

@@ -128,54 +128,30 @@ def log_likelihood(scores: np.ndarray, likelihood_scale: float = 1.0) -> np.ndar
     return 0.5 * likelihood_scale * np.maximum(scores, 0.0) ** 2
 
 
-def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
-                 centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
-                 origin_offsets_px: np.ndarray, keep: int = 1,
-                 coverage: PaddedTransform | None = None,
-                 max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
-                 prior: tuple[np.ndarray, float] | None = None,
-                 posterior_mean: bool = False, likelihood_scale: float = 1.0,
-                 kernel: str = "numpy") -> PoseEstimate:
-    """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
-    ``center_origins[b] + origin_offsets[s]`` around each particle's current pose.
+def candidate_scores(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
+                     rotations: np.ndarray, center_origins_px: np.ndarray, origin_offsets_px: np.ndarray,
+                     coverage: PaddedTransform | None = None,
+                     max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS, kernel: str = "numpy") -> np.ndarray:
+    """Scores ``(B, S, K)`` of each particle at its own rotations ``(B, K, 3, 3)`` and the
+    origins ``center_origins[b] + origin_offsets[s]`` (px, ``(B, ndim)`` and ``(S, ndim)``).
 
     The particle is re-centred on its current origin first, so the ``S`` offset phases
-    are shared by the chunk. Returns the best pose, ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``;
-    with ``keep > 1`` the ``keep`` best (rotation, origin) pairs, best first, with a
-    candidate axis: ``(B, keep, 3, 3)``, ``(B, keep, 2)``, ``(B, keep)``.
-    ``coverage`` (:func:`cryoalign.align.coverage.coverage_transform`) restricts each
-    score to where the rotated reference is measured. Particles are scored in blocks of
-    at most ``max_coefficients`` projected coefficients (``block x K x P``), so memory
-    stays bounded for 3D searches.
-
-    ``prior = (mean rotations (B, 3, 3), kappa)`` ranks the candidates by the log-posterior
-    ``beta s^2/2 - kappa (1 - cos theta)`` (``beta``: ``likelihood_scale``, the
-    log-likelihood's scale, :mod:`cryoalign.refinement.calibration`), ``theta`` the angle
-    from the particle's prior mean: a von Mises-Fisher-like prior on SO(3), Gaussian of width
-    ``1/sqrt(kappa)`` radians for small angles. The scores returned stay the likelihood scores ``s``.
-
-    ``posterior_mean`` (with ``keep == 1``) returns the posterior-mean pose over the searched
-    candidates instead of the best one: weights ``exp(rank)`` (the log-posterior above, or
-    ``beta s^2/2`` without a prior), the weighted chordal mean of the rotations and the weighted
-    mean origin (an MMSE estimate; the score returned is still the best candidate's).
-
-    ``kernel`` samples and scores the candidates with numba and BLAS (``"numpy"``) or on
-    JAX's device (``"jax"``, :func:`cryoalign.align.jax_scoring.local_scores_jax`).
-    """
-    b = len(centers)
-    k = len(rotation_offsets)
-    p = len(freqs.flat_index)
-    rotations = np.einsum("bij,kjl->bkil", centers, rotation_offsets)
-    phases = shift_phases(freqs, origin_offsets_px)
-    step = max(1, max_coefficients // (k * p))
-    blocks = []
+    are shared by the chunk. ``coverage``
+    (:func:`cryoalign.align.coverage.coverage_transform`) restricts each score to where the
+    rotated reference is measured. Particles are scored in blocks of at most
+    ``max_coefficients`` projected coefficients (``block x K x P``), so memory stays
+    bounded for 3D searches. ``kernel`` samples and scores with numba and BLAS
+    (``"numpy"``) or on JAX's device (``"jax"``,
+    :func:`cryoalign.align.jax_scoring.local_scores_jax`)."""
     if kernel not in ("numpy", "jax"):
         raise ValueError(f"scoring kernel {kernel!r}: expected 'numpy' or 'jax'")
+    b, k = rotations.shape[:2]
+    phases = shift_phases(freqs, origin_offsets_px)
+    step = max(1, max_coefficients // (k * len(freqs.flat_index)))
+    blocks = []
     for start in range(0, b, step):
         sl = slice(start, start + step)
-        part = ParticleTerms(terms.data[sl], terms.ctf2[sl],
-                             None if terms.energy is None else terms.energy[sl])
-        centred = part.recentred(shift_phases(freqs, center_origins_px[sl]))
+        centred = terms.take(sl).recentred(shift_phases(freqs, center_origins_px[sl]))
         if kernel == "jax":
             from cryoalign.align.jax_scoring import local_scores_jax
             blocks.append(local_scores_jax(centred, phases, transform, rotations[sl], freqs, coverage))
@@ -183,23 +159,64 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
         refs = project_set(transform, rotations[sl], freqs)                    # (b, K, P)
         seen = None if coverage is None else sample_coverage(coverage, rotations[sl], freqs.points)
         blocks.append(score_per_particle(centred, phases, refs, seen))
-    scores = np.concatenate(blocks)
+    return np.concatenate(blocks)
+
+
+def log_posterior(scores: np.ndarray, rotations: np.ndarray,
+                  prior: tuple[np.ndarray, float] | None = None, likelihood_scale: float = 1.0
+                  ) -> np.ndarray:
+    """``beta s^2/2 - kappa (1 - cos theta)`` of scores ``(B, S, K)`` at rotations
+    ``(B, K, 3, 3)``: the log-likelihood (:func:`log_likelihood`) plus, with ``prior =
+    (mean rotations (B, 3, 3), kappa)``, a von Mises-Fisher-like prior on SO(3), ``theta``
+    the angle from the particle's prior mean (Gaussian of width ``1/sqrt(kappa)`` radians
+    for small angles); ``(B, S, K)``."""
+    rank = log_likelihood(scores, likelihood_scale)
+    if prior is None:
+        return rank
+    mean, kappa = prior
+    cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
+    return rank - kappa * (1.0 - cos)[:, None, :]
+
+
+def posterior_mean_pose(rotations: np.ndarray, center_origins_px: np.ndarray,
+                        origin_offsets_px: np.ndarray, rank: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The posterior-mean pose of candidates ``rotations[b, k]`` x origins
+    ``center_origins[b] + origin_offsets[s]`` with log-weights ``rank`` ``(B, S, K)``
+    (``-inf``: no weight): the weighted chordal mean rotation ``(B, 3, 3)`` and the weighted
+    mean origin ``(B, ndim)`` (an MMSE estimate)."""
+    b = len(rank)
+    w = np.exp(rank - rank.reshape(b, -1).max(axis=1)[:, None, None])
+    w /= w.sum(axis=(1, 2), keepdims=True)
+    origins = center_origins_px + np.einsum("bs,sd->bd", w.sum(axis=2), origin_offsets_px)
+    return mean_rotation(rotations, w.sum(axis=1)), origins
+
+
+def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
+                 centers: np.ndarray, center_origins_px: np.ndarray, rotation_offsets: np.ndarray,
+                 origin_offsets_px: np.ndarray, keep: int = 1,
+                 coverage: PaddedTransform | None = None,
+                 max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
+                 prior: tuple[np.ndarray, float] | None = None,
+                 likelihood_scale: float = 1.0, kernel: str = "numpy") -> PoseEstimate:
+    """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
+    ``center_origins[b] + origin_offsets[s]`` around each particle's current pose
+    (:func:`candidate_scores`, whose ``coverage``, ``max_coefficients`` and ``kernel`` these
+    are).
+
+    Returns the best pose, ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``; with ``keep > 1`` the
+    ``keep`` best (rotation, origin) pairs, best first, with a candidate axis:
+    ``(B, keep, 3, 3)``, ``(B, keep, 2)``, ``(B, keep)``. ``prior = (mean rotations
+    (B, 3, 3), kappa)`` ranks the candidates by the log-posterior (:func:`log_posterior`,
+    ``beta``: ``likelihood_scale``, :mod:`cryoalign.refinement.calibration`); the scores
+    returned stay the likelihood scores ``s``.
+    """
+    b = len(centers)
+    rotations = np.einsum("bij,kjl->bkil", centers, rotation_offsets)
+    scores = candidate_scores(terms, transform, freqs, rotations, center_origins_px, origin_offsets_px,
+                              coverage, max_coefficients, kernel)
+    k = len(rotation_offsets)
     flat = scores.reshape(b, -1)
-    rank = flat
-    if prior is not None:
-        mean, kappa = prior
-        cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
-        penalty = kappa * (1.0 - cos)[:, None, :]
-        rank = (log_likelihood(scores, likelihood_scale) - penalty).reshape(b, -1)
-    if posterior_mean:
-        if keep != 1:
-            raise ValueError("posterior_mean gives one pose per particle: expected keep == 1")
-        if prior is None:
-            rank = log_likelihood(flat, likelihood_scale)
-        w = np.exp(rank - rank.max(axis=1, keepdims=True)).reshape(b, -1, k)
-        w /= w.sum(axis=(1, 2), keepdims=True)
-        origins = center_origins_px + np.einsum("bs,sd->bd", w.sum(axis=2), origin_offsets_px)
-        return PoseEstimate(mean_rotation(rotations, w.sum(axis=1)), origins, flat.max(axis=1))
+    rank = flat if prior is None else log_posterior(scores, rotations, prior, likelihood_scale).reshape(b, -1)
     order = np.argsort(-rank, axis=1, kind="stable")[:, :keep]
     s, m = np.divmod(order, k)
     idx = np.arange(b)[:, None]

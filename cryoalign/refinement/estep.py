@@ -13,6 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
+from cryoalign.align.oversampling import (
+    OversampledLattice,
+    oversampled_lattice,
+    oversampled_posterior_mean,
+)
 from cryoalign.align.scoring import (
     FrequencySet,
     ParticleTerms,
@@ -87,7 +92,10 @@ class PreparedChunk:
 class SearchSetup:
     """What every chunk of one half's E-step shares: the reference, the plan, the scoring
     frequencies, the global grid with its reference projections (``None``: local only)
-    and the randomly turned local lattices (drawn once per pass, :func:`prepare_search`).
+    and the randomly turned local lattices (drawn once per pass, :func:`prepare_search`):
+    ``offsets`` for the passes that keep the best poses and, when the plan ends with
+    posterior-mean poses, the last pass's ``posterior`` lattice
+    (:mod:`cryoalign.align.oversampling`).
 
     A chunk's poses are a pure function of this setup and the chunk's data: the random
     draws are made once, before any chunk, so the poses do not depend on which worker
@@ -104,6 +112,7 @@ class SearchSetup:
     coverage: PaddedTransform | None = None
     kernel: str = "numpy"
     likelihood_scale: float = 1.0
+    posterior: OversampledLattice | None = None
 
 
 @dataclass
@@ -138,11 +147,18 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
                 shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
     elif not local_only_ok:
         raise ValueError("a local-only search needs previous poses")
-    offsets = tuple((perturbation(rng, 0.5 * p.step_deg)
-                     @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
-                     shift_grid(p.shift_radius_px, p.shift_step_px, ndim)) for p in plan.local_passes)
+    turns = [perturbation(rng, 0.5 * p.step_deg) for p in plan.local_passes]
+    offsets = tuple((turn @ local_grid(np.eye(3), p.half_width_deg, p.step_deg),
+                     shift_grid(p.shift_radius_px, p.shift_step_px, ndim))
+                    for turn, p in zip(turns, plan.local_passes))
+    posterior = None
+    if plan.posterior_mean and plan.local_passes:
+        last = plan.local_passes[-1]
+        posterior = oversampled_lattice(turns[-1], last.step_deg, last.half_width_deg, last.shift_step_px,
+                                        last.shift_radius_px, ndim)
+        offsets = offsets[:-1]
     return SearchSetup(ndim, transform, plan, freqs, grid, offsets, inv_sigma2, marginal_poses,
-                       coverage, kernel)
+                       coverage, kernel, posterior=posterior)
 
 
 def search_chunk(setup: SearchSetup, data: PreparedChunk,
@@ -183,12 +199,11 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     prior = None
     if grid is None and plan.prior_width_deg > 0:       # around the previous iteration's pose
         prior = (np.array(rot), 1.0 / np.radians(plan.prior_width_deg) ** 2)
+    posterior = setup.posterior
     for i, (rot_off, shift_off) in enumerate(remaining):
-        last = i == len(remaining) - 1
-        keep = marginal_poses if last and not plan.posterior_mean else 1
+        keep = marginal_poses if i == len(remaining) - 1 and posterior is None else 1
         est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage,
-                           prior=prior, posterior_mean=last and plan.posterior_mean,
-                           likelihood_scale=setup.likelihood_scale, kernel=setup.kernel)
+                           prior=prior, likelihood_scale=setup.likelihood_scale, kernel=setup.kernel)
         if keep > 1:
             assert candidates is not None            # keep > 1 only with marginal_poses > 1
             candidates.rotations[:] = est.rotations
@@ -196,14 +211,21 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
             candidates.weights[:] = posterior_weights(est.scores, setup.likelihood_scale)
             est = PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
         rot, org, score = est.rotations, est.origins_px, est.scores
-    if candidates is not None and (not remaining or plan.posterior_mean):   # one pose per particle
+    p = len(freqs.flat_index)
+    costs = [score_cost(n, len(sh), len(ro), p) for ro, sh in remaining]
+    if posterior is not None:
+        mean = oversampled_posterior_mean(terms, transform, freqs, rot, org, posterior, coverage=coverage,
+                                          prior=prior, likelihood_scale=setup.likelihood_scale,
+                                          kernel=setup.kernel)
+        rot, org, score = mean.estimate.rotations, mean.estimate.origins_px, mean.estimate.scores
+        costs += [score_cost(b, s, k, p) for b, s, k in mean.blocks]
+    if candidates is not None and (not remaining or posterior is not None):   # one pose per particle
         candidates.rotations[:] = rot[:, None]
         candidates.origins_px[:] = org[:, None]
         candidates.weights[:] = np.eye(marginal_poses)[0]
-    p = len(freqs.flat_index)
-    costs = [score_cost(n, len(sh), len(ro), p) for ro, sh in offsets]
     if grid is not None:
-        costs[0] = score_cost(n * plan.top_k, len(offsets[0][1]), len(offsets[0][0]), p)
+        first = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
+        costs.append(score_cost(n * plan.top_k, len(first[1]), len(first[0]), p))
         costs.append(score_cost(n, len(grid[3]), len(grid[1]), len(grid[0].flat_index)))
     return ChunkResult(rot, org, score, candidates, sum(c[0] for c in costs),
                        sum(c[1] for c in costs))

@@ -58,7 +58,7 @@ class SearchPlan:
              f"top {self.top_k}) + " if self.global_order is not None else "")
         steps = ", ".join(f"{p.step_deg:.2f}" for p in self.local_passes)
         prior = f", prior width {self.prior_width_deg:g} deg" if self.prior_width_deg > 0 else ""
-        mean = ", posterior-mean poses" if self.posterior_mean else ""
+        mean = ", posterior-mean poses (adaptive oversampling)" if self.posterior_mean else ""
         insert = (f"; insert to r {self.insert_radius_shells:.0f}" if np.isfinite(self.insert_radius_shells)
                   else "; insert to Nyquist")
         return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}{insert}"
@@ -82,9 +82,10 @@ def plan_iteration(config: RefineConfig, global_search_now: bool, resolution_ang
     step can use (RELION's coarse-size rule, resolution = ``step/360 * pi * diameter /
     1.2``), at least 8 shells. Local-only iterations rank their candidates with a prior of
     ``config.prior_width_deg`` around the previous pose (0: none).
-    ``posterior_mean`` makes the last pass return the posterior-mean pose
-    (:func:`~cryoalign.align.search.local_search`) over a ball of 4 steps and 3 origin steps,
-    which holds the posterior's tails that the 1.8-step ball would cut off.
+    ``posterior_mean`` makes the last pass return the posterior-mean pose over a ball of 4
+    steps and 3 origin steps, which holds the posterior's tails that the 1.8-step ball would
+    cut off, sampled finely only where the posterior has mass
+    (:func:`~cryoalign.align.oversampling.oversampled_posterior_mean`).
     The M-step inserts out to the resolution's shell plus ``config.insert_margin_shells``
     (RELION's ``incr_size``), so the resolution can grow by that much per iteration; the
     final iteration (``posterior_mean``) inserts everything, to Nyquist, as RELION's does.
