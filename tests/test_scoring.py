@@ -260,18 +260,21 @@ def test_local_search_prior_ranks_by_likelihood_minus_the_vmf_penalty(phantom_48
 
 
 def test_oversampled_posterior_mean_is_the_weighted_mean_of_every_fine_candidate(phantom_48):
-    """With ``fraction = 1`` the oversampled pass weighs every child of every coarse cell:
-    its pose is scipy's weighted rotation mean and the weighted mean origin of all fine
-    candidates x fine origins, with weights ``exp(s^2/2)`` (times the prior's
-    ``exp(-kappa (1 - cos theta))``) from scores computed here one candidate at a time.
-    With RELION's 0.999 it scores fewer candidates and lands within 0.05 deg of that."""
+    """With ``fraction = 1`` the oversampled pass weighs the whole fine lattice (the local
+    passes' ball and origin disc): its pose is scipy's weighted rotation mean and the
+    weighted mean origin of all those candidates, with weights ``exp(s^2/2)`` (times the
+    prior's ``exp(-kappa (1 - cos theta))``) from scores computed here one candidate at a
+    time. With RELION's 0.999 and a sharp posterior it scores fewer candidates and lands
+    within 0.1 deg (5% of the step) of that."""
     transform, freqs, terms, truth, rng = _noisy_sections(phantom_48, 5, 4.0, 9)
-    lattice = oversampled_lattice(Rotation.from_rotvec([0.01, -0.02, 0.015]).as_matrix(), 2.0, 6.0, 0.3, 0.6)
-    fine = lattice.children.reshape(-1, 3, 3)
+    turn = Rotation.from_rotvec([0.01, -0.02, 0.015]).as_matrix()
+    lattice = oversampled_lattice(turn, 2.0, 6.0, 0.3, 0.6)
+    np.testing.assert_array_equal(lattice.rotations, turn @ local_grid(np.eye(3), 6.0, 2.0))
+    np.testing.assert_array_equal(lattice.origins, shift_grid(0.6, 0.3))
     start = truth @ Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=(5, 3))).as_matrix()
     origins = rng.uniform(-0.5, 0.5, (5, 2))
     args = (terms, transform, freqs, start, origins)
-    candidates, s, theta = _every_candidate(*args, fine, lattice.fine_origins, start)     # s: (B, S, K)
+    candidates, s, theta = _every_candidate(*args, lattice.rotations, lattice.origins, start)  # (B, S, K)
     for kappa in (None, 1.0 / np.radians(1.5) ** 2):
         prior = 0.0 if kappa is None else kappa * (1 - np.cos(theta))[:, None, :]
         log_w = 0.5 * np.maximum(s, 0) ** 2 - prior
@@ -282,37 +285,36 @@ def test_oversampled_posterior_mean_is_the_weighted_mean_of_every_fine_candidate
         for b in range(5):
             expect = Rotation.from_matrix(candidates[b]).mean(weights=w[b].sum(axis=0)).as_matrix()
             np.testing.assert_allclose(mean.estimate.rotations[b], expect, atol=1e-6)
-        mean_shift = np.einsum("bs,sd->bd", w.sum(axis=2), lattice.fine_origins)
+        mean_shift = np.einsum("bs,sd->bd", w.sum(axis=2), lattice.origins)
         np.testing.assert_allclose(mean.estimate.origins_px, origins + mean_shift, atol=1e-6)
         np.testing.assert_allclose(mean.estimate.scores, s.reshape(5, -1).max(axis=1), rtol=1e-6)
-    sharp = {"likelihood_scale": 1000.0}                 # a posterior narrower than the ball
-    full = oversampled_posterior_mean(*args, lattice, fraction=1.0, **sharp)
-    adaptive = oversampled_posterior_mean(*args, lattice, fraction=0.999, **sharp)
-    assert sum(n * k for n, _, k in adaptive.blocks[1:]) < 0.5 * 5 * len(fine)
-    assert np.all(geodesic_distance_deg(adaptive.estimate.rotations, full.estimate.rotations) < 0.05)
-    np.testing.assert_allclose(adaptive.estimate.origins_px, full.estimate.origins_px, atol=0.01)
+    for scale in (300.0, 1000.0):                       # posteriors narrower than the ball
+        full = oversampled_posterior_mean(*args, lattice, fraction=1.0, likelihood_scale=scale)
+        adaptive = oversampled_posterior_mean(*args, lattice, fraction=0.999, likelihood_scale=scale)
+        assert sum(n * k for n, _, k in adaptive.blocks[1:]) < 0.7 * 5 * len(lattice.rotations)
+        # within 5% of the 2-deg step of the full lattice's mean
+        assert np.all(geodesic_distance_deg(adaptive.estimate.rotations, full.estimate.rotations) < 0.1)
+        np.testing.assert_allclose(adaptive.estimate.origins_px, full.estimate.origins_px, atol=0.015)
     best = candidates[np.arange(5), np.argmax(s.max(axis=1), axis=1)]
     assert np.all(geodesic_distance_deg(mean.estimate.rotations, best) > 1e-3)     # not the argmax
 
 
-def test_oversampled_lattice_children_tile_the_fine_lattice():
-    """The children of the coarse cells are the fine lattice of spacing ``h`` (nearest
-    neighbours ``h`` apart, none closer), inside the ball plus half a cell diagonal; each
-    child is nearer its own coarse cell's centre than any other's; the origin children
-    likewise lie ``h_o`` apart."""
-    lattice = oversampled_lattice(np.eye(3), 1.0, 4.0, 0.25, 0.75)
-    coarse = Rotation.from_matrix(lattice.coarse).as_rotvec()
-    child = Rotation.from_matrix(lattice.children.reshape(-1, 3, 3)).as_rotvec()
-    assert len(coarse) == 33 and len(child) == 8 * 33
-    gaps = np.linalg.norm(child[:, None] - child[None], axis=2) + np.eye(len(child))
-    np.testing.assert_allclose(gaps.min(axis=1), np.radians(1.0), rtol=1e-9)
-    assert np.linalg.norm(child, axis=1).max() <= np.radians(4.0 + np.sqrt(3) / 2) + 1e-12
-    nearest = np.argmin(np.linalg.norm(child[:, None] - coarse[None], axis=2), axis=1)
-    np.testing.assert_array_equal(nearest, np.repeat(np.arange(33), 8))
-    o = lattice.fine_origins
-    assert o.shape == (4 * len(lattice.coarse_origins), 2)
-    og = np.linalg.norm(o[:, None] - o[None], axis=2) + np.eye(len(o))
-    np.testing.assert_allclose(og.min(axis=1), 0.25, rtol=1e-9)
+def test_oversampled_lattice_coarse_points_and_cells():
+    """Coarse points are the fine points ``2 h`` apart (all-even multiples of the step) and
+    each coarse point's cell holds the fine points within one step along every axis
+    (checked on the rotation vectors by scipy); the coarse origins are the fine origins
+    ``2 h_o`` apart."""
+    h = 1.0
+    lattice = oversampled_lattice(np.eye(3), h, 4.0, 0.25, 0.75)
+    v = Rotation.from_matrix(lattice.rotations).as_rotvec() / np.radians(h)       # in steps
+    assert len(v) == 257 and len(lattice.coarse) == 33
+    np.testing.assert_allclose(v[lattice.coarse] / 2, np.rint(v[lattice.coarse] / 2), atol=1e-9)
+    gap = np.abs(v[lattice.coarse][:, None] - v[None]).max(axis=2)               # Chebyshev, steps
+    np.testing.assert_array_equal(lattice.cells, gap < 1 + 1e-9)
+    assert np.all(lattice.cells.any(axis=0))                                      # every point in a cell
+    o = lattice.origins[lattice.coarse_origins] / 0.5
+    np.testing.assert_allclose(o, np.rint(o), atol=1e-9)
+    assert len(lattice.coarse_origins) == 9 and len(lattice.origins) == 29
 
 
 def test_significant_cells_are_the_fewest_largest_holding_the_fraction(rng):

@@ -1,21 +1,22 @@
 """The posterior-mean pass with adaptive oversampling (RELION's ``adaptive_oversampling``).
 
 A posterior mean needs the posterior's mass sampled finely wherever there is mass, and
-nowhere else. The pass scores a coarse lattice (rotation offsets ``2h`` apart, origins
-``2 h_o`` apart) over the whole support, keeps for each particle the coarse rotation cells
-holding ``fraction`` of its posterior mass (summed over the origins), and scores only
-their children: each coarse cell is a cube of side ``2h`` in rotation-vector space, split
-into 8 sub-cubes of side ``h`` whose centres are the children, searched with the children
-of every coarse origin (each coarse origin cell split the same way in 2 or 3 dimensions).
-The children of all coarse cells are the fine lattice of spacing ``h``, so with
-``fraction = 1`` the pass is the full fine search; with a narrow posterior most cells are
-skipped, and with a wide one the cost grows towards the full search instead of the
+nowhere else. The fine lattice is the local passes' own: rotation vectors ``h m`` (``m``
+integer) in a ball, times origins ``h_o n`` in a disc (ball), both with their centre (the
+current pose). The pass first scores the coarse sub-lattice (``m`` and ``n`` all even:
+twice the spacing), keeps for each particle the coarse points holding ``fraction`` of its
+posterior mass (summed over origins), and scores the fine points around them (within one
+fine step along every axis: the coarse point's cell of 3 x 3 x 3) with all fine origins.
+The cells overlap on their faces, so the fine point nearest any location lies in the cell
+of the coarse point nearest it (in every coordinate), and a posterior narrower than the
+coarse spacing is still sampled at its mode. With ``fraction = 1`` the pass scores the
+whole fine lattice (the plain posterior mean over it); with a narrow posterior most of it
+is skipped, and with a wide one the cost grows towards the full search instead of the
 posterior being cut off.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,45 +33,53 @@ from cryoalign.align.search import (
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.geometry.rotations import rotvec_to_matrix
 
+#: Each particle's fine rotations are topped up to a multiple of this many with the unscored
+#: lattice points nearest the centre, so that a chunk is scored in a few blocks of equal size.
+BLOCK_ROTATIONS = 16
+
 
 @dataclass(frozen=True)
 class OversampledLattice:
-    """Rotation offsets ``coarse`` ``(Kc, 3, 3)`` and each one's 8 ``children``
-    ``(Kc, 8, 3, 3)``; origin offsets ``coarse_origins`` ``(Sc, ndim)`` px and the children
-    of all of them, ``fine_origins`` ``(Sc * 2^ndim, ndim)`` px."""
+    """The fine rotation offsets ``rotations`` ``(K, 3, 3)`` (centre first), the indices of
+    the coarse ones among them ``coarse`` ``(Kc,)`` and each coarse point's cell ``cells``
+    ``(Kc, K)`` (the fine points within one step along every axis); the fine origin offsets
+    ``origins`` ``(S, ndim)`` px (centre first) and the indices of the coarse ones
+    ``coarse_origins`` ``(Sc,)``."""
 
+    rotations: np.ndarray
     coarse: np.ndarray
-    children: np.ndarray
+    cells: np.ndarray
+    origins: np.ndarray
     coarse_origins: np.ndarray
-    fine_origins: np.ndarray
 
 
-def _corners(ndim: int) -> np.ndarray:
-    """The ``2^ndim`` sign vectors ``(+-1, ...)``, ``(2^ndim, ndim)``."""
-    return np.array(list(itertools.product((-1.0, 1.0), repeat=ndim)))
+def _ball_lattice(radius_steps: float) -> np.ndarray:
+    """Integer points ``m`` ``(K, 3)`` with ``|m| <= radius_steps``, centre first, by
+    distance (the order of :func:`~cryoalign.geometry.so3_grids.local_grid`)."""
+    n = int(np.floor(radius_steps + 1e-9))
+    k = np.arange(-n, n + 1)
+    m = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+    r2 = np.sum(m ** 2, axis=1)
+    keep = r2 <= radius_steps ** 2 * (1 + 1e-12)
+    m, r2 = m[keep], r2[keep]
+    return m[np.argsort(r2, kind="stable")]
 
 
 def oversampled_lattice(turn: np.ndarray, step_deg: float, half_width_deg: float,
                         shift_step_px: float, shift_radius_px: float, ndim: int = 2) -> OversampledLattice:
-    """The lattices of one posterior-mean pass of fine step ``h = step_deg`` over a ball of
-    ``half_width_deg`` and fine origin step ``shift_step_px`` over a disc (ball) of
-    ``shift_radius_px``: coarse rotation vectors ``2h u`` (``u`` integer, ``|2h u| <=
-    half_width``), children ``2h u + (h/2)(+-1, +-1, +-1)``, all turned by ``turn`` (3, 3)
-    (applied first: ``turn @ R(v)``, as the local passes' lattices); coarse origins
-    ``2 h_o`` apart (:func:`~cryoalign.align.search.shift_grid`) and their children
-    ``+- h_o/2`` along each axis."""
-    h = np.radians(step_deg)
-    n = int(np.floor(half_width_deg / (2 * step_deg) + 1e-9))
-    u = np.array(list(itertools.product(range(-n, n + 1), repeat=3)), dtype=float)
-    u = u[np.linalg.norm(u, axis=1) <= half_width_deg / (2 * step_deg) + 1e-9]
-    u = u[np.argsort(np.linalg.norm(u, axis=1), kind="stable")]
-    coarse_v = 2 * h * u                                                  # (Kc, 3)
-    child_v = coarse_v[:, None, :] + 0.5 * h * _corners(3)[None]          # (Kc, 8, 3)
-    coarse_origins = shift_grid(shift_radius_px, 2 * shift_step_px, ndim)
-    fine_origins = (coarse_origins[:, None, :] + 0.5 * shift_step_px * _corners(ndim)[None]).reshape(-1, ndim)
-    return OversampledLattice(turn @ rotvec_to_matrix(coarse_v),
-                              (turn @ rotvec_to_matrix(child_v.reshape(-1, 3))).reshape(-1, 8, 3, 3),
-                              coarse_origins, fine_origins)
+    """The lattices of one posterior-mean pass: rotation offsets ``turn @ R(h m)`` for
+    integer ``m`` with ``|h m| <= half_width_deg`` (``h = step_deg``; the local passes'
+    :func:`~cryoalign.geometry.so3_grids.local_grid`, turned the same way) and origin
+    offsets :func:`~cryoalign.align.search.shift_grid` ``(shift_radius_px, shift_step_px)``;
+    the coarse points are those of all-even ``m`` (and origins of all-even multiples of the
+    step)."""
+    m = _ball_lattice(half_width_deg / step_deg)
+    coarse = np.flatnonzero(np.all(m % 2 == 0, axis=1))
+    cells = np.all(np.abs(m[coarse][:, None, :] - m[None]) <= 1, axis=2)
+    origins = shift_grid(shift_radius_px, shift_step_px, ndim)
+    on_grid = np.rint(origins / shift_step_px).astype(int)
+    return OversampledLattice(turn @ rotvec_to_matrix(np.radians(step_deg) * m), coarse, cells,
+                              origins, np.flatnonzero(np.all(on_grid % 2 == 0, axis=1)))
 
 
 def significant_cells(mass: np.ndarray, fraction: float) -> np.ndarray:
@@ -104,32 +113,35 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
                                kernel: str = "numpy") -> OversampledPose:
     """Posterior-mean poses around ``centers`` ``(B, 3, 3)`` and ``center_origins_px``
     ``(B, ndim)`` on ``lattice`` (see the module): weights ``exp`` of the log-posterior
-    (:func:`~cryoalign.align.search.log_posterior`) over the children of each particle's
-    significant coarse cells (:func:`significant_cells`) x all fine origins. Particles are
-    scored in blocks of equal numbers of significant cells."""
-    b = len(centers)
-    coarse = np.einsum("bij,kjl->bkil", centers, lattice.coarse)
-    scores = candidate_scores(terms, transform, freqs, coarse, center_origins_px, lattice.coarse_origins,
+    (:func:`~cryoalign.align.search.log_posterior`) over the fine rotations scored for each
+    particle (the cells of its significant coarse points, topped up to a multiple of
+    :data:`BLOCK_ROTATIONS` with the lattice points nearest the centre) x all fine origins,
+    in blocks of particles with equal numbers of fine rotations."""
+    b, k, n_origins = len(centers), len(lattice.rotations), len(lattice.origins)
+    rotations = np.einsum("bij,kjl->bkil", centers, lattice.rotations)  # (B, K, 3, 3)
+    coarse = rotations[:, lattice.coarse]
+    coarse_origins = lattice.origins[lattice.coarse_origins]
+    scores = candidate_scores(terms, transform, freqs, coarse, center_origins_px, coarse_origins,
                               coverage, max_coefficients, kernel)
     rank = log_posterior(scores, coarse, prior, likelihood_scale)        # (B, Sc, Kc)
     w = np.exp(rank - rank.reshape(b, -1).max(axis=1)[:, None, None]).sum(axis=1)
-    keep = significant_cells(w / w.sum(axis=1, keepdims=True), fraction)
-    counts = keep.sum(axis=1)
-    rotations = np.empty((b, 3, 3))
-    origins = np.empty(center_origins_px.shape)
+    kept = significant_cells(w / w.sum(axis=1, keepdims=True), fraction)
+    todo = (kept.astype(np.int64) @ lattice.cells.astype(np.int64)) > 0  # (B, K)
+    fine_rank = np.full((b, n_origins, k), -np.inf)                     # -inf: not scored
     best = np.empty(b)
-    blocks = [(b, len(lattice.coarse_origins), len(lattice.coarse))]
-    for count in np.unique(counts):
-        idx = np.flatnonzero(counts == count)
-        cells = np.nonzero(keep[idx])[1].reshape(len(idx), count)      # (n, count), ascending
-        fine = np.einsum("bij,bcmjl->bcmil", centers[idx], lattice.children[cells])
-        fine = fine.reshape(len(idx), -1, 3, 3)
-        s = candidate_scores(terms.take(idx), transform, freqs, fine, center_origins_px[idx],
-                             lattice.fine_origins, coverage, max_coefficients, kernel)
+    blocks = [(b, len(coarse_origins), len(lattice.coarse))]
+    sizes = np.minimum(k, -(-todo.sum(axis=1) // BLOCK_ROTATIONS) * BLOCK_ROTATIONS)
+    order = np.argsort(~todo, axis=1, kind="stable")     # the cells' points, then the rest centre out
+    for size in np.unique(sizes):
+        idx = np.flatnonzero(sizes == size)
+        points = order[idx, :size]                                        # (n, size)
+        cand = rotations[idx[:, None], points]                            # (n, size, 3, 3)
+        s = candidate_scores(terms.take(idx), transform, freqs, cand, center_origins_px[idx],
+                             lattice.origins, coverage, max_coefficients, kernel)
         part_prior = None if prior is None else (prior[0][idx], prior[1])
-        rank = log_posterior(s, fine, part_prior, likelihood_scale)
-        rotations[idx], origins[idx] = posterior_mean_pose(fine, center_origins_px[idx],
-                                                           lattice.fine_origins, rank)
+        fine_rank[idx[:, None, None], np.arange(n_origins)[None, :, None], points[:, None, :]] = \
+            log_posterior(s, cand, part_prior, likelihood_scale)
         best[idx] = s.reshape(len(idx), -1).max(axis=1)
-        blocks.append((len(idx), len(lattice.fine_origins), int(count) * 8))
-    return OversampledPose(PoseEstimate(rotations, origins, best), tuple(blocks))
+        blocks.append((len(idx), n_origins, int(size)))
+    mean_rotations, origins = posterior_mean_pose(rotations, center_origins_px, lattice.origins, fine_rank)
+    return OversampledPose(PoseEstimate(mean_rotations, origins, best), tuple(blocks))
