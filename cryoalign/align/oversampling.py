@@ -32,6 +32,7 @@ from cryoalign.align.search import (
 )
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.geometry.rotations import rotvec_to_matrix
+from cryoalign.geometry.so3_grids import cubic_ball
 
 #: Each particle's fine rotations are topped up to a multiple of this many with the unscored
 #: lattice points nearest the centre, so that a chunk is scored in a few blocks of equal size.
@@ -53,18 +54,6 @@ class OversampledLattice:
     coarse_origins: np.ndarray
 
 
-def _ball_lattice(radius_steps: float) -> np.ndarray:
-    """Integer points ``m`` ``(K, 3)`` with ``|m| <= radius_steps``, centre first, by
-    distance (the order of :func:`~cryoalign.geometry.so3_grids.local_grid`)."""
-    n = int(np.floor(radius_steps + 1e-9))
-    k = np.arange(-n, n + 1)
-    m = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
-    r2 = np.sum(m ** 2, axis=1)
-    keep = r2 <= radius_steps ** 2 * (1 + 1e-12)
-    m, r2 = m[keep], r2[keep]
-    return m[np.argsort(r2, kind="stable")]
-
-
 def oversampled_lattice(turn: np.ndarray, step_deg: float, half_width_deg: float,
                         shift_step_px: float, shift_radius_px: float, ndim: int = 2) -> OversampledLattice:
     """The lattices of one posterior-mean pass: rotation offsets ``turn @ R(h m)`` for
@@ -73,7 +62,7 @@ def oversampled_lattice(turn: np.ndarray, step_deg: float, half_width_deg: float
     offsets :func:`~cryoalign.align.search.shift_grid` ``(shift_radius_px, shift_step_px)``;
     the coarse points are those of all-even ``m`` (and origins of all-even multiples of the
     step)."""
-    m = _ball_lattice(half_width_deg / step_deg)
+    m = cubic_ball(half_width_deg / step_deg)
     coarse = np.flatnonzero(np.all(m % 2 == 0, axis=1))
     cells = np.all(np.abs(m[coarse][:, None, :] - m[None]) <= 1, axis=2)
     origins = shift_grid(shift_radius_px, shift_step_px, ndim)

@@ -249,15 +249,21 @@ def local_grid(center, half_width_deg: float, step_deg: float) -> np.ndarray:
         raise ValueError(f"step {step_deg} deg: expected > 0")
     if not 0 <= half_width_deg <= 180:
         raise ValueError(f"half width {half_width_deg} deg: expected in [0, 180]")
-    n = int(np.floor(half_width_deg / step_deg + 1e-9))
+    v = np.deg2rad(step_deg) * cubic_ball(half_width_deg / step_deg).astype(np.float64)
+    return compose(C, rotvec_to_matrix(v))
+
+
+def cubic_ball(radius_steps: float) -> np.ndarray:
+    """The integer points ``m`` ``(K, 3)`` with ``|m| <= radius_steps``, the centre first,
+    then by distance (ties in ``meshgrid`` order): the lattice of :func:`local_grid` in
+    units of its step."""
+    n = int(np.floor(radius_steps + 1e-9))
     k = np.arange(-n, n + 1)
     lattice = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
     r2 = np.sum(lattice ** 2, axis=1)
-    keep = r2 * step_deg ** 2 <= half_width_deg ** 2 * (1 + 1e-12)
+    keep = r2 <= radius_steps ** 2 * (1 + 1e-12)
     lattice, r2 = lattice[keep], r2[keep]
-    lattice = lattice[np.argsort(r2, kind="stable")]  # centre (v = 0) first
-    v = np.deg2rad(step_deg) * lattice.astype(np.float64)
-    return compose(C, rotvec_to_matrix(v))
+    return lattice[np.argsort(r2, kind="stable")]
 
 
 # -------------------------------------------------------------------- global grids
