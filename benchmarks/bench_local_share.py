@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from measure import gemm_gflops  # noqa: E402
+from measure import best_seconds, gemm_gflops  # noqa: E402
 
 from cryoalign.align.scoring import (  # noqa: E402
     frequency_set,
@@ -50,19 +49,8 @@ from cryoalign.fourier.slicing import prepare_transform  # noqa: E402
 from cryoalign.geometry.rotations import geodesic_distance_deg, random_rotations  # noqa: E402
 from cryoalign.geometry.so3_grids import local_grid  # noqa: E402
 
-#: the local steps of a 128-px refinement (deg) and its particles per half
+#: the local steps of a 128-px refinement (deg)
 STEPS_DEG = (3.76, 1.88, 0.94)
-
-
-def best_seconds(fn, repeats: int = 3) -> float:
-    """The best of ``repeats`` timed calls of ``fn`` (after one untimed call)."""
-    fn()
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def pass_figures(box: int, radius_fraction: float, block: int, peak: float) -> None:

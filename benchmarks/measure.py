@@ -52,13 +52,19 @@ def gemm_gflops(n: int = 1024, k: int = 2048, m: int = 2048, repeats: int = 5,
     if complex_valued:
         a, b = a + 1j * a[:, ::-1], b + 1j * b[::-1]
         a, b = a.astype(np.complex64), b.astype(np.complex64)
-    a @ b
+    best = best_seconds(lambda: a @ b, repeats)
+    return (8.0 if complex_valued else 2.0) * n * k * m / best / 1e9
+
+
+def best_seconds(fn, repeats: int = 3) -> float:
+    """The best of ``repeats`` timed calls of ``fn`` (after one untimed call)."""
+    fn()
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        a @ b
+        fn()
         best = min(best, time.perf_counter() - t)
-    return (8.0 if complex_valued else 2.0) * n * k * m / best / 1e9
+    return best
 
 
 def cryoalign_env(root: Path, threads: int | None = None) -> dict:
