@@ -97,6 +97,14 @@ class ParticleSet:
     file's or, for a RELION project, the project's). ``origins_angstrom`` is
     ``(N, 2)`` for images and ``(N, 3)`` for subtomograms, in RELION's sign convention.
     ``extra`` holds any other particle columns, read or to be written, unchanged.
+
+    ``ctf_phase_flipped`` / ``ctf_premultiplied`` ``(N,)`` bool: the images were already
+    multiplied by sign(CTF) (RELION's ``rlnCtfDataArePhaseFlipped``) or by the CTF (RELION
+    4's ``rlnCtfDataAreCtfPremultiplied``), per optics group in the STAR file; ``None``: the
+    STAR file does not say (taken as not flipped, not premultiplied, and not written).
+    ``optics`` is the STAR file's ``data_optics`` table as read (column name -> one value per
+    group, in row order; ``None`` for RELION 3.0 files), which ``optics_group`` (the
+    particles' ``rlnOpticsGroup``) indexes; written back group by group.
     """
 
     image_names: tuple[str, ...]
@@ -111,6 +119,9 @@ class ParticleSet:
     ctf_image_names: tuple[str, ...] | None = None
     optics_group: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    ctf_phase_flipped: np.ndarray | None = None
+    ctf_premultiplied: np.ndarray | None = None
+    optics: dict | None = None
 
     def __len__(self) -> int:
         return len(self.image_names)
@@ -127,7 +138,30 @@ class ParticleSet:
                        euler_deg=pick(self.euler_deg), origins_angstrom=pick(self.origins_angstrom),
                        ctf=self.ctf.take(idx), random_subset=pick(self.random_subset),
                        ctf_image_names=names, optics_group=pick(self.optics_group),
-                       extra={k: pick(v) for k, v in self.extra.items()})
+                       extra={k: pick(v) for k, v in self.extra.items()},
+                       ctf_phase_flipped=pick(self.ctf_phase_flipped),
+                       ctf_premultiplied=pick(self.ctf_premultiplied))
+
+    def with_ctf_flags(self, phase_flipped: bool = False, premultiplied: bool = False,
+                       source: str = "particles") -> "ParticleSet":
+        """The set with every image declared phase-flipped and/or CTF-premultiplied (the
+        user's word for a STAR file that carries no flag, e.g. RELION 3.0's); ``False``
+        leaves a flag as it is. Raises :class:`~cryoalign.errors.InputError` naming
+        ``source``, the column and the first particle where the STAR file says otherwise."""
+        changes: dict[str, object] = {}
+        for wanted, name, column in ((phase_flipped, "ctf_phase_flipped", "rlnCtfDataArePhaseFlipped"),
+                                     (premultiplied, "ctf_premultiplied", "rlnCtfDataAreCtfPremultiplied")):
+            if not wanted:
+                continue
+            given = getattr(self, name)
+            if given is not None and not np.all(given):
+                first = int(np.flatnonzero(~np.asarray(given, dtype=bool))[0])
+                raise InputError(f"{source}: column {column}: the STAR file says 0 (particle "
+                                 f"{first + 1}, {self.image_names[first]!r}), but the images "
+                                 f"were declared {name.replace('ctf_', '').replace('_', '-')} "
+                                 "on the command line")
+            changes[name] = np.ones(len(self), dtype=bool)
+        return replace(self, **changes) if changes else self  # type: ignore[arg-type]
 
     def replace(self, **changes) -> "ParticleSet":
         """A copy with the given fields changed."""
