@@ -104,6 +104,10 @@ def add_args(parser: argparse.ArgumentParser, defaults=None) -> None:
                             metavar=metavar or (None if choices else flag[2:].upper().replace("-", "_")),
                             help=text.format(default=shown) if "{default}" in text
                             else text + (f" ({shown})" if shown else ""))
+    parser.add_argument("--skip-signal-test", action="store_true",
+                        help="refine even if the particles fit --reference no better than noise "
+                             "(the test that otherwise refuses the run before iteration 1)")
+    add_ctf_flag_args(parser)
     parser.add_argument("--solvent-mask", type=Path, default=None, metavar="MRC",
                         help="mask the references with this map (values in [0, 1], e.g. from "
                              "relion_mask_create) instead of the dynamic mask")
@@ -120,6 +124,18 @@ def add_args(parser: argparse.ArgumentParser, defaults=None) -> None:
     where.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="run them on the dask.distributed cluster at ADDRESS "
                             "(tcp://host:8786, or a scheduler file *.json); see docs/distributed.md")
+
+
+def add_ctf_flag_args(parser: argparse.ArgumentParser) -> None:
+    """``--phase-flipped`` / ``--ctf-premultiplied``: the user's word for a STAR file that
+    carries no rlnCtfDataArePhaseFlipped / rlnCtfDataAreCtfPremultiplied (RELION 3.0's)."""
+    parser.add_argument("--phase-flipped", action="store_true",
+                        help="the images are already multiplied by sign(CTF) (as "
+                             "rlnCtfDataArePhaseFlipped 1 says; for a STAR file without it, e.g. "
+                             "RELION 3.0's): scored and inserted with |CTF| (refused if the STAR says 0)")
+    parser.add_argument("--ctf-premultiplied", action="store_true",
+                        help="the images are already multiplied by their CTF (as RELION 4's "
+                             "rlnCtfDataAreCtfPremultiplied 1 says; refused if the STAR says 0)")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -150,13 +166,16 @@ def run_from_args(args: argparse.Namespace, run, result: str, **options) -> int:
         budget = None if args.memory_budget is None else args.memory_budget * 2 ** 30
         done = run(args.particles, args.reference, args.out, config=config_from_args(args),
                    resume=args.resume, progress=bars, backend=backend, memory_budget_bytes=budget,
-                   solvent_mask=args.solvent_mask, **options)
+                   solvent_mask=args.solvent_mask, skip_signal_test=args.skip_signal_test,
+                   phase_flipped=args.phase_flipped, ctf_premultiplied=args.ctf_premultiplied, **options)
     finally:
         if backend is not None:
             backend.close()
     bars.close()
+    from cryoalign.refinement.schedule import INSERTION_BOUND_NOTE
+    bound = f" ({INSERTION_BOUND_NOTE})" if done.resolution_is_bound else ""
     print(f"{args.out}: {done.iterations} iterations, gold-standard half-map FSC 0.143 at "
-          f"{done.resolution_angstrom:.2f} Å; {result} in {args.out / 'map.mrc'}")
+          f"{done.resolution_angstrom:.2f} Å{bound}; {result} in {args.out / 'map.mrc'}")
     return 0
 
 

@@ -19,6 +19,7 @@ from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.iteration import ProgressFactory, iterate
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
+from cryoalign.types import FSCCurve
 
 
 def global_search_next(state: RefineState, config: RefineConfig) -> bool:
@@ -78,6 +79,46 @@ def gold_standard_resolution(history: tuple[IterationRecord, ...] | list[Iterati
     whose half maps the run delivers: every iteration, the final one included, refines its
     halves apart, so it is a gold-standard figure. ``None`` before the first iteration."""
     return history[-1].resolution_angstrom if history else None
+
+
+#: What a run's resolution is when :func:`insertion_limited` holds.
+INSERTION_BOUND_NOTE = "resolution limited by the insertion radius: a bound, not a measurement"
+
+
+def insertion_limited(half_fsc: FSCCurve, threshold: float = 0.143) -> bool:
+    """Whether the half-map FSC's ``threshold`` crossing is only where the M-step stopped
+    inserting: the FSC is set to 0 past the last inserted shell
+    (:func:`~cryoalign.refinement.iteration.m_step`), and it is still at or above
+    ``threshold`` there. Its interpolated crossing is then a bound (the data may reach
+    further), not a measurement: the case of a run stopped by ``max_iter`` before its final
+    iteration, which inserts to Nyquist."""
+    v = np.asarray(half_fsc.values)
+    inserted = np.nonzero(v != 0)[0]
+    if inserted.size == 0 or inserted[-1] >= len(v) - 1:
+        return False                                 # nothing measured, or measured to Nyquist
+    last = int(inserted[-1])
+    return bool(last >= 1 and np.all(v[1:last + 1] >= threshold))
+
+
+def insertion_bound_angstrom(half_fsc: FSCCurve) -> float:
+    """The resolution (Å) of the last inserted shell: with :func:`insertion_limited`, the
+    half maps agree at least that far."""
+    v = np.asarray(half_fsc.values)
+    return float(1.0 / half_fsc.frequency_per_angstrom[int(np.nonzero(v != 0)[0][-1])])
+
+
+def describe_resolution(history: tuple[IterationRecord, ...] | list[IterationRecord],
+                        half_fsc: FSCCurve | None) -> str:
+    """``"gold-standard resolution R Å"``, or with :func:`insertion_limited` the bound and
+    :data:`INSERTION_BOUND_NOTE`."""
+    resolution = gold_standard_resolution(history)
+    text = "no iteration yet" if resolution is None else f"gold-standard resolution {resolution:.2f} Å"
+    if half_fsc is not None and insertion_limited(half_fsc):
+        text += (f" ({INSERTION_BOUND_NOTE}: the half-map FSC is still >= 0.143 at the last "
+                 f"inserted shell, {insertion_bound_angstrom(half_fsc):.2f} Å)")
+    elif half_fsc is not None and resolution is not None and np.all(half_fsc.values[1:] >= 0.143):
+        text += " (Nyquist: the half-map FSC is >= 0.143 to the box's edge, a bound)"
+    return text
 
 
 IterationCallback = Callable[[RefineState, IterationMaps], None]

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 from cryoalign.io.rundir import read_metrics
-from cryoalign.refinement.schedule import gold_standard_resolution
+from cryoalign.refinement.schedule import INSERTION_BOUND_NOTE, gold_standard_resolution
 from cryoalign.refinement.state import IterationRecord
 
 #: The figures of a run folder, in page order: ``(file, heading, caption)``.
@@ -131,6 +131,9 @@ def render_report(run_dir: str | os.PathLike) -> str:
                         else ({}, ()))
     summary = (f"{len(history)} iteration(s); gold-standard half-map FSC 0.143 at "
                f"{_fmt(gold_standard_resolution(history), 4)} Å" if history else "no iteration yet")
+    resolution = metrics.get("resolution") or {}
+    if history and resolution.get("insertion_limited"):
+        summary += f" ({INSERTION_BOUND_NOTE})"
     body = (["<h2>Iterations</h2>"] + _iteration_table(history) + ["<h2>Timings</h2>"] + _timings(history)
             + _figures(folder, FIGURES) + ["<h2>Settings</h2>"] + _settings_table(run, metrics))
     return _page(folder, summary, body)

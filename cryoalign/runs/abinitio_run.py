@@ -34,7 +34,7 @@ from cryoalign.refinement.abinitio import (
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.report.html import write_report
-from cryoalign.runs.inputs import PathLike, input_identity, particle_data
+from cryoalign.runs.inputs import PathLike, check_diameter, input_identity, particle_data
 from cryoalign.types import ParticleSet
 
 #: The figures and report are redrawn every this many iterations (and after each start and
@@ -101,6 +101,9 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
     subtomograms = particles.dimensionality == 3
     defaults = AbinitioConfig.for_subtomograms() if subtomograms else AbinitioConfig()
     config = with_options(defaults if config is None else config, **options)
+    check_diameter(config.diameter_angstrom, particles.box_size, particles.pixel_size_angstrom,
+                   "particles" if isinstance(source, ParticleSet) else str(source),
+                   config.diameter_angstrom == defaults.diameter_angstrom)
     if images is None:
         check_particle_files(particles)
     refine_defaults = RefineConfig.for_subtomograms() if subtomograms else RefineConfig()

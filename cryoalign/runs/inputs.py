@@ -69,27 +69,61 @@ def input_identity(source) -> dict | None:
     return {"array": list(array.shape), "sha256": digest.hexdigest()}
 
 
-def read_volume(source, what: str, box_size: int, name: str,
-                boxes: str = "the particles'") -> tuple[np.ndarray, float]:
+def read_volume(source, what: str, box_size: int, name: str, boxes: str = "the particles'",
+                pixel_size_angstrom: float | None = None) -> tuple[np.ndarray, float]:
     """A volume given as an MRC path or an array, checked to be ``box_size``^3 (the box of
-    ``boxes``, for the message); its voxel size (Å; 0 for an array)."""
+    ``boxes``, for the message); its voxel size (Å; 0 for an array).
+
+    With ``pixel_size_angstrom`` (that of ``boxes``) a file's header voxel size must be
+    within 1% of it: a header of 0 (unset) is refused as well, since the map's scale is then
+    unknown (an array has no header: it is taken to be on the particles' grid)."""
     volume, voxel = read_map(source) if isinstance(source, (str, Path)) else (np.asarray(source), 0.0)
     if volume.shape != (box_size,) * 3:
         box = f"{volume.shape[0]} px" if len(set(volume.shape)) == 1 else str(volume.shape)
         raise InputError(f"{name}: box {box}: expected {boxes} {box_size} px ({what})")
+    if pixel_size_angstrom is not None and isinstance(source, (str, Path)):
+        check_voxel_size(voxel, pixel_size_angstrom, name, boxes)
     return volume, voxel
 
 
-def read_solvent_mask(source, box_size: int, boxes: str = "the particles'") -> np.ndarray | None:
-    """A solvent mask (MRC path or array, ``None``: none) of ``box_size``^3, values in [0, 1]."""
+def check_voxel_size(voxel: float, pixel_size_angstrom: float, name: str,
+                     boxes: str = "the particles'") -> None:
+    """Refuse a map file whose header voxel size (``voxel``, Å) is 0 (unset) or differs from
+    ``pixel_size_angstrom`` (that of ``boxes``) by more than 1%, naming both and the file."""
+    if voxel == 0:
+        raise InputError(f"{name}: header voxel size (cella / mx): 0 Å (unset): expected {boxes} "
+                         f"{pixel_size_angstrom:g} Å; set the header (e.g. relion_image_handler "
+                         f"--i {Path(name).name} --o fixed.mrc --angpix {pixel_size_angstrom:g})")
+    if abs(voxel - pixel_size_angstrom) > 0.01 * pixel_size_angstrom:
+        raise InputError(f"{name}: pixel size {voxel} Å: expected {boxes} "
+                         f"{pixel_size_angstrom} Å within 1%")
+
+
+def read_solvent_mask(source, box_size: int, boxes: str = "the particles'",
+                      pixel_size_angstrom: float | None = None) -> np.ndarray | None:
+    """A solvent mask (MRC path or array, ``None``: none) of ``box_size``^3, values in [0, 1];
+    a file's voxel size checked against ``pixel_size_angstrom`` (:func:`read_volume`)."""
     if source is None:
         return None
     name = str(source) if isinstance(source, (str, Path)) else "solvent mask"
-    mask, _ = read_volume(source, "a solvent mask", box_size, name, boxes)
+    mask, _ = read_volume(source, "a solvent mask", box_size, name, boxes, pixel_size_angstrom)
     if not np.all(np.isfinite(mask)) or mask.min() < -1e-3 or mask.max() > 1 + 1e-3 or mask.max() <= 0:
         raise InputError(f"{name}: values {mask.min():g}..{mask.max():g}: expected a solvent mask "
                          "with values in [0, 1], not all zero")
     return np.clip(mask, 0.0, 1.0)
+
+
+def check_diameter(diameter_angstrom: float, box_size: int, pixel_size_angstrom: float, name: str,
+                   is_default: bool, option: str = "diameter_angstrom (--diameter)") -> None:
+    """Refuse a particle diameter larger than the box (``box_size`` x the pixel size): it
+    sets the reference's sphere, the FSC's and the search radius, none of which can reach
+    past the box. ``is_default``: the value is the options' default (said in the message)."""
+    box = box_size * pixel_size_angstrom
+    if diameter_angstrom > box:
+        default = " (the default)" if is_default else ""
+        raise InputError(f"{option} = {diameter_angstrom:g} Å{default}: larger than the box of {name}, "
+                         f"{box_size} px x {pixel_size_angstrom:g} Å = {box:g} Å: expected the "
+                         "particle's diameter, at most the box")
 
 
 def read_map_pair(first: PathLike, second: PathLike, angpix: float | None = None

@@ -16,6 +16,7 @@ import logging
 import sys
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,7 +29,7 @@ from cryoalign.io.relion import (
     read_particles,
     write_particles,
 )
-from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_metrics
+from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
 from cryoalign.io.tomograms import Tilts, particle_tilts, tilts_record
 from cryoalign.reconstruct.pipeline import check_usable
 from cryoalign.refinement.backend import Backend
@@ -36,10 +37,26 @@ from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.iteration import ProgressFactory, check_start_poses, initial_state, with_poses
 from cryoalign.refinement.memory import chunk_size_for_budget
 from cryoalign.refinement.particle_data import ParticleData
-from cryoalign.refinement.schedule import gold_standard_resolution, run_iterations, status
-from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
-from cryoalign.runs.inputs import PathLike, input_identity, particle_data, read_solvent_mask, read_volume
+from cryoalign.refinement.schedule import (
+    describe_resolution,
+    gold_standard_resolution,
+    insertion_limited,
+    run_iterations,
+    status,
+)
+from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState, history_to_json
+from cryoalign.runs.inputs import (
+    PathLike,
+    check_diameter,
+    input_identity,
+    particle_data,
+    read_solvent_mask,
+    read_volume,
+)
 from cryoalign.types import FSCCurve, ParticleSet
+
+if TYPE_CHECKING:
+    from cryoalign.refinement.abinitio import SignalTest
 
 UNFILTERED_HALVES = ("half1_unfil.mrc", "half2_unfil.mrc")   # RELION's run_half1_class001_unfil.mrc
 
@@ -74,12 +91,23 @@ class RefineResult:
         return gold_standard_resolution(self.history)
 
     @property
+    def resolution_is_bound(self) -> bool:
+        """Whether :attr:`resolution_angstrom` is only where the last iteration stopped
+        inserting (:func:`~cryoalign.refinement.schedule.insertion_limited`; e.g. a run
+        stopped by ``max_iter``): a bound, not a measurement."""
+        return insertion_limited(self.half_fsc)
+
+    @property
     def pixel_size_angstrom(self) -> float:
         return self.particles.pixel_size_angstrom
 
     @property
     def iterations(self) -> int:
         return len(self.history)
+
+
+#: The particle columns a refinement sets beside the poses (write_particles' stale-column rule).
+SET_COLUMNS = ("rlnCryoalignScore",)
 
 
 def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet:
@@ -90,11 +118,14 @@ def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet
 
 
 def _particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
-               images: np.ndarray | None) -> tuple[ParticleSet, str]:
+               images: np.ndarray | None, ctf_flags: tuple[bool, bool] = (False, False)
+               ) -> tuple[ParticleSet, str]:
     """The particles (read from a STAR path, or given) checked for this refinement (their
-    image files are checked once the reference is)."""
+    image files are checked once the reference is); ``ctf_flags`` (phase-flipped,
+    premultiplied) declares every image so (:meth:`~cryoalign.types.ParticleSet.with_ctf_flags`)."""
     particles = source if isinstance(source, ParticleSet) else read_particles(source)
     name = "particles" if isinstance(source, ParticleSet) else str(source)
+    particles = particles.with_ctf_flags(*ctf_flags, source=name)
     if particles.dimensionality != dimensionality:
         other = "`cryoalign sta`" if particles.dimensionality == 3 else "`cryoalign refine`"
         raise InputError(f"{name}: rlnImageDimensionality {particles.dimensionality}: "
@@ -122,14 +153,28 @@ def _write_iteration(folder: Path, state: RefineState, maps: IterationMaps, part
         for h, volume in zip(UNFILTERED_HALVES, maps.unfiltered):
             write_map(folder / h, volume, pixel)
     write_fsc_csv(folder / "fsc.csv", {"half maps": maps.half_fsc})
-    write_particles(folder / "particles.star", refined_particles(particles, state))
+    write_particles(folder / "particles.star", refined_particles(particles, state),
+                    refined_columns=SET_COLUMNS)
+
+
+def resolution_record(history: tuple[IterationRecord, ...], half_fsc: FSCCurve | None) -> dict:
+    """``metrics.json``'s ``resolution``: the gold-standard figure, whether it is bounded by
+    the insertion radius (:func:`~cryoalign.refinement.schedule.insertion_limited`) and the
+    sentence saying so."""
+    bound = half_fsc is not None and insertion_limited(half_fsc)
+    return {"gold_standard_angstrom": gold_standard_resolution(history), "insertion_limited": bound,
+            "summary": describe_resolution(history, half_fsc)}
 
 
 def _write_summary(run: RunDirectory, state: RefineState, particles: ParticleSet,
-                   config: RefineConfig) -> None:
-    """The top-level particles.star and metrics.json of the state's iteration."""
-    write_particles(run.path / "particles.star", refined_particles(particles, state))
-    write_metrics(run.path / "metrics.json", config.seed, config.to_dict(), state.history)
+                   config: RefineConfig, half_fsc: FSCCurve | None) -> None:
+    """The top-level particles.star and metrics.json of the state's iteration (with
+    :func:`resolution_record` of its ``half_fsc``)."""
+    write_particles(run.path / "particles.star", refined_particles(particles, state),
+                    refined_columns=SET_COLUMNS)
+    write_json(run.path / "metrics.json", {"seed": config.seed, "config": config.to_dict(),
+                                           "iterations": history_to_json(state.history),
+                                           "resolution": resolution_record(state.history, half_fsc)})
 
 
 def _plots(run: RunDirectory, state: RefineState, maps: IterationMaps) -> None:
@@ -175,15 +220,17 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
          memory_budget_bytes: float | None = None, solvent_mask=None,
          images: np.ndarray | None = None, wedge_aware: bool = True, tilts: Tilts | None = None,
          tilts_source: str = "", weights: np.ndarray | None = None,
-         reference_weight=None) -> RefineResult:
-    particles, particles_name = _particles(particles_source, dimensionality, config, images)
+         reference_weight=None, skip_signal_test: bool = False,
+         ctf_flags: tuple[bool, bool] = (False, False)) -> RefineResult:
+    particles, particles_name = _particles(particles_source, dimensionality, config, images, ctf_flags)
     d, pixel = particles.box_size, particles.pixel_size_angstrom
+    defaults = RefineConfig() if dimensionality == 2 else RefineConfig.for_subtomograms()
+    check_diameter(config.diameter_angstrom, d, pixel, particles_name,
+                   config.diameter_angstrom == defaults.diameter_angstrom)
     reference_name = str(reference) if isinstance(reference, (str, Path)) else "reference"
-    volume, voxel = (None, 0.0) if reference is None else read_volume(reference, "the starting map", d,
-                                                                        reference_name)
-    if voxel > 0 and abs(voxel - pixel) > 0.01 * pixel:
-        raise InputError(f"{reference_name}: pixel size {voxel} Å: expected the particles' "
-                         f"{pixel} Å ({particles_name})")
+    boxes = "the particles'"
+    volume = (None if reference is None else
+              read_volume(reference, "the starting map", d, reference_name, boxes, pixel)[0])
     if images is None:
         check_particle_files(particles)     # every file, image number, box, pixel size, value
     if memory_budget_bytes is not None:
@@ -192,12 +239,24 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     weight = (None if reference_weight is None else
               read_volume(reference_weight, "a Fourier weight, zero frequency at D//2", d,
                            str(reference_weight) if isinstance(reference_weight, (str, Path))
-                           else "reference weight")[0])
-    mask = read_solvent_mask(solvent_mask, d)
+                           else "reference weight", boxes, pixel)[0])
+    mask = read_solvent_mask(solvent_mask, d, boxes, pixel)
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     data = particle_data(particles, config, wedge_aware, per_particle, images, weights)
+
+    def signal_line() -> str:
+        """The given reference's signal test (refused when it fails), as a run.log line."""
+        if skip_signal_test:
+            return "signal test of the reference skipped (skip_signal_test, --skip-signal-test)"
+        assert volume is not None
+        return "signal test of the reference: " + check_reference_signal(data, volume, config,
+                                                                          reference_name)
+
     if out is None:
-        volume = _abinitio_map(data, None, config, inputs={}, progress=progress) if volume is None else volume
+        if volume is None:
+            volume = _abinitio_map(data, None, config, inputs={}, progress=progress)
+        else:
+            signal_line()
         state = initial_state(data, volume, config, weight)
         state, maps = run_iterations(state, data, config, progress, backend, mask)
         assert maps is not None                  # a new state always has an iteration to run
@@ -212,12 +271,23 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         inputs["images"] = input_identity(images)
     identity = {"inputs": inputs, "config": dict(config.to_dict(), wedge_aware=wedge_aware),
                 "seed": config.seed, "cryoalign_version": __version__, "command": sys.argv}
+    signal = None
+    if volume is not None and not resume:
+        # a new run's signal test comes before its folder is claimed (a refusal writes
+        # nothing), after the folder is known to be free (a taken one is refused first)
+        if run.path.exists() and any(run.path.iterdir()):
+            run.start(identity, resume)             # raises: the folder holds a run or files
+        signal = signal_line()
     done = run.start(identity, resume)
     if done:
         state = load_state(run.iteration_dir(done) / "state.npz")
-        _write_summary(run, state, particles, config)     # in case the kill came just after `latest`
+        fsc_file = run.path / "fsc.csv"
+        _write_summary(run, state, particles, config,    # in case the kill came just after `latest`
+                       read_fsc_csv(fsc_file)["half maps"] if fsc_file.exists() else None)
         run.log(f"continuing after iteration {done}")
     else:
+        if volume is not None and signal is None:
+            signal = signal_line()                  # --continue of a run with no iteration yet
         if volume is None:
             run.log("no reference: an ab initio map from the particles (abinitio/), low-passed to "
                     f"{config.initial_lowpass_angstrom:g} Å for both halves")
@@ -225,6 +295,8 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         state = initial_state(data, volume, config, weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
                 f"seed {config.seed}")
+        if signal is not None:
+            run.log(signal)
     if memory_budget_bytes is not None:
         run.log(f"memory budget {memory_budget_bytes / 2 ** 30:.2f} GiB: chunks of "
                 f"{config.chunk_size} particles")
@@ -235,20 +307,74 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         # particles.star names its stacks relative to its own folder: written at each level
         run.commit_iteration(new.iteration, lambda folder: _write_iteration(folder, new, maps, particles),
                              keep_in_iteration=("state.npz", "particles.star"))
-        _write_summary(run, new, particles, config)
+        _write_summary(run, new, particles, config, maps.half_fsc)
         h = new.history[-1]
         run.log(f"iteration {new.iteration}: {h.search}; resolution {h.resolution_angstrom:.2f} Å; "
                 f"median pose change {h.median_angular_change_deg}; {h.seconds:.1f} s")
         _plots(run, new, maps)                  # after the log line, which the report shows
 
     state, maps = run_iterations(state, data, config, progress, backend, mask, checkpoint, run.log)
-    run.log(f"finished after iteration {state.iteration}: gold-standard resolution "
-            f"{gold_standard_resolution(state.history):.2f} Å")
+    maps = maps if maps is not None else _maps_from_folder(run)
+    run.log(f"finished after iteration {state.iteration}: "
+            f"{describe_resolution(state.history, maps.half_fsc)}")
     if (run.path / "report.html").exists():
         from cryoalign.report.html import write_report
         write_report(run.path)                    # its log tail now ends with "finished"
-    return _result(state, maps if maps is not None else _maps_from_folder(run), particles, config,
-                   run.path)
+    return _result(state, maps, particles, config, run.path)
+
+
+#: The given reference's signal test scores this many particles at most (and as many noise
+#: boxes): enough for z in the tens on data that support a map (17 for 300 particles at SNR
+#: 0.02 and 32 px), at a fraction of one global iteration's time.
+SIGNAL_TEST_PARTICLES = 300
+#: Fewer particles than this and the signal test cannot run (10 scored, 10 spare).
+SIGNAL_TEST_MIN_PARTICLES = 20
+
+
+def reference_signal_test(data: ParticleData, reference: np.ndarray, config: RefineConfig) -> SignalTest:
+    """:class:`~cryoalign.refinement.abinitio.SignalTest` of a given starting ``reference``:
+    up to :data:`SIGNAL_TEST_PARTICLES` particles (a seeded random subset; the reference is
+    independent of them, so any may be used) and as many noise boxes with their noise
+    spectrum, masks and CTFs are each searched over the whole grid against the reference as
+    the first iteration sees it (low-passed to ``config.initial_lowpass_angstrom`` and
+    masked by the particle's sphere), origins within ``config.max_shift_px``; ``z``
+    compares their mean best scores. Refuses fewer than :data:`SIGNAL_TEST_MIN_PARTICLES`."""
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.refinement.abinitio import AbinitioConfig, signal_test
+    from cryoalign.refinement.iteration import particle_mask
+    n = len(data.particles)
+    if n < SIGNAL_TEST_MIN_PARTICLES:
+        raise InputError(f"{n} particles: the reference's signal test needs at least "
+                         f"{SIGNAL_TEST_MIN_PARTICLES}; pass skip_signal_test=True "
+                         "(--skip-signal-test) to refine them without it")
+    d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
+    resolution = max(config.initial_lowpass_angstrom, 2.0 * pixel)
+    start = lowpass(reference, resolution, pixel) * particle_mask(d, pixel, config)
+    held = min(n - 10, SIGNAL_TEST_PARTICLES)
+    test_config = AbinitioConfig(diameter_angstrom=config.diameter_angstrom, seed=config.seed,
+                                 initial_resolution_angstrom=resolution,
+                                 max_resolution_angstrom=resolution, held_out=held, batch_size=10,
+                                 max_batch_size=10, max_shift_px=config.max_shift_px,
+                                 apply_ctf=config.apply_ctf, chunk_size=config.chunk_size,
+                                 threads=config.threads, kernel=config.kernel, symmetry=config.symmetry)
+    return signal_test(data, start, test_config, resolution)
+
+
+def check_reference_signal(data: ParticleData, reference: np.ndarray, config: RefineConfig,
+                           name: str) -> str:
+    """Refuse a starting reference the particles fit no better than noise
+    (:func:`reference_signal_test`): refining noise against a shared start reports a
+    gold-standard FSC of its own (about 29 Å at 32 px, 6 Å/px, measured). Returns the
+    passed test's line."""
+    from cryoalign.runs.abinitio_run import describe_signal
+    signal = reference_signal_test(data, reference, config)
+    line = f"{name}: {describe_signal(signal).replace('held-out particles', 'particles')}"
+    if not signal.structure_found:
+        raise InputError(f"{line}; a refinement would fit noise to the reference and report a "
+                         "resolution the data do not support. Check the particles (centred? the "
+                         "right --diameter, pixel size, CTF?) and the reference, or pass "
+                         "--skip-signal-test to refine anyway")
+    return line
 
 
 def _abinitio_map(data: ParticleData, out: Path | None, config: RefineConfig, inputs: dict,
@@ -297,6 +423,7 @@ def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike |
            images: np.ndarray | None = None, resume: bool = False,
            progress: ProgressFactory | None = None, backend: Backend | None = None,
            memory_budget_bytes: float | None = None, solvent_mask: np.ndarray | PathLike | None = None,
+           skip_signal_test: bool = False, phase_flipped: bool = False, ctf_premultiplied: bool = False,
            **options) -> RefineResult:
     """Refine single-particle poses and the map (gold-standard halves) until converged.
 
@@ -313,10 +440,19 @@ def refine(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike |
     M-step tasks (:func:`~cryoalign.refinement.backend.make_backend`; ``None``: in process;
     not part of the run's identity). ``memory_budget_bytes`` sizes the chunks to it
     (:mod:`cryoalign.refinement.memory`). ``solvent_mask`` (values in [0, 1]) masks the
-    references in place of the dynamic mask."""
+    references in place of the dynamic mask. ``phase_flipped`` / ``ctf_premultiplied``
+    declare every image phase-flipped / CTF-premultiplied, for a STAR file that carries no
+    ``rlnCtfDataArePhaseFlipped`` / ``rlnCtfDataAreCtfPremultiplied`` (refused if it says
+    otherwise).
+
+    Refused before any iteration (:class:`~cryoalign.errors.InputError`): a diameter larger
+    than the box; a reference, solvent mask or reference weight file whose voxel size is 0
+    or off the particles' by over 1%; a given reference that the particles fit no better
+    than noise (:func:`check_reference_signal`; ``skip_signal_test=True`` refines anyway)."""
     return _run(particles, reference, out, _config(config, RefineConfig(), options), 2,
                 resume=resume, progress=progress, backend=backend,
-                memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=images)
+                memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=images,
+                skip_signal_test=skip_signal_test, ctf_flags=(phase_flipped, ctf_premultiplied))
 
 
 def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike | None = None,
@@ -326,6 +462,7 @@ def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike | No
         reference_weight: np.ndarray | PathLike | None = None, resume: bool = False,
         progress: ProgressFactory | None = None, backend: Backend | None = None,
         memory_budget_bytes: float | None = None, solvent_mask: np.ndarray | PathLike | None = None,
+        skip_signal_test: bool = False, phase_flipped: bool = False, ctf_premultiplied: bool = False,
         **options) -> RefineResult:
     """Subtomogram averaging: :func:`refine` for 3D particles with missing wedges, with the
     subtomogram defaults (:meth:`~cryoalign.refinement.config.RefineConfig.for_subtomograms`).
@@ -343,4 +480,5 @@ def sta(particles: ParticleSet | PathLike, reference: np.ndarray | PathLike | No
                 resume=resume, progress=progress, backend=backend,
                 memory_budget_bytes=memory_budget_bytes, solvent_mask=solvent_mask, images=volumes,
                 wedge_aware=wedge_aware, tilts=tilts, tilts_source=tilts_source, weights=weights,
-                reference_weight=reference_weight)
+                reference_weight=reference_weight, skip_signal_test=skip_signal_test,
+                ctf_flags=(phase_flipped, ctf_premultiplied))
