@@ -7,6 +7,10 @@ Example usage:
   cryoalign reconstruct --particles c4/particles.star --out rec.mrc --sym C4
 
 Reads any RELION 3.0/3.1 particles STAR (poses, origins, CTFs; rlnRandomSubset if set).
+Phase-flipped images (rlnCtfDataArePhaseFlipped 1, or --phase-flipped for a STAR file
+without the flag) are inserted times |CTF|, CTF-premultiplied ones
+(rlnCtfDataAreCtfPremultiplied 1, or --ctf-premultiplied) as they are, each with weight
+CTF^2, as relion_reconstruct does.
 Writes MAP, MAP_half1.mrc, MAP_half2.mrc, MAP_fsc.csv, MAP_fsc.png (half-map FSC, and
 FSC against --truth when given) and MAP.json (options, seed, resolutions).
 """
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.cli.refine import add_ctf_flag_args
 from cryoalign.errors import InputError
 
 
@@ -34,6 +39,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sym", default="C1", metavar="GROUP",
                         help="point group, RELION's names and axes: C1, Cn, Dn, T, O, I (= I2), "
                              "I1-I4 (C1)")
+    add_ctf_flag_args(parser)
     parser.add_argument("--threads", type=int, default=1, help="insertion threads (1)")
     parser.add_argument("--chunk-size", type=int, default=256,
                         help="particles read and inserted at a time (256)")
@@ -56,7 +62,8 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.validate.fsc import fsc
 
     symmetry = point_group(args.sym).name            # a bad name fails before any reading
-    particles = read_particles(args.particles)
+    particles = read_particles(args.particles).with_ctf_flags(args.phase_flipped, args.ctf_premultiplied,
+                                                              str(args.particles))
     check_usable(particles, args.seed, args.ctf, str(args.particles))
     check_particle_files(particles)           # before any insertion
     truth = None

@@ -83,3 +83,42 @@ def ctf_2d(ctf: CTFParams, box_size: int, pixel_size_angstrom: float,
     out[:, inside] = ctf_values(kx[inside] / pixel_size_angstrom, ky[inside] / pixel_size_angstrom,
                                 ctf, np.float32)
     return out
+
+
+def _per_particle(flags: np.ndarray | None, ctf: np.ndarray) -> np.ndarray | None:
+    """``(N,)`` flags shaped to broadcast over ``(N, ...)`` CTFs; ``None`` if none is set."""
+    if flags is None or not np.any(flags):
+        return None
+    return np.asarray(flags, dtype=bool).reshape((-1,) + (1,) * (ctf.ndim - 1))
+
+
+def measured_ctf(ctf: np.ndarray, phase_flipped: np.ndarray | None = None,
+                 premultiplied: np.ndarray | None = None) -> np.ndarray:
+    """The CTF that the images ``(N, ...)`` carry, what the score multiplies the reference
+    by: ``c``; ``|c|`` for images phase-flipped (multiplied by sign(c)); ``c^2`` for images
+    premultiplied by ``c`` (both flags: premultiplied). As RELION's E-step
+    (``ml_optimiser.cpp``: ``getFftwImage(..., ctf_phase_flipped, ...)``, squared when
+    ``ctf_premultiplied``). ``phase_flipped``, ``premultiplied``: ``(N,)`` bool or ``None``."""
+    flipped, pre = _per_particle(phase_flipped, ctf), _per_particle(premultiplied, ctf)
+    out = ctf
+    if flipped is not None:
+        out = np.where(flipped, np.abs(ctf), out)
+    if pre is not None:
+        out = np.where(pre, ctf * ctf, out)
+    return out.astype(ctf.dtype, copy=False)
+
+
+def insertion_ctf(ctf: np.ndarray, phase_flipped: np.ndarray | None = None,
+                  premultiplied: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(data factor, weight)`` of images ``(N, ...)`` in a reconstruction, as RELION's
+    ``reconstructor.cpp`` / ``ml_optimiser.cpp`` insert them: the data times ``c`` (``|c|``
+    for phase-flipped images, 1 for premultiplied ones, which carry ``c`` already) and the
+    weight ``c^2`` for all three, so that the division by the summed weights restores the
+    map. ``phase_flipped``, ``premultiplied``: ``(N,)`` bool or ``None``."""
+    flipped, pre = _per_particle(phase_flipped, ctf), _per_particle(premultiplied, ctf)
+    data = ctf
+    if flipped is not None:
+        data = np.where(flipped, np.abs(ctf), data)
+    if pre is not None:
+        data = np.where(pre, np.ones_like(ctf), data)
+    return data.astype(ctf.dtype, copy=False), ctf * ctf

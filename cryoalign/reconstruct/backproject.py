@@ -215,9 +215,13 @@ def central_section(box_size: int, r_max: float) -> CentralSection:
 def insert_sections(acc: Accumulator, rotations: np.ndarray, section: CentralSection,
                     coefficients: np.ndarray, ctf: np.ndarray | None,
                     particle_weights: np.ndarray | None = None,
-                    origins_px: np.ndarray | None = None, kernel: str = "numpy") -> None:
+                    origins_px: np.ndarray | None = None, kernel: str = "numpy",
+                    data_ctf: np.ndarray | None = None) -> None:
     """Insert images given by their coefficients on ``section`` ``(N, U)`` complex, with
-    CTFs there ``(N, U)`` (``None``: no CTF) at poses ``(N, 3, 3)``. ``particle_weights``
+    CTFs there ``(N, U)`` (``None``: no CTF) at poses ``(N, 3, 3)``: the data times the CTF,
+    the weight its square. ``data_ctf`` ``(N, U)``, when given, multiplies the data in
+    place of the CTF (``|c|`` for phase-flipped images, 1 for CTF-premultiplied ones:
+    :func:`~cryoalign.optics.ctf.insertion_ctf`). ``particle_weights``
     ``(N,)`` scale each image's data and weight (default 1); ``origins_px`` ``(N, 2)``
     translate each image back by its RELION origin first (the particle is the projection
     translated by minus the origin), on these coefficients only."""
@@ -230,7 +234,7 @@ def insert_sections(acc: Accumulator, rotations: np.ndarray, section: CentralSec
     if ctf is None:
         weights = np.broadcast_to(mult, data.shape)
     else:
-        data, weights = data * ctf, ctf * ctf * mult
+        data, weights = data * (ctf if data_ctf is None else data_ctf), ctf * ctf * mult
     insert_spectra(acc, rotations, section.points, data * mult, weights, section.r_max, kernel)
 
 

@@ -19,7 +19,7 @@ from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import rfft_centered
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.geometry.symmetry import point_group
-from cryoalign.optics.ctf import ctf_values
+from cryoalign.optics.ctf import ctf_values, insertion_ctf
 from cryoalign.reconstruct.backproject import (
     Accumulator,
     central_section,
@@ -74,6 +74,41 @@ class Reconstruction:
     pixel_size_angstrom: float
 
 
+def image_copies(particles: ParticleSet) -> np.ndarray:
+    """``(N,)`` the image each particle row shows: equal labels for rows that name the same
+    image (``rlnImageName``, ``000007@a.mrcs`` and ``7@a.mrcs`` alike), e.g. the symmetry
+    mates of ``cryoalign expand``; labels number the images in order of first appearance."""
+    keys = []
+    for name in particles.image_names:
+        head, at, rest = name.partition("@")
+        keys.append(f"{int(head)}@{rest}" if at and head.strip().isdigit() else name)
+    _, first, inverse = np.unique(np.asarray(keys, dtype=object), return_index=True,
+                                  return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    return rank[inverse.reshape(-1)]
+
+
+def _check_copies_in_one_half(particles: ParticleSet, subsets: np.ndarray, copies: np.ndarray) -> None:
+    """Refuse a given ``rlnRandomSubset`` that puts copies of one image in both halves."""
+    for h in (1, 2):
+        seen = np.zeros(copies.max() + 1, dtype=bool)
+        seen[copies[subsets == h]] = True
+        if h == 1:
+            in_one = seen
+            continue
+        both = np.flatnonzero(in_one & seen)
+        if both.size:
+            rows = np.flatnonzero(copies == both[0])
+            halves = ", ".join(f"particle {r + 1} in half {subsets[r]}" for r in rows[:4])
+            raise InputError(
+                f"column rlnRandomSubset: expected every copy of an image in one half set, got "
+                f"image {particles.image_names[rows[0]]!r} (rlnImageName) in both ({halves}; "
+                f"{both.size} images in all): the half maps would share its noise and the FSC "
+                "would overstate the resolution. Give each image's copies one rlnRandomSubset "
+                "(expand a STAR file that has the column) or drop the column for a seeded split")
+
+
 def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
     """``(N,)`` half-set labels 1/2: ``rlnRandomSubset`` if set, else a seeded split of
     every tomogram (``rlnTomoName``) or micrograph (``rlnMicrographName``) between the halves.
@@ -84,8 +119,14 @@ def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
     defocus and every tomogram's wedge (a split keeping micrographs whole leaves two
     tomograms in one half each, and 28/1/1 particles as 29 against 1). Raises
     :class:`~cryoalign.errors.InputError` for a set that has no two halves: fewer than two
-    particles, or ``rlnRandomSubset`` values other than 1 and 2, or one of them missing."""
+    particles, or ``rlnRandomSubset`` values other than 1 and 2, or one of them missing.
+
+    Rows that show the same image (:func:`image_copies`: the same ``rlnImageName``, as the
+    symmetry mates ``cryoalign expand`` writes) share one noise: the seeded split deals out
+    images, every copy of an image to the same half, and a given ``rlnRandomSubset`` that
+    puts copies of one image in both halves is refused (an InputError naming the image)."""
     n = len(particles)
+    copies = image_copies(particles)
     if particles.random_subset is not None:
         subsets = np.asarray(particles.random_subset, dtype=np.int64)
         bad = ~np.isin(subsets, (1, 2))
@@ -97,7 +138,11 @@ def half_subsets(particles: ParticleSet, seed: int) -> np.ndarray:
             raise InputError(f"column rlnRandomSubset: expected particles in both half sets 1 "
                              f"and 2, got none in half {missing[0]} ({n} particles; drop the "
                              "column for a seeded split)")
+        _check_copies_in_one_half(particles, subsets, copies)
         return subsets
+    if copies.max() + 1 < n:                   # deal out images; each copy goes with its image
+        first = np.unique(copies, return_index=True)[1]
+        return half_subsets(particles.take(first), seed)[copies]
     if n < 2:
         raise InputError(f"particles: expected at least 2 for two half sets, got {n}")
     rng = np.random.default_rng(seed)
@@ -134,7 +179,9 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
                       config: ReconstructConfig, progress: Callable[[int], None] | None = None,
                       poses: WeightedPoses | None = None) -> Accumulator:
     """Insert the 2D particles ``indices`` with their CTFs, at their STAR poses and origins
-    or, with ``poses`` (indexed like ``indices``), at each candidate pose of positive weight."""
+    or, with ``poses`` (indexed like ``indices``), at each candidate pose of positive weight.
+    Phase-flipped images go in times ``|CTF|``, CTF-premultiplied ones as they are, each
+    with weight ``CTF^2`` (RELION's ``reconstructor.cpp``, :func:`~cryoalign.optics.ctf.insertion_ctf`)."""
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     if poses is None:
         poses = WeightedPoses(euler_to_matrix(particles.euler_deg[indices])[:, None],
@@ -148,8 +195,14 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
         chunk = indices[sl]
         coefficients = rfft_centered(load_images(chunk).astype(np.float32), 2).reshape(len(chunk), -1)
         coefficients = coefficients[:, section.index]
-        ctf = (ctf_values(section.points[:, 0] / pixel, section.points[:, 1] / pixel,
-                          particles.ctf.take(chunk), np.float32) if config.apply_ctf else None)
+        ctf = data_ctf = None
+        if config.apply_ctf:       # RELION's weighting of flipped / premultiplied images
+            ctf, data_ctf = ctf_values(section.points[:, 0] / pixel, section.points[:, 1] / pixel,
+                                       particles.ctf.take(chunk), np.float32), None
+            flipped, pre = (None if f is None else np.asarray(f)[chunk]
+                            for f in (particles.ctf_phase_flipped, particles.ctf_premultiplied))
+            if np.any(flipped) or np.any(pre):
+                data_ctf = insertion_ctf(ctf, flipped, pre)[0]
         # candidates of zero posterior weight add nothing: only the others are inserted, each
         # particle's candidates in a row (nearby planes, whose grid voxels are still in cache)
         pairs = np.argwhere(poses.weights[sl] > 0)                      # (particle, candidate)
@@ -157,7 +210,8 @@ def accumulate_images(particles: ParticleSet, load_images: ImageLoader, indices:
             row, m = pairs[first:first + config.chunk_size].T
             insert_sections(acc, poses.rotations[sl][row, m], section, coefficients[row],
                             None if ctf is None else ctf[row], poses.weights[sl][row, m],
-                            poses.origins_px[sl][row, m], config.kernel)
+                            poses.origins_px[sl][row, m], config.kernel,
+                            None if data_ctf is None else data_ctf[row])
         if progress is not None:
             progress(len(chunk))
     return acc

@@ -21,7 +21,7 @@ import numpy as np
 
 from cryoalign.fourier.filters import soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
-from cryoalign.optics.ctf import ctf_2d
+from cryoalign.optics.ctf import ctf_2d, measured_ctf
 from cryoalign.reconstruct.backproject import Accumulator, insert_volumes
 from cryoalign.reconstruct.pipeline import ReconstructConfig, accumulate_images
 from cryoalign.refinement.estep import PreparedChunk
@@ -68,7 +68,14 @@ def image_window(box_size: int, pixel_size_angstrom: float,
 
 
 class SingleParticleData:
-    """2D particle images with CTFs (see the module docstring)."""
+    """2D particle images with CTFs (see the module docstring).
+
+    The data weight of a chunk is the CTF the images carry, as in RELION's E-step
+    (:func:`~cryoalign.optics.ctf.measured_ctf`): ``c``, ``|c|`` for phase-flipped images
+    (``rlnCtfDataArePhaseFlipped``), ``c^2`` for CTF-premultiplied ones
+    (``rlnCtfDataAreCtfPremultiplied``); the norm term is its square (``c^2`` for flipped
+    images, as the model side is unchanged by the flip). The noise model's residuals
+    (:mod:`cryoalign.refinement.noise`) use the same weight."""
 
     ndim = 2
     uses_coverage = False            # references are taken as measured everywhere
@@ -83,8 +90,11 @@ class SingleParticleData:
     def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk:
         d, p = self.particles.box_size, self.particles
         spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 2)
-        ctf = (ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom, max_frequency) if self.apply_ctf
-               else None)
+        ctf = None
+        if self.apply_ctf:
+            ctf = measured_ctf(ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom, max_frequency),
+                               *(None if f is None else np.asarray(f)[chunk]
+                                 for f in (p.ctf_phase_flipped, p.ctf_premultiplied)))
         return PreparedChunk(spectra, ctf)
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
