@@ -259,6 +259,10 @@ def test_postprocess_agrees_with_relion_postprocess(reconstructed_halves):
     # one shell apart by that alone), and each randomises its own phases (the corrected FSCs
     # differ by about 0.02 where the masked FSCs agree): 1.5 shells
     assert abs(length / ours["resolution_angstrom"] - length / float(general["rlnFinalResolution"][0])) <= 1.5
+    # RELION's own rule (the last whole shell above 0.143) on our FSC: within the phases' 1 shell
+    assert ours["fsc_used"] == "corrected"
+    assert abs(length / ours["relion_final_resolution_angstrom"]
+               - length / float(general["rlnFinalResolution"][0])) <= 1.0 + 1e-3   # 6 digits written
     # the fitted B depends on the random phases through the FSC weighting (here about +-25 A^2
     # from seed to seed): RELION's must lie within the spread of three of our seeds, +-10 A^2
     spread = [ours["bfactor"]]
@@ -285,24 +289,75 @@ def test_a_map_too_coarse_for_the_bfactor_fit_is_weighted_not_sharpened(tmp_path
     assert 15.0 < summary["resolution_angstrom"] < 25.0
 
 
-def test_the_mtf_divides_the_map_and_leaves_the_bfactor(reconstructed_halves, tmp_path):
-    """A flat MTF of 0.5 doubles the sharpened map and changes neither the B-factor nor the
-    resolution; an MTF table with a zero is refused by name."""
+def test_the_mtf_divides_each_frequency_by_its_own_value(reconstructed_halves, tmp_path):
+    """An MTF falling linearly from 1 to 0.4 at the detector's Nyquist, given on movies of
+    half the maps' pixel (``--mtf-angpix``): at a fixed B-factor the sharpened map's Fourier
+    coefficients are the plain run's divided by the MTF at their own frequency, 1/Å x the
+    detector pixel (computed here with numpy's FFT frequencies); the resolution does not
+    change. A constant MTF could not tell a frequency axis in 1/pixel of the map, or one
+    without the detector pixel, from the right one. An MTF table with a zero is refused."""
     import pandas as pd
 
     from cryoalign.io.star import write_star
     d = reconstructed_halves
-    halves = [d / f"rec_half{h}.mrc" for h in (1, 2)]
-    write_star(tmp_path / "mtf.star", {"": pd.DataFrame({"rlnResolutionInversePixel": np.linspace(0, 0.5, 11),
-                                                          "rlnMtfValue": np.full(11, 0.5)})})
-    assert postprocess_cli(*halves, d / "mask.mrc", tmp_path / "plain") == 0
-    mask = d / "mask.mrc"
-    assert postprocess_cli(*halves, mask, tmp_path / "mtf", "--mtf", str(tmp_path / "mtf.star")) == 0
+    halves, mask = [d / f"rec_half{h}.mrc" for h in (1, 2)], d / "mask.mrc"
+    detector_pixel = 1.5                                              # the maps' 3 Å is binned by 2
+    table = np.linspace(0, 0.5, 11)                                   # 1/detector pixel
+    write_star(tmp_path / "mtf.star", {"": pd.DataFrame({"rlnResolutionInversePixel": table,
+                                                          "rlnMtfValue": 1 - 1.2 * table})})
+    fixed = ["--bfactor", "-50"]
+    assert postprocess_cli(*halves, mask, tmp_path / "plain", *fixed) == 0
+    assert postprocess_cli(*halves, mask, tmp_path / "mtf", *fixed, "--mtf", str(tmp_path / "mtf.star"),
+                           "--mtf-angpix", str(detector_pixel)) == 0
     plain, divided = (json.loads((tmp_path / f / "postprocess.json").read_text()) for f in ("plain", "mtf"))
-    assert divided["bfactor"] == pytest.approx(plain["bfactor"], abs=1e-6)
     assert divided["resolution_angstrom"] == plain["resolution_angstrom"] and "mtf" in divided["inputs"]
-    np.testing.assert_allclose(read_map(tmp_path / "mtf" / "postprocess.mrc")[0],
-                               2 * read_map(tmp_path / "plain" / "postprocess.mrc")[0], rtol=1e-4, atol=1e-6)
+    a, pixel = read_map(tmp_path / "plain" / "postprocess.mrc")
+    b = read_map(tmp_path / "mtf" / "postprocess.mrc")[0]
+    fa, fb = np.fft.rfftn(a.astype(np.float64)), np.fft.rfftn(b.astype(np.float64))
+    n = a.shape[0]
+    k = np.fft.fftfreq(n)
+    s = np.sqrt(k[:, None, None] ** 2 + k[None, :, None] ** 2
+                + np.fft.rfftfreq(n)[None, None, :] ** 2) / pixel    # 1/Å
+    expected = 1.0 / np.interp(s * detector_pixel, table, 1 - 1.2 * table)
+    strong = (np.abs(fa) > 1e-3 * np.abs(fa).max()) & (s > 0) & (s < 0.8 / plain["resolution_angstrom"])
+    assert strong.sum() > 1000 and (s[strong] * detector_pixel).max() > 0.1   # MTF 0.88 and below
+    np.testing.assert_allclose(np.abs(fb[strong] / fa[strong]), expected[strong], rtol=2e-3)
     write_star(tmp_path / "bad.star", {"": pd.DataFrame({"rlnResolutionInversePixel": [0.0, 0.5],
                                                           "rlnMtfValue": [1.0, 0.0]})})
     assert postprocess_cli(*halves, mask, tmp_path / "bad", "--mtf", str(tmp_path / "bad.star")) == 2
+
+
+def test_where_the_mask_misses_the_density_the_unmasked_fsc_is_used_as_relion_does(tmp_path, cftr_map,
+                                                                                   capsys):
+    """A mask in a corner of the box, away from the particle: the corrected masked FSC
+    falls below 0.143 long before the unmasked one. ``relion_postprocess`` (3.1) then warns
+    and takes the unmasked FSC for rlnFinalResolution, unless given --force_mask; so does
+    ``postprocess``, printing both figures. Each figure is checked against the FSC of the
+    half maps computed here (the unmasked one, shell by shell)."""
+    pixel = _halves_on_disk(tmp_path, cftr_map)
+    volume = cftr_map[0]
+    corner = np.roll(soft_sphere_mask(volume.shape[0], 10.0, 3.0), (20, 20, 20), axis=(0, 1, 2))
+    assert np.sum(corner * np.abs(volume)) < 1e-6 * np.abs(volume).sum()      # no density inside
+    write_map(tmp_path / "corner.mrc", corner, pixel)
+    h1, h2 = read_map(tmp_path / "h1.mrc")[0], read_map(tmp_path / "h2.mrc")[0]
+    unmasked = fsc(h1, h2, pixel)
+    below = int(np.nonzero(unmasked.values[1:] < 0.143)[0][0])            # last shell above 0.143
+    box = volume.shape[0] * pixel
+    names = [tmp_path / n for n in ("h1.mrc", "h2.mrc", "corner.mrc")]
+    capsys.readouterr()
+    assert postprocess_cli(*names, tmp_path / "default") == 0
+    printed = capsys.readouterr().out
+    default = json.loads((tmp_path / "default" / "postprocess.json").read_text())
+    assert default["fsc_used"] == "unmasked"
+    assert default["resolution_angstrom"] == pytest.approx(unmasked.resolution_angstrom(0.143), rel=1e-6)
+    assert default["relion_final_resolution_angstrom"] == pytest.approx(box / below, rel=1e-9)
+    assert default["corrected_resolution_angstrom"] > 2 * default["unmasked_resolution_angstrom"]
+    assert "unmasked FSC 0.143: it reaches further" in printed, printed
+    assert f"corrected masked {default['corrected_resolution_angstrom']:.2f} Å" in printed, printed
+    assert postprocess_cli(*names, tmp_path / "forced", "--force-mask") == 0
+    forced = json.loads((tmp_path / "forced" / "postprocess.json").read_text())
+    assert forced["fsc_used"] == "corrected"
+    assert forced["resolution_angstrom"] == pytest.approx(forced["corrected_resolution_angstrom"], rel=1e-9)
+    assert forced["resolution_angstrom"] > 2 * unmasked.resolution_angstrom(0.143)
+    page = (tmp_path / "forced" / "report.html").read_text()
+    assert "RELION&#x27;s rlnFinalResolution rule" in page or "RELION's rlnFinalResolution rule" in page

@@ -8,7 +8,12 @@ Example usage:
 
 Takes the **unfiltered, unmasked** half maps (refine and sta write them as
 half1_unfil.mrc and half2_unfil.mrc). Writes in OUT: postprocess.json (resolution_angstrom:
-corrected FSC 0.143; bfactor; the unmasked and masked resolutions; the mask's SHA-256),
+FSC 0.143 of the curve relion_postprocess uses, fsc_used: the phase-randomisation-corrected
+masked FSC, unless the unmasked FSC stays above 0.143 to a later shell, when the mask cuts
+density and RELION, unless given --force_mask, takes the unmasked one (--force-mask here);
+the corrected, unmasked and masked resolutions beside it; relion_final_resolution_angstrom,
+RELION's own rlnFinalResolution: the box over the last shell above 0.143, not interpolated;
+bfactor; the mask's SHA-256),
 postprocess.star (RELION's labels: --f of relion_ctf_refine and relion_motion_refine),
 fsc.csv and fsc.png (unmasked, masked, phase-randomised masked and corrected FSC),
 guinier.csv and guinier.png, postprocess.mrc (sharpened, FSC-weighted, low-passed at the
@@ -79,6 +84,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--angpix", type=float, default=None,
                         help="pixel size in Å (default: the maps' header)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random phases (0)")
+    parser.add_argument("--force-mask", action="store_true",
+                        help="report and sharpen with the corrected masked FSC even where the unmasked "
+                        "FSC reaches further (RELION's --force_mask; default: the unmasked one then, "
+                        "as relion_postprocess)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -93,14 +102,20 @@ def main(args: argparse.Namespace) -> int:
         randomise_at_fsc=args.randomise_at_fsc, seed=args.seed, local_resolution=args.local_resolution,
         locres_method=args.locres_method, locres_smoothing_wavelengths=args.locres_smoothing,
         locres_sampling_angstrom=args.locres_sampling, locres_radius_angstrom=args.locres_radius,
-        locres_edge_angstrom=args.locres_edge, detector_pixel_angstrom=args.mtf_angpix)
+        locres_edge_angstrom=args.locres_edge, detector_pixel_angstrom=args.mtf_angpix,
+        force_mask=args.force_mask)
     with tqdm(desc="local resolution", unit="step", disable=progress_disabled() if args.local_resolution
               else True, leave=False) as bar:
         result = postprocess(args.half1, args.half2, args.mask, args.out, config, args.mtf, args.angpix,
                              progress=bar.update)
     s = result.summary
-    print(f"{args.out}: resolution {s['resolution_angstrom']:.2f} Å (FSC 0.143, {s['fsc_used']}; unmasked "
-          f"{s['unmasked_resolution_angstrom']:.2f} Å, masked {s['masked_resolution_angstrom']:.2f} Å); "
+    used = ("corrected masked FSC 0.143" if s["fsc_used"] == "corrected" else
+            "unmasked FSC 0.143: it reaches further than the corrected masked FSC, the mask cuts "
+            "density (as relion_postprocess; --force-mask for the corrected one)")
+    print(f"{args.out}: resolution {s['resolution_angstrom']:.2f} Å ({used}); corrected masked "
+          f"{s['corrected_resolution_angstrom']:.2f} Å, unmasked {s['unmasked_resolution_angstrom']:.2f} Å, "
+          f"masked {s['masked_resolution_angstrom']:.2f} Å; RELION's rlnFinalResolution "
+          f"{s['relion_final_resolution_angstrom']:.2f} Å (last shell above 0.143); "
           f"B-factor {s['bfactor']:.1f} Å²{' (fitted)' if s['bfactor_fitted'] else ''}")
     if result.local is not None:
         print(f"local resolution: median {s['local_resolution']['median_angstrom']:.2f} Å inside the mask "

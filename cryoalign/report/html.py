@@ -215,6 +215,7 @@ POSTPROCESS_FIGURES = (
 )
 
 _POSTPROCESS_ROWS = (("resolution_angstrom", "resolution, FSC 0.143 (Å)"), ("fsc_used", "FSC used"),
+                     ("relion_final_resolution_angstrom", "RELION's rlnFinalResolution rule (Å)"),
                      ("bfactor", "B-factor (Å²)"), ("bfactor_fitted", "B-factor fitted"),
                      ("corrected_resolution_angstrom", "corrected masked FSC 0.143 (Å)"),
                      ("masked_resolution_angstrom", "masked FSC 0.143 (Å)"),

@@ -32,7 +32,13 @@ from cryoalign.io.rundir import file_identity, write_json
 from cryoalign.runs.inputs import PathLike, read_map_pair, read_solvent_mask
 from cryoalign.validate.band_local_resolution import SMOOTHING_WAVELENGTHS, band_local_resolution
 from cryoalign.validate.local_resolution import METHODS, SAMPLING_ANGSTROM, LocalResolution, local_resolution
-from cryoalign.validate.mask_correction import RANDOMISE_AT_FSC, MaskedFSC, mask_corrected_fsc
+from cryoalign.validate.mask_correction import (
+    RANDOMISE_AT_FSC,
+    MaskedFSC,
+    mask_corrected_fsc,
+    relion_final_resolution,
+    relion_fsc_choice,
+)
 from cryoalign.validate.sharpening import FIT_LOW_RESOLUTION_ANGSTROM, Sharpened, sharpen
 
 log = logging.getLogger("cryoalign.postprocess")
@@ -53,7 +59,9 @@ class PostprocessConfig:
     :func:`~cryoalign.validate.local_resolution.local_resolution`, with
     ``locres_sampling_angstrom``, ``locres_radius_angstrom`` (``None``: half the sampling)
     and ``locres_edge_angstrom`` (``None``: the sampling)).
-    ``detector_pixel_angstrom``: the MTF table's pixel (``None``: the maps')."""
+    ``detector_pixel_angstrom``: the MTF table's pixel (``None``: the maps').
+    ``force_mask``: report and sharpen with the corrected masked FSC even where the unmasked
+    one reaches further (RELION's ``--force_mask``)."""
 
     bfactor: float | None = None
     fit_low_resolution_angstrom: float = FIT_LOW_RESOLUTION_ANGSTROM
@@ -67,13 +75,18 @@ class PostprocessConfig:
     locres_radius_angstrom: float | None = None
     locres_edge_angstrom: float | None = None
     detector_pixel_angstrom: float | None = None
+    force_mask: bool = False
 
 
 @dataclass(frozen=True)
 class PostprocessResult:
-    """What :func:`postprocess` delivers: the FSCs, the resolution (Å, corrected FSC 0.143,
-    or the unmasked one's where that is better: ``fsc_used``), the sharpened map, the local
-    resolution (``None`` unless asked) and the summary written to ``postprocess.json``."""
+    """What :func:`postprocess` delivers: the FSCs, the resolution (Å: where the FSC that
+    ``relion_postprocess`` takes, ``fsc_used``, crosses 0.143, interpolated between shells:
+    the phase-randomisation-corrected masked FSC, or the unmasked one where that stays above
+    0.143 to a later shell and ``force_mask`` is off, as RELION;
+    :func:`~cryoalign.validate.mask_correction.relion_fsc_choice`), the sharpened map, the
+    local resolution (``None`` unless asked) and the summary written to
+    ``postprocess.json`` (both figures, and RELION's own shell-rounded ``rlnFinalResolution``)."""
 
     fscs: MaskedFSC
     resolution_angstrom: float
@@ -87,7 +100,7 @@ def _checked_inputs(half1: PathLike, half2: PathLike, mask_path: PathLike, angpi
     a, b, pixel = read_map_pair(half1, half2, angpix)
     if a.ndim != 3 or len(set(a.shape)) != 1 or a.shape[0] % 2:
         raise InputError(f"{half1}: shape {a.shape}: expected a cubic map of an even box")
-    mask = read_solvent_mask(mask_path, a.shape[0], f"{Path(half1).name}'s")
+    mask = read_solvent_mask(mask_path, a.shape[0], f"{Path(half1).name}'s", pixel)
     if np.allclose(a, b):
         raise InputError(f"{half2}: equal to {half1}: expected two independently refined half maps")
     return a, b, mask, pixel
@@ -112,11 +125,13 @@ def postprocess(half1: PathLike, half2: PathLike, mask_path: PathLike, out: Path
     fscs = mask_corrected_fsc(a, b, mask, pixel, rng, config.randomise_at_fsc)
     corrected = fscs.corrected.resolution_angstrom(0.143)
     unmasked = fscs.unmasked.resolution_angstrom(0.143)
-    fsc_used, curve = ("corrected", fscs.corrected) if corrected <= unmasked else ("unmasked", fscs.unmasked)
+    fsc_used = relion_fsc_choice(fscs, config.force_mask)
+    curve = fscs.corrected if fsc_used == "corrected" else fscs.unmasked
     if fsc_used == "unmasked":
         log.warning("the unmasked FSC reaches further (%.2f Å) than the corrected masked one "
-                    "(%.2f Å): the mask cuts density; the unmasked FSC is used", unmasked, corrected)
-    resolution = min(corrected, unmasked)
+                    "(%.2f Å): the mask cuts density; the unmasked FSC is used, as relion_postprocess "
+                    "does (--force-mask keeps the corrected one)", unmasked, corrected)
+    resolution = curve.resolution_angstrom(0.143)
     if not np.isfinite(resolution):
         raise InputError(f"{half1}, {half2}: the half maps' FSC is below 0.143 from the first "
                          "shell: no resolution to sharpen to (are they half maps of one structure?)")
@@ -158,6 +173,8 @@ def _summary(fscs: MaskedFSC, resolution: float, fsc_used: str, sharpened: Sharp
     summary = {
         "resolution_angstrom": resolution,
         "fsc_used": fsc_used,
+        "relion_final_resolution_angstrom": relion_final_resolution(
+            fscs.corrected if fsc_used == "corrected" else fscs.unmasked, d),
         "bfactor": sharpened.bfactor,
         "bfactor_fitted": sharpened.fit is not None,
         "corrected_resolution_angstrom": fscs.corrected.resolution_angstrom(0.143),

@@ -94,3 +94,27 @@ def mask_corrected_fsc(half1: np.ndarray, half2: np.ndarray, mask: np.ndarray,
     corrected = FSCCurve(corrected_values(masked.values, randomised.values, shell),
                          masked.frequency_per_angstrom, pixel_size_angstrom)
     return MaskedFSC(unmasked, masked, randomised, corrected, shell)
+
+
+def last_shell_above(values: np.ndarray, threshold: float = 0.143) -> int:
+    """The last shell before the FSC first falls below ``threshold`` (0: below from shell 1
+    on), as ``relion_postprocess`` walks it."""
+    below = np.nonzero(np.asarray(values)[1:] < threshold)[0]
+    return int(below[0]) if below.size else len(values) - 1
+
+
+def relion_fsc_choice(fscs: MaskedFSC, force_mask: bool = False) -> str:
+    """Which FSC ``relion_postprocess`` (3.1, ``postprocessing.cpp``) takes its
+    ``rlnFinalResolution`` from and sharpens with: the corrected masked one (``fsc_true``),
+    unless the unmasked FSC stays above 0.143 to a later shell, when it warns that the mask
+    cuts density and uses the unmasked one (``"unmasked"``), or with ``force_mask`` keeps
+    the corrected one."""
+    ahead = last_shell_above(fscs.unmasked.values) > last_shell_above(fscs.corrected.values)
+    return "unmasked" if ahead and not force_mask else "corrected"
+
+
+def relion_final_resolution(curve: FSCCurve, box_size: int) -> float:
+    """``relion_postprocess`` 3.1's ``rlnFinalResolution`` from the FSC it uses: the box
+    (Å) over the last shell at or above 0.143, not interpolated (999 if none)."""
+    i = last_shell_above(curve.values)
+    return box_size * curve.pixel_size_angstrom / i if i > 0 else 999.0
