@@ -35,7 +35,7 @@ from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg,
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid
 
 __all__ = ["MIRROR", "mirror_z", "rotate_map", "masked_ncc", "AlignmentResult", "align_maps",
-           "HandResult", "hand_test"]
+           "register_rotation", "HandResult", "hand_test"]
 
 MIRROR = np.diag([1.0, 1.0, -1.0])
 """The mirror ``M = diag(1, 1, -1)`` in ``(x, y, z)``: ``mirror_z(V)(r) = V(M r)``."""
@@ -224,6 +224,41 @@ def align_maps(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: f
     mask = soft_sphere_mask(d, d / 2 - edge - 1, edge)
     corr = masked_ncc(rotate_map(vol_lp, best_rot, shift), ref_lp, mask)
     return AlignmentResult(best_rot, shift, corr, coarse)
+
+
+def register_rotation(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float,
+                      lowpass_angstrom: float, max_angle_deg: float = 12.0, max_shift_angstrom: float = 6.0,
+                      precision_deg: float = 0.1, box_max: int = 48) -> tuple[np.ndarray, float]:
+    """The small rotation ``A`` (within ``max_angle_deg`` of the identity, about the box
+    centre) that best aligns ``volume`` onto ``reference`` (``rotate_map(volume, A, s)``,
+    with the best shift ``s`` up to ``max_shift_angstrom``), and its normalised correlation.
+
+    Both maps are low-passed to ``lowpass_angstrom``, Fourier-cropped to a box of at most
+    ``box_max`` and masked by a soft sphere; local balls around the best rotation shrink by
+    3 from ``max_angle_deg / 4`` steps down to ``precision_deg``. For measuring how far one
+    map is turned from another of the same frame (two half maps, a map and its starting
+    reference), where :func:`align_maps`'s global search is not needed."""
+    vol = np.asarray(volume, dtype=np.float32)
+    ref = np.asarray(reference, dtype=np.float32)
+    if vol.shape != ref.shape or vol.ndim != 3 or len(set(vol.shape)) != 1:
+        raise ValueError(f"maps must be cubic and of the same box: {vol.shape} vs {ref.shape}")
+    d = vol.shape[0]
+    res = max(float(lowpass_angstrom), 2.0 * pixel_size_angstrom)
+    box = min(d, max(16, min(box_max, _even(d * pixel_size_angstrom / (res / 3)))))
+    edge = max(1.0, box / 16)
+    mask = soft_sphere_mask(box, box / 2 - edge - 1, edge).astype(np.float64)
+    mov = _prepare(lowpass(vol, res, pixel_size_angstrom), box, mask)
+    rf = sfft.rfftn(_prepare(lowpass(ref, res, pixel_size_angstrom), box, mask), workers=-1)
+    shift = max_shift_angstrom / pixel_size_angstrom * box / d
+    best, half, score = np.eye(3), float(max_angle_deg), -np.inf
+    while True:
+        rots = local_grid(best, half, half / 4)
+        sc, _ = _score_rotations(mov, rf, rots, shift)
+        i = int(np.argmax(sc))
+        best, score = rots[i], float(sc[i])
+        if half / 4 <= precision_deg:
+            return best, score
+        half = max(half / 3, 1.5 * precision_deg)
 
 
 @dataclass

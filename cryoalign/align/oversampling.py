@@ -99,20 +99,23 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
                                prior: tuple[np.ndarray, float] | None = None,
                                likelihood_scale: float = 1.0,
                                max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
-                               kernel: str = "numpy") -> OversampledPose:
+                               kernel: str = "numpy",
+                               origin_prior: tuple[np.ndarray, float] | None = None) -> OversampledPose:
     """Posterior-mean poses around ``centers`` ``(B, 3, 3)`` and ``center_origins_px``
     ``(B, ndim)`` on ``lattice`` (see the module): weights ``exp`` of the log-posterior
     (:func:`~cryoalign.align.search.log_posterior`) over the fine rotations scored for each
     particle (the cells of its significant coarse points, topped up to a multiple of
     :data:`BLOCK_ROTATIONS` with the lattice points nearest the centre) x all fine origins,
-    in blocks of particles with equal numbers of fine rotations."""
+    in blocks of particles with equal numbers of fine rotations. ``prior`` and
+    ``origin_prior`` as in :func:`~cryoalign.align.search.local_search`."""
     b, k, n_origins = len(centers), len(lattice.rotations), len(lattice.origins)
     rotations = np.einsum("bij,kjl->bkil", centers, lattice.rotations)  # (B, K, 3, 3)
     coarse = rotations[:, lattice.coarse]
     coarse_origins = lattice.origins[lattice.coarse_origins]
     scores = candidate_scores(terms, transform, freqs, coarse, center_origins_px, coarse_origins,
                               coverage, max_coefficients, kernel)
-    rank = log_posterior(scores, coarse, prior, likelihood_scale)        # (B, Sc, Kc)
+    rank = log_posterior(scores, coarse, prior, likelihood_scale,
+                         center_origins_px[:, None] + coarse_origins[None], origin_prior)   # (B, Sc, Kc)
     w = np.exp(rank - rank.reshape(b, -1).max(axis=1)[:, None, None]).sum(axis=1)
     kept = significant_cells(w / w.sum(axis=1, keepdims=True), fraction)
     todo = (kept.astype(np.int64) @ lattice.cells.astype(np.int64)) > 0  # (B, K)
@@ -128,8 +131,10 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
         s = candidate_scores(terms.take(idx), transform, freqs, cand, center_origins_px[idx],
                              lattice.origins, coverage, max_coefficients, kernel)
         part_prior = None if prior is None else (prior[0][idx], prior[1])
+        part_origin_prior = None if origin_prior is None else (origin_prior[0][idx], origin_prior[1])
         fine_rank[idx[:, None, None], np.arange(n_origins)[None, :, None], points[:, None, :]] = \
-            log_posterior(s, cand, part_prior, likelihood_scale)
+            log_posterior(s, cand, part_prior, likelihood_scale,
+                          center_origins_px[idx, None] + lattice.origins[None], part_origin_prior)
         best[idx] = s.reshape(len(idx), -1).max(axis=1)
         blocks.append((len(idx), n_origins, int(size)))
     mean_rotations, origins = posterior_mean_pose(rotations, center_origins_px, lattice.origins, fine_rank)

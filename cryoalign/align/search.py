@@ -163,19 +163,28 @@ def candidate_scores(terms: ParticleTerms, transform: PaddedTransform, freqs: Fr
 
 
 def log_posterior(scores: np.ndarray, rotations: np.ndarray,
-                  prior: tuple[np.ndarray, float] | None = None, likelihood_scale: float = 1.0
-                  ) -> np.ndarray:
-    """``beta s^2/2 - kappa (1 - cos theta)`` of scores ``(B, S, K)`` at rotations
-    ``(B, K, 3, 3)``: the log-likelihood (:func:`log_likelihood`) plus, with ``prior =
-    (mean rotations (B, 3, 3), kappa)``, a von Mises-Fisher-like prior on SO(3), ``theta``
-    the angle from the particle's prior mean (Gaussian of width ``1/sqrt(kappa)`` radians
-    for small angles); ``(B, S, K)``."""
+                  prior: tuple[np.ndarray, float] | None = None, likelihood_scale: float = 1.0,
+                  origins_px: np.ndarray | None = None,
+                  origin_prior: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    """``beta s^2/2 - kappa (1 - cos theta) - |o - o_0|^2 / (2 sigma^2)`` of scores
+    ``(B, S, K)`` at rotations ``(B, K, 3, 3)`` and origins ``origins_px`` ``(B, S, ndim)``:
+    the log-likelihood (:func:`log_likelihood`) plus, with ``prior = (mean rotations
+    (B, 3, 3), kappa)``, a von Mises-Fisher-like prior on SO(3), ``theta`` the angle from the
+    particle's prior mean (Gaussian of width ``1/sqrt(kappa)`` radians for small angles),
+    and with ``origin_prior = (prior origins o_0 (B, ndim) px, 1 / sigma^2 in px^-2)`` a
+    Gaussian prior on the origin (RELION's ``sigma_offset``); ``(B, S, K)``."""
     rank = log_likelihood(scores, likelihood_scale)
-    if prior is None:
-        return rank
-    mean, kappa = prior
-    cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
-    return rank - kappa * (1.0 - cos)[:, None, :]
+    if prior is not None:
+        mean, kappa = prior
+        cos = (np.einsum("bkij,bij->bk", rotations, mean) - 1.0) / 2.0     # (B, K)
+        rank = rank - kappa * (1.0 - cos)[:, None, :]
+    if origin_prior is not None:
+        if origins_px is None:
+            raise ValueError("an origin prior needs the candidates' origins")
+        centre, inv_var = origin_prior
+        d2 = np.sum((origins_px - centre[:, None, :]) ** 2, axis=2)        # (B, S)
+        rank = rank - 0.5 * inv_var * d2[:, :, None]
+    return rank
 
 
 def posterior_mean_pose(rotations: np.ndarray, center_origins_px: np.ndarray,
@@ -197,7 +206,8 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                  coverage: PaddedTransform | None = None,
                  max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
                  prior: tuple[np.ndarray, float] | None = None,
-                 likelihood_scale: float = 1.0, kernel: str = "numpy") -> PoseEstimate:
+                 likelihood_scale: float = 1.0, kernel: str = "numpy",
+                 origin_prior: tuple[np.ndarray, float] | None = None) -> PoseEstimate:
     """Search ``K`` rotations ``centers[b] @ rotation_offsets[k]`` x ``S`` origins
     ``center_origins[b] + origin_offsets[s]`` around each particle's current pose
     (:func:`candidate_scores`, whose ``coverage``, ``max_coefficients`` and ``kernel`` these
@@ -206,9 +216,10 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
     Returns the best pose, ``(B, 3, 3)``, ``(B, 2)``, ``(B,)``; with ``keep > 1`` the
     ``keep`` best (rotation, origin) pairs, best first, with a candidate axis:
     ``(B, keep, 3, 3)``, ``(B, keep, 2)``, ``(B, keep)``. ``prior = (mean rotations
-    (B, 3, 3), kappa)`` ranks the candidates by the log-posterior (:func:`log_posterior`,
-    ``beta``: ``likelihood_scale``, :mod:`cryoalign.refinement.calibration`); the scores
-    returned stay the likelihood scores ``s``.
+    (B, 3, 3), kappa)`` and ``origin_prior = (prior origins (B, ndim), 1 / sigma^2)`` rank
+    the candidates by the log-posterior (:func:`log_posterior`, ``beta``:
+    ``likelihood_scale``, :mod:`cryoalign.refinement.calibration`); the scores returned
+    stay the likelihood scores ``s``.
     """
     b = len(centers)
     rotations = np.einsum("bij,kjl->bkil", centers, rotation_offsets)
@@ -216,12 +227,13 @@ def local_search(terms: ParticleTerms, transform: PaddedTransform, freqs: Freque
                               coverage, max_coefficients, kernel)
     k = len(rotation_offsets)
     flat = scores.reshape(b, -1)
-    rank = flat if prior is None else log_posterior(scores, rotations, prior, likelihood_scale).reshape(b, -1)
+    origins = center_origins_px[:, None, :] + origin_offsets_px[None]          # (B, S, ndim)
+    rank = (flat if prior is None and origin_prior is None else
+            log_posterior(scores, rotations, prior, likelihood_scale, origins, origin_prior).reshape(b, -1))
     order = np.argsort(-rank, axis=1, kind="stable")[:, :keep]
     s, m = np.divmod(order, k)
     idx = np.arange(b)[:, None]
-    est = PoseEstimate(rotations[idx, m], center_origins_px[:, None, :] + origin_offsets_px[s],
-                       np.take_along_axis(flat, order, 1))
+    est = PoseEstimate(rotations[idx, m], origins[idx, s], np.take_along_axis(flat, order, 1))
     if keep == 1:
         return PoseEstimate(est.rotations[:, 0], est.origins_px[:, 0], est.scores[:, 0])
     return est

@@ -38,8 +38,14 @@ OPTIONS = (
      "window the particle images (not subtomograms) by a soft disc of this diameter before "
      "scoring (default: just inside the box, which keeps the signal the CTF spreads beyond "
      "the particle; set it to keep neighbours out)"),
-    ("--shift-range", "max_shift_px", "PX", "global origin search radius in pixels"),
-    ("--shift-step", "shift_step_px", "PX", "global origin search step in pixels"),
+    ("--offset-range", "max_shift_px", "PX",
+     "range of the global origin search in pixels, around each particle's current origin (the "
+     "STAR's origins first; RELION's --offset_range); widen it for particles extracted off centre "
+     "without origins in the STAR"),
+    ("--offset-step", "shift_step_px", "PX", "step of the global origin search in pixels"),
+    ("--offset-prior", "offset_prior", None,
+     "rank origins with a Gaussian prior around the STAR's origins, its width re-estimated every "
+     "iteration (RELION's sigma_offset), so that origins cannot wander"),
     ("--global-iterations", "global_iterations", None,
      "iterations that start with the global search; 0 refines the poses already in the "
      "particles STAR locally"),
@@ -55,6 +61,14 @@ OPTIONS = (
      "numpy (BLAS and numba) or jax (XLA; uses a GPU when JAX has one)"),
     ("--sym", "symmetry", "GROUP", "point group, RELION's names and axes (C1, Cn, Dn, T, O, I = I2, "
      "I1-I4; {default}): the global search covers its asymmetric unit, the maps are symmetrised"),
+    ("--low-resol-join-halves", "low_resolution_join_angstrom", "ANGSTROM",
+     "make both half references from both halves' sums below this resolution, so that they share "
+     "one frame; the half-map FSC stays that of the independent halves (RELION's "
+     "--low_resol_join_halves; 0: never)"),
+    ("--keep-reference-frame", "keep_reference_frame", None,
+     "after each global search, turn each half's poses back onto the starting reference's frame "
+     "(a local registration of the half map onto it; C n: about the axis only), so that a model "
+     "docked in the reference still fits"),
     ("--marginal-poses", "marginal_poses", None,
      "poses per particle in the M-step, posterior-weighted ({default}; 1: the best pose only)"),
     ("--prior-width", "prior_width_deg", "DEG",
@@ -78,6 +92,9 @@ OPTIONS = (
 
 _CHOICES = {"kernel": ("numpy", "jax")}
 
+#: Earlier names of flags, still accepted.
+_ALIASES = {"--offset-range": ("--shift-range",), "--offset-step": ("--shift-step",)}
+
 
 def add_args(parser: argparse.ArgumentParser, defaults=None) -> None:
     """The ``refine`` options, with ``defaults`` (a RefineConfig; default: its own)."""
@@ -100,7 +117,8 @@ def add_args(parser: argparse.ArgumentParser, defaults=None) -> None:
         kind = float if name == "image_mask_diameter_angstrom" else types[name]
         shown = "" if default is None else f"{default:g}" if kind is float else str(default)
         choices = _CHOICES.get(name)
-        parser.add_argument(flag, dest=name, type=kind, default=default, choices=choices,
+        parser.add_argument(flag, *_ALIASES.get(flag, ()), dest=name, type=kind, default=default,
+                            choices=choices,
                             metavar=metavar or (None if choices else flag[2:].upper().replace("-", "_")),
                             help=text.format(default=shown) if "{default}" in text
                             else text + (f" ({shown})" if shown else ""))

@@ -26,6 +26,7 @@ def _atoms(path: str | Path) -> tuple[np.ndarray, np.ndarray, gemmi.Structure]:
     except (RuntimeError, ValueError) as err:
         raise InputError(f"{path}: not a readable PDB/mmCIF model ({err})") from err
     st.remove_hydrogens()
+    st.setup_entities()         # a model cut by hand has no entities; ligands are told from them
     st.remove_ligands_and_waters()
     xyz, z = [], []
     for chain in st[0]:

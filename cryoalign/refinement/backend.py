@@ -237,10 +237,10 @@ def make_backend(workers: int | None = None, scheduler: str | None = None) -> Ba
 # ---- the tasks (module-level functions: workers import them by name) ----
 
 def estep_task(item, model, setup):
-    """One E-step chunk on a worker: ``item = (indices, previous poses or None)``."""
+    """One E-step chunk on a worker: ``item = (indices, ChunkStart)``."""
     from cryoalign.refinement.estep import search_chunk
-    chunk, previous = item
-    return search_chunk(setup, model.prepare(chunk, setup.freqs.reach), previous)   # CTFs to where scored
+    chunk, start = item
+    return search_chunk(setup, model.prepare(chunk, setup.freqs.reach), start)   # CTFs to where scored
 
 
 def mstep_task(item, model, config):

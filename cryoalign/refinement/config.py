@@ -17,7 +17,8 @@ _EXPECTED = {"max_iter": ">= 1", "min_local_iterations": ">= 1", "global_step_de
              "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1", "insert_margin_shells": ">= 0",
              "chunk_size": ">= 1", "threads": ">= 1",
-             "image_mask_diameter_angstrom": "> 0 Å, or None (the box's inscribed disc)"}
+             "image_mask_diameter_angstrom": "> 0 Å, or None (the box's inscribed disc)",
+             "low_resolution_join_angstrom": ">= 0 Å (0: the halves are never joined)"}
 
 
 @dataclass(frozen=True)
@@ -30,9 +31,19 @@ class RefineConfig:
     keeps the signal the CTF spreads beyond the particle;
     :func:`cryoalign.refinement.particle_data.image_window`). ``initial_lowpass_angstrom``: the
     reference is low-passed here before the first iteration and it is the first
-    resolution estimate. ``global_step_deg``: step of the exhaustive orientation grid
+    resolution estimate, but never coarser than a quarter of the diameter
+    (:attr:`start_lowpass_angstrom`). ``global_step_deg``: step of the exhaustive orientation grid
     (RELION HEALPix, 60°/2^k). ``finest_step_deg``: local searches halve the step down to
-    this. ``max_shift_px`` / ``shift_step_px``: the global translation search.
+    this. ``max_shift_px`` / ``shift_step_px``: the range and step of the global origin
+    search (``--offset-range`` / ``--offset-step``), in pixels, relative to each particle's
+    current origin (RELION's ``--offset_range`` / ``--offset_step``): the origins in the
+    input STAR are the first centres, so particles extracted off centre with their origins
+    recorded need no wider range; without origins in the STAR, the range must cover how far
+    the particles are off centre. ``offset_prior``: every origin search ranks its candidates
+    with a Gaussian prior around the origin the particle came with, whose width (RELION's
+    ``sigma_offset``) is re-estimated after every iteration as the root-mean-square distance
+    of the refined origins from the input ones (per axis, at least half an origin step; the
+    origin range before the first), so that origins cannot wander over the global iterations.
     ``global_iterations``: iterations that start with the exhaustive search; later ones
     search locally around the previous pose (0: the first iteration already does, around
     the poses the particles came with). The exhaustive search goes on past them, up to
@@ -74,6 +85,20 @@ class RefineConfig:
     poses), each half's accumulator is summed over the group before its reconstruction
     (:func:`cryoalign.reconstruct.backproject.symmetrised`, RELION's way), and pose changes
     count the nearest symmetry mate.
+    ``low_resolution_join_angstrom``: the half sets are joined below this resolution (RELION's
+    ``--low_resol_join_halves``, 40 Å in its GUI): inside it both half references are made
+    from both halves' sums (:func:`cryoalign.reconstruct.halves.joined_at_low_resolution`), so
+    both align against the same low-resolution map; beyond it they stay independent, and the
+    half-map FSC is always that of the independent halves (0: never joined).
+    ``keep_reference_frame``: after every iteration with a global search, each half map is
+    registered onto the starting reference (:func:`cryoalign.align.map_alignment.register_rotation`,
+    within 15°; for C n only about the symmetry axis, for the other point groups not at all,
+    whose axes the symmetrisation holds), and where it has turned by more than
+    :data:`~cryoalign.refinement.frames.FRAME_TOLERANCE_DEG` its poses are turned back and the
+    half is inserted again: the likelihood does not change when a map and all its poses turn
+    together, so nothing else holds the halves to each other or to the reference's frame
+    (a docked model must still fit). Each half is registered onto the reference only, never
+    onto the other half, so the halves stay independent.
     """
 
     diameter_angstrom: float = 160.0
@@ -101,6 +126,9 @@ class RefineConfig:
     noise_from_residuals: bool = True
     kernel: str = "numpy"
     symmetry: str = "C1"
+    low_resolution_join_angstrom: float = 40.0
+    keep_reference_frame: bool = True
+    offset_prior: bool = True
     apply_ctf: bool = True
     chunk_size: int = 128
     threads: int = 1
@@ -127,6 +155,7 @@ class RefineConfig:
             "insert_margin_shells": self.insert_margin_shells >= 0,
             "chunk_size": self.chunk_size >= 1,
             "threads": self.threads >= 1,
+            "low_resolution_join_angstrom": self.low_resolution_join_angstrom >= 0,
         }
         object.__setattr__(self, "symmetry", point_group(self.symmetry).name)   # refuses unknown ones
         if self.kernel not in ("numpy", "jax"):
@@ -142,9 +171,24 @@ class RefineConfig:
         """The defaults for subtomograms (:data:`SUBTOMOGRAM_DEFAULTS`), with ``changes``."""
         return cls(**{**SUBTOMOGRAM_DEFAULTS, **changes})
 
+    @property
+    def start_lowpass_angstrom(self) -> float:
+        """The low-pass of the starting reference (Å): ``initial_lowpass_angstrom``, but at
+        least :data:`START_ELEMENTS` resolution elements across the particle's diameter. A
+        40-Å start on a 70-Å particle is a blob that holds no orientation: each half's
+        first global search comes back near random and recovers in a frame of its own
+        (measured: docs/refine.md)."""
+        return float(min(self.initial_lowpass_angstrom, self.diameter_angstrom / START_ELEMENTS))
+
     def to_dict(self) -> dict:
         """Plain dict (JSON-serialisable)."""
         return asdict(self)
+
+
+#: Resolution elements across the particle's diameter that the starting reference keeps at
+#: least (:attr:`RefineConfig.start_lowpass_angstrom`): the default 40 Å at the default
+#: 160-Å diameter.
+START_ELEMENTS = 4.0
 
 
 #: Where subtomograms differ from the single-particle defaults (``cryoalign sta``'s since it

@@ -24,12 +24,14 @@ from cryoalign.align.scoring import (
     frequency_set,
     particle_terms,
     reference_block,
+    shift_phases,
 )
 from cryoalign.align.search import (
     PoseEstimate,
     global_search,
     local_search,
     log_likelihood,
+    log_posterior,
     project_set,
     shift_grid,
 )
@@ -95,7 +97,8 @@ class SearchSetup:
     and the randomly turned local lattices (drawn once per pass, :func:`prepare_search`):
     ``offsets`` for the passes that keep the best poses and, when the plan ends with
     posterior-mean poses, the last pass's ``posterior`` lattice
-    (:mod:`cryoalign.align.oversampling`).
+    (:mod:`cryoalign.align.oversampling`). ``origin_inv_var``: ``1 / sigma^2`` (px^-2) of the
+    Gaussian prior on each particle's origin around the one it came with (0: none).
 
     A chunk's poses are a pure function of this setup and the chunk's data: the random
     draws are made once, before any chunk, so the poses do not depend on which worker
@@ -113,6 +116,20 @@ class SearchSetup:
     kernel: str = "numpy"
     likelihood_scale: float = 1.0
     posterior: OversampledLattice | None = None
+    origin_inv_var: float = 0.0
+
+
+@dataclass(frozen=True)
+class ChunkStart:
+    """Where a chunk's search starts: its particles' current rotations ``(B, 3, 3)`` (any,
+    before a global pass), origins ``(B, ndim)`` px (the centres of every origin search) and
+    scores ``(B,)``, and the origins they came with ``(B, ndim)`` px (the centres of the
+    origin prior)."""
+
+    rotations: np.ndarray
+    origins_px: np.ndarray
+    scores: np.ndarray
+    input_origins_px: np.ndarray
 
 
 @dataclass
@@ -161,10 +178,11 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
                        coverage, kernel, posterior=posterior)
 
 
-def search_chunk(setup: SearchSetup, data: PreparedChunk,
-                 previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> ChunkResult:
-    """Search the poses of one prepared chunk against ``setup`` (a pure function);
-    ``previous`` (rotations, origins, scores of the chunk) seeds a local-only search."""
+def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> ChunkResult:
+    """Search the poses of one prepared chunk against ``setup`` (a pure function) from
+    ``start``: every origin search (the global one included) is centred on the particle's
+    current origin, as RELION's ``--offset_range``; a local-only search also starts from its
+    current rotation."""
     ndim, plan, freqs, grid, offsets = setup.ndim, setup.plan, setup.freqs, setup.grid, setup.offsets
     transform, coverage, marginal_poses = setup.transform, setup.coverage, setup.marginal_poses
     n = len(data.spectra)
@@ -172,6 +190,8 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     if marginal_poses > 1:
         candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
                                    np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
+    origin_prior = ((np.asarray(start.input_origins_px, np.float64), setup.origin_inv_var)
+                    if setup.origin_inv_var > 0 else None)
 
     def terms_at(f: FrequencySet) -> ParticleTerms:
         return particle_terms(data.spectra, data.weights, setup.inv_sigma2, f, data.norm_weights)
@@ -179,22 +199,26 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     terms = terms_at(freqs)
     if grid is not None:
         gfreqs, grid_rot, grid_proj, origins = grid
-        cand = global_search(terms_at(gfreqs), grid_rot, grid_proj, origins, gfreqs, plan.top_k,
-                             kernel=setup.kernel)
+        centred = terms_at(gfreqs).recentred(shift_phases(gfreqs, start.origins_px))
+        cand = global_search(centred, grid_rot, grid_proj, origins, gfreqs, plan.top_k, kernel=setup.kernel)
         k = plan.top_k
         rep = terms.repeat(k)
         rot_off, shift_off = offsets[0] if offsets else (np.eye(3)[None], np.zeros((1, ndim)))
+        found_origins = start.origins_px[:, None, :] + cand.origins_px
+        rep_prior = None if origin_prior is None else (np.repeat(origin_prior[0], k, axis=0), origin_prior[1])
         est = local_search(rep, transform, freqs, cand.rotations.reshape(-1, 3, 3),
-                           cand.origins_px.reshape(-1, ndim), rot_off, shift_off,
-                           coverage=coverage, kernel=setup.kernel)
-        pick = np.argmax(est.scores.reshape(-1, k), axis=1)
+                           found_origins.reshape(-1, ndim), rot_off, shift_off,
+                           coverage=coverage, kernel=setup.kernel, likelihood_scale=setup.likelihood_scale,
+                           origin_prior=rep_prior)
+        rank = (est.scores if rep_prior is None else
+                log_posterior(est.scores[:, None, None], est.rotations[:, None], None, setup.likelihood_scale,
+                              est.origins_px[:, None, :], rep_prior)[:, 0, 0])
+        pick = np.argmax(rank.reshape(-1, k), axis=1)
         flat = np.arange(n) * k + pick
         rot, org, score = est.rotations[flat], est.origins_px[flat], est.scores[flat]
         remaining = offsets[1:]
     else:
-        if previous is None:
-            raise ValueError("a local-only search needs previous poses")
-        rot, org, score = previous
+        rot, org, score = start.rotations, start.origins_px, start.scores
         remaining = offsets
     prior = None
     if grid is None and plan.prior_width_deg > 0:       # around the previous iteration's pose
@@ -203,7 +227,8 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     for i, (rot_off, shift_off) in enumerate(remaining):
         keep = marginal_poses if i == len(remaining) - 1 and posterior is None else 1
         est = local_search(terms, transform, freqs, rot, org, rot_off, shift_off, keep, coverage,
-                           prior=prior, likelihood_scale=setup.likelihood_scale, kernel=setup.kernel)
+                           prior=prior, likelihood_scale=setup.likelihood_scale, kernel=setup.kernel,
+                           origin_prior=origin_prior)
         if keep > 1:
             assert candidates is not None            # keep > 1 only with marginal_poses > 1
             candidates.rotations[:] = est.rotations
@@ -216,7 +241,7 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk,
     if posterior is not None:
         mean = oversampled_posterior_mean(terms, transform, freqs, rot, org, posterior, coverage=coverage,
                                           prior=prior, likelihood_scale=setup.likelihood_scale,
-                                          kernel=setup.kernel)
+                                          kernel=setup.kernel, origin_prior=origin_prior)
         rot, org, score = mean.estimate.rotations, mean.estimate.origins_px, mean.estimate.scores
         costs += [score_cost(b, s, k, p) for b, s, k in mean.blocks]
     if candidates is not None and (not remaining or posterior is not None):   # one pose per particle

@@ -40,12 +40,19 @@ from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
 from cryoalign.geometry.symmetry import nearest_mates, point_group
 from cryoalign.reconstruct.backproject import Accumulator, combine, reconstruct_map, symmetrised
+from cryoalign.reconstruct.halves import join_radius_shells, joined_at_low_resolution
 from cryoalign.reconstruct.masks import dynamic_mask
 from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets
 from cryoalign.refinement.backend import Backend, SerialBackend, estep_task, groups, mstep_task
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.refinement.estep import chunk_slices, merge_chunks, prepare_search
+from cryoalign.refinement.estep import ChunkStart, chunk_slices, merge_chunks, prepare_search
+from cryoalign.refinement.frames import (
+    FRAME_TOLERANCE_DEG,
+    correction_angle_deg,
+    frame_correction,
+    turned_back,
+)
 from cryoalign.refinement.noise import mean_power_whitening, residual_noise
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.plan import SearchPlan, healpix_order, plan_iteration
@@ -73,19 +80,37 @@ def initial_state(data: ParticleData, reference: np.ndarray, config: RefineConfi
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     if reference.shape != (d, d, d):
         raise InputError(f"reference box {reference.shape}: expected the particles' {(d, d, d)}")
-    start = lowpass(reference, config.initial_lowpass_angstrom, pixel) * particle_mask(d, pixel, config)
+    sphere = particle_mask(d, pixel, config)
+    start = lowpass(reference, config.start_lowpass_angstrom, pixel) * sphere
     n = len(particles)
-    rotations, origins = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, data.ndim))
     check_start_poses(particles, config)
-    if config.global_iterations == 0:             # local refinement of the input poses
-        rotations = euler_to_matrix(particles.euler_deg)
-        origins = np.asarray(particles.origins_angstrom, dtype=np.float64) / pixel
+    # the STAR's origins are the first centres of every origin search (RELION's way)
+    origins = input_origins_px(particles, data.ndim)
+    rotations = (euler_to_matrix(particles.euler_deg) if config.global_iterations == 0  # local refinement
+                 else np.tile(np.eye(3), (n, 1, 1)))
+    frame = (np.asarray(reference * sphere, np.float32) if config.keep_reference_frame
+             else np.zeros(0, np.float32))
     return RefineState(iteration=0, rotations=rotations, origins_px=origins, scores=np.zeros(n),
                        subsets=half_subsets(particles, config.seed),
                        references=np.stack([start, start]).astype(np.float32),
-                       resolution_angstrom=config.initial_lowpass_angstrom,
+                       resolution_angstrom=config.start_lowpass_angstrom,
                        inv_sigma2=mean_power_whitening(data, config.chunk_size),
-                       reference_coverage=_start_coverage(data, reference_weight, config.pad))
+                       reference_coverage=_start_coverage(data, reference_weight, config.pad),
+                       offset_sigma_px=config.max_shift_px if config.offset_prior else 0.0,
+                       frame_reference=frame)
+
+
+def input_origins_px(particles: ParticleSet, ndim: int) -> np.ndarray:
+    """The origins the particles came with ``(N, ndim)``, in pixels (zeros where the STAR has none)."""
+    return np.asarray(particles.origins_angstrom, dtype=np.float64)[:, :ndim] / particles.pixel_size_angstrom
+
+
+def offset_sigma_px(origins_px: np.ndarray, input_origins: np.ndarray, step_px: float) -> float:
+    """The width of the origin prior (px, per axis): the root-mean-square distance of the
+    origins from those the particles came with, at least half an origin step (RELION
+    re-estimates its ``sigma_offset`` from the refined offsets the same way)."""
+    d2 = np.sum((np.asarray(origins_px) - input_origins) ** 2, axis=1)
+    return float(max(np.sqrt(np.mean(d2) / origins_px.shape[1]), 0.5 * step_px))
 
 
 def check_start_poses(particles: ParticleSet, config: RefineConfig) -> None:
@@ -153,6 +178,7 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
     pending = []
     transforms = [prepare_transform(r, config.pad, plan.radius_shells / d) for r in state.references]
     coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
+    start_origins = input_origins_px(data.particles, data.ndim)
     scales = []
     for h in (1, 2):
         idx = np.nonzero(state.subsets == h)[0]
@@ -166,9 +192,11 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
                                        rotations[sample], sample,
                                        np.random.default_rng([config.seed, it, h, 1]), setup.coverage))
         setup = replace(setup, likelihood_scale=scales[-1])
+        setup = replace(setup, origin_inv_var=(1.0 / state.offset_sigma_px ** 2
+                                               if state.offset_sigma_px > 0 else 0.0))
         slices = chunk_slices(len(idx), config.chunk_size)
-        items = [(idx[sl], None if plan.global_order is not None
-                  else (rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]]))
+        items = [(idx[sl], ChunkStart(rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]],
+                                      start_origins[idx[sl]]))
                  for sl in slices]
         sizes = [len(idx[sl]) for sl in slices]
         bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress and serial else None
@@ -189,9 +217,10 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
 
 @dataclass(frozen=True)
 class MStepResult:
-    """Each half's accumulator, its raw (unfiltered, unmasked) map, their FSC inside the
-    particle's sphere ``mask`` (0 past ``max_frequency``), and the highest frequency
-    inserted (cycles per pixel)."""
+    """Each half's accumulator (joined with the other's below the join resolution: what the
+    next references are made from), its raw (unfiltered, unmasked, independent) map, their
+    FSC inside the particle's sphere ``mask`` (0 past ``max_frequency``), and the highest
+    frequency inserted (cycles per pixel)."""
 
     halves: tuple[Accumulator, Accumulator]
     raw: tuple[np.ndarray, np.ndarray]
@@ -205,7 +234,9 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
     """Insert each half's particles at their new (weighted) poses out to ``max_frequency``
     (cycles per pixel), in groups that ``backend`` sums in a fixed tree; reconstruct both
     halves and their masked FSC, which is 0 past the shells inserted whole (the mask's
-    spread of the inner shells is no measurement there)."""
+    spread of the inner shells is no measurement there). The FSC is that of the independent
+    halves; the accumulators returned are joined below ``config.low_resolution_join_angstrom``
+    (:mod:`cryoalign.reconstruct.halves`)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size, max_frequency=max_frequency,
@@ -227,7 +258,9 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
     half_fsc = fsc(raw[0], raw[1], pixel, mask)
     measured = np.arange(len(half_fsc.values)) <= np.floor(max_frequency * d)
     half_fsc = replace(half_fsc, values=np.where(measured, half_fsc.values, 0.0))
-    return MStepResult((halves[0], halves[1]), (raw[0], raw[1]), half_fsc, mask, max_frequency)
+    joined = joined_at_low_resolution(halves[0], halves[1],
+                                      join_radius_shells(d, pixel, config.low_resolution_join_angstrom))
+    return MStepResult(joined, (raw[0], raw[1]), half_fsc, mask, max_frequency)
 
 
 @dataclass(frozen=True)
@@ -271,6 +304,28 @@ def next_references(data: ParticleData, built: MStepResult, config: RefineConfig
     maps = IterationMaps(full, filtered[0], filtered[1], built.half_fsc, both_weight, solvent,
                          np.stack(raw).astype(np.float32))
     return NextReferences(refs, maps, coverage)
+
+
+def held_in_frame(found: EStepResult, state: RefineState, maps: IterationMaps, config: RefineConfig,
+                  pixel: float, resolution: float) -> tuple[EStepResult, tuple[float, float]]:
+    """The E-step's poses with each half turned back onto the starting reference's frame
+    (:mod:`cryoalign.refinement.frames`), where its map has turned by more than
+    :data:`~cryoalign.refinement.frames.FRAME_TOLERANCE_DEG`; and each half's turn (deg)."""
+    rotations = found.rotations.copy()
+    candidates = dict(found.candidates)
+    angles = []
+    for h, half_map in ((1, maps.half1), (2, maps.half2)):
+        correction = frame_correction(half_map, state.frame_reference, pixel, resolution, config.symmetry)
+        angles.append(correction_angle_deg(correction))
+        if angles[-1] <= FRAME_TOLERANCE_DEG:
+            continue
+        idx = state.subsets == h
+        rotations[idx] = turned_back(rotations[idx], correction)
+        weighted = candidates[h]
+        if weighted is not None:
+            candidates[h] = WeightedPoses(turned_back(weighted.rotations, correction), weighted.origins_px,
+                                          weighted.weights)
+    return replace(found, rotations=rotations, candidates=candidates), (angles[0], angles[1])
 
 
 def iteration_record(state: RefineState, found: EStepResult, plan: SearchPlan, config: RefineConfig,
@@ -320,6 +375,14 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
     built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d))
     resolution = built.half_fsc.resolution_angstrom(0.143)
     nxt = next_references(data, built, config, solvent_mask)
+    corrections: tuple[float, ...] = ()
+    if global_now and state.frame_reference.size:        # where each half's frame is set
+        found, corrections = held_in_frame(found, state, nxt.maps, config, pixel, resolution)
+        if max(corrections) > FRAME_TOLERANCE_DEG:       # insert the turned-back poses again
+            built = m_step(data, shared_data, state.subsets, found, config, backend,
+                           plan.insertion_frequency(d))
+            resolution = built.half_fsc.resolution_angstrom(0.143)
+            nxt = next_references(data, built, config, solvent_mask)
     r_max = built.max_frequency
     del built                       # the accumulators: the noise estimate needs room at Nyquist
     # the noise at the new poses and references (no iteration follows the final one)
@@ -327,11 +390,15 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
                                  config, r_max)
                   if config.noise_from_residuals and not final else state.inv_sigma2)
     t2 = time.perf_counter()
-    record = iteration_record(state, found, plan, config, resolution, global_now, has_previous, final,
-                              t1 - t0, t2 - t1)
+    record = replace(iteration_record(state, found, plan, config, resolution, global_now, has_previous,
+                                      final, t1 - t0, t2 - t1),
+                     frame_correction_deg=corrections, offset_sigma_px=state.offset_sigma_px)
+    sigma = (offset_sigma_px(found.origins_px, input_origins_px(particles, data.ndim), config.shift_step_px)
+             if config.offset_prior else 0.0)
     new = RefineState(iteration=state.iteration + 1, rotations=found.rotations,
                       origins_px=found.origins_px, scores=found.scores, subsets=state.subsets,
                       references=nxt.references, resolution_angstrom=resolution,
                       inv_sigma2=inv_sigma2, reference_coverage=nxt.coverage,
-                      history=state.history + (record,))
+                      history=state.history + (record,), offset_sigma_px=sigma,
+                      frame_reference=state.frame_reference)
     return new, nxt.maps

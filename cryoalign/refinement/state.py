@@ -46,6 +46,8 @@ class IterationRecord:
     mstep_seconds: float
     scores_evaluated: float
     estep_flop: float
+    frame_correction_deg: tuple[float, ...] = ()
+    offset_sigma_px: float = 0.0
 
     @property
     def seconds(self) -> float:
@@ -54,7 +56,8 @@ class IterationRecord:
 
     def to_dict(self) -> dict:
         """The JSON form (``metrics.json``), fields in declaration order."""
-        return dict(asdict(self), likelihood_scale=[float(s) for s in self.likelihood_scale])
+        return dict(asdict(self), likelihood_scale=[float(s) for s in self.likelihood_scale],
+                    frame_correction_deg=[float(a) for a in self.frame_correction_deg])
 
     @classmethod
     def from_dict(cls, record: dict, source: str = "") -> IterationRecord:
@@ -67,6 +70,7 @@ class IterationRecord:
                              "a record written by this version of cryoalign")
         values = {n: record[n] for n in names}
         values["likelihood_scale"] = tuple(values["likelihood_scale"])
+        values["frame_correction_deg"] = tuple(values["frame_correction_deg"])
         return cls(**values)
 
 
@@ -95,6 +99,10 @@ class RefineState:
     reference_coverage: np.ndarray  # (2, Dp, Dp, Dp//2+1) bool where each half reference is
     #                                 measured (constrained correlation); size 0: everywhere
     history: tuple[IterationRecord, ...] = field(default_factory=tuple)
+    offset_sigma_px: float = 0.0   # width of the origin prior for the next iteration (0: none yet)
+    frame_reference: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    #                                 (D, D, D) the starting map whose frame the halves are held
+    #                                 to; size 0: none
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The state as named arrays (``np.savez``'s input): every field, the history as JSON."""
@@ -105,7 +113,7 @@ class RefineState:
     @classmethod
     def from_arrays(cls, arrays, source: str = "") -> RefineState:
         """The state from :meth:`to_arrays`' form (a mapping of arrays, e.g. an ``NpzFile``)."""
-        scalars = {"iteration": int, "resolution_angstrom": float}
+        scalars = {"iteration": int, "resolution_angstrom": float, "offset_sigma_px": float}
         values: dict[str, Any] = {}
         for f in fields(cls):
             if f.name == "history":

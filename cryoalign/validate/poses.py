@@ -20,7 +20,7 @@ from cryoalign.geometry.rotations import (
     euler_to_matrix,
     geodesic_distance_deg,
 )
-from cryoalign.geometry.symmetry import align_symmetric_rotation_sets, point_group
+from cryoalign.geometry.symmetry import align_symmetric_rotation_sets, nearest_mates, point_group
 from cryoalign.types import ParticleSet
 
 
@@ -71,3 +71,76 @@ def evaluate_poses(estimated: ParticleSet, truth: ParticleSet, allow_flip: bool 
     shift = np.linalg.norm(estimated.origins_angstrom[:, :ndim] - truth.origins_angstrom[:, :ndim], axis=1)
     return PoseEvaluation(geodesic_distance_deg(aligned, true), np.degrees(np.arccos(views)),
                           shift, g, flipped)
+
+
+@dataclass(frozen=True)
+class HalfFrames:
+    """The frame of each half set's poses against the truth, and how far apart they are.
+
+    ``rotations`` ``(2, 3, 3)``: for half ``h``, the global rotation ``G_h`` that best maps
+    its estimated poses onto the true ones (``estimated_i @ G_h ≈ truth_i``, fitted on the
+    particles within :data:`FRAME_INLIER_DEG` of the first fit); its angle is how far the
+    half's map has turned from the truth's frame (for a run started from a reference made
+    from the truth: from the reference's frame). ``between_deg``: the angle of
+    ``G_1 G_2^T``, how far the two half maps are turned from each other. ``precision_deg``:
+    the bootstrap standard deviation of ``between_deg`` (200 resamples of each half's
+    inliers): differences below it are not measured."""
+
+    rotations: np.ndarray
+    to_truth_deg: tuple[float, float]
+    between_deg: float
+    precision_deg: float
+    inliers: tuple[int, int]
+
+    def summary(self) -> dict:
+        return {"frame_half1_to_truth_deg": self.to_truth_deg[0],
+                "frame_half2_to_truth_deg": self.to_truth_deg[1],
+                "frame_between_halves_deg": self.between_deg,
+                "frame_precision_deg": self.precision_deg}
+
+
+#: Particles farther than this (deg) from the truth after the first fit of a half's frame
+#: are left out of its final fit: a few far-off poses would pull the least-squares frame.
+FRAME_INLIER_DEG = 10.0
+
+
+def _frame(est: np.ndarray, true: np.ndarray, group, free_rotation: bool) -> np.ndarray:
+    if group.is_trivial:
+        return align_rotation_sets(est, true)[0]
+    return align_symmetric_rotation_sets(est, true, group, free_rotation)[0]
+
+
+def half_frames(estimated: ParticleSet, truth: ParticleSet, subsets: np.ndarray | None = None,
+                symmetry: str = "C1", free_rotation: bool = True, seed: int = 0) -> HalfFrames:
+    """The frames of the two half sets (:class:`HalfFrames`); ``subsets`` ``(N,)`` 1/2
+    (default: ``estimated.random_subset``). ``symmetry`` / ``free_rotation`` as in
+    :func:`evaluate_poses` (a run refined with a point group can only turn about the
+    rotations that commute with it)."""
+    subsets = estimated.random_subset if subsets is None else subsets
+    if subsets is None or np.shape(subsets) != (len(estimated),):
+        raise InputError("half_frames: expected the half-set labels (rlnRandomSubset) of every particle")
+    subsets = np.asarray(subsets)
+    est, true = euler_to_matrix(estimated.euler_deg), euler_to_matrix(truth.euler_deg)
+    group = point_group(symmetry)
+    rng = np.random.default_rng(seed)
+    frames, counts, members = [], [], []
+    for h in (1, 2):
+        e, t = est[subsets == h], true[subsets == h]
+        g = _frame(e, t, group, free_rotation)
+        aligned = e @ g if group.is_trivial else nearest_mates(e, t @ g.T, group) @ g
+        keep = geodesic_distance_deg(aligned, t) <= FRAME_INLIER_DEG
+        if keep.sum() >= 3:
+            e, t = e[keep], t[keep]
+            g = _frame(e, t, group, free_rotation)
+        frames.append(g)
+        counts.append(len(e))
+        members.append((e if group.is_trivial else nearest_mates(e, t @ g.T, group), t))
+    between = float(geodesic_distance_deg(frames[0], frames[1]))
+    boot = []
+    for _ in range(200):            # each half's inliers resampled; mates fixed at the fit's
+        fits = [align_rotation_sets(m[pick], t[pick])[0]
+             for m, t in members for pick in [rng.integers(0, len(m), len(m))]]
+        boot.append(float(geodesic_distance_deg(fits[0], fits[1])))
+    to_truth = tuple(float(geodesic_distance_deg(g, np.eye(3))) for g in frames)
+    return HalfFrames(np.stack(frames), (to_truth[0], to_truth[1]), between, float(np.std(boot)),
+                      (counts[0], counts[1]))
