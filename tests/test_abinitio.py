@@ -121,22 +121,54 @@ def test_too_few_particles_and_bad_options_are_refused(small):
         abinitio(particles, images=images, starts_=2)
 
 
-def test_command_line_writes_the_initial_model_and_continues_a_finished_run(small, tmp_path, monkeypatch):
+class Interrupted(Exception):
+    """A run stopped in the middle of an iteration (as by a kill)."""
+
+
+def test_command_line_writes_the_initial_model_and_continues_an_interrupted_run(small, tmp_path,
+                                                                                monkeypatch):
+    """A run stopped in the middle of iteration K + 1 (computed, not yet committed) and
+    continued with ``--continue`` runs only the iterations after K (each logged once) and
+    ends with the uninterrupted run's initial model, byte for byte; a finished run continued
+    does nothing more; a new run refuses a used folder."""
     from cryoalign.cli.main import main
     folder, _, _, _ = small
     config = AbinitioConfig(**{**SMALL.to_dict(), "iterations": 2, "starts": 1})
-    argv = ["-q", "abinitio", "--particles", str(folder / "sim" / "particles.star"), "--out",
-            str(tmp_path / "ab"), "--diameter", "170", "--starts", "1", "--iterations", "2",
-            "--max-resolution", "18", "--threads", "2", "--seed", "4"]
+    argv = ["-q", "abinitio", "--particles", str(folder / "sim" / "particles.star"), "--diameter", "170",
+            "--starts", "1", "--iterations", "2", "--max-resolution", "18", "--threads", "2", "--seed", "4"]
     from cryoalign.runs import abinitio_run
     monkeypatch.setattr(abinitio_run, "AbinitioConfig", lambda: config)   # the small batches
-    assert main(argv) == 0
-    model, voxel = read_map(tmp_path / "ab" / "initial_model.mrc")
+    straight, stopped = tmp_path / "ab", tmp_path / "stopped"
+    assert main(argv + ["--out", str(straight)]) == 0
+    model, voxel = read_map(straight / "initial_model.mrc")
     assert voxel == pytest.approx(6.0) and model.shape == (32, 32, 32)
-    assert (tmp_path / "ab" / "iterations" / f"it_{config.steps:03d}" / "state.npz").exists()
-    report = (tmp_path / "ab" / "report.html").read_text(encoding="utf-8")
+    assert (straight / "iterations" / f"it_{config.steps:03d}" / "state.npz").exists()
+    report = (straight / "report.html").read_text(encoding="utf-8")
     assert report.count("<tr><td>") == config.steps and "held-out particles score" in report
     assert 'src="central_slices.png"' in report and 'src="abinitio_progress.png"' in report
-    assert main(argv + ["--continue"]) == 0
-    np.testing.assert_array_equal(read_map(tmp_path / "ab" / "initial_model.mrc")[0], model)
-    assert main(argv) == 2                                # a new run refuses a used folder
+
+    stop_after = 4                                     # inside the first start's 6 iterations
+    real_run = abinitio_run.run_abinitio
+
+    def stopping(data, cfg, state=None, checkpoint=None, progress=None):
+        def commit(new):
+            if new.iteration == stop_after + 1:
+                raise Interrupted                      # iteration K + 1 done, never committed
+            checkpoint(new)
+        return real_run(data, cfg, state, commit, progress)
+    with monkeypatch.context() as m:
+        m.setattr(abinitio_run, "run_abinitio", stopping)
+        with pytest.raises(Interrupted):
+            main(argv + ["--out", str(stopped)])
+    assert not (stopped / "initial_model.mrc").exists()
+    assert sorted(p.name for p in (stopped / "iterations").glob("it_*")) == [
+        f"it_{i:03d}" for i in range(1, stop_after + 1)]
+    assert main(argv + ["--out", str(stopped), "--continue"]) == 0
+    assert (stopped / "initial_model.mrc").read_bytes() == (straight / "initial_model.mrc").read_bytes()
+    logged = [int(line.split(":")[0].split()[1]) for line in
+              (stopped / "run.log").read_text(encoding="utf-8").splitlines() if line.startswith("iteration ")]
+    assert logged == list(range(1, config.steps + 1)), logged     # none run twice, none skipped
+
+    assert main(argv + ["--out", str(straight), "--continue"]) == 0   # finished: nothing more to do
+    np.testing.assert_array_equal(read_map(straight / "initial_model.mrc")[0], model)
+    assert main(argv + ["--out", str(straight)]) == 2                  # a new run refuses a used folder

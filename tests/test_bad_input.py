@@ -10,6 +10,7 @@ tripwires), (b) prints a message naming the file, the field and what was expecte
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import struct
 from pathlib import Path
@@ -109,16 +110,14 @@ def fake_run(config: dict, extra_files=()):
 
 
 def other_config_run(d):
-    """A run folder of the same inputs with other options (another particle diameter)."""
-    import json
-
-    from cryoalign.io.rundir import file_identity
-    run = d / "run"
-    run.mkdir()
-    inputs = {"particles": file_identity(d / "sim" / "particles.star"),
-              "reference": file_identity(d / "start.mrc")}
-    (run / "run.json").write_text(json.dumps({"inputs": inputs,
-                                              "config": {"diameter_angstrom": 1.0}}))
+    """A run folder of the same inputs with other options (another particle diameter),
+    claimed by the real command (the tripwire stops it at its first heavy step), so that
+    only the options differ from the run asked to continue."""
+    argv = [a.replace("{d}", str(d)) for a in REFINE] + ["--diameter", "150", "--skip-signal-test"]
+    with pytest.raises(AssertionError, match="heavy work started"):
+        cli(argv)
+    recorded = json.loads((d / "run" / "run.json").read_text())
+    assert recorded["config"]["diameter_angstrom"] == 150.0
 
 
 def noop(d):
@@ -240,7 +239,7 @@ CASES = {
                                    ["refine option threads=0", "out of range", "expected >= 1"]),
     "output folder holds a different run (--continue)": (
         other_config_run, REFINE + ["--continue"], "run",
-        ["run.json", "field", "holds a different run"]),
+        ["run.json", "field config", "holds a different run"]),
     "output folder holds a run (new run)": (fake_run("{}"), REFINE, "run",
                                             ["run", "already holds a run", "--continue"]),
     "output folder holds other files": (fake_run(None, ["notes.txt"]), REFINE, "run",
