@@ -108,7 +108,10 @@ def test_refine_output_in_a_relion_project_is_read_by_relion_and_cryoalign(proje
           f"{agree[1:shells + 1].min():.4f}; ours vs truth 0.5 at "
           f"{fsc(ours, volume, PIXEL).resolution_angstrom(0.5):.2f} Å")
     assert agree[1:shells + 1].min() >= 0.9, agree
-    assert fsc(ours, volume, PIXEL).resolution_angstrom(0.5) < 4 * PIXEL
+    # against the truth: 12.37 Å measured (Nyquist 12 Å: shell 15.5 of 16); 13.5 Å leaves 1.3
+    # shells of margin. Every refined psi turned by 6 degrees reads 15.6 Å and fails it (RELION
+    # and ours still agree to 0.92 on those poses; the old bound, 24 Å, passed them)
+    assert fsc(ours, volume, PIXEL).resolution_angstrom(0.5) < 13.5
 
 
 def test_relion30_project_star_without_image_size_is_read_from_anywhere(project, monkeypatch):
