@@ -4,6 +4,7 @@ from the other half, on subtomograms, single particles and symmetric specimens.
 Run from the repository root:
 
     python benchmarks/bench_frames.py --case sta|spa|c4|d2 [--n N] [--snr SNR] [--seed S]
+                                      [--max-shift-px PX] [--origins none|noisy|true]
                                       [--work DIR] [--label TEXT] [--extra "OPTIONS"] [--code DIR]
 
 Cases (all started from a reference made from the truth, so the truth's frame is the
@@ -18,6 +19,7 @@ reference's):
 - ``c4`` / ``d2``: a symmetric blob structure (64 px, 3 Å/px), ``refine --sym`` from the
   truth at 40 Å.
 
+The run is given a STAR without angles and, by default, without origins (``--origins``).
 Per run: wall time, peak RSS, median / p90 angular error (after the best global
 rotation), and the frames (:func:`cryoalign.validate.poses.half_frames`): each half's
 rotation from the truth's frame, the angle between the two halves' frames and its
@@ -76,9 +78,24 @@ def domain_model(source: Path, target: Path, chain: str = "A", residues=NBD1_RES
     target.write_text("\n".join(header + out + ["END"]) + "\n")
 
 
-def prepare(case: str, work: Path, n: int, snr: float, seed: int, cli: list[str], env: dict
-            ) -> tuple[str, list[str], str]:
-    """Simulate the case's particles into ``work`` (unless there); return (the STAR, the
+def input_star(truth_star: Path, origins: str, seed: int) -> str:
+    """A STAR of the simulated particles as a user would have it, beside ``truth_star``: no
+    angles, and origins ``"none"`` (zero: particles taken as centred), ``"noisy"`` (the true
+    ones plus 1 px Gaussian noise per axis: from an earlier extraction or 2D step) or
+    ``"true"``; returns its path relative to the work folder."""
+    from cryoalign.io.relion import write_particles
+    truth = read_particles(truth_star)
+    given = {"none": np.zeros_like(truth.origins_angstrom), "true": truth.origins_angstrom,
+             "noisy": truth.origins_angstrom + truth.pixel_size_angstrom
+             * np.random.default_rng(seed).normal(size=truth.origins_angstrom.shape)}[origins]
+    target = truth_star.parent / f"input_{origins}.star"
+    write_particles(target, truth.replace(euler_deg=np.zeros_like(truth.euler_deg), origins_angstrom=given))
+    return f"{truth_star.parent.name}/{target.name}"
+
+
+def prepare(case: str, work: Path, n: int, snr: float, seed: int, cli: list[str], env: dict,
+            max_shift_px: float) -> tuple[str, list[str], str]:
+    """Simulate the case's particles into ``work`` (unless there); return (the truth STAR, the
     run's command and options, the point group scored)."""
     if case == "sta":
         model = work / "nbd1.pdb"
@@ -87,14 +104,15 @@ def prepare(case: str, work: Path, n: int, snr: float, seed: int, cli: list[str]
         if not (work / "sim" / "particles.star").exists():
             run_measured(cli + ["simulate", "subtomo", "--model", "nbd1.pdb", "--box", "32", "--angpix", "3",
                                 "--out", "sim", "--n", str(n), "--snr", str(snr), "--tilt-range=-60,60",
-                                "--tilt-range=-45,60", "--max-shift-px", "1.5", "--seed", str(seed)],
+                                "--tilt-range=-45,60", "--max-shift-px", f"{max_shift_px:g}",
+                                "--seed", str(seed)],
                          work, env)
         truth, pixel = read_map(work / "sim" / "truth.mrc")
         write_map(work / "start.mrc", lowpass(truth, 18.0, pixel), pixel)
         return "sim/particles.star", ["sta", "--diameter", "72"], "C1"
     group = {"spa": "C1", "c4": "C4", "d2": "D2"}[case]
-    folder = f"sim_{n}_{snr:g}_{seed}"
-    simulate_spa(work, folder, n, snr, cli, env, seed=seed)
+    folder = f"sim_{n}_{snr:g}_{seed}_{max_shift_px:g}"
+    simulate_spa(work, folder, n, snr, cli, env, seed=seed, max_shift_px=max_shift_px)
     shutil.copy(work / "start40.mrc", work / "start.mrc")
     shutil.copy(work / "truth.mrc", work / folder / "truth.mrc")
     return f"{folder}/particles.star", ["refine", "--sym", group], group
@@ -106,6 +124,11 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=None, help="particles (sta 300, spa 1000, c4/d2 1250)")
     ap.add_argument("--snr", type=float, default=None, help="SNR (sta 0.1, else 0.05)")
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--max-shift-px", type=float, default=None,
+                    help="true origins up to this many px per axis (sta 1.5, else 3)")
+    ap.add_argument("--origins", choices=("none", "noisy", "true"), default="none",
+                    help="origins in the STAR given to the run (no angles in any): none (zero, the "
+                         "default: what the baseline used), the true ones plus 1 px noise, the true ones")
     ap.add_argument("--work", type=Path, default=None, help="keep the data and runs here (default: temp)")
     ap.add_argument("--label", default="", help="a name for this run's row")
     ap.add_argument("--extra", default="--threads 2", help="more options for the run")
@@ -123,12 +146,15 @@ def main() -> None:
     else:
         work, cli, _ = spa_workspace(work, "bench_frames_", ROOT, structure)
     env = cryoalign_env(args.code)
-    star, command, group = prepare(args.case, work, n, snr, args.seed, cli, env)
-    out = f"run_{args.case}_{n}_{snr:g}_{args.seed}" + (f"_{args.label}" if args.label else "")
+    shift = args.max_shift_px if args.max_shift_px is not None else (1.5 if args.case == "sta" else 3.0)
+    truth_star, command, group = prepare(args.case, work, n, snr, args.seed, cli, env, shift)
+    star = input_star(work / truth_star, args.origins, args.seed)
+    out = (f"run_{args.case}_{n}_{snr:g}_{args.seed}_{shift:g}_{args.origins}"
+           + (f"_{args.label}" if args.label else ""))
     shutil.rmtree(work / out, ignore_errors=True)
     wall, rss = run_measured(cli + command + ["--particles", star, "--reference", "start.mrc", "--out", out,
                                               *shlex.split(args.extra)], work, env)
-    truth = read_particles(work / star)
+    truth = read_particles(work / truth_star)
     refined = read_particles(work / out / "particles.star")
     errors = evaluate_poses(refined, truth, symmetry=group, free_rotation=group == "C1").summary()
     frames = half_frames(refined, truth, symmetry=group, free_rotation=group == "C1")
@@ -138,11 +164,13 @@ def main() -> None:
     half1, half2 = (read_map(work / out / f"half{h}.mrc")[0] for h in (1, 2))
     registered, _ = register_rotation(half1, half2, pixel, max(resolution, 2.5 * pixel))
     row = {"case": args.case, "label": args.label, "code": str(args.code), "n": n, "snr": snr,
-           "seed": args.seed, "extra": args.extra, "wall_s": round(wall, 1), "peak_rss_mib": round(rss),
+           "seed": args.seed, "max_shift_px": shift, "origins": args.origins,
+           "extra": args.extra, "wall_s": round(wall, 1), "peak_rss_mib": round(rss),
            "iterations": len(history), "resolution_angstrom": resolution,
            "median_err_deg": errors["median_angular_error_deg"],
            "p90_err_deg": errors["p90_angular_error_deg"],
-           "median_shift_err_angstrom": errors["median_shift_error_angstrom"],
+           "median_shift_err_px": errors["median_shift_error_angstrom"] / refined.pixel_size_angstrom,
+           "p90_shift_err_px": errors["p90_shift_error_angstrom"] / refined.pixel_size_angstrom,
            **frames.summary(),
            "half_maps_registered_deg": float(geodesic_distance_deg(registered, np.eye(3)))}
     print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))

@@ -5,12 +5,13 @@ from the truth and from each other (cryoalign.validate.poses.half_frames)."""
 from __future__ import annotations
 
 import numpy as np
-from conftest import blob_phantom, symmetric_blob_phantom
+import pytest
+from conftest import blob_phantom
 from scipy.spatial.transform import Rotation
 
-from cryoalign.align.map_alignment import rotate_map
+from cryoalign.align.map_alignment import register_rotation, rotate_map
 from cryoalign.geometry.rotations import geodesic_distance_deg, matrix_to_euler
-from cryoalign.refinement.frames import commuting_part, frame_correction, turned_back
+from cryoalign.refinement.frames import frame_can_turn, frame_correction, frame_turns, turned_back
 from cryoalign.types import CTFParams, ParticleSet
 from cryoalign.validate.poses import half_frames
 
@@ -35,27 +36,55 @@ def test_turned_back_poses_see_the_reference_as_the_turned_map_is_seen():
         assert np.abs(seen - expected).max() < 0.25 * np.abs(seen - wrong).max()
 
 
-def test_commuting_part_keeps_what_the_point_group_allows():
-    tilt, about_z = _turn([1.5, -1.0, 0.0]), _turn([0.0, 0.0, 7.0])
-    mixed = about_z @ tilt
-    np.testing.assert_array_equal(commuting_part(mixed, "C1"), mixed)
-    c4 = commuting_part(mixed, "C4")
-    np.testing.assert_allclose(c4[2], [0.0, 0.0, 1.0], atol=1e-12)   # a rotation about z
-    assert geodesic_distance_deg(c4, about_z) < 0.1
-    np.testing.assert_array_equal(commuting_part(mixed, "D2"), np.eye(3))
+def test_frame_turns_are_the_rotations_a_symmetrised_map_can_take():
+    centre = _turn([1.0, 2.0, 0.5])
+    free = frame_turns(centre, 6.0, 2.0, "C1")
+    angles = geodesic_distance_deg(free, centre)
+    assert len(free) > 50 and angles.max() <= 6.0 + 1e-9 and angles[0] == 0.0
+    about_z = frame_turns(np.eye(3), 6.0, 2.0, "C4")
+    assert len(about_z) == 7
+    np.testing.assert_allclose(about_z[:, 2], [[0.0, 0.0, 1.0]] * 7, atol=1e-12)   # z stays z
+    np.testing.assert_allclose(np.sort(geodesic_distance_deg(about_z, np.eye(3))),
+                               [0, 2, 2, 4, 4, 6, 6], atol=1e-9)
+    assert frame_can_turn("C1") and frame_can_turn("C7")
+    assert not frame_can_turn("D2") and not frame_can_turn("I")
+    np.testing.assert_array_equal(frame_turns(centre, 6.0, 2.0, "O"), centre[None])
 
 
-def test_a_turned_half_map_is_found_and_turned_back(tmp_path):
+def test_a_map_turned_by_a_known_rotation_is_registered_back():
     volume = blob_phantom(48, n_blobs=14, seed=9)
-    pixel = 3.0
     c = _turn([2.0, 4.0, -3.0])                       # 5.4 deg
-    found = frame_correction(rotate_map(volume, c.T), volume, pixel, 12.0)
+    found, _ = register_rotation(rotate_map(volume, c.T), volume, 3.0, 12.0)
     assert geodesic_distance_deg(found, c) < 0.2
-    c4_map = symmetric_blob_phantom(48, "C4", seed=2)
-    about_z = _turn([0.0, 0.0, 6.0])
-    found = frame_correction(rotate_map(c4_map, about_z.T), c4_map, pixel, 12.0, "C4")
-    assert geodesic_distance_deg(found, about_z) < 0.3
-    np.testing.assert_allclose(found[2], [0.0, 0.0, 1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("symmetry, turn", [("C1", [2.0, -3.0, 4.0]), ("C4", [0.0, 0.0, 6.0])])
+def test_a_halfs_turn_is_measured_from_its_particles_scores(small_spa_dataset, symmetry, turn):
+    """Particles at their true poses turned by ``C`` (the poses of the map ``ref(C x)``):
+    ``frame_correction`` against the true map finds ``C`` from their scores, and
+    ``turned_back`` returns the true poses. For C4 the particles' map is the C4 phantom and
+    only the turn about z is searched."""
+    from cryoalign.fourier.slicing import prepare_transform
+    from cryoalign.geometry.rotations import euler_to_matrix
+    from cryoalign.io.mrc import read_map
+    from cryoalign.io.relion import read_particles
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.runs.inputs import particle_data
+    folder = small_spa_dataset(n=300, snr=0.1, seed=31, max_shift_px=1.0)
+    particles = read_particles(folder / "sim" / "particles.star")
+    truth, pixel = read_map(folder / "truth.mrc")
+    d = particles.box_size
+    data = particle_data(particles, RefineConfig(diameter_angstrom=170))
+    c = _turn(turn)
+    true_poses = euler_to_matrix(particles.euler_deg)
+    radius = d * pixel / 40.0                                             # the start's resolution
+    reference = prepare_transform(truth, 2, min(0.5, (radius + 2) / d))
+    found = frame_correction(data, np.arange(len(particles)), true_poses @ c,
+                             particles.origins_angstrom / pixel, reference, radius,
+                             np.ones(d // 2 + 1), symmetry)
+    assert geodesic_distance_deg(found, c) < (0.3 if symmetry == "C1" else 0.1)
+    back = turned_back(true_poses @ c, found)
+    assert np.median(geodesic_distance_deg(back, true_poses)) < 0.3
 
 
 def _posed(rotations: np.ndarray, subsets: np.ndarray) -> ParticleSet:

@@ -90,15 +90,15 @@ class RefineConfig:
     from both halves' sums (:func:`cryoalign.reconstruct.halves.joined_at_low_resolution`), so
     both align against the same low-resolution map; beyond it they stay independent, and the
     half-map FSC is always that of the independent halves (0: never joined).
-    ``keep_reference_frame``: after every iteration with a global search, each half map is
-    registered onto the starting reference (:func:`cryoalign.align.map_alignment.register_rotation`,
-    within 15°; for C n only about the symmetry axis, for the other point groups not at all,
-    whose axes the symmetrisation holds), and where it has turned by more than
-    :data:`~cryoalign.refinement.frames.FRAME_TOLERANCE_DEG` its poses are turned back and the
-    half is inserted again: the likelihood does not change when a map and all its poses turn
-    together, so nothing else holds the halves to each other or to the reference's frame
-    (a docked model must still fit). Each half is registered onto the reference only, never
-    onto the other half, so the halves stay independent.
+    ``keep_reference_frame``: after every E-step but the final iteration's, each half's poses
+    are turned back onto the starting reference's frame: the one rotation (within 15°; for C n
+    only about the symmetry axis, for the other point groups none, whose axes the
+    symmetrisation holds) under which the half's particles score best against the starting
+    reference at its own resolution (:func:`cryoalign.refinement.frames.frame_correction`). The
+    likelihood does not change when a map and all its poses turn together, so nothing else
+    holds the halves to each other or to the reference's frame (a docked model must still
+    fit). Each half is measured against the starting reference only, never against the other
+    half, so the halves stay independent.
     """
 
     diameter_angstrom: float = 160.0

@@ -1,58 +1,89 @@
 """Each half held in the starting reference's frame.
 
 The likelihood does not change when a map and all its poses turn together, so nothing in
-the data holds a half map to the frame of the reference it started from: a half whose
+the data holds a half set to the frame of the reference it started from: a half whose
 first global search came back near random recovers in a frame of its own, and a model
-docked in the user's reference no longer fits. :func:`frame_correction` measures how far a
-half map has turned from the starting reference (a local rigid registration) and
-:func:`turned_back` applies the correction to its poses. Each half is registered onto the
-starting reference only, never onto the other half, so the halves stay independent.
+docked in the user's reference no longer fits. :func:`frame_correction` measures how far
+a half's poses have turned from the starting reference: the one rotation ``C`` for which
+the half's particles, seen at their poses ``A_i C^T``, score best against the starting
+reference at its own resolution, summed over (a sample of) the half's particles, found on
+shrinking balls about the identity. :func:`turned_back` applies it. Each half is measured
+against the starting reference only, never against the other half, so the halves stay
+independent. (Registering the half *map* onto the reference instead was measured 1.6-2.6°
+off on 150 subtomograms of a 27-kDa protein, where the particles' own scores hold it to
+~0.1°: docs/refine.md.)
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from cryoalign.align.map_alignment import register_rotation
-from cryoalign.geometry.rotations import geodesic_distance_deg
+from cryoalign.align.scoring import frequency_set, particle_terms
+from cryoalign.align.search import candidate_scores
+from cryoalign.fourier.slicing import PaddedTransform
+from cryoalign.geometry.rotations import geodesic_distance_deg, rotvec_to_matrix
+from cryoalign.geometry.so3_grids import local_grid
 from cryoalign.geometry.symmetry import point_group
+from cryoalign.refinement.particle_data import ParticleData
 
-#: A half turned by less than this (deg) from the reference is left as it is: below it the
-#: correction is within the registration's own scatter, and re-inserting costs an M-step.
-FRAME_TOLERANCE_DEG = 0.25
+#: A half turned by less than this (deg) from the reference is left as it is.
+FRAME_TOLERANCE_DEG = 0.1
 
 #: How far (deg) a half may have turned and still be found.
 FRAME_SEARCH_DEG = 15.0
 
-#: The registration's largest box (px): a 40-px crop holds the frame to ~0.1° (measured on
-#: the shipped map turned by a known rotation: docs/refine.md).
-FRAME_BOX_PX = 40
+#: The search stops when its step is below this (deg).
+FRAME_PRECISION_DEG = 0.05
+
+#: Particles of a half that measure its frame at most (evenly spaced through the half).
+FRAME_PARTICLES = 600
 
 
-def commuting_part(rotation: np.ndarray, symmetry: str) -> np.ndarray:
-    """The part of a frame rotation a symmetrised map can take: any rotation for C1, the
-    rotation about z nearest ``rotation`` (Frobenius) for C n, the identity for the other
-    point groups (their symmetrisation fixes every axis)."""
-    group = point_group(symmetry)
-    if group.is_trivial:
-        return np.asarray(rotation, np.float64)
-    if not group.name.startswith("C"):
-        return np.eye(3)
-    a = np.asarray(rotation, np.float64)
-    angle = np.arctan2(a[1, 0] - a[0, 1], a[0, 0] + a[1, 1])
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def frame_can_turn(symmetry: str) -> bool:
+    """Whether a map symmetrised under ``symmetry`` can turn at all: C1 freely, C n about its
+    axis; the other point groups' symmetrisation holds every axis."""
+    return point_group(symmetry).name.startswith("C")
 
 
-def frame_correction(half_map: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float,
-                     resolution_angstrom: float, symmetry: str = "C1") -> np.ndarray:
-    """The rotation ``C`` ``(3, 3)`` that turns ``half_map`` back onto ``reference``'s frame
-    (``rotate_map(half_map, C)`` matches it), registered at ``resolution_angstrom`` (at least
-    3 px) within :data:`FRAME_SEARCH_DEG`, restricted by :func:`commuting_part`."""
-    lowpass = max(float(resolution_angstrom), 3.0 * pixel_size_angstrom)
-    found, _ = register_rotation(half_map, reference, pixel_size_angstrom, lowpass,
-                                 max_angle_deg=FRAME_SEARCH_DEG, box_max=FRAME_BOX_PX)
-    return commuting_part(found, symmetry)
+def frame_turns(center: np.ndarray, half_width_deg: float, step_deg: float, symmetry: str) -> np.ndarray:
+    """Candidate frame rotations ``(K, 3, 3)`` within ``half_width_deg`` of ``center`` on a
+    ``step_deg`` lattice, the ones a symmetrised map can take: any for C1
+    (:func:`~cryoalign.geometry.so3_grids.local_grid`), those about z for C n, only
+    ``center`` for the other point groups (their symmetrisation holds every axis)."""
+    if point_group(symmetry).is_trivial:
+        return local_grid(center, half_width_deg, step_deg)
+    if not frame_can_turn(symmetry):
+        return np.asarray(center, np.float64)[None]
+    n = int(np.floor(half_width_deg / step_deg + 1e-9))
+    angles = np.radians(np.arange(-n, n + 1) * step_deg)
+    return np.einsum("ij,kjl->kil", center, rotvec_to_matrix(np.outer(angles, [0.0, 0.0, 1.0])))
+
+
+def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndarray, origins_px: np.ndarray,
+                     reference: PaddedTransform, radius_shells: float, inv_sigma2: np.ndarray,
+                     symmetry: str = "C1") -> np.ndarray:
+    """The rotation ``C`` ``(3, 3)`` that turns a half's poses back onto the starting
+    reference's frame (see the module): the particles ``indices`` (at most
+    :data:`FRAME_PARTICLES` of them are used) at poses ``rotations`` ``(n, 3, 3)`` and
+    origins ``origins_px`` ``(n, ndim)`` score best against ``reference`` (a prepared
+    transform of the starting map) at ``A_i C^T``, over the coefficients within
+    ``radius_shells``, whitened by ``inv_sigma2``."""
+    pick = np.unique(np.linspace(0, len(indices) - 1, min(len(indices), FRAME_PARTICLES)).astype(int))
+    box = data.particles.box_size
+    freqs = frequency_set(box, radius_shells, data.ndim)
+    chunk = data.prepare(np.asarray(indices)[pick], freqs.reach)
+    terms = particle_terms(chunk.spectra, chunk.weights, inv_sigma2, freqs, chunk.norm_weights)
+    poses, origins = np.asarray(rotations)[pick], np.asarray(origins_px)[pick]
+    turn, half = np.eye(3), FRAME_SEARCH_DEG
+    while True:
+        step = half / 4
+        candidates = frame_turns(turn, half, step, symmetry)               # T = C^T: A_i @ T
+        scores = candidate_scores(terms, reference, freqs, np.einsum("nij,kjl->nkil", poses, candidates),
+                                  origins, np.zeros((1, data.ndim)))        # (n, 1, K)
+        turn = candidates[int(np.argmax(scores[:, 0, :].sum(axis=0)))]
+        if step <= FRAME_PRECISION_DEG or len(candidates) == 1:
+            return turn.T
+        half = max(half / 3, 1.5 * FRAME_PRECISION_DEG)
 
 
 def turned_back(rotations: np.ndarray, correction: np.ndarray) -> np.ndarray:

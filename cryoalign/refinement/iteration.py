@@ -50,6 +50,7 @@ from cryoalign.refinement.estep import ChunkStart, chunk_slices, merge_chunks, p
 from cryoalign.refinement.frames import (
     FRAME_TOLERANCE_DEG,
     correction_angle_deg,
+    frame_can_turn,
     frame_correction,
     turned_back,
 )
@@ -306,20 +307,25 @@ def next_references(data: ParticleData, built: MStepResult, config: RefineConfig
     return NextReferences(refs, maps, coverage)
 
 
-def held_in_frame(found: EStepResult, state: RefineState, maps: IterationMaps, config: RefineConfig,
-                  pixel: float, resolution: float) -> tuple[EStepResult, tuple[float, float]]:
+def held_in_frame(found: EStepResult, state: RefineState, data: ParticleData, config: RefineConfig
+                  ) -> tuple[EStepResult, tuple[float, float]]:
     """The E-step's poses with each half turned back onto the starting reference's frame
-    (:mod:`cryoalign.refinement.frames`), where its map has turned by more than
-    :data:`~cryoalign.refinement.frames.FRAME_TOLERANCE_DEG`; and each half's turn (deg)."""
+    (:func:`~cryoalign.refinement.frames.frame_correction`, at the start's resolution), where
+    they have turned by more than :data:`~cryoalign.refinement.frames.FRAME_TOLERANCE_DEG`;
+    and each half's turn (deg)."""
+    d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
+    radius = d * pixel / config.start_lowpass_angstrom
+    reference = prepare_transform(state.frame_reference, config.pad, min(0.5, (radius + 2) / d))
     rotations = found.rotations.copy()
     candidates = dict(found.candidates)
     angles = []
-    for h, half_map in ((1, maps.half1), (2, maps.half2)):
-        correction = frame_correction(half_map, state.frame_reference, pixel, resolution, config.symmetry)
+    for h in (1, 2):
+        idx = np.nonzero(state.subsets == h)[0]
+        correction = frame_correction(data, idx, rotations[idx], found.origins_px[idx], reference, radius,
+                                      state.inv_sigma2, config.symmetry)
         angles.append(correction_angle_deg(correction))
         if angles[-1] <= FRAME_TOLERANCE_DEG:
             continue
-        idx = state.subsets == h
         rotations[idx] = turned_back(rotations[idx], correction)
         weighted = candidates[h]
         if weighted is not None:
@@ -371,18 +377,14 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
     has_previous = state.iteration + 1 > 1 or config.global_iterations == 0
     shared_data = backend.share(data)
     found = e_step(state, data, shared_data, config, plan, backend, has_previous, progress)
+    corrections: tuple[float, ...] = ()
+    if (config.keep_reference_frame and state.frame_reference.size and not final
+            and frame_can_turn(config.symmetry)):
+        found, corrections = held_in_frame(found, state, data, config)
     t1 = time.perf_counter()
     built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d))
     resolution = built.half_fsc.resolution_angstrom(0.143)
     nxt = next_references(data, built, config, solvent_mask)
-    corrections: tuple[float, ...] = ()
-    if global_now and state.frame_reference.size:        # where each half's frame is set
-        found, corrections = held_in_frame(found, state, nxt.maps, config, pixel, resolution)
-        if max(corrections) > FRAME_TOLERANCE_DEG:       # insert the turned-back poses again
-            built = m_step(data, shared_data, state.subsets, found, config, backend,
-                           plan.insertion_frequency(d))
-            resolution = built.half_fsc.resolution_angstrom(0.143)
-            nxt = next_references(data, built, config, solvent_mask)
     r_max = built.max_frequency
     del built                       # the accumulators: the noise estimate needs room at Nyquist
     # the noise at the new poses and references (no iteration follows the final one)
