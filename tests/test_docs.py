@@ -210,3 +210,61 @@ def test_parse_check_rejects_bad_command_lines():
     bad = "```bash\ncryoalign simulate spa --map m.mrc --out o --made-up-flag\n```\n"
     (argv,) = cryoalign_commands(bad)
     assert parse_error(argv) is not None
+
+
+# ------------------------------------------------------------------- architecture.md
+
+
+def documented_modules(text: str) -> dict[str, int]:
+    """The files that docs/architecture.md's Modules section names, as paths under
+    ``cryoalign/`` (``geometry/rotations.py``, ``data/``), each with the line naming it.
+
+    A bold heading (``**`geometry`** (layer 0)``, ``**Top level**``) sets the package; a
+    bullet names its files in backticks before the colon (``- `a.py`, `b.py`: ...``),
+    relative to that package unless they hold a ``/`` (relative to ``cryoalign/`` then)."""
+    section = text.split("\n## Modules\n", 1)[1].split("\n## ", 1)[0]
+    named: dict[str, int] = {}
+    packages: list[str] = []
+    for number, line in enumerate(section.splitlines(), 1):
+        if line.startswith("**"):
+            packages = re.findall(r"\*\*`([a-z_]+)`\*\*", line) if "Top level" not in line else [""]
+            continue
+        head = re.match(r"- ((?:`[^`]+`(?:, )?)+):", line)
+        if not head:
+            continue
+        for name in re.findall(r"`([^`]+)`", head.group(1)):
+            if "/" in name:
+                named[name] = number
+            else:
+                assert len(packages) == 1, f"line {number}: {name} under {packages}: give its folder"
+                named[f"{packages[0]}/{name}".lstrip("/")] = number
+    return named
+
+
+def package_modules(package: Path) -> set[str]:
+    """Every ``.py`` file under ``package``, as a path relative to it, but a sub-package's
+    ``__init__.py`` (its docstring: the page says so once)."""
+    return {str(p.relative_to(package)) for p in package.rglob("*.py")
+            if p.name != "__init__.py" or p.parent == package}
+
+
+def test_the_architecture_page_names_every_module_and_only_modules_that_exist():
+    package = ROOT / "cryoalign"
+    named = documented_modules((DOCS / "architecture.md").read_text(encoding="utf-8"))
+    files = package_modules(package)
+    missing = sorted(files - set(named))
+    gone = sorted(f"{name} (line {line} of the Modules section)" for name, line in named.items()
+                  if not (package / name).exists())
+    assert not missing, f"docs/architecture.md's Modules section does not name: {missing}"
+    assert not gone, f"docs/architecture.md names modules that do not exist: {gone}"
+
+
+def test_the_module_list_parser_reads_headings_bullets_and_paths():
+    text = ("x\n## Modules\n**Top level**\n- `errors.py`: e.\n**`fourier`** (layer 0)\n"
+            "- `slicing.py`: `project` (not a module).\n- `a.py`, `b.py`: two.\n"
+            "**`density`** (layer 0), **`data`** (layer 0)\n- `density/atomic.py`: maps.\n"
+            "- `data/`: the map.\n## Next\n- `other.py`: not in the section.\n")
+    assert documented_modules(text) == {"errors.py": 2, "fourier/slicing.py": 4, "fourier/a.py": 5,
+                                        "fourier/b.py": 5, "density/atomic.py": 7, "data/": 8}
+    with pytest.raises(AssertionError, match="give its folder"):
+        documented_modules(text.replace("`density/atomic.py`", "`atomic.py`"))
