@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from measure import (  # noqa: E402
+    LAST_CPU_SECONDS,
     cryoalign_env,
     run_measured,
     simulate_spa,
@@ -165,14 +166,17 @@ def main() -> None:
     registered, _ = register_rotation(half1, half2, pixel, max(resolution, 2.5 * pixel))
     row = {"case": args.case, "label": args.label, "code": str(args.code), "n": n, "snr": snr,
            "seed": args.seed, "max_shift_px": shift, "origins": args.origins,
-           "extra": args.extra, "wall_s": round(wall, 1), "peak_rss_mib": round(rss),
+           "extra": args.extra, "wall_s": round(wall, 1),
+           "cpu_s": round(LAST_CPU_SECONDS[0], 1), "peak_rss_mib": round(rss),
            "iterations": len(history), "resolution_angstrom": resolution,
            "median_err_deg": errors["median_angular_error_deg"],
            "p90_err_deg": errors["p90_angular_error_deg"],
            "median_shift_err_px": errors["median_shift_error_angstrom"] / refined.pixel_size_angstrom,
            "p90_shift_err_px": errors["p90_shift_error_angstrom"] / refined.pixel_size_angstrom,
            **frames.summary(),
-           "half_maps_registered_deg": float(geodesic_distance_deg(registered, np.eye(3)))}
+           "half_maps_registered_deg": float(geodesic_distance_deg(registered, np.eye(3))),
+           "estep_s": round(sum(h["estep_seconds"] for h in history), 1),
+           "frame_corrections_deg": [h.get("frame_correction_deg") for h in history]}
     print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
     with open(work / "bench_frames.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")

@@ -9,7 +9,7 @@ import pytest
 
 from cryoalign.align.search import log_posterior
 from cryoalign.io.relion import read_particles, write_particles
-from cryoalign.refinement.iteration import offset_sigma_px
+from cryoalign.refinement.origins import offset_sigma_px
 from cryoalign.validate.poses import evaluate_poses
 
 

@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cryoalign.align.scoring import frequency_set, particle_terms, reference_block
+from cryoalign.align.scoring import frequency_set, particle_terms, reference_block, shift_phases
 from cryoalign.align.search import global_search, project_set, shift_grid
 from cryoalign.errors import InputError
 from cryoalign.fourier.filters import lowpass, soft_sphere_mask
@@ -44,6 +44,7 @@ from cryoalign.reconstruct.pipeline import ReconstructConfig
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.estep import posterior_weights
 from cryoalign.refinement.noise import mean_power_whitening
+from cryoalign.refinement.origins import input_origins_px
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.types import WeightedPoses
 
@@ -208,8 +209,9 @@ def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolut
             config: AbinitioConfig, inv_sigma2: np.ndarray, top_k: int,
             rng: np.random.Generator) -> tuple[WeightedPoses, np.ndarray, float, int]:
     """Every particle of ``indices`` over the whole grid against ``volume`` at
-    ``resolution``: (its ``top_k`` poses with posterior weights, its best scores, the
-    likelihood scale, the HEALPix order)."""
+    ``resolution``, its origins within ``config.max_shift_px`` of those in the STAR: (its
+    ``top_k`` poses with posterior weights, its best scores, the likelihood scale, the
+    HEALPix order)."""
     particles = data.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     order = healpix_order_for(resolution, config.diameter_angstrom)
@@ -219,13 +221,15 @@ def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolut
     freqs = frequency_set(d, min(d // 2, d * pixel / resolution), data.ndim)
     transform = prepare_transform(volume, config.pad)
     block = reference_block(project_set(transform, grid, freqs))
+    centres = input_origins_px(particles, data.ndim)
     found = []
     for start in range(0, len(indices), config.chunk_size):
-        chunk = data.prepare(indices[start:start + config.chunk_size])
+        idx = indices[start:start + config.chunk_size]
+        chunk = data.prepare(idx)
         terms = particle_terms(chunk.spectra, chunk.weights, inv_sigma2, freqs, chunk.norm_weights)
-        est = global_search(terms, grid, block, shifts, freqs, top_k=min(top_k, len(grid)),
-                            kernel=config.kernel)
-        found.append((est.rotations, est.origins_px, est.scores))
+        est = global_search(terms.recentred(shift_phases(freqs, centres[idx])), grid, block, shifts, freqs,
+                            top_k=min(top_k, len(grid)), kernel=config.kernel)
+        found.append((est.rotations, centres[idx, None, :] + est.origins_px, est.scores))
     rotations, origins, scores = (np.concatenate(x) for x in zip(*found))
     sample = slice(0, min(len(indices), data.noise_sample))
     beta = likelihood_scale(data, transform, freqs, inv_sigma2, rotations[sample, 0], indices[sample], rng)

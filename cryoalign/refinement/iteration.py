@@ -55,6 +55,7 @@ from cryoalign.refinement.frames import (
     turned_back,
 )
 from cryoalign.refinement.noise import mean_power_whitening, residual_noise
+from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.plan import SearchPlan, healpix_order, plan_iteration
 from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
@@ -99,19 +100,6 @@ def initial_state(data: ParticleData, reference: np.ndarray, config: RefineConfi
                        reference_coverage=_start_coverage(data, reference_weight, config.pad),
                        offset_sigma_px=config.max_shift_px if config.offset_prior else 0.0,
                        frame_reference=frame)
-
-
-def input_origins_px(particles: ParticleSet, ndim: int) -> np.ndarray:
-    """The origins the particles came with ``(N, ndim)``, in pixels (zeros where the STAR has none)."""
-    return np.asarray(particles.origins_angstrom, dtype=np.float64)[:, :ndim] / particles.pixel_size_angstrom
-
-
-def offset_sigma_px(origins_px: np.ndarray, input_origins: np.ndarray, step_px: float) -> float:
-    """The width of the origin prior (px, per axis): the root-mean-square distance of the
-    origins from those the particles came with, at least half an origin step (RELION
-    re-estimates its ``sigma_offset`` from the refined offsets the same way)."""
-    d2 = np.sum((np.asarray(origins_px) - input_origins) ** 2, axis=1)
-    return float(max(np.sqrt(np.mean(d2) / origins_px.shape[1]), 0.5 * step_px))
 
 
 def check_start_poses(particles: ParticleSet, config: RefineConfig) -> None:

@@ -290,11 +290,15 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
             signal = signal_line()                  # --continue of a run with no iteration yet
         if volume is None:
             run.log("no reference: an ab initio map from the particles (abinitio/), low-passed to "
-                    f"{config.initial_lowpass_angstrom:g} Å for both halves")
+                    f"{config.start_lowpass_angstrom:g} Å for both halves")
             volume = _abinitio_map(data, run.path / "abinitio", config, inputs, progress)
         state = initial_state(data, volume, config, weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
                 f"seed {config.seed}")
+        if config.start_lowpass_angstrom < config.initial_lowpass_angstrom:
+            run.log(f"starting reference low-passed to {config.start_lowpass_angstrom:.3g} Å, not "
+                    f"--ini-lowpass {config.initial_lowpass_angstrom:g} Å: a quarter of the "
+                    f"{config.diameter_angstrom:g}-Å diameter, so that it still holds the orientation")
         if signal is not None:
             run.log(signal)
     if memory_budget_bytes is not None:
@@ -336,8 +340,8 @@ def reference_signal_test(data: ParticleData, reference: np.ndarray, config: Ref
     up to :data:`SIGNAL_TEST_PARTICLES` particles (a seeded random subset; the reference is
     independent of them, so any may be used) and as many noise boxes with their noise
     spectrum, masks and CTFs are each searched over the whole grid against the reference as
-    the first iteration sees it (low-passed to ``config.initial_lowpass_angstrom`` and
-    masked by the particle's sphere), origins within ``config.max_shift_px``; ``z``
+    the first iteration sees it (low-passed to ``config.start_lowpass_angstrom`` and
+    masked by the particle's sphere), origins within ``config.max_shift_px`` of the STAR's; ``z``
     compares their mean best scores. Refuses fewer than :data:`SIGNAL_TEST_MIN_PARTICLES`."""
     from cryoalign.fourier.filters import lowpass
     from cryoalign.refinement.abinitio import AbinitioConfig, signal_test
@@ -348,7 +352,7 @@ def reference_signal_test(data: ParticleData, reference: np.ndarray, config: Ref
                          f"{SIGNAL_TEST_MIN_PARTICLES}; pass skip_signal_test=True "
                          "(--skip-signal-test) to refine them without it")
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
-    resolution = max(config.initial_lowpass_angstrom, 2.0 * pixel)
+    resolution = max(config.start_lowpass_angstrom, 2.0 * pixel)
     start = lowpass(reference, resolution, pixel) * particle_mask(d, pixel, config)
     held = min(n - 10, SIGNAL_TEST_PARTICLES)
     test_config = AbinitioConfig(diameter_angstrom=config.diameter_angstrom, seed=config.seed,
@@ -381,15 +385,15 @@ def _abinitio_map(data: ParticleData, out: Path | None, config: RefineConfig, in
                   progress: ProgressFactory | None) -> np.ndarray:
     """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`,
     with the subtomogram defaults for 3D data) with the refinement's diameter, seed, CTF
-    use, threads, kernel and symmetry; continued if ``out`` holds one. An ab initio map that explains
-    the particles no better than noise is refused
+    use, threads, kernel, symmetry and origin range (around the STAR's origins); continued
+    if ``out`` holds one. An ab initio map that explains the particles no better than noise is refused
     (:class:`~cryoalign.refinement.abinitio.SignalTest`)."""
     from cryoalign.refinement.abinitio import AbinitioConfig
     from cryoalign.runs.abinitio_run import abinitio_from_data, describe_signal
     defaults = AbinitioConfig.for_subtomograms() if data.ndim == 3 else AbinitioConfig()
     abinitio_config = replace(defaults, diameter_angstrom=config.diameter_angstrom, seed=config.seed,
                               apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel,
-                              symmetry=config.symmetry)
+                              symmetry=config.symmetry, max_shift_px=config.max_shift_px)
     resume = out is not None and (out / "run.json").exists()
     result = abinitio_from_data(data, out, abinitio_config, inputs, resume, progress)
     if not result.signal.structure_found:
