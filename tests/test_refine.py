@@ -331,6 +331,6 @@ def test_the_noise_model_is_re_estimated_from_residuals_unless_switched_off(smal
     for name, extra in (("residuals", ()), ("first", ("--no-noise-from-residuals",))):
         assert refine(small_dataset, tmp_path / name, "--max-iter", "3", *extra) == 0
         state = load_state(tmp_path / name / "iterations" / "it_003" / "state.npz")
-        ratios[name] = 1.0 / state.inv_sigma2[1:-1] / noise            # shells 1 .. Nyquist - 1
+        ratios[name] = 1.0 / state.inv_sigma2[0, 1:-1] / noise         # shells 1 .. Nyquist - 1
     assert np.all(np.abs(ratios["residuals"] - 1.0) < 0.1), ratios["residuals"]
     assert ratios["first"][:4].max() > 1.5

@@ -125,17 +125,43 @@ class ParticleTerms:
         return ParticleTerms(self.data * phases, self.ctf2, self.energy)
 
 
+def particle_whitening(inv_sigma2: np.ndarray, shell: np.ndarray, n_particles: int,
+                       groups: np.ndarray | None = None) -> np.ndarray:
+    """``1/sigma^2`` at the points of integer shells ``shell`` ``(P,)``: ``(1, P)`` float32
+    for one spectrum shared by all particles, ``(B, P)`` for one spectrum per particle.
+
+    ``inv_sigma2`` ``(S,)`` (or ``(1, S)``): one spectrum for all; ``(G, S)`` with ``groups``
+    ``(B,)``: particle ``b`` takes row ``groups[b]`` (one noise model per optics group); a
+    spectrum per particle ``(B, S)`` is ``groups = arange(B)``. ``(G > 1, S)`` without
+    ``groups`` (a caller that does not know the particles' groups): the groups' mean noise
+    power, ``1 / mean_g sigma^2_g``, for all."""
+    inv = np.asarray(inv_sigma2)
+    if inv.ndim == 1:
+        return inv[shell][None].astype(np.float32)
+    if groups is not None:
+        inv = inv[np.asarray(groups)]
+        if len(inv) != n_particles:
+            raise ValueError(f"{len(inv)} noise groups given for {n_particles} particles")
+    elif len(inv) > 1:
+        inv = 1.0 / np.mean(1.0 / inv, axis=0, keepdims=True)
+    return inv[:, shell].astype(np.float32)
+
+
 def particle_terms(spectra: np.ndarray, ctf: np.ndarray | None, inv_sigma2: np.ndarray,
-                   freqs: FrequencySet, norm_weights: np.ndarray | None = None) -> ParticleTerms:
+                   freqs: FrequencySet, norm_weights: np.ndarray | None = None,
+                   groups: np.ndarray | None = None) -> ParticleTerms:
     """Score factors from rfft spectra ``(B, *grid)``, data weights on the same grid (CTF,
-    wedge or 3D CTF; None: 1) and ``1/sigma^2`` per shell (indexed by shell number).
+    wedge or 3D CTF; None: 1) and ``1/sigma^2`` per shell (indexed by shell number): one
+    spectrum ``(S,)`` for all particles, or one per noise group ``(G, S)`` with each
+    particle's group ``groups`` ``(B,)`` (:func:`particle_whitening`; a prepared chunk's
+    ``noise_group``). One group gives the same numbers as its one spectrum.
 
     The norm term uses the squared data weights (the predicted particle's energy over
     the measured region: wedge-aware for subtomograms) unless ``norm_weights`` are given
     (e.g. ones, for a plain, unconstrained cross-correlation)."""
     b = len(spectra)
     x = spectra.reshape(b, -1)[:, freqs.flat_index]
-    w = inv_sigma2[freqs.shell][None].astype(np.float32)
+    w = particle_whitening(inv_sigma2, freqs.shell, b, groups)
     c = np.ones((1, x.shape[1]), np.float32) if ctf is None else ctf.reshape(b, -1)[:, freqs.flat_index]
     c2 = c * c if norm_weights is None else norm_weights.reshape(len(norm_weights), -1)[:, freqs.flat_index]
     data = (c * x * w).astype(np.complex64)

@@ -23,17 +23,24 @@ from cryoalign.align.search import project_set
 from cryoalign.fourier.frequencies import shell_index
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.fourier.transforms import irfft_centered, rfft_centered
+from cryoalign.refinement.particle_data import noise_groups
 
 
 def noise_like_particles(box_size: int, ndim: int, mask: np.ndarray, inv_sigma2: np.ndarray,
-                         n: int, rng: np.random.Generator) -> np.ndarray:
+                         n: int, rng: np.random.Generator, groups: np.ndarray | None = None) -> np.ndarray:
     """``n`` real-space noise boxes ``(n, D[, D], D)`` whose power per shell, once multiplied
-    by ``mask``, is ``1 / inv_sigma2`` (the noise model the scores are whitened with)."""
+    by ``mask``, is ``1 / inv_sigma2`` (the noise model the scores are whitened with): one
+    spectrum ``(S,)`` for all, or one per noise group ``(G, S)`` with box ``i`` drawn from
+    row ``groups[i]`` (without ``groups``: the groups' mean noise power, as
+    :func:`~cryoalign.align.scoring.particle_whitening`)."""
     shape = (box_size,) * ndim
-    shells = np.minimum(shell_index(shape), len(inv_sigma2) - 1)
+    inv = np.asarray(inv_sigma2)
+    if inv.ndim == 2:
+        inv = inv[np.asarray(groups)] if groups is not None else 1.0 / np.mean(1.0 / inv, axis=0)
+    shells = np.minimum(shell_index(shape), inv.shape[-1] - 1)
     # masking noise of power S per coefficient leaves S * sum(mask^2) / D^ndim, and
     # unit-variance white pixels have power D^ndim: filter white noise by the square root
-    gain = 1.0 / np.sqrt(inv_sigma2[shells] * float(np.sum(np.asarray(mask, np.float64) ** 2)))
+    gain = 1.0 / np.sqrt(inv[..., shells] * float(np.sum(np.asarray(mask, np.float64) ** 2)))
     white = rng.standard_normal((n,) + shape).astype(np.float32)
     return irfft_centered(rfft_centered(white, ndim) * gain, shape).astype(np.float32)
 
@@ -47,18 +54,25 @@ def likelihood_scale(model, transform: PaddedTransform, freqs: FrequencySet, inv
     (its mask, and the data weights of the particles ``indices``: CTFs, wedges) and are
     scored at the frequencies ``freqs`` against the reference at ``rotations`` ``(n, 3, 3)``
     (one per noise box, e.g. the particles' current poses), with the reference's
-    ``coverage`` if it has one.
+    ``coverage`` if it has one. With one noise model per group ``(G, S)`` each box is drawn
+    from, and whitened by, its particle's group's
+    (:func:`~cryoalign.refinement.particle_data.noise_groups`); a CTF-premultiplied
+    particle's box is coloured by ``|c|`` (its noise is ``c`` times the detector's).
     """
     d, ndim = model.particles.box_size, model.ndim
     noisy = copy.copy(model)
     scores = []
     zero = np.ones((1, len(freqs.flat_index)), np.complex64)           # the origin as it is
+    groups = noise_groups(model.particles) if np.ndim(inv_sigma2) == 2 else None
     for start in range(0, len(indices), chunk_size):
         chunk = indices[start:start + chunk_size]
-        boxes = noise_like_particles(d, ndim, model.mask, inv_sigma2, len(chunk), rng)
+        own = None if groups is None else groups[chunk]
+        boxes = noise_like_particles(d, ndim, model.mask, inv_sigma2, len(chunk), rng, own)
         noisy.load = lambda idx, boxes=boxes: boxes          # prepare() loads the chunk once
         data = noisy.prepare(chunk, freqs.reach)                 # CTFs only where scored
-        terms = particle_terms(data.spectra, data.weights, inv_sigma2, freqs, data.norm_weights)
+        power = getattr(data, "noise_power", None)
+        spectra = data.spectra if power is None else data.spectra * np.sqrt(power)
+        terms = particle_terms(spectra, data.weights, inv_sigma2, freqs, data.norm_weights, own)
         rot = rotations[start:start + chunk_size]
         refs = project_set(transform, rot, freqs)[:, None]
         seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points)[:, None]

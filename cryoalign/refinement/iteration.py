@@ -54,7 +54,7 @@ from cryoalign.refinement.frames import (
     frame_correction,
     turned_back,
 )
-from cryoalign.refinement.noise import mean_power_whitening, residual_noise
+from cryoalign.refinement.noise import group_mean_power_whitening, residual_noise, spread_sample
 from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.plan import SearchPlan, healpix_order, plan_iteration
@@ -96,7 +96,7 @@ def initial_state(data: ParticleData, reference: np.ndarray, config: RefineConfi
                        subsets=half_subsets(particles, config.seed),
                        references=np.stack([start, start]).astype(np.float32),
                        resolution_angstrom=config.start_lowpass_angstrom,
-                       inv_sigma2=mean_power_whitening(data, config.chunk_size),
+                       inv_sigma2=group_mean_power_whitening(data, config.chunk_size),
                        reference_coverage=_start_coverage(data, reference_weight, config.pad),
                        offset_sigma_px=config.max_shift_px if config.offset_prior else 0.0,
                        frame_reference=frame)
@@ -176,7 +176,7 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
                                config.marginal_poses, coverages[h - 1],
                                local_only_ok=has_previous,
                                kernel=config.kernel)
-        sample = idx[:data.noise_sample]
+        sample = spread_sample(idx, data.noise_sample)      # over all rows, not the first
         scales.append(likelihood_scale(data, setup.transform, setup.freqs, state.inv_sigma2,
                                        rotations[sample], sample,
                                        np.random.default_rng([config.seed, it, h, 1]), setup.coverage))

@@ -15,6 +15,7 @@ normalises it over the whole of Fourier space (the plain correlation, kept for c
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
@@ -28,6 +29,27 @@ from cryoalign.refinement.estep import PreparedChunk
 from cryoalign.types import ParticleSet, WeightedPoses
 
 Loader = Callable[[np.ndarray], np.ndarray]
+
+
+def noise_groups(particles: ParticleSet) -> np.ndarray:
+    """``(N,)`` the noise model of each particle: its optics group (``rlnOpticsGroup``),
+    numbered 0, 1, ... in the order of the group numbers present; all 0 without groups.
+    Row ``g`` of a noise model ``(G, D//2 + 1)`` (:mod:`cryoalign.refinement.noise`) is group
+    ``g``'s, as RELION keeps one ``sigma2_noise`` spectrum per optics group."""
+    if particles.optics_group is None:
+        return np.zeros(len(particles), np.int64)
+    return np.unique(np.asarray(particles.optics_group), return_inverse=True)[1].astype(np.int64).ravel()
+
+
+@dataclass(frozen=True)
+class NoiseChunk(PreparedChunk):
+    """A prepared chunk that also says how to whiten it: ``noise_group`` ``(B,)`` each
+    particle's row of the noise model (:func:`noise_groups`), and ``noise_power``
+    ``(B, *grid)`` each coefficient's noise power relative to ``sigma^2`` (``c^2`` for
+    CTF-premultiplied images, 1 for the others; ``None``: 1 everywhere)."""
+
+    noise_group: np.ndarray | None = None
+    noise_power: np.ndarray | None = None
 
 
 class ParticleData(Protocol):
@@ -75,7 +97,9 @@ class SingleParticleData:
     (``rlnCtfDataArePhaseFlipped``), ``c^2`` for CTF-premultiplied ones
     (``rlnCtfDataAreCtfPremultiplied``); the norm term is its square (``c^2`` for flipped
     images, as the model side is unchanged by the flip). The noise model's residuals
-    (:mod:`cryoalign.refinement.noise`) use the same weight."""
+    (:mod:`cryoalign.refinement.noise`) use the same weight; a chunk also carries each
+    particle's noise group (:func:`noise_groups`) and, for premultiplied images, their noise
+    power ``c^2`` per coefficient (:class:`NoiseChunk`)."""
 
     ndim = 2
     uses_coverage = False            # references are taken as measured everywhere
@@ -86,16 +110,20 @@ class SingleParticleData:
         self.particles, self.load, self.apply_ctf = particles, load_images, apply_ctf
         d, pixel = particles.box_size, particles.pixel_size_angstrom
         self.mask = image_window(d, pixel, mask_diameter_angstrom)
+        self.groups = noise_groups(particles)
 
     def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk:
         d, p = self.particles.box_size, self.particles
         spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 2)
-        ctf = None
+        ctf = power = None
         if self.apply_ctf:
+            flipped, pre = (None if f is None else np.asarray(f)[chunk]
+                            for f in (p.ctf_phase_flipped, p.ctf_premultiplied))
             ctf = measured_ctf(ctf_2d(p.ctf.take(chunk), d, p.pixel_size_angstrom, max_frequency),
-                               *(None if f is None else np.asarray(f)[chunk]
-                                 for f in (p.ctf_phase_flipped, p.ctf_premultiplied)))
-        return PreparedChunk(spectra, ctf)
+                               flipped, pre)
+            if pre is not None and np.any(pre):     # premultiplied: noise c^2 sigma^2, and ctf = c^2
+                power = np.where(np.asarray(pre, bool)[:, None, None], ctf, np.float32(1.0))
+        return NoiseChunk(spectra, ctf, noise_group=self.groups[chunk], noise_power=power)
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:
@@ -123,12 +151,13 @@ class SubtomogramData:
         self.uses_coverage = wedge_aware    # score over W_particle ∩ R W_reference
         d, pixel = particles.box_size, particles.pixel_size_angstrom
         self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=3)
+        self.groups = noise_groups(particles)
 
     def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk:
         spectra = rfft_centered((self.load(chunk) * self.mask).astype(np.float32), 3)
         weights = self.load_weights(chunk).astype(np.float32)
         norm = None if self.wedge_aware else np.ones((1,) + weights.shape[1:], np.float32)
-        return PreparedChunk(spectra, weights, norm)
+        return NoiseChunk(spectra, weights, norm, noise_group=self.groups[chunk])
 
     def accumulate(self, indices: np.ndarray, poses: WeightedPoses, config: ReconstructConfig
                    ) -> Accumulator:

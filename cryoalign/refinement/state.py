@@ -95,7 +95,8 @@ class RefineState:
     subsets: np.ndarray            # (N,) 1 or 2
     references: np.ndarray         # (2, D, D, D) the next iteration's half references
     resolution_angstrom: float     # half-map FSC 0.143 (the initial low-pass before iter 1)
-    inv_sigma2: np.ndarray         # (D//2 + 1,) whitening per shell for the next iteration
+    inv_sigma2: np.ndarray         # (G, D//2 + 1) whitening per shell for the next iteration, one
+    #                                 row per noise group (particle_data.noise_groups: optics groups)
     reference_coverage: np.ndarray  # (2, Dp, Dp, Dp//2+1) bool where each half reference is
     #                                 measured (constrained correlation); size 0: everywhere
     history: tuple[IterationRecord, ...] = field(default_factory=tuple)
@@ -120,6 +121,8 @@ class RefineState:
                 values["history"] = history_from_json(json.loads(str(arrays["history_json"])), source)
             else:
                 value = arrays[f.name]
+                if f.name == "inv_sigma2":      # a checkpoint from before the noise groups: one
+                    value = np.atleast_2d(value)
                 values[f.name] = scalars[f.name](value) if f.name in scalars else value
         return cls(**values)
 
