@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, run_measured  # noqa: E402
+from measure import LAST_CPU_SECONDS, cryoalign_env, gemm_gflops, picked_star, run_measured  # noqa: E402
 
 from cryoalign.density.atomic import density_from_model  # noqa: E402
 from cryoalign.fourier.filters import lowpass  # noqa: E402
@@ -49,7 +49,8 @@ def prepare(work: Path, box: int, n: int, cli: list[str], env: dict) -> str:
         run_measured(cli + ["simulate", "spa", "--map", truth, "--out", sim, "--n", str(n), "--snr", "0.05",
                             "--max-shift-px", str(MAX_SHIFT_PX_AT_64 * box / 64), "--defocus-range",
                             "10000,30000", "--seed", "5"], work, env)
-    return f"{sim}/particles.star"
+    picked_star(work / sim)
+    return f"{sim}/picked.star"
 
 
 def main() -> None:

@@ -38,7 +38,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from measure import LAST_CPU_SECONDS, gemm_gflops, run_measured, simulate_spa, spa_workspace  # noqa: E402
+from measure import (  # noqa: E402
+    LAST_CPU_SECONDS,
+    gemm_gflops,
+    picked_star,
+    run_measured,
+    simulate_spa,
+    spa_workspace,
+)
 
 from cryoalign.density.phantom import load_phantom  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
@@ -116,7 +123,8 @@ def main() -> None:
                           truth, volume, pixel, oracle["half_map_resolution_0.143_angstrom"]))
     shutil.rmtree(work / "ours", ignore_errors=True)
     before = gemm_gflops()          # the VM's speed may change during the run: measured on both sides
-    wall, rss = run_measured(cli + ["refine", "--particles", "sim/particles.star", "--reference",
+    picked_star(work / "sim")                   # no true origins or angles given to the run
+    wall, rss = run_measured(cli + ["refine", "--particles", "sim/picked.star", "--reference",
                                     "start40.mrc", "--out", "ours", "--diameter", str(args.diameter)]
                              + args.refine_args.split(), work, env)
     after = gemm_gflops()

@@ -54,6 +54,7 @@ from measure import (  # noqa: E402
     LAST_CPU_SECONDS,
     cryoalign_env,
     gemm_gflops,
+    picked_star,
     run_measured,
     symmetric_blob_structure,
 )
@@ -160,7 +161,8 @@ def main() -> None:
         out = f"sta_{start_name}_{score}"
         shutil.rmtree(work / out, ignore_errors=True)
         reference = [] if start_name == "none" else ["--reference", f"start_{start_name}.mrc"]
-        wall, rss = run_measured(cli + ["sta", "--particles", "sim/particles.star", *reference, "--out", out,
+        picked_star(work / "sim")
+        wall, rss = run_measured(cli + ["sta", "--particles", "sim/picked.star", *reference, "--out", out,
                                         "--diameter", "160", "--max-iter", str(args.max_iter),
                                         "--threads", "2", "--sym", args.sym] + extra, work, env)
         refined = read_particles(work / out / "particles.star")

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from measure import LAST_CPU_SECONDS, run_measured, simulate_spa, spa_workspace  # noqa: E402
+from measure import LAST_CPU_SECONDS, picked_star, run_measured, simulate_spa, spa_workspace  # noqa: E402
 
 from cryoalign.io.mrc import read_map  # noqa: E402
 from cryoalign.runs.evaluation import evaluate_run  # noqa: E402
@@ -69,7 +69,8 @@ def main() -> None:
                        fsc_truth_0_5_angstrom=fsc(volume, truth, pixel).resolution_angstrom(0.5))
         else:
             shutil.rmtree(work / name, ignore_errors=True)      # a fresh run each time
-            wall, rss = run_measured(cli + ["-q", "refine", "--particles", f"{sim}/particles.star",
+            picked_star(work / sim)
+            wall, rss = run_measured(cli + ["-q", "refine", "--particles", f"{sim}/picked.star",
                                             "--reference", "start40.mrc", "--out", name, "--diameter",
                                             "160", "--sym", sym, "--threads", str(args.threads)], work, env)
             cpu = LAST_CPU_SECONDS[0]

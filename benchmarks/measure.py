@@ -152,6 +152,18 @@ def spa_workspace(work: Path | None, prefix: str, root: Path,
     return work, [sys.executable, "-m", "cryoalign.cli.main"], cryoalign_env(root)
 
 
+def picked_star(folder: Path) -> Path:
+    """``folder/picked.star``, the simulated particles without angles or origins (what a
+    refinement is given: it takes a STAR's origins as its first centres), written from the
+    folder's ``particles.star`` if a simulation made before it existed lacks it."""
+    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.runs.datasets import PICKED_STAR, as_picked
+    target = Path(folder) / PICKED_STAR
+    if not target.exists():
+        write_particles(target, as_picked(read_particles(Path(folder) / "particles.star")))
+    return target
+
+
 def simulate_spa(work: Path, folder: str, n: int, snr: float, cli: list[str], env: dict,
                  seed: int = 42, map_name: str = "truth.mrc", max_shift_px: float = 3.0) -> None:
     """Simulate the refinement benchmark's particles of ``work/map_name`` into

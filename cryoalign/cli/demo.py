@@ -3,11 +3,12 @@ Example usage:
   cryoalign demo                      # writes ./cryoalign-demo/
   cryoalign demo --out /tmp/demo --n 500 --snr 0.05
 
-Writes particles.mrcs, particles.star (true poses, RELION 3.1), simulation.json, the
+Writes particles.mrcs, particles.star (true poses, RELION 3.1), picked.star (the same
+particles without angles or origins, as a picker hands them over), simulation.json, the
 phantom map (truth.mrc), gallery.png (noise-free projections above their noisy
 particles), the reconstruction from the true poses (reconstruction.mrc and its half
 maps: the oracle any pose estimate is measured against) and fsc.csv / fsc.png (half-map
-FSC and FSC against the truth), then refines the particles from the truth low-passed
+FSC and FSC against the truth), then refines the picked particles from the truth low-passed
 to 40 Å (start40.mrc; run folder refine/, as `cryoalign refine` writes it) and evaluates
 the refined poses and map against the truth (refine/evaluation.json). --no-refine stops
 after the true-pose reconstruction.
@@ -93,6 +94,7 @@ def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -
     from cryoalign.fourier.filters import lowpass
     from cryoalign.io.mrc import write_map
     from cryoalign.io.rundir import write_json
+    from cryoalign.runs.datasets import PICKED_STAR
     from cryoalign.runs.evaluation import evaluate_run
     from cryoalign.runs.refine_run import refine
 
@@ -102,7 +104,7 @@ def refine_and_evaluate(args: argparse.Namespace, volume, pixel: float, truth) -
         print(f"  replacing the previous demo refinement in {run}")
         shutil.rmtree(run)
     bars = ProgressBars()
-    result = refine(args.out / "particles.star", args.out / "start40.mrc", run, max_iter=args.max_iter,
+    result = refine(args.out / PICKED_STAR, args.out / "start40.mrc", run, max_iter=args.max_iter,
                     seed=args.seed, threads=args.threads, progress=bars)
     bars.close()
     summary = evaluate_run(result, truth, volume).summary

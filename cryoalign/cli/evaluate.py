@@ -6,7 +6,10 @@ Example usage:
 Angular errors are geodesic, after the best global rotation of the pose set (and, with
 --allow-flip, a handedness flip); with --sym (or a run refined with a point group), each
 pose's nearest symmetry mate counts. For subtomograms the FSC against the truth is also
-given within 30° cones about z (the beam) and x (directional FSC). Writes DIR/evaluation.json,
+given within 30° cones about z (the beam) and x (directional FSC). With the run's half sets
+(rlnRandomSubset), each half's frame is measured too: how far its poses are turned from the
+truth's (for a run started from a map of the truth: the reference's frame) and from the other
+half's, with the bootstrap precision (frame_* keys). Writes DIR/evaluation.json,
 DIR/angular_error.png and,
 with --truth-map, DIR/fsc_truth.png and DIR/fsc_truth.csv.
 """

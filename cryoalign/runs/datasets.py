@@ -3,7 +3,9 @@
 The record ``simulation.json`` holds everything needed to reproduce the dataset (seed,
 SNR and the noise sigma it gave, configuration, map source) and the SNR definition;
 ``truth.mrc`` is the map the particles were projected from (symmetrised or assembled, when
-asked), for evaluation. A
+asked), for evaluation; ``particles.star`` holds the true poses, and ``picked.star`` the same
+particles without angles or origins, as a picker hands them over (what a refinement is
+given: it takes a STAR's origins as its first centres). A
 dataset is self-contained: its STAR file names its images relative to its own folder, so
 the folder can be moved or copied whole (RELION reads it run from inside that folder).
 """
@@ -49,10 +51,23 @@ def _write_record(out_dir: Path, record: dict) -> None:
         Path(tmp).write_text(json.dumps(record, indent=2, default=str) + "\n")
 
 
+#: The particles as a picker hands them over, beside the truth's STAR: the same images with no
+#: angles and no origins (boxes cut at the picked centres; the simulated shifts are the
+#: picking error). What a refinement of simulated data should be given.
+PICKED_STAR = "picked.star"
+
+
+def as_picked(particles: ParticleSet) -> ParticleSet:
+    """``particles`` without their poses: zero angles and origins (:data:`PICKED_STAR`)."""
+    return particles.replace(euler_deg=np.zeros_like(particles.euler_deg),
+                             origins_angstrom=np.zeros_like(particles.origins_angstrom))
+
+
 def _write_tables(out: Path, volume: np.ndarray, pixel_size_angstrom: float,
                   particles: ParticleSet) -> None:
     write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
     write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
+    write_particles(out / PICKED_STAR, as_picked(particles).replace(root=str(out)), project=out)
 
 
 def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size_angstrom: float,

@@ -23,7 +23,7 @@ from cryoalign.refinement.schedule import gold_standard_resolution
 from cryoalign.runs.refine_run import RefineResult
 from cryoalign.types import FSCCurve, ParticleSet
 from cryoalign.validate.fsc import fsc
-from cryoalign.validate.poses import PoseEvaluation, evaluate_poses
+from cryoalign.validate.poses import PoseEvaluation, evaluate_poses, half_frames
 
 PathLike = str | Path
 
@@ -75,6 +75,9 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
                            free_rotation=point_group(refined_with).is_trivial)
     summary = poses.summary()
     summary["symmetry"] = symmetry
+    if estimated.random_subset is not None and set(np.unique(estimated.random_subset)) == {1, 2}:
+        summary.update(half_frames(estimated, truth, symmetry=symmetry,
+                                   free_rotation=point_group(refined_with).is_trivial).summary())
     curve, cones = None, {}
     if truth_map is not None:
         true_map = read_map(truth_map)[0] if isinstance(truth_map, (str, Path)) else np.asarray(truth_map)

@@ -87,7 +87,8 @@ def _simulate_argv(workflow: Workflow, case: Case, truth: Path, sim: Path) -> li
 
 
 def _refine_argv(workflow: Workflow, case: Case, start: Path, sim: Path, run: Path) -> list[str]:
-    return ["--particles", str(sim / "particles.star"), "--reference", str(start), "--out", str(run),
+    from cryoalign.runs.datasets import PICKED_STAR  # the particles without their true poses
+    return ["--particles", str(sim / PICKED_STAR), "--reference", str(start), "--out", str(run),
             *workflow.arguments(case, "refine")]
 
 
