@@ -16,6 +16,8 @@ reference's):
   18 Å, ``--diameter 72``;
 - ``spa``: the shipped CFTR map (64 px, 3 Å/px), ``--n`` particles at SNR 0.05 (CTF 1-3 µm,
   origins up to ±3 px), ``refine`` from the truth at 40 Å;
+- ``spa128``: CFTR made from the model at 128 px (1.5 Å/px), 2,000 particles, origins up
+  to ±6 px, ``--offset-range 8 --offset-step 2`` (as ``bench_refine.py --box 128``);
 - ``c4`` / ``d2``: a symmetric blob structure (64 px, 3 Å/px), ``refine --sym`` from the
   truth at 40 Å.
 
@@ -55,6 +57,7 @@ from measure import (  # noqa: E402
 )
 
 from cryoalign.align.map_alignment import register_rotation  # noqa: E402
+from cryoalign.density.atomic import density_from_model  # noqa: E402
 from cryoalign.fourier.filters import lowpass  # noqa: E402
 from cryoalign.geometry.rotations import geodesic_distance_deg  # noqa: E402
 from cryoalign.io.mrc import read_map, write_map  # noqa: E402
@@ -111,7 +114,7 @@ def prepare(case: str, work: Path, n: int, snr: float, seed: int, cli: list[str]
         truth, pixel = read_map(work / "sim" / "truth.mrc")
         write_map(work / "start.mrc", lowpass(truth, 18.0, pixel), pixel)
         return "sim/particles.star", ["sta", "--diameter", "72"], "C1"
-    group = {"spa": "C1", "c4": "C4", "d2": "D2"}[case]
+    group = {"spa": "C1", "spa128": "C1", "c4": "C4", "d2": "D2"}[case]
     folder = f"sim_{n}_{snr:g}_{seed}_{max_shift_px:g}"
     simulate_spa(work, folder, n, snr, cli, env, seed=seed, max_shift_px=max_shift_px)
     shutil.copy(work / "start40.mrc", work / "start.mrc")
@@ -121,7 +124,7 @@ def prepare(case: str, work: Path, n: int, snr: float, seed: int, cli: list[str]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--case", choices=("sta", "spa", "c4", "d2"), required=True)
+    ap.add_argument("--case", choices=("sta", "spa", "spa128", "c4", "d2"), required=True)
     ap.add_argument("--n", type=int, default=None, help="particles (sta 300, spa 1000, c4/d2 1250)")
     ap.add_argument("--snr", type=float, default=None, help="SNR (sta 0.1, else 0.05)")
     ap.add_argument("--seed", type=int, default=11)
@@ -137,7 +140,7 @@ def main() -> None:
                     help="the cryoalign checkout that runs (default: this one; e.g. a worktree of the "
                          "baseline commit), measured with this checkout's evaluation")
     args = ap.parse_args()
-    n = args.n or {"sta": 300, "spa": 1000}.get(args.case, 1250)
+    n = args.n or {"sta": 300, "spa": 1000, "spa128": 2000}.get(args.case, 1250)
     snr = args.snr or (0.1 if args.case == "sta" else 0.05)
     structure = {"spa": "cftr", "c4": "c4", "d2": "d2"}.get(args.case, "cftr")
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_frames_"))
@@ -146,8 +149,14 @@ def main() -> None:
         cli = [sys.executable, "-m", "cryoalign.cli.main"]
     else:
         work, cli, _ = spa_workspace(work, "bench_frames_", ROOT, structure)
+    if args.case == "spa128":                # CFTR from the model at 128 px, 1.5 Å/px
+        volume = density_from_model(ROOT / "synthetic" / "6msm.pdb", 128, 1.5)
+        write_map(work / "truth.mrc", volume, 1.5)
+        write_map(work / "start40.mrc", lowpass(volume, 40.0, 1.5), 1.5)
+        args.extra += " --offset-range 8 --offset-step 2"
     env = cryoalign_env(args.code)
-    shift = args.max_shift_px if args.max_shift_px is not None else (1.5 if args.case == "sta" else 3.0)
+    shift = (args.max_shift_px if args.max_shift_px is not None
+             else {"sta": 1.5, "spa128": 6.0}.get(args.case, 3.0))
     truth_star, command, group = prepare(args.case, work, n, snr, args.seed, cli, env, shift)
     star = input_star(work / truth_star, args.origins, args.seed)
     out = (f"run_{args.case}_{n}_{snr:g}_{args.seed}_{shift:g}_{args.origins}"
