@@ -194,7 +194,8 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
                     if setup.origin_inv_var > 0 else None)
 
     def terms_at(f: FrequencySet) -> ParticleTerms:
-        return particle_terms(data.spectra, data.weights, setup.inv_sigma2, f, data.norm_weights)
+        return particle_terms(data.spectra, data.weights, setup.inv_sigma2, f, data.norm_weights,
+                              getattr(data, "noise_group", None))      # each particle's noise model
 
     terms = terms_at(freqs)
     if grid is not None:

@@ -72,7 +72,8 @@ def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndar
     box = data.particles.box_size
     freqs = frequency_set(box, radius_shells, data.ndim)
     chunk = data.prepare(np.asarray(indices)[pick], freqs.reach)
-    terms = particle_terms(chunk.spectra, chunk.weights, inv_sigma2, freqs, chunk.norm_weights)
+    terms = particle_terms(chunk.spectra, chunk.weights, inv_sigma2, freqs, chunk.norm_weights,
+                           getattr(chunk, "noise_group", None))
     poses, origins = np.asarray(rotations)[pick], np.asarray(origins_px)[pick]
     turn, half = np.eye(3), FRAME_SEARCH_DEG
     while True:
