@@ -185,3 +185,31 @@ def test_the_checkpoint_keeps_one_model_per_group_and_reads_old_ones():
     np.testing.assert_array_equal(back.inv_sigma2, state.inv_sigma2)
     old = dict(arrays, inv_sigma2=state.inv_sigma2[0])          # a checkpoint of one spectrum
     np.testing.assert_array_equal(RefineState.from_arrays(old).inv_sigma2, state.inv_sigma2[:1])
+
+
+def test_a_noisier_session_counts_less_in_the_insertion(two_sessions):
+    """Inserted at their true poses, the merged sessions weighted by their own noise models
+    (:func:`insertion_weights`: 1/sigma^2 per group) give a map nearer the truth than the same
+    particles inserted at equal weight; one noise model leaves the weights alone."""
+    from cryoalign.refinement.backend import SerialBackend
+    from cryoalign.refinement.iteration import EStepResult, m_step
+    from cryoalign.refinement.noise import insertion_weights
+    from cryoalign.validate.fsc import fsc
+    small, particles, model, sigmas, _ = two_sessions
+    pixel, n = particles.pixel_size_angstrom, len(particles)
+    true_inv = 1.0 / np.stack([np.full(17, noise_power(model, s)) for s in sigmas])
+    weights = insertion_weights(particles, true_inv)
+    groups = noise_groups(particles)
+    np.testing.assert_allclose(weights[groups == 1][0] / weights[groups == 0][0],
+                               (sigmas[0] / sigmas[1]) ** 2, rtol=1e-9)
+    assert insertion_weights(particles, true_inv[:1]) is None
+    found = EStepResult(euler_to_matrix(particles.euler_deg), particles.origins_angstrom / pixel,
+                        np.zeros(n), {1: None, 2: None}, (1.0, 1.0), 0.0, 0.0)
+    subsets = np.where(np.arange(n) % 2 == 0, 1, 2)
+    config = RefineConfig(diameter_angstrom=DIAMETER)
+    mean_fsc = {}
+    for name, w in (("equal", None), ("weighted", weights)):
+        built = m_step(model, model, subsets, found, config, SerialBackend(), particle_weights=w)
+        average = sum(np.asarray(r, np.float64) for r in built.raw)
+        mean_fsc[name] = float(np.mean(fsc(average, small, pixel).values[4:15]))
+    assert mean_fsc["weighted"] > mean_fsc["equal"] + 0.01, mean_fsc

@@ -54,7 +54,12 @@ from cryoalign.refinement.frames import (
     frame_correction,
     turned_back,
 )
-from cryoalign.refinement.noise import group_mean_power_whitening, residual_noise, spread_sample
+from cryoalign.refinement.noise import (
+    group_mean_power_whitening,
+    insertion_weights,
+    residual_noise,
+    spread_sample,
+)
 from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.plan import SearchPlan, healpix_order, plan_iteration
@@ -219,13 +224,15 @@ class MStepResult:
 
 
 def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepResult,
-           config: RefineConfig, backend: Backend, max_frequency: float = 0.5) -> MStepResult:
+           config: RefineConfig, backend: Backend, max_frequency: float = 0.5,
+           particle_weights: np.ndarray | None = None) -> MStepResult:
     """Insert each half's particles at their new (weighted) poses out to ``max_frequency``
     (cycles per pixel), in groups that ``backend`` sums in a fixed tree; reconstruct both
     halves and their masked FSC, which is 0 past the shells inserted whole (the mask's
     spread of the inner shells is no measurement there). The FSC is that of the independent
     halves; the accumulators returned are joined below ``config.low_resolution_join_angstrom``
-    (:mod:`cryoalign.reconstruct.halves`)."""
+    (:mod:`cryoalign.reconstruct.halves`). ``particle_weights`` ``(N,)`` scale each particle's
+    insertion (its noise group's :func:`~cryoalign.refinement.noise.insertion_weights`)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size, max_frequency=max_frequency,
@@ -237,7 +244,8 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
         poses = found.candidates[h] or WeightedPoses(found.rotations[idx, None],
                                                      found.origins_px[idx, None],
                                                      np.ones((len(idx), 1)))
-        items = [(idx[sl], WeightedPoses(poses.rotations[sl], poses.origins_px[sl], poses.weights[sl]))
+        weights = poses.weights if particle_weights is None else poses.weights * particle_weights[idx, None]
+        items = [(idx[sl], WeightedPoses(poses.rotations[sl], poses.origins_px[sl], weights[sl]))
                  for sl in groups(idx, group)]
         partial.append(backend.map(mstep_task, items, shared_data, rconf))
     operators = point_group(config.symmetry).operators
@@ -370,7 +378,8 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
             and frame_can_turn(config.symmetry)):
         found, corrections = held_in_frame(found, state, data, config)
     t1 = time.perf_counter()
-    built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d))
+    built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d),
+                   insertion_weights(particles, state.inv_sigma2))
     resolution = built.half_fsc.resolution_angstrom(0.143)
     nxt = next_references(data, built, config, solvent_mask)
     r_max = built.max_frequency

@@ -78,6 +78,18 @@ def _inverse(sigma2: np.ndarray) -> np.ndarray:
     return 1.0 / np.maximum(sigma2, 1e-12 * sigma2.max())
 
 
+def insertion_weights(particles, inv_sigma2: np.ndarray) -> np.ndarray | None:
+    """Each particle's weight in the insertion ``(N,)``: its noise group's mean ``1/sigma^2``
+    over the shells 1 to Nyquist - 1, over the mean of the particles' (RELION weights each
+    image's insertion by ``1/sigma^2`` of its group, so that a noisier session counts less);
+    ``None`` for a single noise model, whose weight, common to all, would change nothing."""
+    inv = np.atleast_2d(np.asarray(inv_sigma2, np.float64))
+    if len(inv) == 1:
+        return None
+    level = inv[:, 1:-1].mean(axis=1)[noise_groups(particles)]
+    return level / level.mean()
+
+
 def mean_power_whitening(model: ParticleData, chunk_size: int) -> np.ndarray:
     """The first noise model of the whole stack, one spectrum ``(D//2 + 1,)``: ``1/sigma^2``
     per shell from the mean power of the measured coefficients of ``model.noise_sample``
