@@ -27,9 +27,10 @@ rotation), and the frames (:func:`cryoalign.validate.poses.half_frames`): each h
 rotation from the truth's frame, the angle between the two halves' frames and its
 bootstrap precision; as a check, the angle of the rotation that registers the half1 map
 onto the half2 map (:func:`cryoalign.align.map_alignment.register_rotation`, at 2 px
-beyond the run's resolution). For the symmetric cases the frames are restricted to the
-rotations about the symmetry axis (C4) or the identity (D2: any turn is a frame change). The
-row is printed and appended to ``WORK/bench_frames.jsonl``.
+beyond the run's resolution; its own error is a few tenths of a degree or more, so it is a
+check only). For the symmetric cases any turn is fitted, each pose counted as its nearest
+symmetry mate, and a turn by a group element is no turn. The row is printed and appended to
+``WORK/bench_frames.jsonl``.
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def main() -> None:
     truth = read_particles(work / truth_star)
     refined = read_particles(work / out / "particles.star")
     errors = evaluate_poses(refined, truth, symmetry=group, free_rotation=group == "C1").summary()
-    frames = half_frames(refined, truth, symmetry=group, free_rotation=group == "C1")
+    frames = half_frames(refined, truth, symmetry=group)      # any turn, modulo the group
     history = json.loads((work / out / "metrics.json").read_text())["iterations"]
     resolution = history[-1]["resolution_angstrom"]
     pixel = refined.pixel_size_angstrom

@@ -115,7 +115,8 @@ def half_frames(estimated: ParticleSet, truth: ParticleSet, subsets: np.ndarray 
     """The frames of the two half sets (:class:`HalfFrames`); ``subsets`` ``(N,)`` 1/2
     (default: ``estimated.random_subset``). ``symmetry`` / ``free_rotation`` as in
     :func:`evaluate_poses` (a run refined with a point group can only turn about the
-    rotations that commute with it)."""
+    rotations that commute with it); a turn by a group element is no turn (angles are to
+    the nearest one)."""
     subsets = estimated.random_subset if subsets is None else subsets
     if subsets is None or np.shape(subsets) != (len(estimated),):
         raise InputError("half_frames: expected the half-set labels (rlnRandomSubset) of every particle")
@@ -135,12 +136,17 @@ def half_frames(estimated: ParticleSet, truth: ParticleSet, subsets: np.ndarray 
         frames.append(g)
         counts.append(len(e))
         members.append((e if group.is_trivial else nearest_mates(e, t @ g.T, group), t))
-    between = float(geodesic_distance_deg(frames[0], frames[1]))
+    ops = group.operators
+
+    def turn_deg(g: np.ndarray) -> float:        # a frame turned by a group element is the same frame
+        return float(np.min(geodesic_distance_deg(g[None], ops)))
+
+    between = turn_deg(frames[0] @ frames[1].T)
     boot = []
     for _ in range(200):            # each half's inliers resampled; mates fixed at the fit's
         fits = [align_rotation_sets(m[pick], t[pick])[0]
              for m, t in members for pick in [rng.integers(0, len(m), len(m))]]
-        boot.append(float(geodesic_distance_deg(fits[0], fits[1])))
-    to_truth = tuple(float(geodesic_distance_deg(g, np.eye(3))) for g in frames)
+        boot.append(turn_deg(fits[0] @ fits[1].T))
+    to_truth = tuple(turn_deg(g) for g in frames)
     return HalfFrames(np.stack(frames), (to_truth[0], to_truth[1]), between, float(np.std(boot)),
                       (counts[0], counts[1]))
