@@ -162,6 +162,18 @@ class AlignmentResult:
         return matrix_to_euler(self.rotation)
 
 
+def _lowpassed_pair(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float,
+                    lowpass_angstrom: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Both maps (checked cubic, of one box) low-passed to ``lowpass_angstrom`` (never finer
+    than 2 px), and that resolution."""
+    vol = np.asarray(volume, dtype=np.float32)
+    ref = np.asarray(reference, dtype=np.float32)
+    if vol.shape != ref.shape or vol.ndim != 3 or len(set(vol.shape)) != 1:
+        raise ValueError(f"maps must be cubic and of the same box: {vol.shape} vs {ref.shape}")
+    res = max(float(lowpass_angstrom), 2.0 * pixel_size_angstrom)
+    return lowpass(vol, res, pixel_size_angstrom), lowpass(ref, res, pixel_size_angstrom), res
+
+
 def align_maps(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float,
                lowpass_angstrom: float = 20.0, max_shift_angstrom: float | None = None,
                n_candidates: int = 4, coarse_box_max: int = 32, fine_box_max: int = 48
@@ -169,14 +181,8 @@ def align_maps(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: f
     """Rotation and translation that best align ``volume`` onto ``reference`` (same cubic
     box, same pixel size); see the module docstring for the algorithm. Shifts up to
     ``max_shift_angstrom`` (default a quarter of the box) are searched."""
-    vol = np.asarray(volume, dtype=np.float32)
-    ref = np.asarray(reference, dtype=np.float32)
-    if vol.shape != ref.shape or vol.ndim != 3 or len(set(vol.shape)) != 1:
-        raise ValueError(f"maps must be cubic and of the same box: {vol.shape} vs {ref.shape}")
-    d = vol.shape[0]
-    res = max(float(lowpass_angstrom), 2.0 * pixel_size_angstrom)
-    vol_lp = lowpass(vol, res, pixel_size_angstrom)
-    ref_lp = lowpass(ref, res, pixel_size_angstrom)
+    vol_lp, ref_lp, res = _lowpassed_pair(volume, reference, pixel_size_angstrom, lowpass_angstrom)
+    d = vol_lp.shape[0]
     max_shift_px = d / 4 if max_shift_angstrom is None else max_shift_angstrom / pixel_size_angstrom
 
     def stage(box: int):
@@ -238,17 +244,13 @@ def register_rotation(volume: np.ndarray, reference: np.ndarray, pixel_size_angs
     3 from ``max_angle_deg / 4`` steps down to ``precision_deg``. For measuring how far one
     map is turned from another of the same frame (two half maps, a map and its starting
     reference), where :func:`align_maps`'s global search is not needed."""
-    vol = np.asarray(volume, dtype=np.float32)
-    ref = np.asarray(reference, dtype=np.float32)
-    if vol.shape != ref.shape or vol.ndim != 3 or len(set(vol.shape)) != 1:
-        raise ValueError(f"maps must be cubic and of the same box: {vol.shape} vs {ref.shape}")
-    d = vol.shape[0]
-    res = max(float(lowpass_angstrom), 2.0 * pixel_size_angstrom)
+    vol_lp, ref_lp, res = _lowpassed_pair(volume, reference, pixel_size_angstrom, lowpass_angstrom)
+    d = vol_lp.shape[0]
     box = min(d, max(16, min(box_max, _even(d * pixel_size_angstrom / (res / 3)))))
     edge = max(1.0, box / 16)
     mask = soft_sphere_mask(box, box / 2 - edge - 1, edge).astype(np.float64)
-    mov = _prepare(lowpass(vol, res, pixel_size_angstrom), box, mask)
-    rf = sfft.rfftn(_prepare(lowpass(ref, res, pixel_size_angstrom), box, mask), workers=-1)
+    mov = _prepare(vol_lp, box, mask)
+    rf = sfft.rfftn(_prepare(ref_lp, box, mask), workers=-1)
     shift = max_shift_angstrom / pixel_size_angstrom * box / d
     best, half, score = np.eye(3), float(max_angle_deg), -np.inf
     while True:
