@@ -11,6 +11,14 @@ from cryoalign.fourier.frequencies import radial_frequency, shell_index
 from cryoalign.fourier.transforms import irfft_centered, rfft_centered
 
 
+def particle_sphere(box_size: int, pixel_size_angstrom: float, diameter_angstrom: float,
+                    ndim: int = 3) -> np.ndarray:
+    """The particle's soft sphere (disc for ``ndim=2``): ``diameter_angstrom`` across, a 3-px
+    raised-cosine edge outside it, about the box centre: the one mask of the references, the
+    half-map FSC, the ab initio maps and the subtomograms' window."""
+    return soft_sphere_mask(box_size, 0.5 * diameter_angstrom / pixel_size_angstrom, 3.0, ndim=ndim)
+
+
 def soft_sphere_mask(box_size: int, radius_px: float, edge_px: float = 3.0,
                      ndim: int = 3, centre: Sequence[float] | None = None) -> np.ndarray:
     """A sphere (or disc, ``ndim=2``) of ``radius_px`` about ``centre`` (pixel indices, in

@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation
 from cryoalign.align.scoring import frequency_set, particle_terms, reference_block, shift_phases
 from cryoalign.align.search import global_search, project_set, shift_grid
 from cryoalign.errors import InputError
-from cryoalign.fourier.filters import lowpass, soft_sphere_mask
+from cryoalign.fourier.filters import lowpass, particle_sphere
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.geometry.so3_grids import healpix_grid
@@ -269,7 +269,7 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
     t0 = time.perf_counter()
     particles = data.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
-    mask = soft_sphere_mask(d, 0.5 * config.diameter_angstrom / pixel, 3.0)
+    mask = particle_sphere(d, pixel, config.diameter_angstrom)
     held, pool = _split(len(particles), config)
     it = state.iteration
     start, resolution, batch, memory = schedule(config, it)

@@ -35,7 +35,7 @@ from cryoalign.align.coverage import (
     coverage_transform,
 )
 from cryoalign.errors import InputError
-from cryoalign.fourier.filters import lowpass, soft_sphere_mask
+from cryoalign.fourier.filters import lowpass, particle_sphere
 from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg, matrix_to_euler
 from cryoalign.geometry.symmetry import nearest_mates, point_group
@@ -72,7 +72,7 @@ ProgressFactory = Callable[[str, int], Callable[[int], None]]
 
 def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarray:
     """The soft spherical mask of ``config.diameter_angstrom`` (3-px cosine edge)."""
-    return soft_sphere_mask(box_size, 0.5 * config.diameter_angstrom / pixel, 3.0)
+    return particle_sphere(box_size, pixel, config.diameter_angstrom)
 
 
 def initial_state(data: ParticleData, reference: np.ndarray, config: RefineConfig,

@@ -20,7 +20,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from cryoalign.fourier.filters import soft_sphere_mask
+from cryoalign.fourier.filters import particle_sphere, soft_sphere_mask
 from cryoalign.fourier.transforms import phase_shift, rfft_centered
 from cryoalign.optics.ctf import ctf_2d, measured_ctf
 from cryoalign.reconstruct.backproject import Accumulator, insert_volumes
@@ -150,7 +150,7 @@ class SubtomogramData:
         self.wedge_aware = wedge_aware
         self.uses_coverage = wedge_aware    # score over W_particle ∩ R W_reference
         d, pixel = particles.box_size, particles.pixel_size_angstrom
-        self.mask = soft_sphere_mask(d, 0.5 * diameter_angstrom / pixel, 3.0, ndim=3)
+        self.mask = particle_sphere(d, pixel, diameter_angstrom)
         self.groups = noise_groups(particles)
 
     def prepare(self, chunk: np.ndarray, max_frequency: float = 1.0) -> PreparedChunk:
