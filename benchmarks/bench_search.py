@@ -52,7 +52,7 @@ from cryoalign.geometry.rotations import euler_to_matrix, geodesic_distance_deg 
 from cryoalign.geometry.so3_grids import healpix_grid, local_grid  # noqa: E402
 from cryoalign.io.relion import load_particle_images, read_particles  # noqa: E402
 from cryoalign.refinement.estep import score_cost  # noqa: E402
-from cryoalign.refinement.noise import mean_power_whitening  # noqa: E402
+from cryoalign.refinement.noise_model import mean_power_whitening  # noqa: E402
 from cryoalign.refinement.particle_data import SingleParticleData  # noqa: E402
 from cryoalign.runs.datasets import write_spa_dataset  # noqa: E402
 from cryoalign.simulate.particles2d import SPAConfig  # noqa: E402

@@ -85,7 +85,7 @@ MODULES = (
     "cryoalign.runs.refine_run",
     "cryoalign.runs.evaluation",
     "cryoalign.refinement.particle_data",
-    "cryoalign.refinement.noise",
+    "cryoalign.refinement.noise_model",
     "cryoalign.refinement.abinitio",
     "cryoalign.runs.abinitio_run",
     "cryoalign.runs.postprocess_run",

@@ -20,7 +20,7 @@ from cryoalign.refinement.abinitio import (
     signal_test,
 )
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.refinement.noise import mean_power_whitening
+from cryoalign.refinement.noise_model import mean_power_whitening
 from cryoalign.runs.inputs import particle_data
 from cryoalign.validate.fsc import fsc
 

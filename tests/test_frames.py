@@ -114,7 +114,8 @@ def test_half_frames_measures_each_halfs_turn_and_their_difference():
     frames = half_frames(_posed(est, subsets), _posed(truth, subsets))
     assert 0 < frames.precision_deg < 0.2
     for h in (1, 2):
-        assert abs(frames.to_truth_deg[h - 1] - geodesic_distance_deg(g[h], np.eye(3))) < 4 * frames.precision_deg
+        expected = geodesic_distance_deg(g[h], np.eye(3))
+        assert abs(frames.to_truth_deg[h - 1] - expected) < 4 * frames.precision_deg
         assert geodesic_distance_deg(frames.rotations[h - 1], g[h]) < 4 * frames.precision_deg
     between = geodesic_distance_deg(g[1], g[2])
     assert abs(frames.between_deg - between) < 4 * frames.precision_deg

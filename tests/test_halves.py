@@ -55,11 +55,11 @@ def test_the_half_fsc_beyond_the_join_comes_from_independent_halves(small_spa_da
     fall below 0.143 beyond the randomised shell (nothing joined leaks there), while the two
     references' accumulators are one below the join. (The filtered references themselves are
     near zero beyond, where the mask's spread of their shared low shells dominates.)"""
-    from cryoalign.io.relion import load_particle_images, read_particles
     from cryoalign.geometry.rotations import euler_to_matrix
+    from cryoalign.io.relion import load_particle_images, read_particles
+    from cryoalign.reconstruct.backproject import reconstruct_map
     from cryoalign.refinement.backend import SerialBackend
     from cryoalign.refinement.config import RefineConfig
-    from cryoalign.reconstruct.backproject import reconstruct_map
     from cryoalign.refinement.iteration import EStepResult, m_step
     from cryoalign.runs.inputs import particle_data
     from cryoalign.validate.fsc import fsc

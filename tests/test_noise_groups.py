@@ -19,7 +19,7 @@ from cryoalign.geometry.rotations import euler_to_matrix
 from cryoalign.optics.ctf import ctf_2d
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.refinement.noise import (
+from cryoalign.refinement.noise_model import (
     group_mean_power_whitening,
     mean_power_whitening,
     residual_noise,
@@ -193,7 +193,7 @@ def test_a_noisier_session_counts_less_in_the_insertion(two_sessions):
     particles inserted at equal weight; one noise model leaves the weights alone."""
     from cryoalign.refinement.backend import SerialBackend
     from cryoalign.refinement.iteration import EStepResult, m_step
-    from cryoalign.refinement.noise import insertion_weights
+    from cryoalign.refinement.noise_model import insertion_weights
     from cryoalign.validate.fsc import fsc
     small, particles, model, sigmas, _ = two_sessions
     pixel, n = particles.pixel_size_angstrom, len(particles)

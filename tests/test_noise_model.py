@@ -8,7 +8,7 @@ import pytest
 from cryoalign.fourier.filters import fourier_crop, soft_sphere_mask
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.geometry.rotations import euler_to_matrix
-from cryoalign.refinement.noise import mean_power_whitening, residual_whitening
+from cryoalign.refinement.noise_model import mean_power_whitening, residual_whitening
 from cryoalign.refinement.particle_data import SingleParticleData
 from cryoalign.simulate.particles2d import SPAConfig, random_particle_set, simulate_images
 

@@ -43,7 +43,7 @@ from cryoalign.reconstruct.backproject import Accumulator, on_grid, reconstruct_
 from cryoalign.reconstruct.pipeline import ReconstructConfig
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.estep import posterior_weights
-from cryoalign.refinement.noise import mean_power_whitening
+from cryoalign.refinement.noise_model import mean_power_whitening
 from cryoalign.refinement.origins import input_origins_px
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.types import WeightedPoses

@@ -73,7 +73,7 @@ class RefineConfig:
     prior of this width around the previous pose (0: a flat prior over the search ball).
     ``noise_from_residuals``: after each iteration the noise per shell, which whitens the
     next scores, is re-estimated from the particles' residuals against the new references
-    at the new poses (:func:`cryoalign.refinement.noise.residual_whitening`, as RELION updates
+    at the new poses (:func:`cryoalign.refinement.noise_model.residual_whitening`, as RELION updates
     ``sigma2_noise``); False keeps the first estimate, the particles' mean power (which
     counts the signal as noise and so under-weights the low frequencies).
     ``kernel``: the kernels of the global search, the local passes and the insertion,

@@ -10,7 +10,7 @@
 3. :func:`next_references`: the halves, Wiener-filtered by their FSC and masked, become
    the next references, and their coverage is updated;
 4. the noise per shell is re-estimated at the new poses and references
-   (:func:`~cryoalign.refinement.noise.residual_noise`; not after the final iteration);
+   (:func:`~cryoalign.refinement.noise_model.residual_noise`; not after the final iteration);
 
 and records the iteration (:class:`~cryoalign.refinement.state.IterationRecord`). The
 halves are split once (``rlnRandomSubset`` if present, else seeded) and never see each
@@ -54,7 +54,7 @@ from cryoalign.refinement.frames import (
     frame_correction,
     turned_back,
 )
-from cryoalign.refinement.noise import (
+from cryoalign.refinement.noise_model import (
     group_mean_power_whitening,
     insertion_weights,
     residual_noise,
@@ -78,7 +78,7 @@ def particle_mask(box_size: int, pixel: float, config: RefineConfig) -> np.ndarr
 def initial_state(data: ParticleData, reference: np.ndarray, config: RefineConfig,
                   reference_weight: np.ndarray | None = None) -> RefineState:
     """Iteration 0: the low-passed, masked reference for both halves, the half split, the
-    noise model of ``data`` (:mod:`cryoalign.refinement.noise`).
+    noise model of ``data`` (:mod:`cryoalign.refinement.noise_model`).
 
     ``reference_weight`` (full ``(D, D, D)`` box, zero frequency at ``D//2``) says where the
     starting reference is measured (e.g. the missing wedge of an earlier average); with a
@@ -232,7 +232,7 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
     spread of the inner shells is no measurement there). The FSC is that of the independent
     halves; the accumulators returned are joined below ``config.low_resolution_join_angstrom``
     (:mod:`cryoalign.reconstruct.halves`). ``particle_weights`` ``(N,)`` scale each particle's
-    insertion (its noise group's :func:`~cryoalign.refinement.noise.insertion_weights`)."""
+    insertion (its noise group's :func:`~cryoalign.refinement.noise_model.insertion_weights`)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size, max_frequency=max_frequency,

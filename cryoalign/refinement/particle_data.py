@@ -34,7 +34,7 @@ Loader = Callable[[np.ndarray], np.ndarray]
 def noise_groups(particles: ParticleSet) -> np.ndarray:
     """``(N,)`` the noise model of each particle: its optics group (``rlnOpticsGroup``),
     numbered 0, 1, ... in the order of the group numbers present; all 0 without groups.
-    Row ``g`` of a noise model ``(G, D//2 + 1)`` (:mod:`cryoalign.refinement.noise`) is group
+    Row ``g`` of a noise model ``(G, D//2 + 1)`` (:mod:`cryoalign.refinement.noise_model`) is group
     ``g``'s, as RELION keeps one ``sigma2_noise`` spectrum per optics group."""
     if particles.optics_group is None:
         return np.zeros(len(particles), np.int64)
@@ -97,7 +97,7 @@ class SingleParticleData:
     (``rlnCtfDataArePhaseFlipped``), ``c^2`` for CTF-premultiplied ones
     (``rlnCtfDataAreCtfPremultiplied``); the norm term is its square (``c^2`` for flipped
     images, as the model side is unchanged by the flip). The noise model's residuals
-    (:mod:`cryoalign.refinement.noise`) use the same weight; a chunk also carries each
+    (:mod:`cryoalign.refinement.noise_model`) use the same weight; a chunk also carries each
     particle's noise group (:func:`noise_groups`) and, for premultiplied images, their noise
     power ``c^2`` per coefficient (:class:`NoiseChunk`)."""
 
