@@ -15,6 +15,7 @@ from cryoalign.density.symmetrise import symmetrise_map
 from cryoalign.errors import InputError
 from cryoalign.geometry.rotations import random_rotations
 from cryoalign.geometry.symmetry import orbit, point_group
+from cryoalign.io.fsc_table import read_fsc_csv
 from cryoalign.io.mrc import read_map, write_map
 from cryoalign.validate.fsc import fsc
 
@@ -224,7 +225,6 @@ def test_refine_with_symmetry_searches_the_asymmetric_unit_and_beats_c1(c4_runs)
     """--sym C4: the global pass scores about |G| = 4 times fewer poses, the map is closer to
     the truth (FSC) than a C1 run's on the same particles, and the poses (nearest mate) are
     no worse (at 6 Å/px and 21 Å they are limited by the resolution, not the data)."""
-    import json
 
     from cryoalign.runs.evaluation import evaluate_run
     history = {sym: json.loads((c4_runs / sym / "metrics.json").read_text())["iterations"]
@@ -250,10 +250,13 @@ def test_relion_reconstruct_with_symmetry_on_our_refined_star_gives_our_map(c4_r
                out)
     theirs, _ = read_map(out / "relion.mrc")
     ours, pixel = read_map(out / "map.mrc")
-    resolution = json.loads((out / "metrics.json").read_text())["iterations"][-1]["resolution_angstrom"]
+    # where the signal dominates (half-map FSC >= 0.5) the two reconstructions of the same poses
+    # agree; near the 0.143 crossing both are mostly noise, weighted by their own filters
+    half = read_fsc_csv(out / "fsc.csv")["half maps"].values
     agree = fsc(theirs, ours, pixel)
-    inside = agree.frequency_per_angstrom[1:] <= 1.0 / resolution
-    print(f"FSC(relion_reconstruct --sym C4 on our STAR, our map) to {resolution:.1f} Å: "
+    inside = half[1:] >= 0.5
+    assert inside.sum() >= 5
+    print(f"FSC(relion_reconstruct --sym C4 on our STAR, our map) where the half FSC >= 0.5: "
           f"min {agree.values[1:][inside].min():.3f}")
     assert agree.values[1:][inside].min() > 0.85          # as the C1 test in test_refine.py (0.8)
 
