@@ -64,7 +64,10 @@ def test_a_halfs_turn_is_measured_from_its_particles_scores(small_spa_dataset, s
     ``frame_correction`` against the true map finds ``C`` from their scores, and
     ``turned_back`` returns the true poses. For C4 the particles' map is the C4 phantom and
     only the turn about z is searched."""
+    from cryoalign.align.scoring import frequency_set
     from cryoalign.fourier.slicing import prepare_transform
+    from cryoalign.refinement.calibration import likelihood_scale
+    from cryoalign.refinement.noise_model import mean_power_whitening
     from cryoalign.geometry.rotations import euler_to_matrix
     from cryoalign.io.mrc import read_map
     from cryoalign.io.relion import read_particles
@@ -79,10 +82,15 @@ def test_a_halfs_turn_is_measured_from_its_particles_scores(small_spa_dataset, s
     true_poses = euler_to_matrix(particles.euler_deg)
     radius = d * pixel / 20.0                      # (at 40 Å, 300 particles hold the frame to ~0.9°)
     reference = prepare_transform(truth, 2, min(0.5, (radius + 2) / d))
-    found = frame_correction(data, np.arange(len(particles)), true_poses @ c,
-                             particles.origins_angstrom / pixel, reference, radius,
-                             np.ones(d // 2 + 1), symmetry)
-    assert geodesic_distance_deg(found, c) < 0.5
+    whitening = mean_power_whitening(data, 128)
+    beta = likelihood_scale(data, reference, frequency_set(d, radius), whitening, true_poses[:200],
+                            np.arange(200), np.random.default_rng(0))
+    found, sigma = frame_correction(data, np.arange(len(particles)), true_poses @ c,
+                                    particles.origins_angstrom / pixel, reference, radius,
+                                    whitening, symmetry, beta)
+    error = geodesic_distance_deg(found, c)
+    assert error < 0.5
+    assert 0.01 < sigma < 0.5 and error < 4 * sigma               # the stated uncertainty holds it
     back = turned_back(true_poses @ c, found)
     assert np.median(geodesic_distance_deg(back, true_poses)) < 0.3
 

@@ -19,15 +19,19 @@ from __future__ import annotations
 import numpy as np
 
 from cryoalign.align.scoring import frequency_set, particle_terms
-from cryoalign.align.search import candidate_scores
+from cryoalign.align.search import candidate_scores, log_likelihood
 from cryoalign.fourier.slicing import PaddedTransform
 from cryoalign.geometry.rotations import geodesic_distance_deg, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import local_grid
 from cryoalign.geometry.symmetry import point_group
 from cryoalign.refinement.particle_data import ParticleData
 
-#: A half turned by less than this (deg) from the reference is left as it is.
-FRAME_TOLERANCE_DEG = 0.1
+#: A half is turned back only when its turn exceeds this many times the turn's own
+#: uncertainty (per-axis sigma): a turn within the measurement's scatter is no evidence.
+FRAME_SIGNIFICANCE = 3.0
+
+#: The step (deg) of the finite differences that measure the turn's posterior curvature.
+FRAME_CURVATURE_STEP_DEG = 0.25
 
 #: How far (deg) a half may have turned and still be found.
 FRAME_SEARCH_DEG = 15.0
@@ -61,13 +65,16 @@ def frame_turns(center: np.ndarray, half_width_deg: float, step_deg: float, symm
 
 def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndarray, origins_px: np.ndarray,
                      reference: PaddedTransform, radius_shells: float, inv_sigma2: np.ndarray,
-                     symmetry: str = "C1") -> np.ndarray:
+                     symmetry: str = "C1", likelihood_scale: float = 1.0) -> tuple[np.ndarray, float]:
     """The rotation ``C`` ``(3, 3)`` that turns a half's poses back onto the starting
-    reference's frame (see the module): the particles ``indices`` (at most
-    :data:`FRAME_PARTICLES` of them are used) at poses ``rotations`` ``(n, 3, 3)`` and
-    origins ``origins_px`` ``(n, ndim)`` score best against ``reference`` (a prepared
-    transform of the starting map) at ``A_i C^T``, over the coefficients within
-    ``radius_shells``, whitened by ``inv_sigma2``."""
+    reference's frame (see the module), and its uncertainty (deg, per axis): the particles
+    ``indices`` (at most :data:`FRAME_PARTICLES` of them are used) at poses ``rotations``
+    ``(n, 3, 3)`` and origins ``origins_px`` ``(n, ndim)`` score best against ``reference``
+    (a prepared transform of the starting map) at ``A_i C^T``, over the coefficients within
+    ``radius_shells``, whitened by ``inv_sigma2``. The uncertainty is the Laplace width of
+    the turn's log-posterior ``sum_i beta s_i^2 / 2`` (``beta``: ``likelihood_scale``): the
+    root-mean-square over the free axes of ``1 / sqrt(curvature)``, from central differences
+    of :data:`FRAME_CURVATURE_STEP_DEG` about ``C`` (``inf`` where it is not a maximum)."""
     pick = np.unique(np.linspace(0, len(indices) - 1, min(len(indices), FRAME_PARTICLES)).astype(int))
     box = data.particles.box_size
     freqs = frequency_set(box, radius_shells, data.ndim)
@@ -75,16 +82,32 @@ def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndar
     terms = particle_terms(chunk.spectra, chunk.weights, inv_sigma2, freqs, chunk.norm_weights,
                            getattr(chunk, "noise_group", None))
     poses, origins = np.asarray(rotations)[pick], np.asarray(origins_px)[pick]
+
+    def scores_at(candidates: np.ndarray) -> np.ndarray:                    # (n, K)
+        return candidate_scores(terms, reference, freqs, np.einsum("nij,kjl->nkil", poses, candidates),
+                                origins, np.zeros((1, data.ndim)))[:, 0, :]
+
     turn, half = np.eye(3), FRAME_SEARCH_DEG
     while True:
         step = half / 4
         candidates = frame_turns(turn, half, step, symmetry)               # T = C^T: A_i @ T
-        scores = candidate_scores(terms, reference, freqs, np.einsum("nij,kjl->nkil", poses, candidates),
-                                  origins, np.zeros((1, data.ndim)))        # (n, 1, K)
-        turn = candidates[int(np.argmax(scores[:, 0, :].sum(axis=0)))]
+        log_post = log_likelihood(scores_at(candidates), likelihood_scale).sum(axis=0)
+        turn = candidates[int(np.argmax(log_post))]
         if step <= FRAME_PRECISION_DEG or len(candidates) == 1:
-            return turn.T
+            break
         half = max(half / 3, 1.5 * FRAME_PRECISION_DEG)
+    if len(candidates) == 1:
+        return turn.T, float("inf")
+    axes = np.eye(3) if point_group(symmetry).is_trivial else np.eye(3)[2:]
+    h = np.radians(FRAME_CURVATURE_STEP_DEG)
+    steps = rotvec_to_matrix(np.concatenate([h * axes, -h * axes]))           # (2a, 3, 3)
+    probes = np.concatenate([turn[None], np.einsum("ij,kjl->kil", turn, steps)])
+    log_post = log_likelihood(scores_at(probes), likelihood_scale).sum(axis=0)
+    a = len(axes)
+    curvature = (2 * log_post[0] - log_post[1:1 + a] - log_post[1 + a:]) / FRAME_CURVATURE_STEP_DEG ** 2
+    if np.any(curvature <= 0):
+        return turn.T, float("inf")
+    return turn.T, float(np.sqrt(np.mean(1.0 / curvature)))
 
 
 def turned_back(rotations: np.ndarray, correction: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.estep import ChunkStart, chunk_slices, merge_chunks, prepare_search
 from cryoalign.refinement.frames import (
-    FRAME_TOLERANCE_DEG,
+    FRAME_SIGNIFICANCE,
     correction_angle_deg,
     frame_can_turn,
     frame_correction,
@@ -307,8 +307,8 @@ def held_in_frame(found: EStepResult, state: RefineState, data: ParticleData, co
                   ) -> tuple[EStepResult, tuple[float, float]]:
     """The E-step's poses with each half turned back onto the starting reference's frame
     (:func:`~cryoalign.refinement.frames.frame_correction`, at the start's resolution), where
-    they have turned by more than :data:`~cryoalign.refinement.frames.FRAME_TOLERANCE_DEG`;
-    and each half's turn (deg)."""
+    they have turned by more than :data:`~cryoalign.refinement.frames.FRAME_SIGNIFICANCE`
+    times the turn's own uncertainty; and each half's turn applied (deg; 0: none)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     radius = d * pixel / config.start_lowpass_angstrom
     reference = prepare_transform(state.frame_reference, config.pad, min(0.5, (radius + 2) / d))
@@ -317,10 +317,12 @@ def held_in_frame(found: EStepResult, state: RefineState, data: ParticleData, co
     angles = []
     for h in (1, 2):
         idx = np.nonzero(state.subsets == h)[0]
-        correction = frame_correction(data, idx, rotations[idx], found.origins_px[idx], reference, radius,
-                                      state.inv_sigma2, config.symmetry)
+        correction, sigma = frame_correction(data, idx, rotations[idx], found.origins_px[idx], reference,
+                                             radius, state.inv_sigma2, config.symmetry,
+                                             found.likelihood_scales[h - 1])
         angles.append(correction_angle_deg(correction))
-        if angles[-1] <= FRAME_TOLERANCE_DEG:
+        if angles[-1] <= FRAME_SIGNIFICANCE * sigma:      # within its own scatter: no evidence
+            angles[-1] = 0.0
             continue
         rotations[idx] = turned_back(rotations[idx], correction)
         weighted = candidates[h]
