@@ -17,7 +17,7 @@ reference's):
 - ``spa``: the shipped CFTR map (64 px, 3 Å/px), ``--n`` particles at SNR 0.05 (CTF 1-3 µm,
   origins up to ±3 px), ``refine`` from the truth at 40 Å;
 - ``spa128``: CFTR made from the model at 128 px (1.5 Å/px), 2,000 particles, origins up
-  to ±6 px, ``--offset-range 8 --offset-step 2`` (as ``bench_refine.py --box 128``);
+  to ±6 px, ``--shift-range 8 --shift-step 2`` (as ``bench_refine.py --box 128``);
 - ``c4`` / ``d2``: a symmetric blob structure (64 px, 3 Å/px), ``refine --sym`` from the
   truth at 40 Å.
 
@@ -154,7 +154,7 @@ def main() -> None:
         volume = density_from_model(ROOT / "synthetic" / "6msm.pdb", 128, 1.5)
         write_map(work / "truth.mrc", volume, 1.5)
         write_map(work / "start40.mrc", lowpass(volume, 40.0, 1.5), 1.5)
-        args.extra += " --offset-range 8 --offset-step 2"
+        args.extra += " --shift-range 8 --shift-step 2"         # the baseline knows only these
     env = cryoalign_env(args.code)
     shift = (args.max_shift_px if args.max_shift_px is not None
              else {"sta": 1.5, "spa128": 6.0}.get(args.case, 3.0))
