@@ -94,7 +94,8 @@ class RefineConfig:
     are turned back onto the starting reference's frame: the one rotation (within 15°; for C n
     only about the symmetry axis, for the other point groups none, whose axes the
     symmetrisation holds) under which the half's particles score best against the starting
-    reference at its own resolution (:func:`cryoalign.refinement.frames.frame_correction`). The
+    reference at its own resolution (:func:`cryoalign.refinement.frames.frame_correction`),
+    when it exceeds 3 times its own uncertainty. The
     likelihood does not change when a map and all its poses turn together, so nothing else
     holds the halves to each other or to the reference's frame (a docked model must still
     fit). Each half is measured against the starting reference only, never against the other

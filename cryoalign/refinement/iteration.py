@@ -185,9 +185,8 @@ def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineCo
         scales.append(likelihood_scale(data, setup.transform, setup.freqs, state.inv_sigma2,
                                        rotations[sample], sample,
                                        np.random.default_rng([config.seed, it, h, 1]), setup.coverage))
-        setup = replace(setup, likelihood_scale=scales[-1])
-        setup = replace(setup, origin_inv_var=(1.0 / state.offset_sigma_px ** 2
-                                               if state.offset_sigma_px > 0 else 0.0))
+        setup = replace(setup, likelihood_scale=scales[-1],
+                        origin_inv_var=1.0 / state.offset_sigma_px ** 2 if state.offset_sigma_px > 0 else 0.0)
         slices = chunk_slices(len(idx), config.chunk_size)
         items = [(idx[sl], ChunkStart(rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]],
                                       start_origins[idx[sl]]))
