@@ -33,8 +33,11 @@ FRAME_SIGNIFICANCE = 3.0
 #: The step (deg) of the finite differences that measure the turn's posterior curvature.
 FRAME_CURVATURE_STEP_DEG = 0.25
 
-#: How far (deg) a half may have turned and still be found.
+#: How far (deg) a half may have turned from the starting reference and still be found.
 FRAME_SEARCH_DEG = 15.0
+
+#: How far (deg) the two halves may have turned apart and still be found.
+HALVES_SEARCH_DEG = 5.0
 
 #: The search stops when its step is below this (deg).
 FRAME_PRECISION_DEG = 0.05
@@ -65,14 +68,15 @@ def frame_turns(center: np.ndarray, half_width_deg: float, step_deg: float, symm
 
 def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndarray, origins_px: np.ndarray,
                      reference: PaddedTransform, radius_shells: float, inv_sigma2: np.ndarray,
-                     symmetry: str = "C1", likelihood_scale: float = 1.0) -> tuple[np.ndarray, float]:
+                     symmetry: str = "C1", likelihood_scale: float = 1.0,
+                     search_deg: float = FRAME_SEARCH_DEG) -> tuple[np.ndarray, float]:
     """The rotation ``C`` ``(3, 3)`` that turns a half's poses back onto the starting
     reference's frame (see the module), and its uncertainty (deg, per axis): the particles
     ``indices`` (at most :data:`FRAME_PARTICLES` of them are used) at poses ``rotations``
     ``(n, 3, 3)`` and origins ``origins_px`` ``(n, ndim)`` score best against ``reference``
     (a prepared transform of the starting map) at ``A_i C^T``, over the coefficients within
-    ``radius_shells``, whitened by ``inv_sigma2``. The uncertainty is the Laplace width of
-    the turn's log-posterior ``sum_i beta s_i^2 / 2`` (``beta``: ``likelihood_scale``): the
+    ``radius_shells``, whitened by ``inv_sigma2``, within ``search_deg``. The uncertainty is
+    the Laplace width of the turn's log-posterior ``sum_i beta s_i^2 / 2`` (``beta``: ``likelihood_scale``): the
     root-mean-square over the free axes of ``1 / sqrt(curvature)``, from central differences
     of :data:`FRAME_CURVATURE_STEP_DEG` about ``C`` (``inf`` where it is not a maximum)."""
     pick = np.unique(np.linspace(0, len(indices) - 1, min(len(indices), FRAME_PARTICLES)).astype(int))
@@ -87,7 +91,7 @@ def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndar
         return candidate_scores(terms, reference, freqs, np.einsum("nij,kjl->nkil", poses, candidates),
                                 origins, np.zeros((1, data.ndim)))[:, 0, :]
 
-    turn, half = np.eye(3), FRAME_SEARCH_DEG
+    turn, half = np.eye(3), float(search_deg)
     while True:
         step = half / 4
         candidates = frame_turns(turn, half, step, symmetry)               # T = C^T: A_i @ T

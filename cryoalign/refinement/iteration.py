@@ -48,7 +48,9 @@ from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.estep import ChunkStart, chunk_slices, merge_chunks, prepare_search
 from cryoalign.refinement.frames import (
+    FRAME_SEARCH_DEG,
     FRAME_SIGNIFICANCE,
+    HALVES_SEARCH_DEG,
     correction_angle_deg,
     frame_can_turn,
     frame_correction,
@@ -302,33 +304,50 @@ def next_references(data: ParticleData, built: MStepResult, config: RefineConfig
     return NextReferences(refs, maps, coverage)
 
 
-def held_in_frame(found: EStepResult, state: RefineState, data: ParticleData, config: RefineConfig
-                  ) -> tuple[EStepResult, tuple[float, float]]:
-    """The E-step's poses with each half turned back onto the starting reference's frame
-    (:func:`~cryoalign.refinement.frames.frame_correction`, at the start's resolution), where
-    they have turned by more than :data:`~cryoalign.refinement.frames.FRAME_SIGNIFICANCE`
-    times the turn's own uncertainty; and each half's turn applied (deg; 0: none)."""
-    d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
-    radius = d * pixel / config.start_lowpass_angstrom
-    reference = prepare_transform(state.frame_reference, config.pad, min(0.5, (radius + 2) / d))
+def held_in_frame(found: EStepResult, state: RefineState, data: ParticleData, config: RefineConfig,
+                  radius_shells: float) -> tuple[EStepResult, tuple[float, float, float]]:
+    """The E-step's poses turned into one frame, the starting reference's
+    (:func:`~cryoalign.refinement.frames.frame_correction`), in two steps, each turn made
+    only when it exceeds :data:`~cryoalign.refinement.frames.FRAME_SIGNIFICANCE` times its
+    own uncertainty:
+
+    1. each half onto the mean of the two half references it was just searched against
+       (within :data:`~cryoalign.refinement.frames.HALVES_SEARCH_DEG`), at the E-step's
+       radius ``radius_shells`` but at most twice the start's resolution (3 numbers per half
+       shared between the halves, where RELION's low-resolution join shares every
+       coefficient below 40 Å);
+    2. both halves together onto the starting reference at the start's resolution.
+
+    Returns the poses and the turns made (deg): half 1 and half 2 in step 1, both in step 2."""
+    d = data.particles.box_size
     rotations = found.rotations.copy()
     candidates = dict(found.candidates)
-    angles = []
-    for h in (1, 2):
-        idx = np.nonzero(state.subsets == h)[0]
-        correction, sigma = frame_correction(data, idx, rotations[idx], found.origins_px[idx], reference,
-                                             radius, state.inv_sigma2, config.symmetry,
-                                             found.likelihood_scales[h - 1])
-        angles.append(correction_angle_deg(correction))
-        if angles[-1] <= FRAME_SIGNIFICANCE * sigma:      # within its own scatter: no evidence
-            angles[-1] = 0.0
-            continue
+    turns = []
+
+    def turn(idx: np.ndarray, halves: tuple[int, ...], reference: np.ndarray, radius: float,
+             search_deg: float) -> float:
+        transform = prepare_transform(reference, config.pad, min(0.5, (radius + 2) / d))
+        scale = float(np.mean([found.likelihood_scales[h - 1] for h in halves]))
+        correction, sigma = frame_correction(data, idx, rotations[idx], found.origins_px[idx], transform,
+                                             radius, state.inv_sigma2, config.symmetry, scale, search_deg)
+        angle = correction_angle_deg(correction)
+        if angle <= FRAME_SIGNIFICANCE * sigma:          # within its own scatter: no evidence
+            return 0.0
         rotations[idx] = turned_back(rotations[idx], correction)
-        weighted = candidates[h]
-        if weighted is not None:
-            candidates[h] = WeightedPoses(turned_back(weighted.rotations, correction), weighted.origins_px,
-                                          weighted.weights)
-    return replace(found, rotations=rotations, candidates=candidates), (angles[0], angles[1])
+        for h in halves:
+            weighted = candidates[h]
+            if weighted is not None:
+                candidates[h] = WeightedPoses(turned_back(weighted.rotations, correction),
+                                              weighted.origins_px, weighted.weights)
+        return angle
+
+    start_radius = d * data.particles.pixel_size_angstrom / config.start_lowpass_angstrom
+    joint, radius = state.references.mean(axis=0), min(radius_shells, 2 * start_radius)
+    for h in (1, 2):
+        turns.append(turn(np.nonzero(state.subsets == h)[0], (h,), joint, radius, HALVES_SEARCH_DEG))
+    turns.append(turn(np.arange(len(rotations)), (1, 2), state.frame_reference, start_radius,
+                      FRAME_SEARCH_DEG))
+    return replace(found, rotations=rotations, candidates=candidates), (turns[0], turns[1], turns[2])
 
 
 def iteration_record(state: RefineState, found: EStepResult, plan: SearchPlan, config: RefineConfig,
@@ -377,7 +396,7 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
     corrections: tuple[float, ...] = ()
     if (config.keep_reference_frame and state.frame_reference.size and not final
             and frame_can_turn(config.symmetry)):
-        found, corrections = held_in_frame(found, state, data, config)
+        found, corrections = held_in_frame(found, state, data, config, plan.radius_shells)
     t1 = time.perf_counter()
     built = m_step(data, shared_data, state.subsets, found, config, backend, plan.insertion_frequency(d),
                    insertion_weights(particles, state.inv_sigma2))
