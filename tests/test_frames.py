@@ -66,12 +66,12 @@ def test_a_halfs_turn_is_measured_from_its_particles_scores(small_spa_dataset, s
     only the turn about z is searched."""
     from cryoalign.align.scoring import frequency_set
     from cryoalign.fourier.slicing import prepare_transform
-    from cryoalign.refinement.calibration import likelihood_scale
-    from cryoalign.refinement.noise_model import mean_power_whitening
     from cryoalign.geometry.rotations import euler_to_matrix
     from cryoalign.io.mrc import read_map
     from cryoalign.io.relion import read_particles
+    from cryoalign.refinement.calibration import likelihood_scale
     from cryoalign.refinement.config import RefineConfig
+    from cryoalign.refinement.noise_model import mean_power_whitening
     from cryoalign.runs.inputs import particle_data
     folder = small_spa_dataset(n=300, snr=0.1, seed=31, max_shift_px=1.0)
     particles = read_particles(folder / "sim" / "particles.star")

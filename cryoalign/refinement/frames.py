@@ -76,9 +76,10 @@ def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndar
     ``(n, 3, 3)`` and origins ``origins_px`` ``(n, ndim)`` score best against ``reference``
     (a prepared transform of the starting map) at ``A_i C^T``, over the coefficients within
     ``radius_shells``, whitened by ``inv_sigma2``, within ``search_deg``. The uncertainty is
-    the Laplace width of the turn's log-posterior ``sum_i beta s_i^2 / 2`` (``beta``: ``likelihood_scale``): the
-    root-mean-square over the free axes of ``1 / sqrt(curvature)``, from central differences
-    of :data:`FRAME_CURVATURE_STEP_DEG` about ``C`` (``inf`` where it is not a maximum)."""
+    the Laplace width of the turn's log-posterior ``sum_i beta s_i^2 / 2`` (``beta``:
+    ``likelihood_scale``): the root-mean-square over the free axes of ``1 / sqrt(curvature)``,
+    from central differences of :data:`FRAME_CURVATURE_STEP_DEG` about ``C`` (``inf`` where
+    it is not a maximum)."""
     pick = np.unique(np.linspace(0, len(indices) - 1, min(len(indices), FRAME_PARTICLES)).astype(int))
     box = data.particles.box_size
     freqs = frequency_set(box, radius_shells, data.ndim)
