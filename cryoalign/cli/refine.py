@@ -66,9 +66,10 @@ OPTIONS = (
      "one frame; the half-map FSC stays that of the independent halves (RELION's "
      "--low_resol_join_halves; 0: never)"),
     ("--keep-reference-frame", "keep_reference_frame", None,
-     "after each E-step, turn each half's poses back onto the starting reference's frame (the one "
-     "rotation under which its particles score best against the start; C n: about the axis only), "
-     "so that the halves share one frame and a model docked in the reference still fits"),
+     "after each E-step, turn each half's poses onto the mean of the two half references, then "
+     "both onto the starting reference (each the one rotation under which the particles score best "
+     "against that map, when significant; C n: about the axis only), so that the halves share one "
+     "frame and a model docked in the reference still fits"),
     ("--marginal-poses", "marginal_poses", None,
      "poses per particle in the M-step, posterior-weighted ({default}; 1: the best pose only)"),
     ("--prior-width", "prior_width_deg", "DEG",

@@ -91,15 +91,14 @@ class RefineConfig:
     both align against the same low-resolution map; beyond it they stay independent, and the
     half-map FSC is always that of the independent halves (0: never joined).
     ``keep_reference_frame``: after every E-step but the final iteration's, each half's poses
-    are turned back onto the starting reference's frame: the one rotation (within 15°; for C n
-    only about the symmetry axis, for the other point groups none, whose axes the
-    symmetrisation holds) under which the half's particles score best against the starting
-    reference at its own resolution (:func:`cryoalign.refinement.frames.frame_correction`),
-    when it exceeds 3 times its own uncertainty. The
-    likelihood does not change when a map and all its poses turn together, so nothing else
-    holds the halves to each other or to the reference's frame (a docked model must still
-    fit). Each half is measured against the starting reference only, never against the other
-    half, so the halves stay independent.
+    are turned onto the mean of the two half references, then both onto the starting
+    reference: each time the one rotation (for C n only about the symmetry axis, for the
+    other point groups none, whose axes the symmetrisation holds) under which the particles
+    score best against that map (:func:`cryoalign.refinement.frames.frame_correction`), when
+    it exceeds 3 times its own uncertainty (:func:`cryoalign.refinement.iteration.held_in_frame`).
+    The likelihood does not change when a map and all its poses turn together, so nothing
+    else holds the halves to each other or to the reference's frame (a docked model must
+    still fit). The halves share 3 numbers per iteration this way.
     """
 
     diameter_angstrom: float = 160.0

@@ -4,12 +4,12 @@ The likelihood does not change when a map and all its poses turn together, so no
 the data holds a half set to the frame of the reference it started from: a half whose
 first global search came back near random recovers in a frame of its own, and a model
 docked in the user's reference no longer fits. :func:`frame_correction` measures how far
-a half's poses have turned from the starting reference: the one rotation ``C`` for which
-the half's particles, seen at their poses ``A_i C^T``, score best against the starting
-reference at its own resolution, summed over (a sample of) the half's particles, found on
-shrinking balls about the identity. :func:`turned_back` applies it. Each half is measured
-against the starting reference only, never against the other half, so the halves stay
-independent. (Registering the half *map* onto the reference instead was measured 1.6-2.6°
+a set of poses has turned from a reference map: the one rotation ``C`` for which the
+particles, seen at their poses ``A_i C^T``, score best against it, summed over (a sample
+of) them, found on shrinking balls about the identity, with its uncertainty.
+:func:`turned_back` applies it. The refinement turns each half onto the mean of the two
+half references and then both onto the starting reference
+(:func:`cryoalign.refinement.iteration.held_in_frame`). (Registering the half *map* onto the reference instead was measured 1.6-2.6°
 off on 150 subtomograms of a 27-kDa protein, where the particles' own scores hold it to
 ~0.1°: docs/refine.md.)
 """
