@@ -9,9 +9,9 @@ particles, seen at their poses ``A_i C^T``, score best against it, summed over (
 of) them, found on shrinking balls about the identity, with its uncertainty.
 :func:`turned_back` applies it. The refinement turns each half onto the mean of the two
 half references and then both onto the starting reference
-(:func:`cryoalign.refinement.iteration.held_in_frame`). (Registering the half *map* onto the reference instead was measured 1.6-2.6°
-off on 150 subtomograms of a 27-kDa protein, where the particles' own scores hold it to
-~0.1°: docs/refine.md.)
+(:func:`cryoalign.refinement.iteration.held_in_frame`). Registering a half *map* onto the
+reference instead was 1.6-2.6° off on 150 subtomograms of a 27-kDa protein
+(docs/refine.md).
 """
 
 from __future__ import annotations
