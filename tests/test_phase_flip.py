@@ -132,7 +132,10 @@ def test_refine_on_flipped_images_gives_the_unflipped_poses(small_spa_dataset, t
     star = tmp_path / "flipped.star"
     names = tuple(f"{i + 1:06d}@flipped.mrcs" for i in range(len(p)))
     write_particles(star, p.replace(image_names=names, root=str(tmp_path)), project=tmp_path)
-    options = dict(diameter_angstrom=170.0, global_iterations=0, max_iter=2, threads=2, seed=3)
+    # the frame hold turns a half only when the turn is significant: near-identical runs can
+    # fall on either side of that line, which would hide what this test looks at, the CTF
+    options = dict(diameter_angstrom=170.0, global_iterations=0, max_iter=2, threads=2, seed=3,
+                   keep_reference_frame=False)
     plain = refine(p, folder / "start.mrc", images=images, **options)
     flagged = refine(star, folder / "start.mrc", tmp_path / "run", phase_flipped=True, **options)
     unflagged = refine(p, folder / "start.mrc", images=flip, **options)
