@@ -37,7 +37,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--snr2", type=float, default=0.05)
     ap.add_argument("--iterations", type=int, default=5)
-    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--seed", type=int, default=11, help="the simulation's seed")
+    ap.add_argument("--refine-seed", type=int, default=0, help="the refinements' seed")
     args = ap.parse_args()
     volume, pixel = load_phantom()
     small, pixel = fourier_crop(volume, 32), pixel * 2
@@ -55,11 +56,11 @@ def main() -> None:
     reference = lowpass(small, 40.0, pixel)
     runs = {"first session alone": first, "merged": np.arange(n)}
     print(f"# two sessions, CFTR 32 px: 1,200 at SNR 0.1 + 600 at SNR {args.snr2:g}; "
-          f"{args.iterations} iterations, seed {args.seed}")
+          f"{args.iterations} iterations, seed {args.seed}, refine seed {args.refine_seed}")
     for name, idx in runs.items():
         given = as_picked(truth.take(idx))
         result = cryoalign.refine(given, reference, images=stack[idx], diameter_angstrom=DIAMETER,
-                                  max_iter=args.iterations, threads=2, seed=0)
+                                  max_iter=args.iterations, threads=2, seed=args.refine_seed)
         groups = np.asarray(truth.optics_group)[idx]
         line = [f"{name:<20}"]
         for g in (1, 2):
