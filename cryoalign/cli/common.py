@@ -17,6 +17,15 @@ def number_pair(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def number_triple(text: str) -> tuple[float, float, float]:
+    """argparse type of ``X,Y,Z`` (a vector)."""
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected X,Y,Z (three numbers)") from err
+    return x, y, z
+
+
 def add_density_args(parser: argparse.ArgumentParser) -> None:
     """``--map`` or ``--model`` (with ``--box`` and ``--angpix``), and their symmetric forms
     (``--sym`` for a map, ``--assemble`` with ``--radius`` for a model)."""
@@ -35,26 +44,51 @@ def add_density_args(parser: argparse.ArgumentParser) -> None:
                         "group, the model moved --radius Å along +x first (none)")
     g.add_argument("--radius", type=float, default=0.0, metavar="ANGSTROM",
                    help="distance of the model's centroid from the symmetry axis for --assemble (0)")
+    g.add_argument("--turn-domain", default=None, metavar="CHAIN:FIRST-LAST",
+                   help="a conformation of the --model: turn this domain (residues FIRST..LAST "
+                        "of CHAIN) by --turn-deg about a hinge axis through its centroid "
+                        "(cryoalign.density.conformations); the map stays in the model's frame")
+    g.add_argument("--turn-deg", type=float, default=0.0, metavar="DEG",
+                   help="angle of the --turn-domain turn in degrees (0)")
+    g.add_argument("--turn-axis", type=number_triple, default=None, metavar="X,Y,Z",
+                   help="direction of the turn axis (model coordinates; default: perpendicular "
+                        "to the rest-to-domain line and to the domain's long axis)")
+    g.add_argument("--only-domain", default=None, metavar="CHAIN:FIRST-LAST",
+                   help="the map of this domain of the --model alone, centred (a smaller "
+                        "protein, e.g. junk for a mixture)")
 
 
 def load_density(args: argparse.Namespace):
     """The map ``(D, D, D)`` float32, its pixel size (Å) and a description of its source."""
     from cryoalign.geometry.symmetry import point_group
     if args.model is not None:
-        from cryoalign.density.atomic import density_from_model
-
         if args.angpix is None:
             raise InputError("--model needs --angpix (pixel size in Å)")
         if args.sym is not None:
             raise InputError("--sym symmetrises a --map; for a --model use --assemble GROUP --radius R")
+        from cryoalign.density.conformations import DomainSelection, conformation_map
+
         group = point_group(args.assemble) if args.assemble is not None else None
-        volume = density_from_model(args.model, args.box, args.angpix,
-                                    assembly=None if group is None else group.operators,
-                                    assembly_radius_angstrom=args.radius)
+        if args.turn_domain is not None and args.only_domain is not None:
+            raise InputError("--turn-domain and --only-domain exclude each other")
+        named = args.turn_domain or args.only_domain
+        domain = None if named is None else DomainSelection.parse(named)
+        if domain is None and (args.turn_deg != 0.0 or args.turn_axis is not None):
+            raise InputError("--turn-deg / --turn-axis need --turn-domain CHAIN:FIRST-LAST")
+        volume = conformation_map(args.model, args.box, args.angpix, domain, args.turn_deg,
+                                  args.turn_axis, alone=args.only_domain is not None,
+                                  assembly=None if group is None else group.operators,
+                                  assembly_radius_angstrom=args.radius)
         built = "" if group is None else f", assembled {group.name} at radius {args.radius:g} Å"
+        if args.turn_domain is not None:
+            built += f", domain {domain} turned {args.turn_deg:g}°"
+        elif args.only_domain is not None:
+            built += f", domain {domain} alone"
         return volume, args.angpix, f"model {args.model} ({args.box} px, {args.angpix} Å/px{built})"
     if args.assemble is not None:
         raise InputError("--assemble builds copies of a --model; for a --map use --sym GROUP")
+    if args.turn_domain is not None or args.only_domain is not None:
+        raise InputError("--turn-domain / --only-domain select residues of a --model, not of a --map")
     from cryoalign.io.mrc import read_map
     group = point_group(args.sym) if args.sym is not None else None      # before reading
     volume, voxel = read_map(args.map)

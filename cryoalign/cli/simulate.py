@@ -6,6 +6,8 @@ Example usage:
   cryoalign simulate spa --model synthetic/6msm.pdb --box 64 --angpix 3 --out sim/
   cryoalign simulate spa --map monomer.mrc --sym C4 --out c4/            # a C4 phantom
   cryoalign simulate spa --model monomer.pdb --assemble D2 --radius 25 --box 96 --angpix 2 --out d2/
+  cryoalign simulate map --model synthetic/6msm.pdb --box 64 --angpix 3 \\
+      --turn-domain A:1202-1450 --turn-deg 25 --out state2.mrc   # a second conformation
   cryoalign simulate subtomo --map map32.mrc --out tomo/ --n 300 --snr 0.1 \\
       --tilt-range=-60,60 --tilt-range=-45,65   # "=" because the value starts with "-"
 
@@ -55,6 +57,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                      help="maximum defocus U - V in Å (500)")
     spa.add_argument("--bfactor", type=float, default=0.0, help="CTF B-factor in Å² (0)")
     spa.add_argument("--no-ctf", action="store_true", help="do not apply the CTF")
+    volume = sub.add_parser("map", help="the map alone (e.g. a conformation of a --model)",
+                            description="Write the map a dataset would be simulated from: a "
+                                        "--map (--sym) or a --model (--assemble, --turn-domain, "
+                                        "--only-domain), as one MRC.")
+    add_density_args(volume)
+    volume.add_argument("--out", type=Path, required=True, help="output MRC file")
+    volume.add_argument("--force", action="store_true", help="replace an existing --out")
     tomo = sub.add_parser("subtomo", help="subtomograms with a missing wedge",
                           description="Subtomograms: rotated, shifted maps with a missing wedge.")
     _common(tomo, 300, 2.0)
@@ -124,7 +133,22 @@ def dataset_from_args(args: argparse.Namespace) -> dict:
     return record
 
 
+def write_density(args: argparse.Namespace) -> int:
+    """``simulate map``: write the density the arguments describe to ``--out``."""
+    from cryoalign.cli.common import load_density
+    from cryoalign.io.errors import InputError
+    from cryoalign.io.mrc import write_map
+    if args.out.exists() and not args.force:
+        raise InputError(f"{args.out}: already exists; expected a new file, or --force to replace it")
+    volume, pixel, source = load_density(args)
+    write_map(args.out, volume, pixel)
+    print(f"wrote {args.out}: {volume.shape[0]} px, {pixel:g} Å/px, from {source}")
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.kind == "map":
+        return write_density(args)
     record = dataset_from_args(args)
     pixel = record["pixel_size_angstrom"]
     print(f"wrote {record['n_particles']} {args.kind} particles ({record['box_size']} px, "

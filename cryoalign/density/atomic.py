@@ -8,6 +8,7 @@ box centre ``D//2``; the map is ``(D, D, D)`` ``[z, y, x]`` float32.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import gemmi
@@ -17,7 +18,22 @@ from scipy.ndimage import gaussian_filter
 from cryoalign.errors import InputError
 
 
-def _atoms(path: str | Path) -> tuple[np.ndarray, np.ndarray, gemmi.Structure]:
+@dataclass(frozen=True)
+class ModelAtoms:
+    """The atoms of an atomic model's model 1 in file order (hydrogens, waters and ligands
+    dropped): positions ``xyz`` ``(n, 3)`` Å ``(x, y, z)``, ``atomic_number`` ``(n,)``,
+    ``chain`` ``(n,)`` chain names and ``residue`` ``(n,)`` residue numbers; ``structure``
+    the gemmi structure they were read from (the same order)."""
+
+    xyz: np.ndarray
+    atomic_number: np.ndarray
+    chain: np.ndarray
+    residue: np.ndarray
+    structure: gemmi.Structure
+
+
+def read_model_atoms(path: str | Path) -> ModelAtoms:
+    """The atoms of ``path`` (PDB or mmCIF) as :func:`density_from_model` uses them."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: atomic model not found")
@@ -28,21 +44,25 @@ def _atoms(path: str | Path) -> tuple[np.ndarray, np.ndarray, gemmi.Structure]:
     st.remove_hydrogens()
     st.setup_entities()         # a model cut by hand has no entities; ligands are told from them
     st.remove_ligands_and_waters()
-    xyz, z = [], []
+    xyz, z, chains, residues = [], [], [], []
     for chain in st[0]:
         for res in chain:
             for atom in res:
                 xyz.append(atom.pos.tolist())
                 z.append(atom.element.atomic_number)
+                chains.append(chain.name)
+                residues.append(res.seqid.num)
     if not xyz:
         raise InputError(f"{path}: model 1 holds no atoms")
-    return np.asarray(xyz), np.asarray(z, dtype=np.float64), st
+    return ModelAtoms(np.asarray(xyz), np.asarray(z, dtype=np.float64), np.asarray(chains),
+                      np.asarray(residues, dtype=np.int64), st)
 
 
 def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: float,
                        method: str = "electron", blur_angstrom2: float = 0.0,
                        sigma_angstrom: float = 1.0, assembly: np.ndarray | None = None,
-                       assembly_radius_angstrom: float = 0.0) -> np.ndarray:
+                       assembly_radius_angstrom: float = 0.0, coordinates: np.ndarray | None = None,
+                       keep: np.ndarray | None = None) -> np.ndarray:
     """Map of an atomic model in a ``box_size``^3 box with the given pixel size.
 
     Parameters
@@ -56,9 +76,23 @@ def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: flo
         the map of the assembly ``{S x}`` of the model moved to ``assembly_radius_angstrom``
         along +x (its centroid at ``(R, 0, 0)`` from the box centre), a map symmetric under
         the group. ``None``: the model alone, centred.
+    coordinates : ``(n_atoms, 3)`` Å, positions that replace the model's, in
+        :func:`read_model_atoms`' order (a conformation,
+        :func:`cryoalign.density.conformations.turn_domain`). The map is still centred on
+        the centroid of the model's own positions, so that conformations share one frame.
+    keep : ``(n_atoms,)`` bool, the atoms to keep (one domain alone,
+        :func:`cryoalign.density.conformations.domain_mask`), centred on their centroid.
     """
-    xyz, znum, st = _atoms(path)
-    centred = xyz - xyz.mean(axis=0)
+    atoms = read_model_atoms(path)
+    n = len(atoms.xyz)
+    keep = np.ones(n, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    positions = atoms.xyz if coordinates is None else np.asarray(coordinates, dtype=np.float64)
+    if positions.shape != (n, 3) or keep.shape != (n,):
+        raise ValueError(f"coordinates {positions.shape} / keep {keep.shape}: expected "
+                         f"({n}, 3) / ({n},), one per atom of {path}")
+    if not keep.any():
+        raise InputError(f"{path}: no atom kept (an empty selection)")
+    centred = positions[keep] - atoms.xyz[keep].mean(axis=0)
     if assembly is None:
         copies = centred[None]
     else:
@@ -72,11 +106,13 @@ def density_from_model(path: str | Path, box_size: int, pixel_size_angstrom: flo
         raise InputError(f"{path}: {what} radius {radius:.1f} Å does not fit a box of "
                          f"{box_size} px x {pixel_size_angstrom} Å = {extent:.1f} Å")
     if method == "gaussian":
-        return _gaussian_map((copies + centre).reshape(-1, 3), np.tile(znum, len(copies)), box_size,
+        weights = np.tile(atoms.atomic_number[keep], len(copies))
+        return _gaussian_map((copies + centre).reshape(-1, 3), weights, box_size,
                              pixel_size_angstrom, sigma_angstrom)
     if method != "electron":
         raise ValueError(f"method {method!r}: expected 'electron' or 'gaussian'")
-    return _electron_map(st, copies + centre, box_size, pixel_size_angstrom, blur_angstrom2)
+    return _electron_map(atoms.structure, keep, copies + centre, box_size, pixel_size_angstrom,
+                         blur_angstrom2)
 
 
 def _gaussian_map(xyz: np.ndarray, weights: np.ndarray, box_size: int, pixel: float,
@@ -87,10 +123,11 @@ def _gaussian_map(xyz: np.ndarray, weights: np.ndarray, box_size: int, pixel: fl
     return gaussian_filter(grid, sigma / pixel, mode="constant").astype(np.float32)
 
 
-def _electron_map(st: gemmi.Structure, copies: np.ndarray, box_size: int, pixel: float,
-                  blur: float) -> np.ndarray:
-    """The summed density of the model's atoms placed at each ``copies[g]`` ``(n_atoms, 3)``
-    (Å, in the order :func:`_atoms` reads them)."""
+def _electron_map(st: gemmi.Structure, keep: np.ndarray, copies: np.ndarray, box_size: int,
+                  pixel: float, blur: float) -> np.ndarray:
+    """The summed density of the model's ``keep`` atoms placed at each ``copies[g]``
+    ``(n_kept, 3)`` (Å, in the order :func:`read_model_atoms` reads them); the others
+    weigh nothing (occupancy 0)."""
     st = st.clone()
     extent = box_size * pixel
     st.cell = gemmi.UnitCell(extent, extent, extent, 90, 90, 90)
@@ -101,7 +138,11 @@ def _electron_map(st: gemmi.Structure, copies: np.ndarray, box_size: int, pixel:
     calc.set_grid_cell_and_spacegroup(st)
     calc.grid.set_size(box_size, box_size, box_size)
     calc.grid.fill(0.0)
-    atoms = [atom for chain in st[0] for res in chain for atom in res]
+    every = [atom for chain in st[0] for res in chain for atom in res]
+    for atom, kept in zip(every, keep):
+        if not kept:
+            atom.occ = 0.0
+    atoms = [atom for atom, kept in zip(every, keep) if kept]
     for positions in copies:
         for atom, position in zip(atoms, positions):
             atom.pos = gemmi.Position(*position)
