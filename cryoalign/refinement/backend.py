@@ -236,11 +236,15 @@ def make_backend(workers: int | None = None, scheduler: str | None = None) -> Ba
 
 # ---- the tasks (module-level functions: workers import them by name) ----
 
-def estep_task(item, model, setup):
-    """One E-step chunk on a worker: ``item = (indices, ChunkStart)``."""
+def estep_task(item, model, setups):
+    """One E-step chunk on a worker, against every class: ``item = (indices, (ChunkStart, ...))``
+    and ``setups`` one :class:`~cryoalign.refinement.estep.SearchSetup` per class, which share
+    the plan (and so the scoring frequencies): the chunk's images are prepared once. Returns
+    one :class:`~cryoalign.refinement.estep.ChunkResult` per class."""
     from cryoalign.refinement.estep import search_chunk
-    chunk, start = item
-    return search_chunk(setup, model.prepare(chunk, setup.freqs.reach), start)   # CTFs to where scored
+    chunk, starts = item
+    prepared = model.prepare(chunk, max(s.freqs.reach for s in setups))    # CTFs to where scored
+    return [search_chunk(setup, prepared, start) for setup, start in zip(setups, starts)]
 
 
 def mstep_task(item, model, config):

@@ -159,55 +159,75 @@ class EStepResult:
 def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineConfig,
            plan: SearchPlan, backend: Backend, has_previous: bool,
            progress: ProgressFactory | None = None) -> EStepResult:
-    """Search each half against its own reference, where that reference is measured.
+    """Search each half against its own reference, where that reference is measured
+    (:func:`class_e_step` with one class)."""
+    return class_e_step((state,), data, shared_data, config, plan, backend, has_previous, progress)[0]
+
+
+def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_data, config: RefineConfig,
+                 plan: SearchPlan, backend: Backend, has_previous: bool,
+                 progress: ProgressFactory | None = None) -> list[EStepResult]:
+    """Search each half against its own reference in every class: ``states`` holds one
+    :class:`RefineState` per class (its references and every particle's pose in that class;
+    the half split and the noise model of the first, which all share). Each chunk's images
+    are prepared once and scored against every class (:func:`estep_task`).
 
     Both halves' chunks are queued on ``backend`` before any is gathered. The random draws
-    (lattice turns, the likelihood-scale sample) are seeded by ``(seed, iteration, half)``,
-    so the poses do not depend on the backend or its number of workers. ``shared_data`` is
-    ``data`` as ``backend.share`` returned it."""
-    it = state.iteration + 1
+    (lattice turns, the likelihood-scale sample) are seeded by ``(seed, iteration, half)``
+    (and the class, from the second on), so the poses do not depend on the backend or its
+    number of workers. ``shared_data`` is ``data`` as ``backend.share`` returned it."""
+    first = states[0]
+    it = first.iteration + 1
     d = data.particles.box_size
     serial = isinstance(backend, SerialBackend)
-    rotations, origins, scores = state.rotations.copy(), state.origins_px.copy(), state.scores.copy()
-    evaluated = flop = 0.0
-    candidates = {}
-    pending = []
-    transforms = [prepare_transform(r, config.pad, plan.radius_shells / d) for r in state.references]
-    coverages = [_coverage(state, h, config.pad) for h in (1, 2)]
+    poses = [(s.rotations.copy(), s.origins_px.copy(), s.scores.copy()) for s in states]
+    evaluated = [0.0] * len(states)
+    flop = [0.0] * len(states)
+    candidates: list[dict[int, WeightedPoses | None]] = [{} for _ in states]
     start_origins = input_origins_px(data.particles, data.ndim)
-    scales = []
+    scales: list[list[float]] = [[] for _ in states]
+    pending = []
     for h in (1, 2):
-        idx = np.nonzero(state.subsets == h)[0]
-        setup = prepare_search(data.ndim, d, transforms[h - 1],
-                               plan, state.inv_sigma2, np.random.default_rng([config.seed, it, h]),
-                               config.marginal_poses, coverages[h - 1],
-                               local_only_ok=has_previous,
-                               kernel=config.kernel)
-        sample = spread_sample(idx, data.noise_sample)      # over all rows, not the first
-        scales.append(likelihood_scale(data, setup.transform, setup.freqs, state.inv_sigma2,
-                                       rotations[sample], sample,
-                                       np.random.default_rng([config.seed, it, h, 1]), setup.coverage))
-        setup = replace(setup, likelihood_scale=scales[-1],
-                        origin_inv_var=1.0 / state.offset_sigma_px ** 2 if state.offset_sigma_px > 0 else 0.0)
+        idx = np.nonzero(first.subsets == h)[0]
+        setups = []
+        for k, s in enumerate(states):
+            seed = [config.seed, it, h] + ([k] if k else [])
+            transform = prepare_transform(s.references[h - 1], config.pad, plan.radius_shells / d)
+            setup = prepare_search(data.ndim, d, transform, plan, first.inv_sigma2,
+                                   np.random.default_rng(seed), config.marginal_poses,
+                                   _coverage(s, h, config.pad), local_only_ok=has_previous,
+                                   kernel=config.kernel)
+            sample = spread_sample(idx, data.noise_sample)      # over all rows, not the first
+            scales[k].append(likelihood_scale(data, setup.transform, setup.freqs, first.inv_sigma2,
+                                              poses[k][0][sample], sample,
+                                              np.random.default_rng(seed + [1]), setup.coverage))
+            setups.append(replace(setup, likelihood_scale=scales[k][-1],
+                                  origin_inv_var=(1.0 / s.offset_sigma_px ** 2 if s.offset_sigma_px > 0
+                                                  else 0.0)))
         slices = chunk_slices(len(idx), config.chunk_size)
-        items = [(idx[sl], ChunkStart(rotations[idx[sl]], origins[idx[sl]], scores[idx[sl]],
-                                      start_origins[idx[sl]]))
+        items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
+                                 for r, o, sc in poses))
                  for sl in slices]
         sizes = [len(idx[sl]) for sl in slices]
         bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress and serial else None
-        pending.append((idx, setup, sizes,
-                        backend.map(estep_task, items, shared_data, backend.share(setup),
+        shared_setups = backend.share(tuple(setups))
+        pending.append((idx, shared_setups, sizes,
+                        backend.map(estep_task, items, shared_data, shared_setups,
                                     progress=bar, sizes=sizes)))
-    bar = (progress(f"iteration {it} E-step ({backend.describe()})", len(rotations))
+    bar = (progress(f"iteration {it} E-step ({backend.describe()})", len(first.rotations))
            if progress and not serial else None)
-    for h, (idx, setup, sizes, handles) in zip((1, 2), pending):
-        found = merge_chunks(backend.results(handles, bar, sizes), data.ndim, config.marginal_poses)
+    for h, (idx, shared_setups, sizes, handles) in zip((1, 2), pending):
+        chunks = backend.results(handles, bar, sizes)
         if not serial:
-            backend.forget(setup)
-        rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
-        evaluated, flop = evaluated + found.scores_evaluated, flop + found.gemm_flop
-        candidates[h] = found.candidates
-    return EStepResult(rotations, origins, scores, candidates, (scales[0], scales[1]), evaluated, flop)
+            backend.forget(shared_setups)
+        for k, (rotations, origins, scores) in enumerate(poses):
+            found = merge_chunks([c[k] for c in chunks], data.ndim, config.marginal_poses)
+            rotations[idx], origins[idx], scores[idx] = found.rotations, found.origins_px, found.scores
+            evaluated[k] += found.scores_evaluated
+            flop[k] += found.gemm_flop
+            candidates[k][h] = found.candidates
+    return [EStepResult(r, o, sc, candidates[k], (scales[k][0], scales[k][1]), evaluated[k], flop[k])
+            for k, (r, o, sc) in enumerate(poses)]
 
 
 @dataclass(frozen=True)

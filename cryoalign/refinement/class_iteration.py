@@ -1,0 +1,330 @@
+"""One iteration of a K-class refinement (3D classification): the refinement's own loop,
+with K references per half.
+
+:func:`iterate_classes` runs, for iteration ``state.iteration + 1``:
+
+1. half 2's classes are matched one-to-one to half 1's
+   (:func:`~cryoalign.refinement.classes.matched_half_order`), so that class ``k`` means
+   one state in both halves before any per-class FSC;
+2. :func:`~cryoalign.refinement.iteration.class_e_step`: every chunk's images are prepared
+   once and searched against every class, each half against its own references, all
+   classes on one plan (the finest class's resolution), so that their evidences compare;
+3. the class posteriors (:mod:`cryoalign.refinement.classes`): the class fractions times
+   the tempered evidence; in the first iteration from one reference copied K times, a
+   random class per particle (RELION's); then a class that fell below
+   ``min_class_fraction`` of ``N / K`` is re-seeded;
+4. per class, :func:`~cryoalign.refinement.iteration.m_step` and
+   :func:`~cryoalign.refinement.iteration.next_references` with each particle weighted by
+   its posterior (classes below ``prune_posterior`` skipped), and a half-map FSC per class;
+5. the noise per shell, pooled over the classes (each particle against its best class).
+
+With ``k = 1`` this is :func:`~cryoalign.refinement.iteration.iterate`'s iteration (without
+a final iteration), bit for bit: every class step is the identity on one class.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from cryoalign.errors import InputError
+from cryoalign.refinement.backend import Backend, SerialBackend
+from cryoalign.refinement.classes import (
+    class_log_evidence,
+    class_posteriors,
+    matched_half_order,
+    random_assignment,
+    reseeded,
+    similarity_at,
+)
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.frames import frame_can_turn
+from cryoalign.refinement.iteration import (
+    EStepResult,
+    ProgressFactory,
+    class_e_step,
+    held_in_frame,
+    initial_state,
+    iteration_record,
+    m_step,
+    next_references,
+    particle_mask,
+)
+from cryoalign.refinement.noise_model import insertion_weights, residual_noise
+from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
+from cryoalign.refinement.particle_data import ParticleData
+from cryoalign.refinement.plan import plan_iteration
+from cryoalign.refinement.schedule import global_search_next
+from cryoalign.refinement.state import IterationMaps, RefineState
+
+
+@dataclass(frozen=True)
+class ClassConfig:
+    """A classification: ``k`` classes refined with ``refine`` (the refinement's own
+    settings), for ``refine.max_iter`` iterations (no final iteration).
+
+    ``class_similarity``: the first iteration's class similarity (the evidence counts
+    ``1 - s`` times), annealed linearly to 0 over ``anneal_iterations``;
+    ``min_class_fraction``: a class holding less than this share of ``N / k`` is re-seeded;
+    ``prune_posterior``: a particle goes into no class map below this posterior."""
+
+    k: int = 2
+    refine: RefineConfig = field(default_factory=lambda: RefineConfig(final_iteration=False, max_iter=12))
+    class_similarity: float = 0.5
+    anneal_iterations: int = 4
+    min_class_fraction: float = 0.2
+    prune_posterior: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.k < 1:
+            raise InputError(f"k {self.k}: expected >= 1 classes")
+        if not 0.0 <= self.class_similarity <= 1.0:
+            raise InputError(f"class_similarity {self.class_similarity}: expected a value in [0, 1]")
+        if self.refine.final_iteration:
+            raise InputError("a classification runs max_iter iterations and no final one: "
+                             "expected refine.final_iteration False")
+
+    def to_dict(self) -> dict:
+        """The JSON form (``metrics.json``'s ``config``)."""
+        return dict({k: v for k, v in asdict(self).items() if k != "refine"}, refine=self.refine.to_dict())
+
+
+@dataclass(frozen=True)
+class ClassRecord:
+    """One finished classification iteration: each class's soft size (summed posteriors
+    over the particles not flagged as junk) and hard count (best class), the fraction of
+    particles whose best class changed, the class similarity used, the classes re-seeded,
+    half 2's class order before the iteration (identity: no label switch), each class's
+    half-map FSC 0.143 resolution (Å) and the iteration's wall time (s)."""
+
+    iteration: int
+    class_sizes: tuple[float, ...]
+    class_counts: tuple[int, ...]
+    changed_fraction: float | None
+    similarity: float
+    reseeded: tuple[int, ...]
+    half_order: tuple[int, ...]
+    resolutions_angstrom: tuple[float, ...]
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, record: dict) -> ClassRecord:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items()})
+
+
+@dataclass(frozen=True)
+class ClassState:
+    """Everything needed to continue a classification: one
+    :class:`~cryoalign.refinement.state.RefineState` per class (its half references, every
+    particle's pose in that class, its history), the class posteriors ``(N, K)`` and the
+    class-level history. ``random_start``: the first iteration assigns a random class per
+    particle (one reference copied K times)."""
+
+    classes: tuple[RefineState, ...]
+    posteriors: np.ndarray
+    history: tuple[ClassRecord, ...] = ()
+    random_start: bool = False
+
+    @property
+    def iteration(self) -> int:
+        return self.classes[0].iteration
+
+    @property
+    def best_class(self) -> np.ndarray:
+        """Each particle's most probable class ``(N,)``, 0-based."""
+        return np.argmax(self.posteriors, axis=1)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        out = {f"class{k}_{name}": value for k, c in enumerate(self.classes)
+               for name, value in c.to_arrays().items()}
+        out.update(posteriors=self.posteriors, random_start=np.asarray(self.random_start),
+                   n_classes=np.asarray(len(self.classes)),
+                   class_history_json=np.asarray(json.dumps([r.to_dict() for r in self.history])))
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays, source: str = "") -> ClassState:
+        k = int(arrays["n_classes"])
+        classes = []
+        for c in range(k):
+            prefix = f"class{c}_"
+            classes.append(RefineState.from_arrays({n[len(prefix):]: arrays[n] for n in arrays
+                                                    if n.startswith(prefix)}, source))
+        history = tuple(ClassRecord.from_dict(r) for r in json.loads(str(arrays["class_history_json"])))
+        return cls(tuple(classes), np.asarray(arrays["posteriors"]), history, bool(arrays["random_start"]))
+
+
+def initial_class_state(data: ParticleData, references: list[np.ndarray], config: ClassConfig,
+                        reference_weight: np.ndarray | None = None) -> ClassState:
+    """Iteration 0: each class from its own reference (``k`` references), or ``k`` copies of
+    one reference with a random class per particle for the first iteration (seeded by
+    ``config.refine.seed``); uniform posteriors otherwise."""
+    if len(references) not in (1, config.k):
+        raise InputError(f"{len(references)} references for {config.k} classes: expected 1 or {config.k}")
+    n = len(data.particles)
+    copies = references * config.k if len(references) == 1 else references
+    classes = tuple(initial_state(data, r, config.refine, reference_weight) for r in copies)
+    if len(references) == 1 and config.k > 1:
+        rng = np.random.default_rng([config.refine.seed, 0, 7])
+        return ClassState(classes, random_assignment(n, config.k, rng), random_start=True)
+    return ClassState(classes, np.full((n, config.k), 1.0 / config.k))
+
+
+def _matched(state: ClassState, order: np.ndarray) -> ClassState:
+    """``state`` with half 2's class ``order[k]`` moved to class ``k`` (its references,
+    coverage and its particles' poses and posteriors)."""
+    if np.array_equal(order, np.arange(len(order))):
+        return state
+    half2 = state.classes[0].subsets == 2
+    posteriors = state.posteriors.copy()
+    posteriors[half2] = state.posteriors[half2][:, order]
+    classes = []
+    for k, c in enumerate(state.classes):
+        other = state.classes[order[k]]
+        refs = np.stack([c.references[0], other.references[1]])
+        coverage = (c.reference_coverage if not c.reference_coverage.size
+                    else np.stack([c.reference_coverage[0], other.reference_coverage[1]]))
+        rot, org, score = c.rotations.copy(), c.origins_px.copy(), c.scores.copy()
+        rot[half2], org[half2] = other.rotations[half2], other.origins_px[half2]
+        score[half2] = other.scores[half2]
+        classes.append(replace(c, references=refs, reference_coverage=coverage, rotations=rot,
+                               origins_px=org, scores=score))
+    return replace(state, classes=tuple(classes), posteriors=posteriors)
+
+
+def class_evidence(found: list[EStepResult], subsets: np.ndarray) -> np.ndarray:
+    """``L_ik`` ``(N, K)`` from each class's E-step, with one likelihood scale per half (the
+    classes' mean) so that the classes' evidences compare."""
+    n, k = len(subsets), len(found)
+    out = np.zeros((n, k))
+    for h in (1, 2):
+        idx = np.nonzero(subsets == h)[0]
+        beta = float(np.mean([f.likelihood_scales[h - 1] for f in found]))
+        for c, f in enumerate(found):
+            weighted = f.candidates[h]
+            top = None if weighted is None else weighted.weights.max(axis=1)
+            out[idx, c] = class_log_evidence(f.scores[idx], top, beta)
+    return out
+
+
+def pooled_noise(data: ParticleData, classes: list[RefineState], best: np.ndarray, subsets: np.ndarray,
+                 config: RefineConfig, max_frequency: float) -> np.ndarray:
+    """The next noise model ``(G, S)``: each class's residual noise
+    (:func:`~cryoalign.refinement.noise_model.residual_noise`) over the particles whose best
+    class it is, their noise powers averaged weighted by those counts (one class: its own)."""
+    if len(classes) == 1:
+        c = classes[0]
+        return residual_noise(data, subsets, c.references, c.rotations, c.origins_px, config, max_frequency)
+    powers, counts = [], []
+    for k, c in enumerate(classes):
+        members = np.where(best == k, subsets, 0)
+        if min(np.sum(members == 1), np.sum(members == 2)) == 0:
+            continue
+        powers.append(1.0 / residual_noise(data, members, c.references, c.rotations, c.origins_px, config,
+                                           max_frequency))
+        counts.append(np.sum(members > 0))
+    return 1.0 / np.average(np.stack(powers), axis=0, weights=np.asarray(counts, np.float64))
+
+
+def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
+                    progress: ProgressFactory | None = None, backend: Backend | None = None,
+                    solvent_mask: np.ndarray | None = None) -> tuple[ClassState, list[IterationMaps]]:
+    """Run iteration ``state.iteration + 1`` of the classification (see the module
+    docstring); return the new state and each class's maps."""
+    rc = config.refine
+    t0 = time.perf_counter()
+    particles = data.particles
+    d, pixel = particles.box_size, particles.pixel_size_angstrom
+    first = state.classes[0]
+    it = state.iteration + 1
+    subsets = first.subsets
+    order = np.arange(config.k)
+    if config.k > 1:
+        order = matched_half_order(np.stack([c.references[0] for c in state.classes]),
+                                   np.stack([c.references[1] for c in state.classes]),
+                                   particle_mask(d, pixel, rc))
+        state = _matched(state, order)
+    classes = list(state.classes)
+    global_now = any(global_search_next(c, rc) for c in classes)
+    resolution = min(c.resolution_angstrom for c in classes)
+    plan = plan_iteration(rc, global_now, resolution, d, pixel)
+    backend = SerialBackend() if backend is None else backend
+    has_previous = it > 1 or rc.global_iterations == 0
+    shared_data = backend.share(data)
+    found = class_e_step(tuple(classes), data, shared_data, rc, plan, backend, has_previous, progress)
+    corrections: list[tuple[float, ...]] = [()] * config.k
+    if rc.keep_reference_frame and frame_can_turn(rc.symmetry):
+        for k, c in enumerate(classes):
+            if c.frame_reference.size:
+                found[k], corrections[k] = held_in_frame(found[k], c, data, rc, plan.radius_shells)
+    similarity = similarity_at(it, config.class_similarity, config.anneal_iterations)
+    if state.random_start and it == 1:
+        posteriors = state.posteriors
+    else:
+        fractions = state.posteriors.mean(axis=0)
+        posteriors = class_posteriors(class_evidence(found, subsets), fractions, similarity)
+    again: list[int] = []
+    if config.k > 1 and it > 1:
+        posteriors, again = reseeded(posteriors, config.min_class_fraction,
+                                     np.random.default_rng([rc.seed, it, 8]))
+    t1 = time.perf_counter()
+    base_weights = insertion_weights(particles, first.inv_sigma2)
+    r_max = plan.insertion_frequency(d)
+    new_classes, all_maps, resolutions = [], [], []
+    for k, (c, f) in enumerate(zip(classes, found)):
+        members = np.where(posteriors[:, k] >= config.prune_posterior, subsets, 0)
+        weights = posteriors[:, k] if base_weights is None else posteriors[:, k] * base_weights
+        built = m_step(data, shared_data, members, f, rc, backend, r_max, weights)
+        res = built.half_fsc.resolution_angstrom(0.143)
+        nxt = next_references(data, built, rc, solvent_mask)
+        del built
+        resolutions.append(res)
+        all_maps.append(nxt.maps)
+        new_classes.append((c, f, nxt, res))
+    best = np.argmax(posteriors, axis=1)
+    next_noise = (pooled_noise(data, [replace(c, references=nxt.references, rotations=f.rotations,
+                                              origins_px=f.origins_px) for c, f, nxt, _ in new_classes],
+                               best, subsets, rc, r_max)
+                  if rc.noise_from_residuals else first.inv_sigma2)
+    t2 = time.perf_counter()
+    out = []
+    for k, (c, f, nxt, res) in enumerate(new_classes):
+        record = replace(iteration_record(c, f, plan, rc, res, global_now, has_previous, False,
+                                          t1 - t0, t2 - t1),
+                         frame_correction_deg=corrections[k], offset_sigma_px=c.offset_sigma_px)
+        sigma = (offset_sigma_px(f.origins_px, input_origins_px(particles, data.ndim), rc.shift_step_px)
+                 if rc.offset_prior else 0.0)
+        out.append(RefineState(iteration=it, rotations=f.rotations, origins_px=f.origins_px, scores=f.scores,
+                               subsets=subsets, references=nxt.references, resolution_angstrom=res,
+                               inv_sigma2=next_noise, reference_coverage=nxt.coverage,
+                               history=c.history + (record,), offset_sigma_px=sigma,
+                               frame_reference=c.frame_reference))
+    previous = None if it == 1 else state.best_class
+    record = ClassRecord(
+        iteration=it, class_sizes=tuple(float(x) for x in posteriors.sum(axis=0)),
+        class_counts=tuple(int(x) for x in np.bincount(best, minlength=config.k)),
+        changed_fraction=None if previous is None else float(np.mean(previous != best)),
+        similarity=similarity, reseeded=tuple(again), half_order=tuple(int(o) for o in order),
+        resolutions_angstrom=tuple(resolutions), seconds=time.perf_counter() - t0)
+    new = ClassState(tuple(out), posteriors, state.history + (record,), state.random_start)
+    return new, all_maps
+
+
+def run_class_iterations(state: ClassState, data: ParticleData, config: ClassConfig,
+                         progress: ProgressFactory | None = None, backend: Backend | None = None,
+                         solvent_mask: np.ndarray | None = None, on_iteration=None
+                         ) -> tuple[ClassState, list[IterationMaps] | None]:
+    """Iterate from ``state`` to ``config.refine.max_iter``; ``on_iteration(state, maps)``
+    after each. Returns the last state and its maps (``None``: nothing left to run)."""
+    maps = None
+    while state.iteration < config.refine.max_iter:
+        state, maps = iterate_classes(state, data, config, progress, backend, solvent_mask)
+        if on_iteration:
+            on_iteration(state, maps)
+    return state, maps
