@@ -1,4 +1,4 @@
-"""Simulate particles (spa) or subtomograms (subtomo) with known poses.
+"""Simulate particles (spa, mixture), subtomograms (subtomo) or a map alone (map), with known poses.
 
 Example usage:
   cryoalign simulate spa --map map.mrc --out sim/ --n 5000 --snr 0.05 --seed 1
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cryoalign.cli import simulate_mixture
 from cryoalign.cli.common import add_density_args, number_pair
 
 
@@ -64,6 +65,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     add_density_args(volume)
     volume.add_argument("--out", type=Path, required=True, help="output MRC file")
     volume.add_argument("--force", action="store_true", help="replace an existing --out")
+    simulate_mixture.add_parser(sub)
     tomo = sub.add_parser("subtomo", help="subtomograms with a missing wedge",
                           description="Subtomograms: rotated, shifted maps with a missing wedge.")
     _common(tomo, 300, 2.0)
@@ -149,6 +151,8 @@ def write_density(args: argparse.Namespace) -> int:
 def main(args: argparse.Namespace) -> int:
     if args.kind == "map":
         return write_density(args)
+    if args.kind == "mixture":
+        return simulate_mixture.main(args)
     record = dataset_from_args(args)
     pixel = record["pixel_size_angstrom"]
     print(f"wrote {record['n_particles']} {args.kind} particles ({record['box_size']} px, "

@@ -72,7 +72,7 @@ def hinge_axis(xyz: np.ndarray, mask: np.ndarray) -> np.ndarray:
     link = domain.mean(axis=0) - xyz[~mask].mean(axis=0)
     axis = np.cross(link, longest)
     norm = np.linalg.norm(axis)
-    if norm < 1e-6 * max(np.linalg.norm(link), 1.0):
+    if norm < 1e-6 * max(float(np.linalg.norm(link)), 1.0):
         return vectors[:, 1]
     return axis / norm
 

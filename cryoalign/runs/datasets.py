@@ -17,11 +17,13 @@ import math
 import os
 from dataclasses import asdict
 from pathlib import Path
+from typing import Iterable
 
 import numba
 import numpy as np
 
 from cryoalign import __version__
+from cryoalign.errors import InputError
 from cryoalign.fourier.frequencies import centered_frequencies
 from cryoalign.io.mrc import atomic_target, float32_pieces, write_map
 from cryoalign.io.relion import write_particles
@@ -46,7 +48,8 @@ SNR_DEFINITION = ("variance of the noise-free particle (CTF/wedge applied) over 
 TRUTH_MAP = "truth.mrc"
 
 
-def _write_record(out_dir: Path, record: dict) -> None:
+def write_record(out_dir: Path, record: dict) -> None:
+    """Write a dataset's record ``out_dir/simulation.json`` atomically."""
     with atomic_target(out_dir / "simulation.json") as tmp:
         Path(tmp).write_text(json.dumps(record, indent=2, default=str) + "\n")
 
@@ -63,11 +66,39 @@ def as_picked(particles: ParticleSet) -> ParticleSet:
                              origins_angstrom=np.zeros_like(particles.origins_angstrom))
 
 
-def _write_tables(out: Path, volume: np.ndarray, pixel_size_angstrom: float,
-                  particles: ParticleSet) -> None:
-    write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
+def write_tables(out: Path, particles: ParticleSet, picked: ParticleSet | None = None) -> None:
+    """``out/particles.star`` (the truth) and ``out/`` :data:`PICKED_STAR` (``picked``,
+    default :func:`as_picked` of the particles), their images named relative to ``out``."""
+    picked = as_picked(particles) if picked is None else picked
     write_particles(out / "particles.star", particles.replace(root=str(out)), project=out)
-    write_particles(out / PICKED_STAR, as_picked(particles).replace(root=str(out)), project=out)
+    write_particles(out / PICKED_STAR, picked.replace(root=str(out)), project=out)
+
+
+def write_noisy_stack(path: Path, chunks: Iterable[tuple[slice, np.ndarray]], shape: tuple[int, int, int],
+                      pixel_size_angstrom: float, snr: float | None, rng: np.random.Generator,
+                      signal: np.ndarray | None = None) -> float:
+    """Write the clean images ``chunks`` yields (``(slice, images (n, D, D))``, in order) as
+    an MRC stack ``shape`` ``(N, D, D)``, then add white Gaussian noise (drawn from ``rng``'s
+    :func:`~cryoalign.optics.noise.noise_streams`) of the sigma that gives ``snr`` for the
+    mean variance of the rows ``signal`` ``(N,)`` bool (default all: the good particles of
+    a mixture set the noise of its junk too). Returns the sigma (0 for ``snr=None``)."""
+    n, d = shape[0], shape[1]
+    keep = np.ones(n, dtype=bool) if signal is None else np.asarray(signal, dtype=bool)
+    sigma = 0.0
+    with float32_pieces(path, shape, pixel_size_angstrom, stack=True) as stack:
+        variances = []
+        for sl, images in chunks:
+            stack.write(sl.start, images)           # to disk in a thread (no GIL), memory flat in N
+            if snr is not None:
+                variances.extend(item_variances(images[keep[sl]]).tolist())
+        if snr is not None:
+            if not variances:
+                raise InputError(f"{path}: no particle carries signal; the SNR needs some")
+            sigma = sigma_for_snr(math.fsum(variances) / len(variances), snr)
+            streams = noise_streams(rng, n * d * d)
+            stack.update_blocks(lambda i, values: add_noise_block(values, sigma, streams[i]),
+                                NOISE_BLOCK_VALUES, numba.get_num_threads())
+    return sigma
 
 
 def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size_angstrom: float,
@@ -91,27 +122,17 @@ def write_spa_dataset(out_dir: str | os.PathLike, volume: np.ndarray, pixel_size
                                       pixel_size_angstrom=pixel_size_angstrom, box_size=d)
     # the tables first: formatted in a thread beside the image kernels, they would hold the
     # GIL the kernels' Python glue waits for (10^5 particles: 14 s instead of 11 s)
-    _write_tables(out, volume, pixel_size_angstrom, particles)
-    sigma = 0.0
-    with float32_pieces(out / "particles.mrcs", (len(particles), d, d), pixel_size_angstrom,
-                        stack=True) as stack:
-        variances = []
-        for sl, images in clean_image_chunks(volume, particles, config.apply_ctf):
-            stack.write(sl.start, images)           # to disk in a thread (no GIL), memory flat in N
-            if config.snr is not None:
-                variances.extend(item_variances(images).tolist())
-        if config.snr is not None:
-            sigma = sigma_for_snr(math.fsum(variances) / len(particles), config.snr)
-            streams = noise_streams(rng, len(particles) * d * d)
-            stack.update_blocks(lambda i, values: add_noise_block(values, sigma, streams[i]),
-                                NOISE_BLOCK_VALUES, numba.get_num_threads())
+    write_map(out / TRUTH_MAP, volume, pixel_size_angstrom)
+    write_tables(out, particles)
+    sigma = write_noisy_stack(out / "particles.mrcs", clean_image_chunks(volume, particles, config.apply_ctf),
+                              (len(particles), d, d), pixel_size_angstrom, config.snr, rng)
     record = {"kind": "spa", "cryoalign_version": __version__, "seed": config.seed,
               "snr": config.snr, "snr_definition": SNR_DEFINITION, "noise_sigma": sigma,
               "n_particles": len(particles), "box_size": d,
               "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
               "truth_map": TRUTH_MAP, "projector": {"interpolation": "trilinear", "pad": SIMULATION_PAD},
               "config": asdict(config)}
-    _write_record(out, record)
+    write_record(out, record)
     return record
 
 
@@ -152,5 +173,5 @@ def write_subtomo_dataset(out_dir: str | os.PathLike, volume: np.ndarray,
               "pixel_size_angstrom": pixel_size_angstrom, "map_source": map_source,
               "tomograms": {f"tomo{t + 1}": asdict(g) for t, g in enumerate(config.tomograms)},
               "truth_map": TRUTH_MAP, "config": asdict(config)}
-    _write_record(out, record)
+    write_record(out, record)
     return record

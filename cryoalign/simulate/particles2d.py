@@ -9,7 +9,7 @@ by Fourier slicing of the map padded :data:`SIMULATION_PAD` times (a compact gri
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -76,14 +76,33 @@ def clean_image_chunks(volume: np.ndarray, particles: ParticleSet, apply_ctf: bo
                        ) -> Iterator[tuple[slice, np.ndarray]]:
     """Noise-free particle images, ``chunk_size`` at a time: ``(slice of particles, images
     (n, D, D) float32)`` for the poses, origins and CTFs given."""
-    d = volume.shape[0]
-    transform = compact_transform(volume, pad)
+    sources = np.zeros(len(particles), dtype=np.int64)
+    yield from source_image_chunks([volume], sources, particles, apply_ctf, pad, chunk_size)
+
+
+def source_image_chunks(volumes: Sequence[np.ndarray], sources: np.ndarray, particles: ParticleSet,
+                        apply_ctf: bool = True, pad: int = SIMULATION_PAD, chunk_size: int = 512
+                        ) -> Iterator[tuple[slice, np.ndarray]]:
+    """Noise-free images of a mixture, ``chunk_size`` at a time (:func:`clean_image_chunks`):
+    particle ``i`` is a projection of ``volumes[sources[i]]`` ``(D, D, D)``, or an empty
+    box (zeros) where ``sources[i] < 0``."""
+    d = particles.box_size
+    sources = np.asarray(sources)
+    transforms = [compact_transform(v, pad) for v in volumes]
     rotations = euler_to_matrix(particles.euler_deg)
     for start in range(0, len(particles), chunk_size):
         sl = slice(start, min(start + chunk_size, len(particles)))
         ctf = ctf_2d(particles.ctf.take(sl), d, particles.pixel_size_angstrom) if apply_ctf else None
         shift_px = -particles.origins_angstrom[sl, :2] / particles.pixel_size_angstrom
-        yield sl, shifted_real(compact_slices(transform, rotations[sl]), shift_px, ctf)
+        images = np.zeros((sl.stop - start, d, d), dtype=np.float32)
+        for k, transform in enumerate(transforms):
+            rows = np.flatnonzero(sources[sl] == k)
+            if len(rows) == len(images):          # the whole chunk from one map: no copies
+                images = shifted_real(compact_slices(transform, rotations[sl]), shift_px, ctf)
+            elif len(rows):
+                images[rows] = shifted_real(compact_slices(transform, rotations[sl][rows]),
+                                            shift_px[rows], None if ctf is None else ctf[rows])
+        yield sl, images
 
 
 def clean_images(volume: np.ndarray, particles: ParticleSet, apply_ctf: bool = True,
