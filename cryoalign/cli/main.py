@@ -18,6 +18,7 @@ from cryoalign.cli import (
     postprocess,
     reconstruct,
     refine,
+    select,
     simulate,
     sta,
     workflow,
@@ -26,7 +27,7 @@ from cryoalign.cli import (
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
             "sta": sta, "mask": mask, "postprocess": postprocess,
             "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info,
-            "workflow": workflow, "demo": demo}
+            "select": select, "workflow": workflow, "demo": demo}
 
 
 def _add_output_options(parser: argparse.ArgumentParser, default=None) -> None:
