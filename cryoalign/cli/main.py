@@ -8,6 +8,7 @@ import sys
 from cryoalign import __version__
 from cryoalign.cli import (
     abinitio,
+    classify2d,
     demo,
     evaluate,
     expand,
@@ -27,7 +28,8 @@ from cryoalign.cli import (
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
             "sta": sta, "mask": mask, "postprocess": postprocess,
             "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info,
-            "select": select, "workflow": workflow, "demo": demo}
+            "select": select, "workflow": workflow, "demo": demo,
+            "classify2d": classify2d}
 
 
 def _add_output_options(parser: argparse.ArgumentParser, default=None) -> None:

@@ -15,8 +15,8 @@ The functions live in its submodules and are re-exported here:
   ``angular_error_figure``;
 - parameter sweeps (:mod:`cryoalign.plotting.sweep`): ``sweep_figure``;
 - FSC curves (:mod:`cryoalign.plotting.fsc`): ``fsc_figure``;
-- galleries (:mod:`cryoalign.plotting.gallery`): ``image_gallery``,
-  ``subtomogram_gallery``, ``central_slices`` (the arrays).
+- galleries (:mod:`cryoalign.plotting.gallery`): ``image_gallery``, ``class_gallery`` (2D
+  classes by size), ``subtomogram_gallery``, ``central_slices`` (the arrays).
 
 The numerics they draw live below: :func:`cryoalign.fourier.spectra.power_spectrum`,
 :func:`cryoalign.geometry.directions.viewing_directions` and
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from cryoalign.plotting.evaluation import angular_error_figure
 from cryoalign.plotting.fsc import fsc_figure
-from cryoalign.plotting.gallery import central_slices, image_gallery, subtomogram_gallery
+from cryoalign.plotting.gallery import central_slices, class_gallery, image_gallery, subtomogram_gallery
 from cryoalign.plotting.maps import (
     central_slices_png,
     map_fsc_figure,
@@ -39,7 +39,7 @@ from cryoalign.plotting.maps import (
 from cryoalign.plotting.refine import angular_distribution_figure, coverage_figure, progress_figure
 from cryoalign.plotting.sweep import sweep_figure
 
-__all__ = ["angular_distribution_figure", "angular_error_figure", "central_slices",
+__all__ = ["angular_distribution_figure", "angular_error_figure", "central_slices", "class_gallery",
            "central_slices_png", "coverage_figure", "fsc_figure", "image_gallery",
            "map_fsc_figure", "map_slices_figure", "orientation_sphere_figure",
            "power_spectrum_figure", "progress_figure", "projections_figure",

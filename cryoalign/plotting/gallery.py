@@ -40,3 +40,12 @@ def subtomogram_gallery(volumes: np.ndarray, labels: list[str] | None = None,
               for i in range(len(volumes)) for j in range(3)]
     return image_gallery(slices.reshape(-1, *slices.shape[-2:]), titles, n_columns=3,
                          suptitle=suptitle)
+
+
+def class_gallery(classes: np.ndarray, counts: np.ndarray, n_columns: int = 10,
+                  suptitle: str = "") -> Figure:
+    """2D class averages ``(K, D, D)`` sorted by class size, largest first, each titled with
+    its class number (1-based) and particle count ``counts`` ``(K,)``."""
+    order = np.argsort(-np.asarray(counts), kind="stable")
+    titles = [f"class {k + 1}: {int(counts[k])}" for k in order]
+    return image_gallery(np.asarray(classes)[order], titles, min(n_columns, len(order)), suptitle)

@@ -41,7 +41,13 @@ import numpy as np
 
 from cryoalign.align.class_search import class_evidence, refine_cells
 from cryoalign.align.inplane import rotate_images, rotated_spectra
-from cryoalign.align.scoring import frequency_set, particle_terms, reference_block, shift_phases, shifted_particles
+from cryoalign.align.scoring import (
+    frequency_set,
+    particle_terms,
+    reference_block,
+    shift_phases,
+    shifted_particles,
+)
 from cryoalign.align.search import shift_grid
 from cryoalign.errors import InputError
 from cryoalign.fourier.filters import particle_sphere
@@ -162,7 +168,8 @@ def accumulate(sums: ClassSums, data: SingleParticleData, indices: np.ndarray, c
     if spectra is None:
         spectra = data.prepare(indices).spectra
     ctf = p.ctf.take(indices)
-    flags = [None if f is None else np.asarray(f)[indices] for f in (p.ctf_phase_flipped, p.ctf_premultiplied)]
+    flags = [None if f is None else np.asarray(f)[indices]
+             for f in (p.ctf_phase_flipped, p.ctf_premultiplied)]
     if data.apply_ctf:
         grid = ctf_2d(ctf, d, p.pixel_size_angstrom) if ctf_grid is None else ctf_grid
         factor = insertion_ctf(grid, *flags)[0]
@@ -197,7 +204,8 @@ def class_averages(sums: ClassSums, inv_sigma2: np.ndarray, tau2_fudge: float, m
         def mean(values, i=i):
             return (np.bincount(shells[keep], values[keep], minlength=n)
                     / np.maximum(np.bincount(shells[keep], minlength=n), 1))
-        tau2 = np.maximum(mean(np.abs(s[i]) ** 2 - sigma2[corner] * w[i]) / np.maximum(mean(w[i] ** 2), 1e-30), 0)
+        signal = mean(np.abs(s[i]) ** 2 - sigma2[corner] * w[i])
+        tau2 = np.maximum(signal / np.maximum(mean(w[i] ** 2), 1e-30), 0)
         ssnr[i] = tau2_fudge * tau2 * mean(w[i]) / sigma2
         with np.errstate(divide="ignore"):
             prior = np.where(tau2[corner] > 0, sigma2[corner] / (tau2_fudge * tau2[corner]), np.inf)
