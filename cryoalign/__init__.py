@@ -11,6 +11,7 @@ The library's entry points, for notebooks and scripts (imported on first use)::
   :class:`~cryoalign.runs.refine_run.RefineResult`; ``out=DIR`` also writes a run folder);
 - :func:`abinitio`: an initial map from the particles alone (:mod:`cryoalign.runs.abinitio_run`);
 - :func:`classify2d`: reference-free 2D classes (:mod:`cryoalign.runs.classify2d_run`);
+- :func:`classify3d`: K 3D classes refined together (:mod:`cryoalign.runs.classify3d_run`);
 - :func:`evaluate_run`: :mod:`cryoalign.runs.evaluation`;
 - :class:`RefineConfig`: the options (:mod:`cryoalign.refinement.config`).
 
@@ -19,10 +20,12 @@ Importing the package has no side effects; subpackages are imported on use.
 
 __version__ = "0.1.0"
 
-__all__ = ["RefineConfig", "__version__", "abinitio", "classify2d", "evaluate_run", "refine", "sta"]
+__all__ = ["RefineConfig", "__version__", "abinitio", "classify2d", "classify3d", "evaluate_run", "refine",
+           "sta"]
 
 _API = {"refine": "cryoalign.runs.refine_run", "sta": "cryoalign.runs.refine_run",
-        "abinitio": "cryoalign.runs.abinitio_run", "classify2d": "cryoalign.runs.classify2d_run",
+        "abinitio": "cryoalign.runs.abinitio_run", "classify3d": "cryoalign.runs.classify3d_run",
+        "classify2d": "cryoalign.runs.classify2d_run",
         "evaluate_run": "cryoalign.runs.evaluation", "RefineConfig": "cryoalign.refinement.config"}
 
 

@@ -9,6 +9,7 @@ from cryoalign import __version__
 from cryoalign.cli import (
     abinitio,
     classify2d,
+    classify3d,
     demo,
     evaluate,
     expand,
@@ -28,7 +29,7 @@ from cryoalign.cli import (
 COMMANDS = {"simulate": simulate, "reconstruct": reconstruct, "abinitio": abinitio, "refine": refine,
             "sta": sta, "mask": mask, "postprocess": postprocess,
             "evaluate": evaluate, "expand": expand, "fsc": fsc, "hand": hand, "info": info,
-            "select": select, "workflow": workflow, "demo": demo,
+            "select": select, "workflow": workflow, "demo": demo, "classify3d": classify3d,
             "classify2d": classify2d}
 
 

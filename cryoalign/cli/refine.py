@@ -108,6 +108,13 @@ def add_args(parser: argparse.ArgumentParser, defaults=None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="run folder")
     parser.add_argument("--continue", dest="resume", action="store_true",
                         help="resume the run in --out from its last finished iteration")
+    add_refine_options(parser, d)
+
+
+def add_refine_options(parser: argparse.ArgumentParser, d) -> None:
+    """The refinement's options (:data:`OPTIONS`, the signal test, CTF flags, mask, chunks,
+    workers) with the defaults of ``d`` (a RefineConfig)."""
+    from cryoalign.refinement.config import RefineConfig
     types = {f: type(v) for f, v in vars(RefineConfig()).items()}
     for flag, name, metavar, text in OPTIONS:
         default = getattr(d, name)

@@ -36,6 +36,7 @@ from cryoalign.refinement.classes import (
     class_log_evidence,
     class_posteriors,
     matched_half_order,
+    max_value_probability,
     random_assignment,
     reseeded,
     similarity_at,
@@ -124,12 +125,15 @@ class ClassState:
     :class:`~cryoalign.refinement.state.RefineState` per class (its half references, every
     particle's pose in that class, its history), the class posteriors ``(N, K)`` and the
     class-level history. ``random_start``: the first iteration assigns a random class per
-    particle (one reference copied K times)."""
+    particle (one reference copied K times). ``max_value_probability`` ``(N,)``: RELION's
+    ``rlnMaxValueProbDistribution`` (the largest posterior over class x orientation x
+    origin; :func:`~cryoalign.refinement.classes.max_value_probability`)."""
 
     classes: tuple[RefineState, ...]
     posteriors: np.ndarray
     history: tuple[ClassRecord, ...] = ()
     random_start: bool = False
+    max_value_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def iteration(self) -> int:
@@ -144,6 +148,7 @@ class ClassState:
         out = {f"class{k}_{name}": value for k, c in enumerate(self.classes)
                for name, value in c.to_arrays().items()}
         out.update(posteriors=self.posteriors, random_start=np.asarray(self.random_start),
+                   max_value_probability=self.max_value_probability,
                    n_classes=np.asarray(len(self.classes)),
                    class_history_json=np.asarray(json.dumps([r.to_dict() for r in self.history])))
         return out
@@ -157,7 +162,8 @@ class ClassState:
             classes.append(RefineState.from_arrays({n[len(prefix):]: arrays[n] for n in arrays
                                                     if n.startswith(prefix)}, source))
         history = tuple(ClassRecord.from_dict(r) for r in json.loads(str(arrays["class_history_json"])))
-        return cls(tuple(classes), np.asarray(arrays["posteriors"]), history, bool(arrays["random_start"]))
+        return cls(tuple(classes), np.asarray(arrays["posteriors"]), history, bool(arrays["random_start"]),
+                   np.asarray(arrays["max_value_probability"]))
 
 
 def initial_class_state(data: ParticleData, references: list[np.ndarray], config: ClassConfig,
@@ -198,11 +204,13 @@ def _matched(state: ClassState, order: np.ndarray) -> ClassState:
     return replace(state, classes=tuple(classes), posteriors=posteriors)
 
 
-def class_evidence(found: list[EStepResult], subsets: np.ndarray) -> np.ndarray:
+def class_evidence(found: list[EStepResult], subsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``L_ik`` ``(N, K)`` from each class's E-step, with one likelihood scale per half (the
-    classes' mean) so that the classes' evidences compare."""
+    classes' mean) so that the classes' evidences compare; and each class's best
+    candidate's weight within the class ``(N, K)`` (1 with one candidate)."""
     n, k = len(subsets), len(found)
     out = np.zeros((n, k))
+    tops = np.ones((n, k))
     for h in (1, 2):
         idx = np.nonzero(subsets == h)[0]
         beta = float(np.mean([f.likelihood_scales[h - 1] for f in found]))
@@ -210,7 +218,9 @@ def class_evidence(found: list[EStepResult], subsets: np.ndarray) -> np.ndarray:
             weighted = f.candidates[h]
             top = None if weighted is None else weighted.weights.max(axis=1)
             out[idx, c] = class_log_evidence(f.scores[idx], top, beta)
-    return out
+            if top is not None:
+                tops[idx, c] = top
+    return out, tops
 
 
 def pooled_noise(data: ParticleData, classes: list[RefineState], best: np.ndarray, subsets: np.ndarray,
@@ -264,11 +274,11 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
             if c.frame_reference.size:
                 found[k], corrections[k] = held_in_frame(found[k], c, data, rc, plan.radius_shells)
     similarity = similarity_at(it, config.class_similarity, config.anneal_iterations)
+    evidence, tops = class_evidence(found, subsets)
     if state.random_start and it == 1:
         posteriors = state.posteriors
     else:
-        fractions = state.posteriors.mean(axis=0)
-        posteriors = class_posteriors(class_evidence(found, subsets), fractions, similarity)
+        posteriors = class_posteriors(evidence, state.posteriors.mean(axis=0), similarity)
     again: list[int] = []
     if config.k > 1 and it > 1:
         posteriors, again = reseeded(posteriors, config.min_class_fraction,
@@ -278,9 +288,9 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
     r_max = plan.insertion_frequency(d)
     new_classes, all_maps, resolutions = [], [], []
     for k, (c, f) in enumerate(zip(classes, found)):
-        members = np.where(posteriors[:, k] >= config.prune_posterior, subsets, 0)
         weights = posteriors[:, k] if base_weights is None else posteriors[:, k] * base_weights
-        built = m_step(data, shared_data, members, f, rc, backend, r_max, weights)
+        built = m_step(data, shared_data, subsets, f, rc, backend, r_max, weights,
+                       posteriors[:, k] >= config.prune_posterior)
         res = built.half_fsc.resolution_angstrom(0.143)
         nxt = next_references(data, built, rc, solvent_mask)
         del built
@@ -312,7 +322,8 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
         changed_fraction=None if previous is None else float(np.mean(previous != best)),
         similarity=similarity, reseeded=tuple(again), half_order=tuple(int(o) for o in order),
         resolutions_angstrom=tuple(resolutions), seconds=time.perf_counter() - t0)
-    new = ClassState(tuple(out), posteriors, state.history + (record,), state.random_start)
+    new = ClassState(tuple(out), posteriors, state.history + (record,), state.random_start,
+                     max_value_probability(posteriors, tops))
     return new, all_maps
 
 

@@ -246,14 +246,15 @@ class MStepResult:
 
 def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepResult,
            config: RefineConfig, backend: Backend, max_frequency: float = 0.5,
-           particle_weights: np.ndarray | None = None) -> MStepResult:
+           particle_weights: np.ndarray | None = None, include: np.ndarray | None = None) -> MStepResult:
     """Insert each half's particles at their new (weighted) poses out to ``max_frequency``
     (cycles per pixel), in groups that ``backend`` sums in a fixed tree; reconstruct both
     halves and their masked FSC, which is 0 past the shells inserted whole (the mask's
     spread of the inner shells is no measurement there). The FSC is that of the independent
     halves; the accumulators returned are joined below ``config.low_resolution_join_angstrom``
     (:mod:`cryoalign.reconstruct.halves`). ``particle_weights`` ``(N,)`` scale each particle's
-    insertion (its noise group's :func:`~cryoalign.refinement.noise_model.insertion_weights`)."""
+    insertion (its noise group's :func:`~cryoalign.refinement.noise_model.insertion_weights`);
+    ``include`` ``(N,)`` bool: the particles inserted (default all; a class's members)."""
     d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
     rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
                               chunk_size=config.chunk_size, max_frequency=max_frequency,
@@ -265,6 +266,10 @@ def m_step(data: ParticleData, shared_data, subsets: np.ndarray, found: EStepRes
         poses = found.candidates[h] or WeightedPoses(found.rotations[idx, None],
                                                      found.origins_px[idx, None],
                                                      np.ones((len(idx), 1)))
+        if include is not None:
+            keep = np.asarray(include, bool)[idx]
+            idx, poses = idx[keep], WeightedPoses(poses.rotations[keep], poses.origins_px[keep],
+                                                  poses.weights[keep])
         weights = poses.weights if particle_weights is None else poses.weights * particle_weights[idx, None]
         items = [(idx[sl], WeightedPoses(poses.rotations[sl], poses.origins_px[sl], weights[sl]))
                  for sl in groups(idx, group)]

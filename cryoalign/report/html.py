@@ -244,15 +244,46 @@ def render_postprocess_report(run_dir: str | os.PathLike) -> str:
     return _page(folder, summary, table + _figures(folder, POSTPROCESS_FIGURES))
 
 
+#: A 3D classification folder's figures, in page order.
+CLASSIFY_FIGURES = (
+    ("class_slices.png", "Class maps: central slices",
+     "Central xy, xz and yz slices of each class_NNN.mrc, with its particle count (best class)."),
+    ("class_sizes.png", "Class sizes",
+     "Each class's summed posteriors per iteration."),
+)
+
+
+def render_classify_report(run_dir: str | os.PathLike) -> str:
+    """The HTML text of a 3D classification folder's report (pure: reads, never writes): one
+    row per iteration (class sizes, resolutions, the fraction that changed class), the
+    figures and the log."""
+    folder = Path(run_dir)
+    history = _read_json(folder / "metrics.json").get("classes") or []
+    summary = f"{len(history)} iteration(s)"
+    if history:
+        last = history[-1]
+        summary += "; classes of " + ", ".join(str(c) for c in last["class_counts"]) + " particles"
+    head = ("iteration", "class sizes", "resolutions (Å)", "changed class", "similarity", "s")
+    rows = ["<table>", "<tr>" + "".join(f"<th>{_e(t)}</th>" for t in head) + "</tr>"]
+    for h in history:
+        cells = (h["iteration"], ", ".join(f"{s:.0f}" for s in h["class_sizes"]),
+                 ", ".join(f"{r:.1f}" for r in h["resolutions_angstrom"]), _fmt(h["changed_fraction"]),
+                 _fmt(h["similarity"]), _fmt(h["seconds"]))
+        rows.append("<tr>" + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
+    body = ["<h2>Iterations</h2>"] + (rows + ["</table>"] if history else ["<p>No iteration yet.</p>"])
+    return _page(folder, summary, body + _figures(folder, CLASSIFY_FIGURES))
+
+
 _RENDERERS = {"refine": render_report, "abinitio": render_abinitio_report,
-              "postprocess": render_postprocess_report}
+              "postprocess": render_postprocess_report, "classify3d": render_classify_report}
 
 
 def write_report(run_dir: str | os.PathLike, kind: str = "refine") -> Path:
     """Write the report of the folder ``run_dir`` (``kind``: ``"refine"``, :func:`render_report`;
     ``"abinitio"``, :func:`render_abinitio_report`; ``"postprocess"``,
-    :func:`render_postprocess_report`) to ``run_dir/report.html`` (a temporary file renamed
-    into place, so a reader never sees half a page); return its path."""
+    :func:`render_postprocess_report`; ``"classify3d"``, :func:`render_classify_report`) to
+    ``run_dir/report.html`` (a temporary file renamed into place, so a reader never sees half
+    a page); return its path."""
     from cryoalign.io.mrc import atomic_target
     path = Path(run_dir) / REPORT_FILE
     text = _RENDERERS[kind](run_dir)

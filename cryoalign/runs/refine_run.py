@@ -117,7 +117,7 @@ def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet
     return posed.replace(extra=dict(posed.extra, rlnCryoalignScore=state.scores))
 
 
-def _particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
+def checked_particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
                images: np.ndarray | None, ctf_flags: tuple[bool, bool] = (False, False)
                ) -> tuple[ParticleSet, str]:
     """The particles (read from a STAR path, or given) checked for this refinement (their
@@ -222,7 +222,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
          tilts_source: str = "", weights: np.ndarray | None = None,
          reference_weight=None, skip_signal_test: bool = False,
          ctf_flags: tuple[bool, bool] = (False, False)) -> RefineResult:
-    particles, particles_name = _particles(particles_source, dimensionality, config, images, ctf_flags)
+    particles, particles_name = checked_particles(particles_source, dimensionality, config, images, ctf_flags)
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     defaults = RefineConfig() if dimensionality == 2 else RefineConfig.for_subtomograms()
     check_diameter(config.diameter_angstrom, d, pixel, particles_name,
@@ -254,7 +254,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
 
     if out is None:
         if volume is None:
-            volume = _abinitio_map(data, None, config, inputs={}, progress=progress)
+            volume = abinitio_start_map(data, None, config, inputs={}, progress=progress)
         else:
             signal_line()
         state = initial_state(data, volume, config, weight)
@@ -291,7 +291,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         if volume is None:
             run.log("no reference: an ab initio map from the particles (abinitio/), low-passed to "
                     f"{config.start_lowpass_angstrom:g} Å for both halves")
-            volume = _abinitio_map(data, run.path / "abinitio", config, inputs, progress)
+            volume = abinitio_start_map(data, run.path / "abinitio", config, inputs, progress)
         state = initial_state(data, volume, config, weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
                 f"seed {config.seed}")
@@ -381,7 +381,7 @@ def check_reference_signal(data: ParticleData, reference: np.ndarray, config: Re
     return line
 
 
-def _abinitio_map(data: ParticleData, out: Path | None, config: RefineConfig, inputs: dict,
+def abinitio_start_map(data: ParticleData, out: Path | None, config: RefineConfig, inputs: dict,
                   progress: ProgressFactory | None) -> np.ndarray:
     """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`,
     with the subtomogram defaults for 3D data) with the refinement's diameter, seed, CTF

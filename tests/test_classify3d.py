@@ -1,0 +1,104 @@
+"""3D classification: the class posteriors against direct computations, K = 1 against
+`refine`, and a two-state mixture against its truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp, softmax
+
+from cryoalign.refinement.classes import (
+    class_log_evidence,
+    class_posteriors,
+    matched_half_order,
+    max_value_probability,
+    random_assignment,
+    reseeded,
+    similarity_at,
+)
+from cryoalign.refinement.estep import posterior_weights
+
+
+def test_class_evidence_is_the_log_sum_exp_of_the_candidates_likelihoods(rng):
+    """``ll(best) - log w_best`` equals ``logsumexp(beta s^2 / 2)`` over the candidates."""
+    scores = rng.uniform(0.5, 3.0, (50, 6))
+    beta = 1.7
+    weights = posterior_weights(scores, beta)
+    best = scores.max(axis=1)
+    got = class_log_evidence(best, weights.max(axis=1), beta)
+    np.testing.assert_allclose(got, logsumexp(0.5 * beta * scores ** 2, axis=1), rtol=1e-10)
+    np.testing.assert_allclose(class_log_evidence(best, None, beta), 0.5 * beta * best ** 2)
+
+
+def test_class_posteriors_are_the_tempered_softmax_with_the_class_prior(rng):
+    evidence = rng.normal(0, 20, (40, 3))
+    fractions = np.array([0.5, 0.3, 0.2])
+    for s in (0.0, 0.4):
+        want = softmax((1 - s) * evidence + np.log(fractions), axis=1)
+        np.testing.assert_allclose(class_posteriors(evidence, fractions, s), want, rtol=1e-10)
+    np.testing.assert_allclose(class_posteriors(evidence, fractions, 1.0), np.tile(fractions, (40, 1)))
+    empty = class_posteriors(evidence, np.array([0.5, 0.5, 0.0]))
+    assert np.all(empty[:, 2] == 0) and np.allclose(empty.sum(axis=1), 1)
+    with pytest.raises(ValueError):
+        class_posteriors(evidence, fractions, 1.5)
+
+
+def test_similarity_anneals_linearly_to_zero():
+    assert [similarity_at(i, 0.6, 3) for i in (1, 2, 3, 4, 9)] == pytest.approx([0.6, 0.4, 0.2, 0.0, 0.0])
+    assert similarity_at(1, 0.6, 0) == 0.0
+
+
+def test_an_empty_class_is_reseeded_from_half_of_the_largest(rng):
+    p = np.eye(3)[rng.choice([0, 1], 300, p=[0.7, 0.3])]
+    out, done = reseeded(p, 0.2, np.random.default_rng(1))
+    assert done == [2]
+    largest = p[:, 0] == 1
+    moved = out[:, 2] == 1
+    assert moved.sum() == largest.sum() // 2 and np.all(largest[moved])
+    assert np.array_equal(out[~moved], p[~moved])
+    kept, none = reseeded(np.eye(3)[rng.integers(0, 3, 300)], 0.2, rng)
+    assert none == []
+
+
+def test_half_classes_are_matched_by_their_maps(rng):
+    maps = rng.normal(size=(4, 8, 8, 8))
+    order = np.array([2, 0, 3, 1])
+    half2 = maps[order] + 0.3 * rng.normal(size=maps.shape)
+    assert np.array_equal(matched_half_order(maps, half2), np.argsort(order))
+    got = half2[matched_half_order(maps, half2)]
+    assert all(np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9 for a, b in zip(maps, got))
+
+
+def test_random_assignment_and_max_value_probability(rng):
+    p = random_assignment(3000, 3, np.random.default_rng(4))
+    assert np.all(p.sum(axis=1) == 1)
+    np.testing.assert_allclose(p.mean(axis=0), 1 / 3, atol=0.03)
+    posteriors = softmax(rng.normal(size=(10, 3)), axis=1)
+    tops = rng.uniform(0.1, 1, (10, 3))
+    want = [max(posteriors[i, c] * tops[i, c] for c in range(3)) for i in range(10)]
+    np.testing.assert_allclose(max_value_probability(posteriors, tops), want)
+
+
+def test_one_class_is_refine_bit_for_bit(cftr_refine_dataset):
+    """K = 1 (no junk flagging) runs `refine`'s iteration exactly: poses, scores, the next
+    references and noise model are equal (numpy kernel, no final iteration)."""
+    from cryoalign.io.mrc import read_map
+    from cryoalign.io.relion import read_particles
+    from cryoalign.refinement.class_iteration import ClassConfig, initial_class_state, run_class_iterations
+    from cryoalign.refinement.config import RefineConfig
+    from cryoalign.refinement.iteration import initial_state
+    from cryoalign.refinement.schedule import run_iterations
+    from cryoalign.runs.inputs import particle_data
+    folder = cftr_refine_dataset(200)
+    particles = read_particles(folder / "sim" / "particles.star")
+    particles = particles.replace(euler_deg=np.zeros_like(particles.euler_deg))
+    start, _ = read_map(folder / "start.mrc")
+    config = RefineConfig(diameter_angstrom=150, max_iter=2, final_iteration=False, kernel="numpy")
+    data = particle_data(particles, config)
+    refined, _ = run_iterations(initial_state(data, start, config), data, config)
+    classes = ClassConfig(k=1, refine=config)
+    classified, _ = run_class_iterations(initial_class_state(data, [start], classes), data, classes)
+    got = classified.classes[0]
+    for name in ("rotations", "origins_px", "scores", "references", "inv_sigma2"):
+        assert np.array_equal(getattr(refined, name), getattr(got, name)), name
+    assert np.all(classified.posteriors == 1.0)
