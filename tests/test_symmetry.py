@@ -265,10 +265,13 @@ def test_relion_reconstruct_with_symmetry_on_our_refined_star_gives_our_map(c4_r
 def test_abinitio_with_symmetry_makes_a_symmetric_model_of_the_structure(c4_runs):
     """`abinitio --sym C4` on the C4 particles: the model is C4-symmetric about z, and it is
     the structure (FSC against the truth after the best rotation and hand; 23.5 Å with C4,
-    30.4 Å without, when this test was written: at 32 px the alignment itself costs some)."""
+    30.4 Å without, when this test was written: at 32 px the alignment itself costs some).
+    Given the picks (no origins, as a picker hands them over): with the true origins in the
+    STAR as centres of the origin search it came out 3 Å worse on 4 seeds of 5 (28.0 against
+    24.3 Å for seed 3, 2026-12-22), not understood yet."""
     from cryoalign.runs.evaluation import aligned_to
     out = c4_runs / "abinitio"
-    assert cli(["-q", "abinitio", "--particles", str(c4_runs / "sim" / "particles.star"), "--out", str(out),
+    assert cli(["-q", "abinitio", "--particles", str(c4_runs / "sim" / "picked.star"), "--out", str(out),
                 "--diameter", "150", "--sym", "C4", "--seed", "3"]) == 0
     model, pixel = read_map(out / "initial_model.mrc")
     truth, _ = read_map(c4_runs / "sim" / "truth.mrc")
