@@ -390,7 +390,7 @@ def run_classify2d(data: SingleParticleData, config: Classify2DConfig, state: Cl
     ``config.max_iter`` iterations; ``checkpoint(state)`` after each, ``progress(n)`` per
     chunk of particles."""
     import numba
-    numba.set_num_threads(max(1, min(config.threads, numba.config.NUMBA_NUM_THREADS)))
+    numba.set_num_threads(max(1, min(config.threads, numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
     state = initial_state(data, config) if state is None else state
     while state.iteration < config.max_iter:
         state = iterate(data, config, state, progress)

@@ -118,7 +118,8 @@ def classify2d(particles: ParticleSet | PathLike, out: PathLike | None = None, *
                 "config": config.to_dict(), "seed": config.seed, "cryoalign_version": __version__,
                 "command": sys.argv}
     done = run.start(identity, resume)
-    state = load_state(run.iteration_dir(done) / "state.npz", Classify2DState) if done else None
+    start: Classify2DState | None = (load_state(run.iteration_dir(done) / "state.npz", Classify2DState)
+                                     if done else None)
     if bar and done:
         bar(done * len(particles))
     pixel = particles.pixel_size_angstrom
@@ -136,6 +137,6 @@ def classify2d(particles: ParticleSet | PathLike, out: PathLike | None = None, *
                 f"{h['scored_radius_shells']:g} shells, resolution {h['resolution_angstrom']:.1f} Å, "
                 f"re-seeded {h['reseeded_classes']}; {h['seconds']:.1f} s")
 
-    state = run_classify2d(data, config, state, checkpoint, bar)
+    state = run_classify2d(data, config, start, checkpoint, bar)
     _gallery(run.path / "gallery.png", state)
     return Classify2DResult(state.classes, classified_particles(particles, state), state, config, run.path)
