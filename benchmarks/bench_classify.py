@@ -78,32 +78,6 @@ def true_pose_maps(folder: Path) -> list[np.ndarray]:
     return out
 
 
-def oracle_accuracy(folder: Path) -> float:
-    """The oracle's fraction of good particles in their true state (true maps, true poses)."""
-    from cryoalign.fourier.slicing import prepare_transform
-    from cryoalign.geometry.rotations import euler_to_matrix
-    from cryoalign.io.mrc import read_map
-    from cryoalign.io.relion import read_particles
-    from cryoalign.refinement.config import RefineConfig
-    from cryoalign.refinement.noise_model import group_mean_power_whitening
-    from cryoalign.runs.inputs import particle_data
-    from cryoalign.validate.classes import oracle_classes
-    truth = read_particles(folder / "particles.star")
-    state = np.asarray(truth.extra["rlnCryoalignTrueState"]).astype(int)
-    good = np.nonzero(state > 0)[0]
-    sim = json.loads((folder / "simulation.json").read_text())
-    config = RefineConfig()
-    data = particle_data(truth, config)
-    transforms = [prepare_transform(read_map(folder / f"truth_00{s}.mrc")[0], 2) for s in (1, 2)]
-    sigma = sim.get("noise_sigma") or sim.get("sigma")
-    from cryoalign.validate.classes import white_inv_sigma2
-    inv = (white_inv_sigma2(float(sigma), truth.box_size) if sigma else
-           group_mean_power_whitening(data, config.chunk_size)[0])
-    result = oracle_classes(data.prepare, good, euler_to_matrix(truth.euler_deg[good]),
-                            truth.origins_angstrom[good] / truth.pixel_size_angstrom, transforms, inv)
-    return float(np.mean(result.states == state[good]))
-
-
 def fsc_to_truth(volume: np.ndarray, truth: np.ndarray, pixel: float) -> float:
     """FSC 0.5 resolution (Å) of ``volume`` against ``truth`` after the best rotation and hand."""
     from cryoalign.runs.evaluation import aligned_to
@@ -164,7 +138,8 @@ def main() -> None:
     report["wall_s"] = wall
     report["peak_rss_mib_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     if not args.skip_oracle:
-        report["oracle_accuracy"] = oracle_accuracy(folder)
+        from cryoalign.runs.class_truth import mixture_oracle
+        report["oracle_accuracy"] = mixture_oracle(folder).match.accuracy
         from cryoalign.io.mrc import read_map
         for s, m in zip((1, 2), true_pose_maps(folder)):
             t, pixel = read_map(folder / f"truth_00{s}.mrc")

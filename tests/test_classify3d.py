@@ -96,7 +96,7 @@ def test_one_class_is_refine_bit_for_bit(cftr_refine_dataset):
     config = RefineConfig(diameter_angstrom=150, max_iter=2, final_iteration=False, kernel="numpy")
     data = particle_data(particles, config)
     refined, _ = run_iterations(initial_state(data, start, config), data, config)
-    classes = ClassConfig(k=1, refine=config)
+    classes = ClassConfig(k=1, refine=config, flag_junk=False)
     classified, _ = run_class_iterations(initial_class_state(data, [start], classes), data, classes)
     got = classified.classes[0]
     for name in ("rotations", "origins_px", "scores", "references", "inv_sigma2"):

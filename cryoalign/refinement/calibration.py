@@ -45,6 +45,24 @@ def noise_like_particles(box_size: int, ndim: int, mask: np.ndarray, inv_sigma2:
     return irfft_centered(rfft_centered(white, ndim) * gain, shape).astype(np.float32)
 
 
+def prepared_noise(model, indices: np.ndarray, inv_sigma2: np.ndarray, rng: np.random.Generator,
+                   max_frequency: float = 1.0):
+    """Noise boxes (:func:`noise_like_particles`) in place of the particles ``indices``,
+    through the model's own preparation (its mask, the particles' CTFs or wedges, out to
+    ``max_frequency``) and, with one noise model per group, each drawn from its particle's
+    group's; a CTF-premultiplied particle's box coloured by ``|c|`` (its noise is ``c``
+    times the detector's). Returns the prepared chunk (its ``spectra`` the noise's)."""
+    from dataclasses import replace
+    d, ndim = model.particles.box_size, model.ndim
+    groups = noise_groups(model.particles)[indices] if np.ndim(inv_sigma2) == 2 else None
+    boxes = noise_like_particles(d, ndim, model.mask, inv_sigma2, len(indices), rng, groups)
+    noisy = copy.copy(model)
+    noisy.load = lambda idx: boxes                 # prepare() loads the chunk once
+    data = noisy.prepare(indices, max_frequency)
+    power = getattr(data, "noise_power", None)
+    return data if power is None else replace(data, spectra=data.spectra * np.sqrt(power))
+
+
 def likelihood_scale(model, transform: PaddedTransform, freqs: FrequencySet, inv_sigma2: np.ndarray,
                      rotations: np.ndarray, indices: np.ndarray, rng: np.random.Generator,
                      coverage: PaddedTransform | None = None, chunk_size: int = 64) -> float:
@@ -59,20 +77,14 @@ def likelihood_scale(model, transform: PaddedTransform, freqs: FrequencySet, inv
     (:func:`~cryoalign.refinement.particle_data.noise_groups`); a CTF-premultiplied
     particle's box is coloured by ``|c|`` (its noise is ``c`` times the detector's).
     """
-    d, ndim = model.particles.box_size, model.ndim
-    noisy = copy.copy(model)
     scores = []
     zero = np.ones((1, len(freqs.flat_index)), np.complex64)           # the origin as it is
     groups = noise_groups(model.particles) if np.ndim(inv_sigma2) == 2 else None
     for start in range(0, len(indices), chunk_size):
         chunk = indices[start:start + chunk_size]
         own = None if groups is None else groups[chunk]
-        boxes = noise_like_particles(d, ndim, model.mask, inv_sigma2, len(chunk), rng, own)
-        noisy.load = lambda idx, boxes=boxes: boxes          # prepare() loads the chunk once
-        data = noisy.prepare(chunk, freqs.reach)                 # CTFs only where scored
-        power = getattr(data, "noise_power", None)
-        spectra = data.spectra if power is None else data.spectra * np.sqrt(power)
-        terms = particle_terms(spectra, data.weights, inv_sigma2, freqs, data.norm_weights, own)
+        data = prepared_noise(model, chunk, inv_sigma2, rng, freqs.reach)   # CTFs only where scored
+        terms = particle_terms(data.spectra, data.weights, inv_sigma2, freqs, data.norm_weights, own)
         rot = rotations[start:start + chunk_size]
         refs = project_set(transform, rot, freqs)[:, None]
         seen = None if coverage is None else sample_coverage(coverage, rot, freqs.points)[:, None]

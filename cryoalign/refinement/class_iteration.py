@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from cryoalign.errors import InputError
+from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.refinement.backend import Backend, SerialBackend
 from cryoalign.refinement.classes import (
     class_log_evidence,
@@ -42,6 +43,7 @@ from cryoalign.refinement.classes import (
     similarity_at,
 )
 from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.estep import SearchSetup, prepare_search
 from cryoalign.refinement.frames import frame_can_turn
 from cryoalign.refinement.iteration import (
     EStepResult,
@@ -54,6 +56,7 @@ from cryoalign.refinement.iteration import (
     next_references,
     particle_mask,
 )
+from cryoalign.refinement.junk import NOISE_BOXES, junk_flags, noise_best_scores, null_z
 from cryoalign.refinement.noise_model import insertion_weights, residual_noise
 from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
 from cryoalign.refinement.particle_data import ParticleData
@@ -70,7 +73,11 @@ class ClassConfig:
     ``class_similarity``: the first iteration's class similarity (the evidence counts
     ``1 - s`` times), annealed linearly to 0 over ``anneal_iterations``;
     ``min_class_fraction``: a class holding less than this share of ``N / k`` is re-seeded;
-    ``prune_posterior``: a particle goes into no class map below this posterior."""
+    ``prune_posterior``: a particle goes into no class map below this posterior.
+    ``flag_junk``: from iteration ``junk_from_iteration`` on, a particle whose best score
+    over the classes is less than ``junk_threshold_z`` noise standard deviations above the
+    noise boxes' mean (:mod:`cryoalign.refinement.junk`) is junk: in no map, no class
+    fraction, no noise estimate."""
 
     k: int = 2
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(final_iteration=False, max_iter=12))
@@ -78,6 +85,9 @@ class ClassConfig:
     anneal_iterations: int = 4
     min_class_fraction: float = 0.2
     prune_posterior: float = 1e-3
+    flag_junk: bool = True
+    junk_threshold_z: float = 3.0
+    junk_from_iteration: int = 2
 
     def __post_init__(self) -> None:
         if self.k < 1:
@@ -99,7 +109,9 @@ class ClassRecord:
     over the particles not flagged as junk) and hard count (best class), the fraction of
     particles whose best class changed, the class similarity used, the classes re-seeded,
     half 2's class order before the iteration (identity: no label switch), each class's
-    half-map FSC 0.143 resolution (Å) and the iteration's wall time (s)."""
+    half-map FSC 0.143 resolution (Å), the particles flagged as junk, the noise boxes'
+    best-score mean and standard deviation (the junk test's null; 0: no test) and the
+    iteration's wall time (s)."""
 
     iteration: int
     class_sizes: tuple[float, ...]
@@ -109,6 +121,9 @@ class ClassRecord:
     reseeded: tuple[int, ...]
     half_order: tuple[int, ...]
     resolutions_angstrom: tuple[float, ...]
+    junk_count: int
+    noise_score_mean: float
+    noise_score_std: float
     seconds: float
 
     def to_dict(self) -> dict:
@@ -127,13 +142,17 @@ class ClassState:
     class-level history. ``random_start``: the first iteration assigns a random class per
     particle (one reference copied K times). ``max_value_probability`` ``(N,)``: RELION's
     ``rlnMaxValueProbDistribution`` (the largest posterior over class x orientation x
-    origin; :func:`~cryoalign.refinement.classes.max_value_probability`)."""
+    origin; :func:`~cryoalign.refinement.classes.max_value_probability`). ``junk`` ``(N,)``
+    bool: the particles flagged as junk; ``junk_z`` ``(N,)``: each particle's best score in
+    units of the noise boxes' (:func:`~cryoalign.refinement.junk.null_z`; 0: not measured)."""
 
     classes: tuple[RefineState, ...]
     posteriors: np.ndarray
     history: tuple[ClassRecord, ...] = ()
     random_start: bool = False
     max_value_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    junk: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    junk_z: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def iteration(self) -> int:
@@ -148,7 +167,7 @@ class ClassState:
         out = {f"class{k}_{name}": value for k, c in enumerate(self.classes)
                for name, value in c.to_arrays().items()}
         out.update(posteriors=self.posteriors, random_start=np.asarray(self.random_start),
-                   max_value_probability=self.max_value_probability,
+                   max_value_probability=self.max_value_probability, junk=self.junk, junk_z=self.junk_z,
                    n_classes=np.asarray(len(self.classes)),
                    class_history_json=np.asarray(json.dumps([r.to_dict() for r in self.history])))
         return out
@@ -163,7 +182,8 @@ class ClassState:
                                                     if n.startswith(prefix)}, source))
         history = tuple(ClassRecord.from_dict(r) for r in json.loads(str(arrays["class_history_json"])))
         return cls(tuple(classes), np.asarray(arrays["posteriors"]), history, bool(arrays["random_start"]),
-                   np.asarray(arrays["max_value_probability"]))
+                   np.asarray(arrays["max_value_probability"]), np.asarray(arrays["junk"], bool),
+                   np.asarray(arrays["junk_z"]))
 
 
 def initial_class_state(data: ParticleData, references: list[np.ndarray], config: ClassConfig,
@@ -178,8 +198,10 @@ def initial_class_state(data: ParticleData, references: list[np.ndarray], config
     classes = tuple(initial_state(data, r, config.refine, reference_weight) for r in copies)
     if len(references) == 1 and config.k > 1:
         rng = np.random.default_rng([config.refine.seed, 0, 7])
-        return ClassState(classes, random_assignment(n, config.k, rng), random_start=True)
-    return ClassState(classes, np.full((n, config.k), 1.0 / config.k))
+        return ClassState(classes, random_assignment(n, config.k, rng), random_start=True,
+                          junk=np.zeros(n, bool), junk_z=np.zeros(n))
+    return ClassState(classes, np.full((n, config.k), 1.0 / config.k), junk=np.zeros(n, bool),
+                      junk_z=np.zeros(n))
 
 
 def _matched(state: ClassState, order: np.ndarray) -> ClassState:
@@ -242,6 +264,26 @@ def pooled_noise(data: ParticleData, classes: list[RefineState], best: np.ndarra
     return 1.0 / np.average(np.stack(powers), axis=0, weights=np.asarray(counts, np.float64))
 
 
+def junk_z_scores(classes: list[RefineState], found: list[EStepResult], data: ParticleData,
+                  config: RefineConfig, resolution: float, iteration: int) -> tuple[np.ndarray, float, float]:
+    """Each particle's best score over the classes in units of the noise boxes'
+    (:func:`~cryoalign.refinement.junk.noise_best_scores`: searched over the whole grid and
+    every class of its half at ``resolution``), and the null's mean and standard deviation."""
+    d, pixel = data.particles.box_size, data.particles.pixel_size_angstrom
+    plan = plan_iteration(config, True, resolution, d, pixel)
+    first = classes[0]
+    def setup(c: RefineState, h: int) -> SearchSetup:
+        transform = prepare_transform(c.references[h - 1], config.pad, plan.radius_shells / d)
+        return prepare_search(data.ndim, d, transform, plan, first.inv_sigma2,
+                              np.random.default_rng([config.seed, iteration, h, 9]), kernel=config.kernel)
+
+    setups = (tuple(setup(c, 1) for c in classes), tuple(setup(c, 2) for c in classes))
+    noise = noise_best_scores(data, setups, first.subsets, first.inv_sigma2, NOISE_BOXES,
+                              np.random.default_rng([config.seed, iteration, 10]), config.chunk_size)
+    best = np.max([f.scores for f in found], axis=0)
+    return null_z(best, noise), float(np.mean(noise)), float(np.std(noise))
+
+
 def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
                     progress: ProgressFactory | None = None, backend: Backend | None = None,
                     solvent_mask: np.ndarray | None = None) -> tuple[ClassState, list[IterationMaps]]:
@@ -274,15 +316,23 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
             if c.frame_reference.size:
                 found[k], corrections[k] = held_in_frame(found[k], c, data, rc, plan.radius_shells)
     similarity = similarity_at(it, config.class_similarity, config.anneal_iterations)
+    n = len(subsets)
+    junk, junk_z, null = np.zeros(n, bool), np.zeros(n), (0.0, 0.0)
+    if config.flag_junk:
+        junk_z, *stats = junk_z_scores(classes, found, data, rc, resolution, it)
+        null = (stats[0], stats[1])
+        if it >= config.junk_from_iteration:
+            junk = junk_flags(junk_z, config.junk_threshold_z)
+    good = ~junk
     evidence, tops = class_evidence(found, subsets)
     if state.random_start and it == 1:
         posteriors = state.posteriors
     else:
-        posteriors = class_posteriors(evidence, state.posteriors.mean(axis=0), similarity)
+        posteriors = class_posteriors(evidence, state.posteriors[~state.junk].mean(axis=0), similarity)
     again: list[int] = []
     if config.k > 1 and it > 1:
         posteriors, again = reseeded(posteriors, config.min_class_fraction,
-                                     np.random.default_rng([rc.seed, it, 8]))
+                                     np.random.default_rng([rc.seed, it, 8]), good)
     t1 = time.perf_counter()
     base_weights = insertion_weights(particles, first.inv_sigma2)
     r_max = plan.insertion_frequency(d)
@@ -290,7 +340,7 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
     for k, (c, f) in enumerate(zip(classes, found)):
         weights = posteriors[:, k] if base_weights is None else posteriors[:, k] * base_weights
         built = m_step(data, shared_data, subsets, f, rc, backend, r_max, weights,
-                       posteriors[:, k] >= config.prune_posterior)
+                       (posteriors[:, k] >= config.prune_posterior) & good)
         res = built.half_fsc.resolution_angstrom(0.143)
         nxt = next_references(data, built, rc, solvent_mask)
         del built
@@ -300,7 +350,7 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
     best = np.argmax(posteriors, axis=1)
     next_noise = (pooled_noise(data, [replace(c, references=nxt.references, rotations=f.rotations,
                                               origins_px=f.origins_px) for c, f, nxt, _ in new_classes],
-                               best, subsets, rc, r_max)
+                               best, np.where(good, subsets, 0), rc, r_max)
                   if rc.noise_from_residuals else first.inv_sigma2)
     t2 = time.perf_counter()
     out = []
@@ -317,13 +367,14 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
                                frame_reference=c.frame_reference))
     previous = None if it == 1 else state.best_class
     record = ClassRecord(
-        iteration=it, class_sizes=tuple(float(x) for x in posteriors.sum(axis=0)),
-        class_counts=tuple(int(x) for x in np.bincount(best, minlength=config.k)),
+        iteration=it, class_sizes=tuple(float(x) for x in posteriors[good].sum(axis=0)),
+        class_counts=tuple(int(x) for x in np.bincount(best[good], minlength=config.k)),
         changed_fraction=None if previous is None else float(np.mean(previous != best)),
         similarity=similarity, reseeded=tuple(again), half_order=tuple(int(o) for o in order),
-        resolutions_angstrom=tuple(resolutions), seconds=time.perf_counter() - t0)
+        resolutions_angstrom=tuple(resolutions), junk_count=int(junk.sum()), noise_score_mean=null[0],
+        noise_score_std=null[1], seconds=time.perf_counter() - t0)
     new = ClassState(tuple(out), posteriors, state.history + (record,), state.random_start,
-                     max_value_probability(posteriors, tops))
+                     max_value_probability(posteriors, tops), junk, junk_z)
     return new, all_maps
 
 

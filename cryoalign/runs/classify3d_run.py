@@ -46,7 +46,7 @@ from cryoalign.types import FSCCurve, ParticleSet
 
 #: The particle columns a classification sets beside the poses (write_particles' stale-column rule).
 CLASS_COLUMNS = ("rlnClassNumber", "rlnMaxValueProbDistribution", "rlnCryoalignClassPosterior",
-                 "rlnCryoalignScore")
+                 "rlnCryoalignScore", "rlnCryoalignJunk", "rlnCryoalignJunkZ")
 PROBABILITY_COLUMN = "rlnCryoalignClassProbability{:03d}"
 
 
@@ -73,7 +73,9 @@ class ClassifyResult:
 
 def classified_particles(particles: ParticleSet, state: ClassState) -> ParticleSet:
     """The particles with the pose of their best class and the class columns
-    (:data:`CLASS_COLUMNS`, one :data:`PROBABILITY_COLUMN` per class)."""
+    (:data:`CLASS_COLUMNS`, one :data:`PROBABILITY_COLUMN` per class): ``rlnCryoalignJunk``
+    1 for an image no class explains (in no map), ``rlnCryoalignJunkZ`` its best score in
+    units of the noise boxes' (:mod:`cryoalign.refinement.junk`)."""
     best = state.best_class
     n = len(particles)
     rows = np.arange(n)
@@ -87,7 +89,8 @@ def classified_particles(particles: ParticleSet, state: ClassState) -> ParticleS
     extra.update({"rlnClassNumber": best + 1,
                   "rlnMaxValueProbDistribution": state.max_value_probability,
                   "rlnCryoalignClassPosterior": state.posteriors[rows, best],
-                  "rlnCryoalignScore": scores})
+                  "rlnCryoalignScore": scores,
+                  "rlnCryoalignJunk": state.junk.astype(int), "rlnCryoalignJunkZ": state.junk_z})
     extra.update({PROBABILITY_COLUMN.format(c + 1): state.posteriors[:, c] for c in range(k)})
     return posed.replace(extra=extra)
 
@@ -118,7 +121,8 @@ def _plots(run: RunDirectory, state: ClassState, maps: list[IterationMaps]) -> N
     counts = np.bincount(state.best_class, minlength=len(maps))
     figures = {"class_slices.png": class_slices_figure([m.full for m in maps], counts.tolist(),
                                                        f"classes, iteration {state.iteration}"),
-               "class_sizes.png": class_sizes_figure(np.array([r.class_sizes for r in state.history]))}
+               "class_sizes.png": class_sizes_figure(np.array([r.class_sizes for r in state.history]),
+                                                     [r.junk_count for r in state.history])}
     for name, figure in figures.items():
         with atomic_target(run.path / name) as tmp:
             figure.savefig(tmp, dpi=120, format="png")
