@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,8 @@ class ClassRecord:
 
     @classmethod
     def from_dict(cls, record: dict) -> ClassRecord:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in record.items()}
+        return cls(**values)
 
 
 @dataclass(frozen=True)
@@ -366,14 +368,14 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
                                history=c.history + (record,), offset_sigma_px=sigma,
                                frame_reference=c.frame_reference))
     previous = None if it == 1 else state.best_class
-    record = ClassRecord(
+    summary = ClassRecord(
         iteration=it, class_sizes=tuple(float(x) for x in posteriors[good].sum(axis=0)),
         class_counts=tuple(int(x) for x in np.bincount(best[good], minlength=config.k)),
         changed_fraction=None if previous is None else float(np.mean(previous != best)),
         similarity=similarity, reseeded=tuple(again), half_order=tuple(int(o) for o in order),
         resolutions_angstrom=tuple(resolutions), junk_count=int(junk.sum()), noise_score_mean=null[0],
         noise_score_std=null[1], seconds=time.perf_counter() - t0)
-    new = ClassState(tuple(out), posteriors, state.history + (record,), state.random_start,
+    new = ClassState(tuple(out), posteriors, state.history + (summary,), state.random_start,
                      max_value_probability(posteriors, tops), junk, junk_z)
     return new, all_maps
 
