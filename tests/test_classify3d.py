@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.special import logsumexp, softmax
+from scipy.special import softmax
 
 from cryoalign.refinement.classes import (
-    class_log_evidence,
     class_posteriors,
     matched_half_order,
     max_value_probability,
@@ -16,18 +15,6 @@ from cryoalign.refinement.classes import (
     reseeded,
     similarity_at,
 )
-from cryoalign.refinement.estep import posterior_weights
-
-
-def test_class_evidence_is_the_log_sum_exp_of_the_candidates_likelihoods(rng):
-    """``ll(best) - log w_best`` equals ``logsumexp(beta s^2 / 2)`` over the candidates."""
-    scores = rng.uniform(0.5, 3.0, (50, 6))
-    beta = 1.7
-    weights = posterior_weights(scores, beta)
-    best = scores.max(axis=1)
-    got = class_log_evidence(best, weights.max(axis=1), beta)
-    np.testing.assert_allclose(got, logsumexp(0.5 * beta * scores ** 2, axis=1), rtol=1e-10)
-    np.testing.assert_allclose(class_log_evidence(best, None, beta), 0.5 * beta * best ** 2)
 
 
 def test_class_posteriors_are_the_tempered_softmax_with_the_class_prior(rng):

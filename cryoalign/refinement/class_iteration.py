@@ -31,9 +31,12 @@ from typing import Any
 
 import numpy as np
 
+from cryoalign.align.scoring import frequency_set, particle_terms, shift_phases
+from cryoalign.align.search import project_set
 from cryoalign.errors import InputError
 from cryoalign.fourier.slicing import prepare_transform
 from cryoalign.refinement.backend import Backend, SerialBackend
+from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.classes import (
     class_log_evidence,
     class_posteriors,
@@ -58,7 +61,7 @@ from cryoalign.refinement.iteration import (
     particle_mask,
 )
 from cryoalign.refinement.junk import NOISE_BOXES, junk_flags, noise_best_scores, null_z
-from cryoalign.refinement.noise_model import insertion_weights, residual_noise
+from cryoalign.refinement.noise_model import insertion_weights, residual_noise, spread_sample
 from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.refinement.plan import plan_iteration
@@ -146,7 +149,9 @@ class ClassState:
     ``rlnMaxValueProbDistribution`` (the largest posterior over class x orientation x
     origin; :func:`~cryoalign.refinement.classes.max_value_probability`). ``junk`` ``(N,)``
     bool: the particles flagged as junk; ``junk_z`` ``(N,)``: each particle's best score in
-    units of the noise boxes' (:func:`~cryoalign.refinement.junk.null_z`; 0: not measured)."""
+    units of the noise boxes' (:func:`~cryoalign.refinement.junk.null_z`; 0: not measured);
+    ``half_fsc`` ``(K, S)``: each class's last half-map FSC per shell, clipped to [0, 1]
+    (size 0 before the first iteration)."""
 
     classes: tuple[RefineState, ...]
     posteriors: np.ndarray
@@ -155,6 +160,7 @@ class ClassState:
     max_value_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
     junk: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     junk_z: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    half_fsc: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def iteration(self) -> int:
@@ -170,6 +176,7 @@ class ClassState:
                for name, value in c.to_arrays().items()}
         out.update(posteriors=self.posteriors, random_start=np.asarray(self.random_start),
                    max_value_probability=self.max_value_probability, junk=self.junk, junk_z=self.junk_z,
+                   half_fsc=self.half_fsc,
                    n_classes=np.asarray(len(self.classes)),
                    class_history_json=np.asarray(json.dumps([r.to_dict() for r in self.history])))
         return out
@@ -185,7 +192,7 @@ class ClassState:
         history = tuple(ClassRecord.from_dict(r) for r in json.loads(str(arrays["class_history_json"])))
         return cls(tuple(classes), np.asarray(arrays["posteriors"]), history, bool(arrays["random_start"]),
                    np.asarray(arrays["max_value_probability"]), np.asarray(arrays["junk"], bool),
-                   np.asarray(arrays["junk_z"]))
+                   np.asarray(arrays["junk_z"]), np.asarray(arrays["half_fsc"]))
 
 
 def initial_class_state(data: ParticleData, references: list[np.ndarray], config: ClassConfig,
@@ -228,23 +235,57 @@ def _matched(state: ClassState, order: np.ndarray) -> ClassState:
     return replace(state, classes=tuple(classes), posteriors=posteriors)
 
 
-def class_evidence(found: list[EStepResult], subsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``L_ik`` ``(N, K)`` from each class's E-step, with one likelihood scale per half (the
-    classes' mean) so that the classes' evidences compare; and each class's best
-    candidate's weight within the class ``(N, K)`` (1 with one candidate)."""
-    n, k = len(subsets), len(found)
-    out = np.zeros((n, k))
-    tops = np.ones((n, k))
+def cross_half_terms(classes: list[RefineState], found: list[EStepResult], data: ParticleData,
+                     config: RefineConfig, radius_shells: float, iteration: int,
+                     signal_fraction: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each particle against the *other* half's reference of each class, at its pose in that
+    class, out to ``radius_shells``: the whitened cross term ``Re sum x c y / sigma^2`` and the
+    energy of the prediction's signal ``sum f c^2 |y|^2 / sigma^2``, both ``(N, K)``, where
+    ``signal_fraction`` ``(K, S)`` per shell is the share of a class reference's power that is
+    signal (its half-map FSC; default 1), so that a class map's own noise, larger in a
+    class of fewer particles, does not count against it; and the likelihood
+    scale ``beta`` of each particle's half ``(N,)`` (measured on noise,
+    :func:`~cryoalign.refinement.calibration.likelihood_scale`). No particle is in the map it
+    is scored against, so a class cannot keep its particles by their own noise (those of a
+    random first assignment would otherwise stay where they were put). 2D particles."""
+    d = data.particles.box_size
+    freqs = frequency_set(d, radius_shells, data.ndim)
+    subsets = classes[0].subsets
+    inv_sigma2 = classes[0].inv_sigma2
+    cross, energy, beta = np.zeros((len(subsets), len(classes))), np.zeros((len(subsets), len(classes))), \
+        np.zeros(len(subsets))
     for h in (1, 2):
         idx = np.nonzero(subsets == h)[0]
-        beta = float(np.mean([f.likelihood_scales[h - 1] for f in found]))
+        reach = min(0.5, (radius_shells + 2) / d)
+        transforms = [prepare_transform(c.references[2 - h], config.pad, reach) for c in classes]
+        sample = spread_sample(idx, data.noise_sample)
+        beta[idx] = likelihood_scale(data, transforms[0], freqs, inv_sigma2, found[0].rotations[sample],
+                                     sample, np.random.default_rng([config.seed, iteration, h, 11]))
+        for start in range(0, len(idx), config.chunk_size):
+            chunk = idx[start:start + config.chunk_size]
+            prepared = data.prepare(chunk, freqs.reach)
+            terms = particle_terms(prepared.spectra, prepared.weights, inv_sigma2, freqs,
+                                   prepared.norm_weights, getattr(prepared, "noise_group", None))
+            for k, (f, transform) in enumerate(zip(found, transforms)):
+                y = project_set(transform, f.rotations[chunk][:, None], freqs)[:, 0]
+                centred = terms.data * shift_phases(freqs, f.origins_px[chunk])
+                cross[chunk, k] = np.einsum("bp,bp->b", centred, np.conj(y)).real
+                share = 1.0 if signal_fraction is None else signal_fraction[k][np.minimum(
+                    freqs.shell, signal_fraction.shape[1] - 1)][None]
+                energy[chunk, k] = np.einsum("bp,bp->b", terms.ctf2 * share, np.abs(y) ** 2)
+    return cross, energy, beta
+
+
+def top_weights(found: list[EStepResult], subsets: np.ndarray) -> np.ndarray:
+    """Each class's best candidate's weight within the class ``(N, K)`` (1 with one candidate)."""
+    tops = np.ones((len(subsets), len(found)))
+    for h in (1, 2):
+        idx = np.nonzero(subsets == h)[0]
         for c, f in enumerate(found):
             weighted = f.candidates[h]
-            top = None if weighted is None else weighted.weights.max(axis=1)
-            out[idx, c] = class_log_evidence(f.scores[idx], top, beta)
-            if top is not None:
-                tops[idx, c] = top
-    return out, tops
+            if weighted is not None:
+                tops[idx, c] = weighted.weights.max(axis=1)
+    return tops
 
 
 def pooled_noise(data: ParticleData, classes: list[RefineState], best: np.ndarray, subsets: np.ndarray,
@@ -326,10 +367,15 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
         if it >= config.junk_from_iteration:
             junk = junk_flags(junk_z, config.junk_threshold_z)
     good = ~junk
-    evidence, tops = class_evidence(found, subsets)
-    if state.random_start and it == 1:
+    tops = top_weights(found, subsets)
+    if state.random_start and it == 1 or config.k == 1:
         posteriors = state.posteriors
     else:
+        coarsest = d * pixel / max(c.resolution_angstrom for c in classes)
+        radius = min(plan.radius_shells, coarsest)
+        cross, energy, beta = cross_half_terms(classes, found, data, rc, radius, it,
+                                               state.half_fsc if state.half_fsc.size else None)
+        evidence = class_log_evidence(cross, energy, beta, state.posteriors * ~state.junk[:, None], subsets)
         posteriors = class_posteriors(evidence, state.posteriors[~state.junk].mean(axis=0), similarity)
     again: list[int] = []
     if config.k > 1 and it > 1:
@@ -376,7 +422,8 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
         resolutions_angstrom=tuple(resolutions), junk_count=int(junk.sum()), noise_score_mean=null[0],
         noise_score_std=null[1], seconds=time.perf_counter() - t0)
     new = ClassState(tuple(out), posteriors, state.history + (summary,), state.random_start,
-                     max_value_probability(posteriors, tops), junk, junk_z)
+                     max_value_probability(posteriors, tops), junk, junk_z,
+                     np.clip(np.stack([m.half_fsc.values for m in all_maps]), 0.0, 1.0))
     return new, all_maps
 
 

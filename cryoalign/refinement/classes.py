@@ -1,12 +1,13 @@
 """Class posteriors of a K-class refinement (3D classification), as pure functions on arrays.
 
 Each particle ``i`` is searched against every class ``k``; its class evidence ``L_ik`` is
-the log-sum-exp of the log-likelihoods of the candidates kept in that class (the best pose
-and, with marginal poses, the others around it: :func:`class_log_evidence`). The class
-posteriors (RELION's ``pdf_class`` prior times the evidence, ``convertAllSquaredDifferences
-ToWeights``) are tempered early in the run by a *class similarity* ``s`` (cryoSPARC's): the
-evidence differences count ``(1 - s)`` times, with ``s`` annealed to 0, so that the first,
-still noisy, maps cannot pull every particle into one class (:func:`class_posteriors`,
+the Gaussian log-likelihood of its best pose in that class against the other half's map of
+the class (:func:`cryoalign.refinement.class_iteration.cross_half_terms`), at one
+amplitude per class (:func:`class_log_evidence`). The class posteriors (RELION's
+``pdf_class`` prior times the evidence, ``convertAllSquaredDifferencesToWeights``) are
+tempered early in the run by a *class similarity* ``s`` (cryoSPARC's): the evidence
+differences count ``(1 - s)`` times, with ``s`` annealed to 0, so that the first, still
+noisy, maps cannot pull every particle into one class (:func:`class_posteriors`,
 :func:`similarity_at`). A class that falls below a share of the particles is re-seeded
 from a random half of the largest (:func:`reseeded`). The two half sets' classes are
 matched one-to-one before any per-class FSC (:func:`matched_half_order`).
@@ -17,19 +18,27 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cryoalign.align.search import log_likelihood
 
-
-def class_log_evidence(scores: np.ndarray, top_weight: np.ndarray | None,
-                       likelihood_scale: float) -> np.ndarray:
-    """``L_i`` ``(N,)`` of one class: the log-sum-exp over a particle's kept candidates of
-    ``beta s^2/2``, from its best score ``scores`` ``(N,)`` and the normalised weight of that
-    best candidate ``top_weight`` ``(N,)`` (``None``: one candidate), as
-    ``ll(best) - log w_best``."""
-    ll = log_likelihood(np.asarray(scores, np.float64), likelihood_scale)
-    if top_weight is None:
-        return ll
-    return ll - np.log(np.clip(top_weight, 1e-300, 1.0))
+def class_log_evidence(cross: np.ndarray, energy: np.ndarray, likelihood_scale: np.ndarray,
+                       weights: np.ndarray, subsets: np.ndarray) -> np.ndarray:
+    """``L_ik`` ``(N, K)``: the Gaussian log-likelihood ``beta (a_k X.Y - a_k^2 |Y|^2 / 2)`` of
+    each particle under each class map at one amplitude ``a_k`` per class and half, the
+    least-squares one over the half's particles weighted by ``weights`` ``(N, K)`` (their
+    previous posteriors). From the whitened cross terms and prediction energies ``(N, K)``
+    and each particle's likelihood scale ``(N,)``. One amplitude per class (not one per
+    particle, which would score the shape alone): a class map made from fewer particles is
+    noisier, and a per-particle amplitude would let the best-measured class win every
+    particle on its lower noise alone; the Wiener-filtered map's shrunk amplitude is what
+    the data predict."""
+    cross, energy = np.asarray(cross, np.float64), np.asarray(energy, np.float64)
+    out = np.zeros_like(cross)
+    for h in np.unique(subsets):
+        rows = subsets == h
+        w = np.asarray(weights, np.float64)[rows]
+        amplitude = np.sum(w * cross[rows], axis=0) / np.maximum(np.sum(w * energy[rows], axis=0), 1e-30)
+        out[rows] = np.asarray(likelihood_scale)[rows, None] * (amplitude * cross[rows]
+                                                                 - 0.5 * amplitude ** 2 * energy[rows])
+    return out
 
 
 def class_posteriors(log_evidence: np.ndarray, class_fractions: np.ndarray,
