@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.special import softmax
@@ -89,3 +91,65 @@ def test_one_class_is_refine_bit_for_bit(cftr_refine_dataset):
     for name in ("rotations", "origins_px", "scores", "references", "inv_sigma2"):
         assert np.array_equal(getattr(refined, name), getattr(got, name)), name
     assert np.all(classified.posteriors == 1.0)
+
+
+@pytest.fixture(scope="module")
+def two_state_mixture(tmp_path_factory, cftr_map):
+    """150 + 150 particles of two CFTR-phantom states at 32 px (6 Å/px), SNR 1: the phantom
+    and the phantom with a blob added off centre (a bound ligand, 12 Å across), plus 30 noise
+    boxes, from ``write_mixture_dataset``; and the two true maps."""
+    from cryoalign.fourier.filters import fourier_crop
+    from cryoalign.runs.mixture_dataset import write_mixture_dataset
+    from cryoalign.simulate.mixture import MixtureConfig
+    from cryoalign.simulate.particles2d import SPAConfig
+    volume, pixel = cftr_map
+    a = fourier_crop(volume, 32).astype(np.float32)
+    pixel = pixel * volume.shape[0] / 32
+    z, y, x = np.indices(a.shape)
+    ligand = np.exp(-((z - 16) ** 2 + (y - 22) ** 2 + (x - 12) ** 2) / (2 * 1.0 ** 2))
+    b = (a + 1.5 * a.max() * ligand).astype(np.float32)
+    folder = tmp_path_factory.mktemp("mixture")
+    mixture = MixtureConfig((150, 150), junk_noise=30)
+    write_mixture_dataset(folder, [a, b], pixel, mixture,
+                          SPAConfig(n_particles=mixture.total, snr=1.0, seed=5))
+    return folder, (a, b), pixel
+
+
+def test_classify3d_from_the_two_true_maps_keeps_the_states_and_writes_the_run(two_state_mixture, tmp_path):
+    """`classify3d --k 2 --reference a.mrc b.mrc` on the picks: >= 95% of the good particles
+    in their state's class (best one-to-one match), the noise boxes flagged as junk and the
+    good ones not, a particles STAR with every class column whose probabilities sum to 1, one
+    map and FSC per class, and --continue picks up after the last iteration."""
+    from cryoalign.cli.main import main as cli
+    from cryoalign.io.fsc_table import read_fsc_csv
+    from cryoalign.io.mrc import write_map
+    from cryoalign.io.relion import read_particles
+    from cryoalign.validate.classes import matched_assignment
+    folder, maps, pixel = two_state_mixture
+    for name, volume in zip(("a.mrc", "b.mrc"), maps):
+        write_map(tmp_path / name, volume, pixel)
+    out = tmp_path / "class"
+    args = ["-q", "classify3d", "--particles", str(folder / "picked.star"), "--k", "2", "--reference",
+            str(tmp_path / "a.mrc"), str(tmp_path / "b.mrc"), "--out", str(out), "--diameter", "150",
+            "--skip-signal-test"]
+    assert cli(args + ["--max-iter", "2"]) == 0
+    assert cli(args + ["--max-iter", "3", "--continue"]) == 0
+    found = read_particles(out / "particles.star")
+    truth = read_particles(folder / "particles.star")
+    state = truth.extra["rlnCryoalignTrueState"].astype(int)
+    junk = found.extra["rlnCryoalignJunk"].astype(int) == 1
+    match = matched_assignment(found.extra["rlnClassNumber"].astype(int), state, include=state > 0)
+    assert match.accuracy >= 0.95, match.confusion
+    assert junk[state == 0].mean() >= 0.9 and junk[state > 0].mean() <= 0.05
+    probabilities = np.stack([found.extra[f"rlnCryoalignClassProbability00{k}"] for k in (1, 2)], axis=1)
+    np.testing.assert_allclose(probabilities.sum(axis=1), 1.0, atol=1e-5)
+    best = np.argmax(probabilities, axis=1) + 1
+    assert np.array_equal(best, found.extra["rlnClassNumber"].astype(int))
+    posterior = found.extra["rlnCryoalignClassPosterior"]
+    assert np.all(found.extra["rlnMaxValueProbDistribution"] <= posterior + 1e-6)
+    assert set(read_fsc_csv(out / "fsc.csv")) == {"class 1", "class 2"}
+    for k in (1, 2):
+        assert (out / f"class_00{k}.mrc").exists() and (out / f"class_00{k}_half2.mrc").exists()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [r["iteration"] for r in metrics["classes"]] == [1, 2, 3]
+    assert (out / "report.html").exists() and (out / "class_slices.png").exists()

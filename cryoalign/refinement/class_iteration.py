@@ -103,8 +103,9 @@ class ClassConfig:
                              "expected refine.final_iteration False")
 
     def to_dict(self) -> dict:
-        """The JSON form (``metrics.json``'s ``config``)."""
-        return dict({k: v for k, v in asdict(self).items() if k != "refine"}, refine=self.refine.to_dict())
+        """The JSON form (``metrics.json``'s ``config``): the refinement's fields and the
+        classification's, side by side (so that a resumed run may change ``max_iter``)."""
+        return dict(self.refine.to_dict(), **{k: v for k, v in asdict(self).items() if k != "refine"})
 
 
 @dataclass(frozen=True)
