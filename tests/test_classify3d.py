@@ -153,3 +153,15 @@ def test_classify3d_from_the_two_true_maps_keeps_the_states_and_writes_the_run(t
     metrics = json.loads((out / "metrics.json").read_text())
     assert [r["iteration"] for r in metrics["classes"]] == [1, 2, 3]
     assert (out / "report.html").exists() and (out / "class_slices.png").exists()
+
+
+def test_junk_is_under_the_floor_or_half_the_median(rng):
+    from cryoalign.refinement.junk import junk_flags, null_z
+    noise = rng.normal(1.0, 0.5, 400)
+    scores = np.concatenate([rng.normal(9.0, 1.0, 600), rng.normal(3.0, 0.5, 100), rng.normal(1.0, 0.5, 100)])
+    z = null_z(scores, noise)
+    np.testing.assert_allclose(z, (scores - noise.mean()) / noise.std())
+    flags = junk_flags(z, 3.0, 0.5)
+    assert np.array_equal(flags, z < max(3.0, 0.5 * np.median(z)))
+    assert flags[600:].mean() > 0.95 and flags[:600].mean() < 0.01
+    assert np.array_equal(junk_flags(z, 100.0, 0.5), np.ones(len(z), bool))

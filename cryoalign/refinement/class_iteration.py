@@ -79,9 +79,9 @@ class ClassConfig:
     ``min_class_fraction``: a class holding less than this share of ``N / k`` is re-seeded;
     ``prune_posterior``: a particle goes into no class map below this posterior.
     ``flag_junk``: from iteration ``junk_from_iteration`` on, a particle whose best score
-    over the classes is less than ``junk_threshold_z`` noise standard deviations above the
-    noise boxes' mean (:mod:`cryoalign.refinement.junk`) is junk: in no map, no class
-    fraction, no noise estimate."""
+    over the classes is less than ``junk_floor_z`` noise standard deviations above the noise
+    boxes' mean or than ``junk_median_fraction`` of the particles' median (in those units;
+    :mod:`cryoalign.refinement.junk`) is junk: in no map, no class fraction, no noise estimate."""
 
     k: int = 2
     refine: RefineConfig = field(default_factory=lambda: RefineConfig(final_iteration=False, max_iter=12))
@@ -90,7 +90,8 @@ class ClassConfig:
     min_class_fraction: float = 0.2
     prune_posterior: float = 1e-3
     flag_junk: bool = True
-    junk_threshold_z: float = 3.0
+    junk_floor_z: float = 3.0
+    junk_median_fraction: float = 0.5
     junk_from_iteration: int = 2
 
     def __post_init__(self) -> None:
@@ -366,7 +367,7 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
         junk_z, *stats = junk_z_scores(classes, found, data, rc, resolution, it)
         null = (stats[0], stats[1])
         if it >= config.junk_from_iteration:
-            junk = junk_flags(junk_z, config.junk_threshold_z)
+            junk = junk_flags(junk_z, config.junk_floor_z, config.junk_median_fraction)
     good = ~junk
     tops = top_weights(found, subsets)
     if state.random_start and it == 1 or config.k == 1:

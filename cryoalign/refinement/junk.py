@@ -5,8 +5,11 @@ and CTFs (:func:`~cryoalign.refinement.calibration.prepared_noise`) are searched
 whole grid and every class, as a particle's first iteration is, at the iteration's
 resolution (:func:`noise_best_scores`). A particle's best score over the classes is then
 put in units of that null (``z``, :func:`null_z`), and an image is junk when its ``z``
-falls below a threshold (:func:`junk_flags`). Junk stays in the particles STAR
-(``rlnCryoalignJunk 1``) and goes into no map.
+is below both a floor (3: pure noise stays under it) and a fraction (one half) of the
+particles' median ``z`` (:func:`junk_flags`): a good particle's ``z`` grows with the box and
+the SNR, and an image of something else (a smaller protein, an aggregate) that shares some
+low-resolution density with the classes scores part of the way. Junk stays in the
+particles STAR (``rlnCryoalignJunk 1``) and goes into no map.
 """
 
 from __future__ import annotations
@@ -48,6 +51,12 @@ def null_z(best_scores: np.ndarray, noise_scores: np.ndarray) -> np.ndarray:
     return (np.asarray(best_scores, np.float64) - noise.mean()) / max(float(noise.std()), 1e-12)
 
 
-def junk_flags(z: np.ndarray, threshold: float) -> np.ndarray:
-    """``(N,)`` bool: the particles whose best-class ``z`` (:func:`null_z`) is below ``threshold``."""
-    return np.asarray(z) < threshold
+def junk_threshold(z: np.ndarray, floor: float, median_fraction: float) -> float:
+    """The ``z`` below which an image is junk: ``max(floor, median_fraction x median(z))``."""
+    return max(float(floor), float(median_fraction) * float(np.median(z)))
+
+
+def junk_flags(z: np.ndarray, floor: float, median_fraction: float) -> np.ndarray:
+    """``(N,)`` bool: the particles whose best-class ``z`` (:func:`null_z`) is below
+    :func:`junk_threshold`."""
+    return np.asarray(z) < junk_threshold(z, floor, median_fraction)
