@@ -78,6 +78,10 @@ class ClassConfig:
     ``1 - s`` times), annealed linearly to 0 over ``anneal_iterations``;
     ``min_class_fraction``: a class holding less than this share of ``N / k`` is re-seeded;
     ``prune_posterior``: a particle goes into no class map below this posterior.
+    ``learn_class_fractions``: the class prior is the last iteration's class fractions
+    (RELION's ``pdf_class``; a minority state needs it); off, a uniform prior (on a 32-px
+    two-state mixture from one consensus map the classes drifted apart in size either way:
+    444 : 194 learnt, 435 : 155 uniform, after 3 iterations).
     ``flag_junk``: from iteration ``junk_from_iteration`` on, a particle whose best score
     over the classes is less than ``junk_floor_z`` noise standard deviations above the noise
     boxes' mean or than ``junk_median_fraction`` of the particles' median (in those units;
@@ -90,6 +94,7 @@ class ClassConfig:
     min_class_fraction: float = 0.2
     prune_posterior: float = 1e-3
     flag_junk: bool = True
+    learn_class_fractions: bool = True
     junk_floor_z: float = 3.0
     junk_median_fraction: float = 0.5
     junk_from_iteration: int = 2
@@ -378,7 +383,9 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
         cross, energy, beta = cross_half_terms(classes, found, data, rc, radius, it,
                                                state.half_fsc if state.half_fsc.size else None)
         evidence = class_log_evidence(cross, energy, beta, state.posteriors * ~state.junk[:, None], subsets)
-        posteriors = class_posteriors(evidence, state.posteriors[~state.junk].mean(axis=0), similarity)
+        fractions = (state.posteriors[~state.junk].mean(axis=0) if config.learn_class_fractions
+                     else np.full(config.k, 1.0 / config.k))
+        posteriors = class_posteriors(evidence, fractions, similarity)
     again: list[int] = []
     if config.k > 1 and it > 1:
         posteriors, again = reseeded(posteriors, config.min_class_fraction,

@@ -20,7 +20,7 @@ from cryoalign.refinement.calibration import prepared_noise
 from cryoalign.refinement.estep import ChunkStart, SearchSetup, search_chunk
 
 #: Noise boxes searched per iteration (half against each half's classes).
-NOISE_BOXES = 256
+NOISE_BOXES = 128
 
 
 def noise_best_scores(data, setups: tuple[tuple[SearchSetup, ...], tuple[SearchSetup, ...]],
