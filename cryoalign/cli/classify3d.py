@@ -46,6 +46,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-class-fraction", type=float, default=d.min_class_fraction, metavar="F",
                         help="re-seed a class holding less than F x N/K particles from a random half "
                              f"of the largest ({d.min_class_fraction:g})")
+    parser.add_argument("--skip-align", action="store_true",
+                        help="keep every particle's pose and origin from the STAR (e.g. a consensus "
+                             "refine's particles.star) and classify only (RELION's --skip_align): "
+                             "fast, so run many iterations")
     add_refine_options(parser, d.refine)
 
 
@@ -63,7 +67,7 @@ def main(args: argparse.Namespace) -> int:
         raise InputError("--final-iteration: a classification runs --max-iter iterations and no final one")
     config = ClassConfig(k=args.k, refine=replace(config_from_args(args), final_iteration=False),
                          class_similarity=args.class_similarity, anneal_iterations=args.anneal_iterations,
-                         min_class_fraction=args.min_class_fraction)
+                         min_class_fraction=args.min_class_fraction, skip_align=args.skip_align)
     bars = ProgressBars()
     backend = backend_from_args(args)
     try:

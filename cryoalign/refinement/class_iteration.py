@@ -78,6 +78,12 @@ class ClassConfig:
     ``1 - s`` times), annealed linearly to 0 over ``anneal_iterations``;
     ``min_class_fraction``: a class holding less than this share of ``N / k`` is re-seeded;
     ``prune_posterior``: a particle goes into no class map below this posterior.
+    ``skip_align``: the poses and origins stay those of the particles STAR (RELION's
+    ``--skip_align``: classification after a consensus refinement); no pose search, no junk
+    test (the junk flags the state came with are kept). ``consensus_iterations``: from one
+    map (no ``skip_align``), :func:`cryoalign.classify3d` first refines one class (with the
+    junk test) this many iterations and classifies at its poses with ``skip_align`` (0:
+    the classes search their own poses from the start).
     ``learn_class_fractions``: the class prior is the last iteration's class fractions
     (RELION's ``pdf_class``; a minority state needs it); off, a uniform prior (on a 32-px
     two-state mixture from one consensus map the classes drifted apart in size either way:
@@ -88,12 +94,14 @@ class ClassConfig:
     :mod:`cryoalign.refinement.junk`) is junk: in no map, no class fraction, no noise estimate."""
 
     k: int = 2
-    refine: RefineConfig = field(default_factory=lambda: RefineConfig(final_iteration=False, max_iter=12))
+    refine: RefineConfig = field(default_factory=lambda: RefineConfig(final_iteration=False, max_iter=25))
     class_similarity: float = 0.5
     anneal_iterations: int = 4
     min_class_fraction: float = 0.2
     prune_posterior: float = 1e-3
     flag_junk: bool = True
+    skip_align: bool = False
+    consensus_iterations: int = 5
     learn_class_fractions: bool = True
     junk_floor_z: float = 3.0
     junk_median_fraction: float = 0.5
@@ -203,21 +211,25 @@ class ClassState:
 
 
 def initial_class_state(data: ParticleData, references: list[np.ndarray], config: ClassConfig,
-                        reference_weight: np.ndarray | None = None) -> ClassState:
+                        reference_weight: np.ndarray | None = None,
+                        junk: np.ndarray | None = None) -> ClassState:
     """Iteration 0: each class from its own reference (``k`` references), or ``k`` copies of
     one reference with a random class per particle for the first iteration (seeded by
-    ``config.refine.seed``); uniform posteriors otherwise."""
+    ``config.refine.seed``); uniform posteriors otherwise. ``junk`` ``(N,)`` bool: particles
+    already flagged (e.g. by a consensus refinement; kept with ``skip_align``)."""
     if len(references) not in (1, config.k):
         raise InputError(f"{len(references)} references for {config.k} classes: expected 1 or {config.k}")
     n = len(data.particles)
+    flagged = np.zeros(n, bool) if junk is None else np.asarray(junk, bool)
     copies = references * config.k if len(references) == 1 else references
-    classes = tuple(initial_state(data, r, config.refine, reference_weight) for r in copies)
+    # with skip_align every class starts (and stays) at the STAR's poses
+    start = replace(config.refine, global_iterations=0) if config.skip_align else config.refine
+    classes = tuple(initial_state(data, r, start, reference_weight) for r in copies)
     if len(references) == 1 and config.k > 1:
         rng = np.random.default_rng([config.refine.seed, 0, 7])
         return ClassState(classes, random_assignment(n, config.k, rng), random_start=True,
-                          junk=np.zeros(n, bool), junk_z=np.zeros(n))
-    return ClassState(classes, np.full((n, config.k), 1.0 / config.k), junk=np.zeros(n, bool),
-                      junk_z=np.zeros(n))
+                          junk=flagged, junk_z=np.zeros(n))
+    return ClassState(classes, np.full((n, config.k), 1.0 / config.k), junk=flagged, junk_z=np.zeros(n))
 
 
 def _matched(state: ClassState, order: np.ndarray) -> ClassState:
@@ -359,16 +371,22 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
     backend = SerialBackend() if backend is None else backend
     has_previous = it > 1 or rc.global_iterations == 0
     shared_data = backend.share(data)
-    found = class_e_step(tuple(classes), data, shared_data, rc, plan, backend, has_previous, progress)
     corrections: list[tuple[float, ...]] = [()] * config.k
-    if rc.keep_reference_frame and frame_can_turn(rc.symmetry):
+    if config.skip_align:           # the poses the particles came with, in every class
+        found = [EStepResult(c.rotations, c.origins_px, c.scores, {1: None, 2: None}, (1.0, 1.0), 0.0, 0.0)
+                 for c in classes]
+    else:
+        found = class_e_step(tuple(classes), data, shared_data, rc, plan, backend, has_previous, progress)
+    if rc.keep_reference_frame and frame_can_turn(rc.symmetry) and not config.skip_align:
         for k, c in enumerate(classes):
             if c.frame_reference.size:
                 found[k], corrections[k] = held_in_frame(found[k], c, data, rc, plan.radius_shells)
     similarity = similarity_at(it, config.class_similarity, config.anneal_iterations)
     n = len(subsets)
     junk, junk_z, null = np.zeros(n, bool), np.zeros(n), (0.0, 0.0)
-    if config.flag_junk:
+    if config.skip_align:              # no search, no junk test: the flags it came with
+        junk, junk_z = state.junk.copy(), state.junk_z.copy()
+    if config.flag_junk and not config.skip_align:
         junk_z, *stats = junk_z_scores(classes, found, data, rc, resolution, it)
         null = (stats[0], stats[1])
         if it >= config.junk_from_iteration:

@@ -142,16 +142,19 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
     each particle in a random class in the first iteration), a list of ``k`` of them (one per
     class), or ``None`` (an ab initio map of the particles, in ``out/abinitio/``). ``config``
     (default :class:`~cryoalign.refinement.class_iteration.ClassConfig` with ``k``); ``options``
-    replace fields of its ``refine`` (:class:`~cryoalign.refinement.config.RefineConfig`,
-    e.g. ``max_iter=10``, ``diameter_angstrom=150``). ``out``, ``resume``, ``progress``,
+    replace its fields (e.g. ``skip_align=True``) or those of its ``refine``
+    (:class:`~cryoalign.refinement.config.RefineConfig`, e.g. ``max_iter=10``,
+    ``diameter_angstrom=150``). ``out``, ``resume``, ``progress``,
     ``backend``, ``images`` as :func:`cryoalign.refine`. The starting references are refused
     if the particles fit them no better than noise (``skip_signal_test=True``: classify anyway).
     ``solvent_mask``, ``phase_flipped``, ``ctf_premultiplied`` as :func:`cryoalign.refine`."""
     base = ClassConfig(k=k) if config is None else config
-    unknown = sorted(set(options) - {f.name for f in fields(RefineConfig)})
+    own = {f.name for f in fields(ClassConfig)} - {"k", "refine"}
+    unknown = sorted(set(options) - own - {f.name for f in fields(RefineConfig)})
     if unknown:
-        raise InputError(f"classify3d option {unknown[0]}: expected one of RefineConfig's fields")
-    config = replace(base, refine=replace(base.refine, **options))
+        raise InputError(f"classify3d option {unknown[0]}: expected a field of ClassConfig or RefineConfig")
+    config = replace(base, refine=replace(base.refine, **{n: v for n, v in options.items() if n not in own}),
+                     **{n: v for n, v in options.items() if n in own})
     rc = config.refine
     parts, name = checked_particles(particles, 2, rc, images, (phase_flipped, ctf_premultiplied))
     d, pixel = parts.box_size, parts.pixel_size_angstrom
@@ -176,6 +179,11 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                     "config": config.to_dict(), "seed": rc.seed, "cryoalign_version": __version__,
                     "command": sys.argv}
         done = run.start(identity, resume)
+    # one map: a consensus refinement (one class, the junk test) first, then the classes at
+    # its poses (RELION's Class3D --skip_align after a refinement)
+    consensus_first = (config.k > 1 and not config.skip_align and config.consensus_iterations > 0
+                       and len(volumes) <= 1)
+    main_config = replace(config, skip_align=True) if consensus_first else config
     if done:
         assert run is not None
         state = load_state(run.iteration_dir(done) / "state.npz", ClassState)
@@ -190,7 +198,22 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                                               else f"reference {i + 1}")
                 if run is not None:
                     run.log("signal test of the reference: " + line)
-        state = initial_class_state(data, volumes, config)
+        junk = None
+        if consensus_first:
+            folder = None if run is None else run.path / "consensus"
+            first = classify3d(parts, volumes[0], folder, k=1, images=images, progress=progress,
+                               backend=backend,
+                               resume=folder is not None and (folder / "run.json").exists(),
+                               config=replace(config, k=1, consensus_iterations=0,
+                                              refine=replace(rc, max_iter=config.consensus_iterations)),
+                               skip_signal_test=True, solvent_mask=solvent_mask)
+            if run is not None:
+                run.log(f"consensus refinement ({folder}): {first.state.iteration} iterations, "
+                        f"{int(first.state.junk.sum())} particles flagged as junk; the {config.k} classes "
+                        "start at its poses, which they keep")
+            data = particle_data(first.particles, rc, images=images)
+            junk = first.state.junk
+        state = initial_class_state(data, volumes, main_config, junk=junk)
         if run is not None:
             run.log(f"cryoalign {__version__}: {len(parts)} particles, box {d}, {pixel} Å/px, "
                     f"{config.k} classes, seed {rc.seed}")
@@ -206,7 +229,7 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                 f"changed class {r.changed_fraction}; similarity {r.similarity:.2f}; {r.seconds:.1f} s")
         _plots(run, new, maps)
 
-    state, maps = run_class_iterations(state, data, config, progress, backend, mask,
+    state, maps = run_class_iterations(state, data, main_config, progress, backend, mask,
                                        None if run is None else checkpoint)
     if maps is None:
         raise InputError(f"{out}: the classification had finished ({state.iteration} iterations); "
