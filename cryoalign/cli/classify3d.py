@@ -5,9 +5,12 @@ Example usage:
   cryoalign classify3d --particles particles.star --k 2 --reference a.mrc b.mrc --out class2
   cryoalign classify3d --particles particles.star --k 2 --out class1 --continue
 
-One reference is copied K times and every particle put in a random class for the first
-iteration (RELION's Class3D start); K references start one class each; with none, an ab
-initio map of the particles (OUT/abinitio/) is the one reference. Every iteration searches
+From one reference (or none: an ab initio map of the particles, OUT/abinitio/), a
+consensus refinement of one class with the junk test runs first (--consensus-iterations,
+into OUT/consensus/); the reference is then copied K times, every particle put in a random
+class for the first iteration (RELION's Class3D start), and the classes are refined at the
+consensus poses, which they keep (as --skip-align). K references start one class each,
+searching their own poses. Every iteration searches
 each particle against every class (each chunk's images prepared once), weights each class
 by the class fractions times the evidence (tempered early by a class similarity annealed
 from --class-similarity to 0, so that the first maps cannot pull every particle into one
@@ -46,6 +49,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-class-fraction", type=float, default=d.min_class_fraction, metavar="F",
                         help="re-seed a class holding less than F x N/K particles from a random half "
                              f"of the largest ({d.min_class_fraction:g})")
+    parser.add_argument("--consensus-iterations", type=int, default=d.consensus_iterations, metavar="N",
+                        help="from one reference: iterations of the one-class consensus refinement "
+                             f"whose poses the classes keep ({d.consensus_iterations}; 0: the classes "
+                             "search their own poses from the start)")
     parser.add_argument("--skip-align", action="store_true",
                         help="keep every particle's pose and origin from the STAR (e.g. a consensus "
                              "refine's particles.star) and classify only (RELION's --skip_align): "
@@ -67,7 +74,8 @@ def main(args: argparse.Namespace) -> int:
         raise InputError("--final-iteration: a classification runs --max-iter iterations and no final one")
     config = ClassConfig(k=args.k, refine=replace(config_from_args(args), final_iteration=False),
                          class_similarity=args.class_similarity, anneal_iterations=args.anneal_iterations,
-                         min_class_fraction=args.min_class_fraction, skip_align=args.skip_align)
+                         min_class_fraction=args.min_class_fraction, skip_align=args.skip_align,
+                         consensus_iterations=args.consensus_iterations)
     bars = ProgressBars()
     backend = backend_from_args(args)
     try:

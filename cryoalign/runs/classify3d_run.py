@@ -216,7 +216,7 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
         state = initial_class_state(data, volumes, main_config, junk=junk)
         if run is not None:
             run.log(f"cryoalign {__version__}: {len(parts)} particles, box {d}, {pixel} Å/px, "
-                    f"{config.k} classes, seed {rc.seed}")
+                    f"{config.k} class{'es' if config.k > 1 else ''}, seed {rc.seed}")
 
     def checkpoint(new: ClassState, maps: list[IterationMaps]) -> None:
         assert run is not None
