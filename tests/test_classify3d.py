@@ -165,3 +165,30 @@ def test_junk_is_under_the_floor_or_half_the_median(rng):
     assert np.array_equal(flags, z < max(3.0, 0.5 * np.median(z)))
     assert flags[600:].mean() > 0.95 and flags[:600].mean() < 0.01
     assert np.array_equal(junk_flags(z, 100.0, 0.5), np.ones(len(z), bool))
+
+
+def test_skip_align_from_one_map_separates_the_states_at_their_poses(two_state_mixture, tmp_path):
+    """`--skip-align --k 2` on the good particles at their true poses (the junk removed, as
+    the consensus refinement's junk test does before the classes), from the mixture's map
+    low-passed to 60 Å (one reference copied twice, random first assignment): the classes
+    find the two states (>= 90% of the particles in their state's class), and every pose
+    stays the STAR's. (With the noise boxes left in, the split found is good against junk.)"""
+    from cryoalign.cli.main import main as cli
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.io.mrc import write_map
+    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.validate.classes import matched_assignment
+    folder, (a, b), pixel = two_state_mixture
+    write_map(tmp_path / "start.mrc", lowpass(0.5 * (a + b), 60.0, pixel).astype(np.float32), pixel)
+    truth = read_particles(folder / "particles.star")
+    truth = truth.take(truth.extra["rlnCryoalignTrueState"].astype(int) > 0)
+    write_particles(tmp_path / "good.star", truth)
+    state = truth.extra["rlnCryoalignTrueState"].astype(int)
+    out = tmp_path / "fixed"
+    assert cli(["-q", "classify3d", "--particles", str(tmp_path / "good.star"), "--k", "2", "--reference",
+                str(tmp_path / "start.mrc"), "--out", str(out), "--diameter", "150", "--skip-align",
+                "--max-iter", "12", "--skip-signal-test"]) == 0
+    found = read_particles(out / "particles.star")
+    match = matched_assignment(found.extra["rlnClassNumber"].astype(int), state)
+    assert match.accuracy >= 0.9, match.confusion
+    np.testing.assert_allclose(found.euler_deg, truth.euler_deg, atol=1e-3)

@@ -396,7 +396,9 @@ def iterate_classes(state: ClassState, data: ParticleData, config: ClassConfig,
     if state.random_start and it == 1 or config.k == 1:
         posteriors = state.posteriors
     else:
-        coarsest = d * pixel / max(c.resolution_angstrom for c in classes)
+        # the coarsest class's resolution, but never below the start's (a class that lost
+        # its particles has none)
+        coarsest = d * pixel / min(max(c.resolution_angstrom for c in classes), rc.start_lowpass_angstrom)
         radius = min(plan.radius_shells, coarsest)
         cross, energy, beta = cross_half_terms(classes, found, data, rc, radius, it,
                                                state.half_fsc if state.half_fsc.size else None)
