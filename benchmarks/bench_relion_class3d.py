@@ -13,8 +13,8 @@ Then, for every finished iteration (``WORK/out/run_itNNN_data.star``), it prints
 line: the iteration's wall time (from the output files' times), the fraction of good
 particles (true state > 0) in their state's class after the best one-to-one class <-> state
 match, per-state recall, class sizes, where the noise boxes and protein junk went, RELION's
-own class distribution and resolution, and each class map's FSC 0.5 resolution against its
-matched state's truth after the best rotation and hand.
+own class distribution and resolution, and each class map's FSC 0.5 resolution against each
+state's truth after the best rotation and hand (``stateS_fsc05_angstrom``: its matched class's).
 
   python benchmarks/bench_relion_class3d.py --mixture MIXDIR --work WORK
   python benchmarks/bench_relion_class3d.py --mixture MIXDIR --work WORK --evaluate-only
@@ -114,14 +114,13 @@ def evaluate_iteration(mixture: Path, out: Path, iteration: int, k: int) -> dict
                     "junk_per_class": {j: np.bincount(classes[kind == j], minlength=k + 1)[1:].tolist()
                                        for j in ("noise", "protein")},
                     **relion_model(out / f"run_it{iteration:03d}_model.star")}
-    for s in (1, 2):
-        c = match.mapping.get(s)
-        if c is None:
-            continue
-        reference, pixel = read_map(mixture / f"truth_00{s}.mrc")
-        volume = read_map(out / f"run_it{iteration:03d}_class{c:03d}.mrc")[0]
+    truths = {s: read_map(mixture / f"truth_00{s}.mrc") for s in (1, 2)}
+    table = {c: {s: fsc_to_truth(read_map(out / f"run_it{iteration:03d}_class{c:03d}.mrc")[0], *truths[s])
+                 for s in truths} for c in range(1, k + 1)}
+    report["class_fsc05_angstrom_vs_state"] = table
+    for s, c in match.mapping.items():
         report[f"state{s}_class"] = c
-        report[f"state{s}_fsc05_angstrom"] = fsc_to_truth(volume, reference, pixel)
+        report[f"state{s}_fsc05_angstrom"] = table[c][s]
     return report
 
 
