@@ -4,7 +4,9 @@ Simulates (unless there) two conformations of CFTR (the shipped model, synthetic
 one domain turned by ``--turn-deg``) at 64 px, 3 Å/px, a mixture of them (``--n`` each, plus
 ``--junk-noise`` noise boxes and ``--junk-protein`` images of one domain alone, at the good
 particles' noise level), and runs ``cryoalign classify3d --k K`` on the picks (no poses, no
-origins) from the mixture's map low-passed to 60 Å (the consensus-like start). Prints, per
+origins) from the mixture's map low-passed to 60 Å (the consensus-like start; with
+``--no-reference``, from nothing: classify3d's ab initio path). ``--n2`` makes the second
+state a minority (or majority). Prints, per
 run: the fraction of good particles in their state's class (best one-to-one match), the
 oracle's (each particle's true state's map against the other at its true pose and origin),
 each class map's FSC 0.5 resolution against its state's truth beside that of the state's
@@ -36,8 +38,8 @@ def run(cmd: list[str], cwd: Path) -> float:
     return time.perf_counter() - t0
 
 
-def simulate(work: Path, n: int, turn_deg: float, junk_noise: int, junk_protein: int, snr: float,
-             seed: int) -> Path:
+def simulate(work: Path, n: int, n2: int, turn_deg: float, junk_noise: int, junk_protein: int,
+             snr: float, seed: int) -> Path:
     """The mixture's folder (made unless there)."""
     from cryoalign.fourier.filters import lowpass
     from cryoalign.io.mrc import read_map, write_map
@@ -48,9 +50,10 @@ def simulate(work: Path, n: int, turn_deg: float, junk_noise: int, junk_protein:
                         ("junk.mrc", ["--only-domain", "A:389-645"])):
         if not (work / name).exists():
             run(["simulate", "map", "--model", model, "--angpix", "3", "--out", name] + extra, work)
-    folder = work / f"mix_{n}_{turn_deg:g}_{junk_noise}_{junk_protein}_{snr:g}_{seed}"
+    counts = f"{n}" if n2 == n else f"{n}-{n2}"
+    folder = work / f"mix_{counts}_{turn_deg:g}_{junk_noise}_{junk_protein}_{snr:g}_{seed}"
     if not (folder / "picked.star").exists():
-        cmd = ["simulate", "mixture", "--map", "a.mrc", "--map", b, "--n", str(n), str(n),
+        cmd = ["simulate", "mixture", "--map", "a.mrc", "--map", b, "--n", str(n), str(n2),
                "--snr", f"{snr:g}", "--out", folder.name, "--seed", str(seed)]
         if junk_noise or junk_protein:
             cmd += ["--junk-noise", str(junk_noise), "--junk-protein", str(junk_protein),
@@ -118,6 +121,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--n", type=int, default=2500, help="particles per state")
+    ap.add_argument("--n2", type=int, default=None, help="particles of the second state (default --n)")
+    ap.add_argument("--no-reference", action="store_true", help="no start map: classify3d's ab initio")
     ap.add_argument("--turn-deg", type=float, default=25.0)
     ap.add_argument("--junk-noise", type=int, default=0)
     ap.add_argument("--junk-protein", type=int, default=0)
@@ -128,11 +133,13 @@ def main() -> None:
     ap.add_argument("--label", default="run")
     ap.add_argument("--skip-oracle", action="store_true")
     args = ap.parse_args()
-    folder = simulate(args.work, args.n, args.turn_deg, args.junk_noise, args.junk_protein, args.snr,
+    n2 = args.n if args.n2 is None else args.n2
+    folder = simulate(args.work, args.n, n2, args.turn_deg, args.junk_noise, args.junk_protein, args.snr,
                       args.seed)
     out = folder / f"classify_k{args.k}_{args.label}"
-    wall = run(["classify3d", "--particles", "picked.star", "--k", str(args.k), "--reference",
-                "consensus60.mrc", "--out", out.name] + args.extra.split()
+    start = [] if args.no_reference else ["--reference", "consensus60.mrc"]
+    wall = run(["classify3d", "--particles", "picked.star", "--k", str(args.k)] + start
+               + ["--out", out.name] + args.extra.split()
                + (["--continue"] if out.exists() else []), folder)
     report = evaluate(folder, out, args.k)
     report["wall_s"] = wall
