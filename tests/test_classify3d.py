@@ -192,3 +192,42 @@ def test_skip_align_from_one_map_separates_the_states_at_their_poses(two_state_m
     match = matched_assignment(found.extra["rlnClassNumber"].astype(int), state)
     assert match.accuracy >= 0.9, match.confusion
     np.testing.assert_allclose(found.euler_deg, truth.euler_deg, atol=1e-3)
+
+
+def _soft_ball(shape: tuple[int, ...], centre: tuple[float, float, float], radius: float) -> np.ndarray:
+    """1 inside ``radius`` px of ``centre`` (z, y, x), falling linearly to 0 over 2 px."""
+    z, y, x = np.indices(shape)
+    r = np.sqrt((z - centre[0]) ** 2 + (y - centre[1]) ** 2 + (x - centre[2]) ** 2)
+    return np.clip((radius + 2 - r) / 2, 0, 1).astype(np.float32)
+
+
+def test_a_focus_mask_classifies_by_the_region_inside_it_alone(two_state_mixture, tmp_path):
+    """`--skip-align --mask` at the true poses: a mask on the ligand (the states' only
+    difference) separates the states (>= 90%); a mask of the same size on a part of the
+    protein that both states share cannot (<= 75%, chance being ~50%), so the classes are
+    made from what is inside the mask alone."""
+    from cryoalign.cli.main import main as cli
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.io.mrc import write_map
+    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.validate.classes import matched_assignment
+    folder, (a, b), pixel = two_state_mixture
+    write_map(tmp_path / "start.mrc", lowpass(0.5 * (a + b), 60.0, pixel).astype(np.float32), pixel)
+    truth = read_particles(folder / "particles.star")
+    truth = truth.take(truth.extra["rlnCryoalignTrueState"].astype(int) > 0)
+    write_particles(tmp_path / "good.star", truth)
+    state = truth.extra["rlnCryoalignTrueState"].astype(int)
+    accuracy = {}
+    for name, centre in (("ligand", (16, 22, 12)), ("shared", (16, 10, 20))):
+        mask = _soft_ball(a.shape, centre, 3.0)
+        if name == "shared":                                   # the states agree inside it
+            assert np.abs((b - a) * mask).max() < 1e-3 * a.max()
+        write_map(tmp_path / f"{name}.mrc", mask, pixel)
+        out = tmp_path / name
+        assert cli(["-q", "classify3d", "--particles", str(tmp_path / "good.star"), "--k", "2", "--reference",
+                    str(tmp_path / "start.mrc"), "--out", str(out), "--diameter", "150", "--skip-align",
+                    "--max-iter", "10", "--skip-signal-test", "--mask", str(tmp_path / f"{name}.mrc")]) == 0
+        found = read_particles(out / "particles.star")
+        accuracy[name] = matched_assignment(found.extra["rlnClassNumber"].astype(int), state).accuracy
+    print(f"focused classification: {accuracy}")
+    assert accuracy["ligand"] >= 0.9 and accuracy["shared"] <= 0.75, accuracy

@@ -4,6 +4,8 @@ Example usage:
   cryoalign classify3d --particles particles.star --k 2 --reference consensus.mrc --out class1 --diameter 160
   cryoalign classify3d --particles particles.star --k 2 --reference a.mrc b.mrc --out class2
   cryoalign classify3d --particles particles.star --k 2 --out class1 --continue
+  cryoalign classify3d --particles refine/particles.star --k 3 --reference refine/map.mrc \
+      --skip-align --mask domain_mask.mrc --out focused --max-iter 25
 
 From one reference (or none: an ab initio map of the particles, OUT/abinitio/), a
 consensus refinement of one class with the junk test runs first (--consensus-iterations,
@@ -57,6 +59,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="keep every particle's pose and origin from the STAR (e.g. a consensus "
                              "refine's particles.star) and classify only (RELION's --skip_align): "
                              "fast, so run many iterations")
+    parser.add_argument("--mask", dest="focus_mask", type=Path, default=None, metavar="MRC",
+                        help="focused classification (RELION's Class3D --mask): the class references "
+                             "are masked by this map (values in [0, 1], e.g. a soft mask around the "
+                             "region that differs) in place of --solvent-mask, so the classes differ "
+                             "only inside it; best with --skip-align at a consensus refinement's poses")
     add_refine_options(parser, d.refine)
 
 
@@ -82,6 +89,7 @@ def main(args: argparse.Namespace) -> int:
         done = classify3d(args.particles, args.reference, args.out, k=args.k, config=config,
                           resume=args.resume, progress=bars, backend=backend,
                           skip_signal_test=args.skip_signal_test, solvent_mask=args.solvent_mask,
+                          focus_mask=args.focus_mask,
                           phase_flipped=args.phase_flipped, ctf_premultiplied=args.ctf_premultiplied)
     finally:
         if backend is not None:

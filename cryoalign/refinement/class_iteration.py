@@ -212,15 +212,17 @@ class ClassState:
 
 def initial_class_state(data: ParticleData, references: list[np.ndarray], config: ClassConfig,
                         reference_weight: np.ndarray | None = None,
-                        junk: np.ndarray | None = None) -> ClassState:
+                        junk: np.ndarray | None = None, junk_z: np.ndarray | None = None) -> ClassState:
     """Iteration 0: each class from its own reference (``k`` references), or ``k`` copies of
     one reference with a random class per particle for the first iteration (seeded by
     ``config.refine.seed``); uniform posteriors otherwise. ``junk`` ``(N,)`` bool: particles
-    already flagged (e.g. by a consensus refinement; kept with ``skip_align``)."""
+    already flagged (e.g. by a consensus refinement; kept with ``skip_align``), with their
+    ``junk_z`` ``(N,)`` (0: not measured)."""
     if len(references) not in (1, config.k):
         raise InputError(f"{len(references)} references for {config.k} classes: expected 1 or {config.k}")
     n = len(data.particles)
     flagged = np.zeros(n, bool) if junk is None else np.asarray(junk, bool)
+    z = np.zeros(n) if junk_z is None else np.asarray(junk_z, float)
     copies = references * config.k if len(references) == 1 else references
     # with skip_align every class starts (and stays) at the STAR's poses
     start = replace(config.refine, global_iterations=0) if config.skip_align else config.refine
@@ -228,8 +230,8 @@ def initial_class_state(data: ParticleData, references: list[np.ndarray], config
     if len(references) == 1 and config.k > 1:
         rng = np.random.default_rng([config.refine.seed, 0, 7])
         return ClassState(classes, random_assignment(n, config.k, rng), random_start=True,
-                          junk=flagged, junk_z=np.zeros(n))
-    return ClassState(classes, np.full((n, config.k), 1.0 / config.k), junk=flagged, junk_z=np.zeros(n))
+                          junk=flagged, junk_z=z)
+    return ClassState(classes, np.full((n, config.k), 1.0 / config.k), junk=flagged, junk_z=z)
 
 
 def _matched(state: ClassState, order: np.ndarray) -> ClassState:

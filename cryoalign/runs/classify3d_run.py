@@ -134,7 +134,7 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                images: np.ndarray | None = None, resume: bool = False,
                progress: ProgressFactory | None = None, backend: Backend | None = None,
                skip_signal_test: bool = False, solvent_mask: np.ndarray | PathLike | None = None,
-               phase_flipped: bool = False, ctf_premultiplied: bool = False, **options) -> ClassifyResult:
+               focus_mask: np.ndarray | PathLike | None = None, phase_flipped: bool = False, ctf_premultiplied: bool = False, **options) -> ClassifyResult:
     """Classify single particles into ``k`` 3D classes, refining each class's map and every
     particle's pose in it (gold-standard halves per class).
 
@@ -147,7 +147,11 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
     ``diameter_angstrom=150``). ``out``, ``resume``, ``progress``,
     ``backend``, ``images`` as :func:`cryoalign.refine`. The starting references are refused
     if the particles fit them no better than noise (``skip_signal_test=True``: classify anyway).
-    ``solvent_mask``, ``phase_flipped``, ``ctf_premultiplied`` as :func:`cryoalign.refine`."""
+    ``solvent_mask``, ``phase_flipped``, ``ctf_premultiplied`` as :func:`cryoalign.refine`.
+    ``focus_mask`` (values in [0, 1]; RELION's Class3D ``--mask``): a focused classification,
+    whose class references are masked by it in place of the solvent mask, so that the
+    classes differ only inside it (the consensus refinement, if any, keeps the solvent mask;
+    the class maps written are whole, as RELION's)."""
     base = ClassConfig(k=k) if config is None else config
     own = {f.name for f in fields(ClassConfig)} - {"k", "refine"}
     unknown = sorted(set(options) - own - {f.name for f in fields(RefineConfig)})
@@ -167,6 +171,7 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
     if len(volumes) not in (0, 1, config.k):
         raise InputError(f"{len(volumes)} references for {config.k} classes: expected 1, {config.k} or none")
     mask = read_solvent_mask(solvent_mask, d, "the particles'", pixel)
+    focus = read_solvent_mask(focus_mask, d, "the particles'", pixel, "focus mask")
     if images is None:
         check_particle_files(parts)
     data = particle_data(parts, rc, images=images)
@@ -175,7 +180,8 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
     if run is not None:
         identity = {"inputs": {"particles": input_identity(particles),
                                "references": [input_identity(r) for r in given] or "abinitio/",
-                               "solvent_mask": input_identity(solvent_mask)},
+                               "solvent_mask": input_identity(solvent_mask),
+                               "focus_mask": input_identity(focus_mask)},
                     "config": config.to_dict(), "seed": rc.seed, "cryoalign_version": __version__,
                     "command": sys.argv}
         done = run.start(identity, resume)
@@ -212,8 +218,11 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                         f"{int(first.state.junk.sum())} particles flagged as junk; the {config.k} classes "
                         "start at its poses, which they keep")
             data = particle_data(first.particles, rc, images=images)
-            junk = first.state.junk
-        state = initial_class_state(data, volumes, main_config, junk=junk)
+            junk, junk_z = first.state.junk, first.state.junk_z
+        else:
+            junk_z = None
+        starts = volumes if focus is None else [(v * focus).astype(np.float32) for v in volumes]
+        state = initial_class_state(data, starts, main_config, junk=junk, junk_z=junk_z)
         if run is not None:
             run.log(f"cryoalign {__version__}: {len(parts)} particles, box {d}, {pixel} Å/px, "
                     f"{config.k} class{'es' if config.k > 1 else ''}, seed {rc.seed}")
@@ -229,7 +238,8 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                 f"changed class {r.changed_fraction}; similarity {r.similarity:.2f}; {r.seconds:.1f} s")
         _plots(run, new, maps)
 
-    state, maps = run_class_iterations(state, data, main_config, progress, backend, mask,
+    state, maps = run_class_iterations(state, data, main_config, progress, backend,
+                                       mask if focus is None else focus,
                                        None if run is None else checkpoint)
     if maps is None:
         raise InputError(f"{out}: the classification had finished ({state.iteration} iterations); "

@@ -100,15 +100,16 @@ def check_voxel_size(voxel: float, pixel_size_angstrom: float, name: str,
 
 
 def read_solvent_mask(source, box_size: int, boxes: str = "the particles'",
-                      pixel_size_angstrom: float | None = None) -> np.ndarray | None:
-    """A solvent mask (MRC path or array, ``None``: none) of ``box_size``^3, values in [0, 1];
-    a file's voxel size checked against ``pixel_size_angstrom`` (:func:`read_volume`)."""
+                      pixel_size_angstrom: float | None = None, what: str = "solvent mask") -> np.ndarray | None:
+    """A mask (``what``: a solvent mask, a focus mask; MRC path or array, ``None``: none) of
+    ``box_size``^3, values in [0, 1]; a file's voxel size checked against
+    ``pixel_size_angstrom`` (:func:`read_volume`)."""
     if source is None:
         return None
-    name = str(source) if isinstance(source, (str, Path)) else "solvent mask"
-    mask, _ = read_volume(source, "a solvent mask", box_size, name, boxes, pixel_size_angstrom)
+    name = str(source) if isinstance(source, (str, Path)) else what
+    mask, _ = read_volume(source, f"a {what}", box_size, name, boxes, pixel_size_angstrom)
     if not np.all(np.isfinite(mask)) or mask.min() < -1e-3 or mask.max() > 1 + 1e-3 or mask.max() <= 0:
-        raise InputError(f"{name}: values {mask.min():g}..{mask.max():g}: expected a solvent mask "
+        raise InputError(f"{name}: values {mask.min():g}..{mask.max():g}: expected a {what} "
                          "with values in [0, 1], not all zero")
     return np.clip(mask, 0.0, 1.0)
 
