@@ -4,6 +4,7 @@ finished cases, and summarises them."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -181,3 +182,32 @@ def fsc_05_angstrom(map1: np.ndarray, map2: np.ndarray, pixel: float) -> float:
         return float("inf")
     t = (curve[i - 1] - 0.5) / (curve[i - 1] - curve[i])
     return d * pixel / (i - 1 + t)
+
+
+@pytest.mark.slow
+def test_the_cleaning_workflow_runs_every_step_and_resumes(tmp_path):
+    """`workflows/clean_mixture.py` at a small size: every step's output is written, the two
+    refined classes hold disjoint particles none of which is flagged as junk, each class's
+    share of its majority state is counted from the simulator's labels, and a second run
+    does nothing (every step reported done)."""
+    from cryoalign.io.relion import read_particles
+    out = tmp_path / "clean"
+    argv = [sys.executable, str(ROOT / "workflows" / "clean_mixture.py"), "--out", str(out), "--n", "300",
+            "--junk", "60", "--box", "32", "--k2d", "8", "--classify3d-iter", "4", "--refine-iter", "2", "-q"]
+    subprocess.run(argv, check=True, capture_output=True, text=True, cwd=tmp_path)
+    summary = json.loads((out / "summary.json").read_text())
+    names = []
+    for record in summary["classes"]:
+        c = record["class"]
+        chosen = read_particles(out / f"class{c}.star")
+        assert not np.any(chosen.extra["rlnCryoalignJunk"].astype(int))
+        assert set(chosen.extra["rlnClassNumber"].astype(int)) == {c} and record["particles"] == len(chosen)
+        truth = read_particles(out / f"class{c}_truth.star")
+        states = truth.extra["rlnCryoalignTrueState"].astype(int)
+        assert record["share_of_state"] == pytest.approx(np.mean(states == record["state"]))
+        assert (out / f"refine{c}" / "map.mrc").exists() and (out / f"refine{c}" / "evaluation.json").exists()
+        names.append(set(chosen.image_names))
+    assert len(names) == 2 and not names[0] & names[1]
+    again = subprocess.run(argv, check=True, capture_output=True, text=True, cwd=tmp_path).stdout
+    commands = [line for line in again.splitlines() if line.startswith("$ cryoalign")]
+    assert commands and all(line.endswith("# done") for line in commands)

@@ -181,7 +181,8 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
         identity = {"inputs": {"particles": input_identity(particles),
                                "references": [input_identity(r) for r in given] or "abinitio/",
                                "solvent_mask": input_identity(solvent_mask),
-                               "focus_mask": input_identity(focus_mask)},
+                               # only when given, so that runs from before --mask continue
+                               **({} if focus_mask is None else {"focus_mask": input_identity(focus_mask)})},
                     "config": config.to_dict(), "seed": rc.seed, "cryoalign_version": __version__,
                     "command": sys.argv}
         done = run.start(identity, resume)
