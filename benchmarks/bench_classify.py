@@ -81,42 +81,6 @@ def true_pose_maps(folder: Path) -> list[np.ndarray]:
     return out
 
 
-def fsc_to_truth(volume: np.ndarray, truth: np.ndarray, pixel: float) -> float:
-    """FSC 0.5 resolution (Å) of ``volume`` against ``truth`` after the best rotation and hand."""
-    from cryoalign.runs.evaluation import aligned_to
-    from cryoalign.validate.fsc import fsc
-    return fsc(aligned_to(volume, truth, pixel), truth, pixel).resolution_angstrom(0.5)
-
-
-def evaluate(folder: Path, out: Path, k: int) -> dict:
-    """The classification in ``out`` against the mixture's truth."""
-    from cryoalign.io.mrc import read_map
-    from cryoalign.io.relion import read_particles
-    from cryoalign.validate.classes import junk_error_rates, matched_assignment
-    truth = read_particles(folder / "particles.star")
-    state = np.asarray(truth.extra["rlnCryoalignTrueState"]).astype(int)
-    kind = np.asarray(truth.extra["rlnCryoalignJunkKind"]).astype(str)
-    found = read_particles(out / "particles.star")
-    classes = np.asarray(found.extra["rlnClassNumber"]).astype(int)
-    junk = (np.asarray(found.extra["rlnCryoalignJunk"]).astype(int) > 0 if "rlnCryoalignJunk" in found.extra
-            else np.zeros(len(classes), bool))
-    match = matched_assignment(np.where(junk, 0, classes), state, include=state > 0)
-    report = {"accuracy": match.accuracy, "recall": match.recall, "confusion": match.confusion.tolist(),
-              "class_counts": np.bincount(classes, minlength=k + 1)[1:].tolist()}
-    if (kind != "none").any() or junk.any():
-        report["junk"] = junk_error_rates(junk, kind)
-    truths = [read_map(folder / f"truth_00{s}.mrc")[0] for s in (1, 2)]
-    pixel = truth.pixel_size_angstrom
-    for s, t in zip((1, 2), truths):
-        c = match.mapping.get(s)
-        if c is None or c == 0:
-            continue
-        volume = read_map(out / f"class_{c:03d}.mrc")[0]
-        report[f"state{s}_class"] = c
-        report[f"state{s}_fsc05_angstrom"] = fsc_to_truth(volume, t, pixel)
-    return report
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, required=True)
@@ -141,7 +105,8 @@ def main() -> None:
     wall = run(["classify3d", "--particles", "picked.star", "--k", str(args.k)] + start
                + ["--out", out.name] + args.extra.split()
                + (["--continue"] if out.exists() else []), folder)
-    report = evaluate(folder, out, args.k)
+    from cryoalign.runs.class_truth import classification_against_truth, fsc_to_truth
+    report = classification_against_truth(folder, out)
     report["wall_s"] = wall
     report["peak_rss_mib_children"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     if not args.skip_oracle:

@@ -36,7 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_classify import fsc_to_truth  # benchmarks/, the script's folder, is on sys.path
+from cryoalign.runs.class_truth import fsc_to_truth
 
 
 def relion_command(iterations: int, threads: int, seed: int, diameter: float) -> list[str]:

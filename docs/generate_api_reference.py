@@ -78,6 +78,7 @@ MODULES = (
     "cryoalign.validate.local_resolution",
     "cryoalign.validate.band_local_resolution",
     "cryoalign.align.scoring",
+    "cryoalign.align.batched_gemm",
     "cryoalign.align.search",
     "cryoalign.align.oversampling",
     "cryoalign.align.coverage",

@@ -32,7 +32,7 @@ def test_console_script_entry_point_runs():
 
 def test_demo_writes_dataset_and_gallery(tmp_path, cftr_map):
     out = tmp_path / "demo"
-    assert cli(["demo", "--out", str(out), "--n", "20", "--snr", "0.1", "--seed", "5",
+    assert cli(["demo", "--single", "--out", str(out), "--n", "20", "--snr", "0.1", "--seed", "5",
                 "--no-refine"]) == 0
     particles = read_particles(out / "particles.star")
     assert len(particles) == 20
@@ -131,7 +131,7 @@ def test_tilt_range_outside_90_is_refused(tmp_path, phantom_48, capsys):
 
 def test_demo_refines_and_evaluates(tmp_path, capsys):
     out = tmp_path / "demo"
-    argv = ["demo", "--out", str(out), "--n", "300", "--snr", "0.2", "--max-iter", "2"]
+    argv = ["demo", "--single", "--out", str(out), "--n", "300", "--snr", "0.2", "--max-iter", "2"]
     assert cli(argv) == 0
     evaluation = json.loads((out / "refine" / "evaluation.json").read_text())
     assert evaluation["n_particles"] == 300

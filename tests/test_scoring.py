@@ -348,3 +348,18 @@ def test_top_k_merge_keeps_the_order_of_a_stable_sort_of_all_scores(rng):
         np.testing.assert_array_equal(best, np.take_along_axis(every, order, 1))
         every_origin = np.concatenate([o.T for o in origins], 1)
         np.testing.assert_array_equal(best_s, np.take_along_axis(every_origin, order, 1))
+
+
+def test_stacked_matmul_is_the_products_and_does_not_depend_on_the_workers(rng):
+    """The local search's stacked GEMM (`align/batched_gemm.py`: the stack split over worker
+    threads, single-threaded BLAS) is each matrix's product (float64 reference), and bit for
+    bit the same whatever the number of workers, for stacks that split and ones too small to."""
+    from cryoalign.align.batched_gemm import stacked_matmul
+    for b in (3, 40, 129):
+        a = rng.standard_normal((b, 49, 2000)).astype(np.float32)
+        c = np.swapaxes(rng.standard_normal((b, 30, 2000)).astype(np.float32), 1, 2)
+        expected = np.stack([a[i].astype(np.float64) @ c[i].astype(np.float64) for i in range(b)])
+        one = stacked_matmul(a, c, workers=1)
+        np.testing.assert_allclose(one, expected, rtol=1e-4, atol=2e-3)
+        for workers in (2, 3, None):
+            assert np.array_equal(stacked_matmul(a, c, workers=workers), one)

@@ -65,7 +65,8 @@ def class_states(classified: Path, truth: Path, k: int) -> list[tuple[int, float
     share, the class's size), the particles matched to the truth by image (index and stack)."""
     from cryoalign.io.relion import read_particles
     found, true = read_particles(classified), read_particles(truth)
-    state_of = {_image(n): s for n, s in zip(true.image_names, true.extra["rlnCryoalignTrueState"].astype(int))}
+    true_states = true.extra["rlnCryoalignTrueState"].astype(int)
+    state_of = {_image(n): s for n, s in zip(true.image_names, true_states)}
     states = np.array([state_of[_image(name)] for name in found.image_names])
     kept = found.extra["rlnCryoalignJunk"].astype(int) == 0
     classes = found.extra["rlnClassNumber"].astype(int)
@@ -84,7 +85,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("clean-mixture"))
     ap.add_argument("--n", type=int, default=2500, help="particles per state (2500)")
-    ap.add_argument("--junk", type=int, default=500, help="noise boxes, and as many junk-protein images (500)")
+    ap.add_argument("--junk", type=int, default=500,
+                    help="noise boxes, and as many junk-protein images (500)")
     ap.add_argument("--box", type=int, default=64, help="box in px (64; 3 Å/px at 64, scaled with the box)")
     ap.add_argument("--snr", type=float, default=0.05)
     ap.add_argument("--turn-deg", type=float, default=25.0, help="NBD2's turn in the second state (25)")
@@ -106,8 +108,9 @@ def main() -> None:
         step(out / name, ["simulate", "map", "--model", str(MODEL), "--angpix", str(angpix),
                           "--box", str(args.box), "--out", str(out / name), *extra])
     mix = out / "mix"
-    step(mix / "simulation.json", ["simulate", "mixture", "--map", str(out / "a.mrc"), "--map", str(out / "b.mrc"),
-                                   "--n", str(args.n), str(args.n), "--junk-noise", str(args.junk),
+    step(mix / "simulation.json", ["simulate", "mixture", "--map", str(out / "a.mrc"),
+                                   "--map", str(out / "b.mrc"), "--n", str(args.n), str(args.n),
+                                   "--junk-noise", str(args.junk),
                                    "--junk-protein", str(args.junk), "--junk-map", str(out / "junk.mrc"),
                                    "--snr", str(args.snr), "--seed", str(args.seed), "--out", str(mix)])
     c2d = out / "class2d"
@@ -127,18 +130,21 @@ def main() -> None:
                                   "--max-iter", str(args.classify3d_iter), "--seed", str(args.seed),
                                   "--out", str(c3d), *resumable(c3d)])
     summary = {"seed": args.seed, "classes": []}
-    for c, (state, share, size) in enumerate(class_states(c3d / "particles.star", mix / "particles.star", 2), 1):
+    found = class_states(c3d / "particles.star", mix / "particles.star", 2)
+    for c, (state, share, size) in enumerate(found, 1):
         chosen, run = out / f"class{c}.star", out / f"refine{c}"
         step(chosen, ["select", "--particles", str(c3d / "particles.star"), "--classes", str(c), "--not-junk",
                       "--out", str(chosen)])
         iterations = [] if args.refine_iter is None else ["--max-iter", str(args.refine_iter)]
-        step(run / "map.mrc", ["refine", "--particles", str(chosen), "--reference", str(c3d / f"class_00{c}.mrc"),
-                               "--diameter", diameter, "--seed", str(args.seed), "--out", str(run),
+        step(run / "map.mrc", ["refine", "--particles", str(chosen),
+                               "--reference", str(c3d / f"class_00{c}.mrc"), "--diameter", diameter,
+                               "--seed", str(args.seed), "--out", str(run),
                                *iterations, *resumable(run)])
         record = {"class": c, "particles": size, "state": state, "share_of_state": share}
         if state > 0:            # the map was made without a reference: align it (and its hand) first
             truth_of(chosen, mix / "particles.star", out / f"class{c}_truth.star")
-            step(run / "evaluation.json", ["evaluate", "--run", str(run), "--truth", str(out / f"class{c}_truth.star"),
+            step(run / "evaluation.json", ["evaluate", "--run", str(run),
+                                           "--truth", str(out / f"class{c}_truth.star"),
                                            "--truth-map", str(mix / f"truth_00{state}.mrc"), "--allow-flip"])
             record.update(json.loads((run / "evaluation.json").read_text()))
         summary["classes"].append(record)

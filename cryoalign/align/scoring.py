@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from cryoalign.align.batched_gemm import stacked_matmul
 from cryoalign.fourier.frequencies import rfft_frequencies
 from cryoalign.fourier.phasors import phasors
 
@@ -287,7 +288,7 @@ def score_per_particle(terms: ParticleTerms, phases: np.ndarray, references: np.
     if phases.ndim == 2:
         phases = np.broadcast_to(phases[None], (len(terms.data),) + phases.shape)
     shifted = stack_real(terms.data[:, None, :] * phases)              # (B, S, 2P)
-    cross = np.matmul(shifted, np.swapaxes(stack_real(references), 1, 2))  # (B, S, K)
+    cross = stacked_matmul(shifted, np.swapaxes(stack_real(references), 1, 2))  # (B, S, K)
     norms = _weighted_power(references, terms.ctf2)                    # (B, K)
     scores = cross / np.sqrt(np.maximum(norms, 1e-30))[:, None, :]
     if coverage is None:

@@ -64,3 +64,48 @@ def mixture_oracle(folder: str | os.PathLike, known_amplitude: bool = True) -> M
                             white_inv_sigma2(record["noise_sigma"], particles.box_size),
                             known_amplitude=known_amplitude)
     return MixtureOracle(good, result, matched_assignment(result.states, true[good]))
+
+
+def fsc_to_truth(volume: np.ndarray, truth: np.ndarray, pixel_size_angstrom: float) -> float:
+    """FSC 0.5 resolution (Å) of ``volume`` against ``truth`` after the best rotation, shift
+    and hand (:func:`cryoalign.runs.evaluation.aligned_to`: a map made without a reference
+    sits in a frame and hand of its own)."""
+    from cryoalign.runs.evaluation import aligned_to
+    from cryoalign.validate.fsc import fsc
+    return fsc(aligned_to(volume, truth, pixel_size_angstrom), truth,
+               pixel_size_angstrom).resolution_angstrom(0.5)
+
+
+def classification_against_truth(folder: str | os.PathLike, run: str | os.PathLike) -> dict:
+    """The classification in the run folder ``run`` (its ``particles.star`` and
+    ``class_NNN.mrc``) against the truth of the mixture ``folder``: the share of the good
+    particles in their state's class (best one-to-one match, a junk-flagged particle in no
+    class), each state's recall, the confusion (rows: the states; columns: junk, then the
+    classes), the class counts, the junk error rates per kind
+    (:func:`~cryoalign.validate.classes.junk_error_rates`) and, per state, its class and that
+    class map's FSC 0.5 against the state's true map (:func:`fsc_to_truth`)."""
+    from cryoalign.simulate.mixture import JUNK_KIND
+    from cryoalign.validate.classes import junk_error_rates
+    folder, run = Path(folder), Path(run)
+    truth = read_particles(folder / "particles.star")
+    state = np.asarray(truth.extra[TRUE_STATE]).astype(int)
+    kind = np.asarray(truth.extra[JUNK_KIND]).astype(str)
+    found = read_particles(run / "particles.star")
+    classes = np.asarray(found.extra["rlnClassNumber"]).astype(int)
+    junk = (np.asarray(found.extra["rlnCryoalignJunk"]).astype(int) > 0 if "rlnCryoalignJunk" in found.extra
+            else np.zeros(len(classes), bool))
+    k = int(classes.max())
+    match = matched_assignment(np.where(junk, 0, classes), state, include=state > 0)
+    report = {"accuracy": match.accuracy, "recall": match.recall, "confusion": match.confusion.tolist(),
+              "class_counts": np.bincount(classes, minlength=k + 1)[1:].tolist()}
+    if (kind != "none").any() or junk.any():
+        report["junk"] = junk_error_rates(junk, kind)
+    record = json.loads((folder / "simulation.json").read_text())
+    for s, name in enumerate(record["truth_maps"], 1):
+        c = match.mapping.get(s)
+        if not c:
+            continue
+        report[f"state{s}_class"] = c
+        found_map, true_map = read_map(run / f"class_{c:03d}.mrc")[0], read_map(folder / name)[0]
+        report[f"state{s}_fsc05_angstrom"] = fsc_to_truth(found_map, true_map, truth.pixel_size_angstrom)
+    return report

@@ -134,7 +134,8 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                images: np.ndarray | None = None, resume: bool = False,
                progress: ProgressFactory | None = None, backend: Backend | None = None,
                skip_signal_test: bool = False, solvent_mask: np.ndarray | PathLike | None = None,
-               focus_mask: np.ndarray | PathLike | None = None, phase_flipped: bool = False, ctf_premultiplied: bool = False, **options) -> ClassifyResult:
+               focus_mask: np.ndarray | PathLike | None = None, phase_flipped: bool = False,
+               ctf_premultiplied: bool = False, **options) -> ClassifyResult:
     """Classify single particles into ``k`` 3D classes, refining each class's map and every
     particle's pose in it (gold-standard halves per class).
 

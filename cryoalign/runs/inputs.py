@@ -100,7 +100,8 @@ def check_voxel_size(voxel: float, pixel_size_angstrom: float, name: str,
 
 
 def read_solvent_mask(source, box_size: int, boxes: str = "the particles'",
-                      pixel_size_angstrom: float | None = None, what: str = "solvent mask") -> np.ndarray | None:
+                      pixel_size_angstrom: float | None = None,
+                      what: str = "solvent mask") -> np.ndarray | None:
     """A mask (``what``: a solvent mask, a focus mask; MRC path or array, ``None``: none) of
     ``box_size``^3, values in [0, 1]; a file's voxel size checked against
     ``pixel_size_angstrom`` (:func:`read_volume`)."""
