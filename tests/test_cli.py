@@ -154,3 +154,23 @@ def test_help_imports_only_what_the_command_needs(argv, heavy):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     imported = [line for line in out.splitlines() if line.startswith("IMPORTED:")]
     assert imported == ["IMPORTED:"], imported
+
+
+@pytest.mark.slow
+def test_the_demo_separates_the_states_and_the_junk_without_a_reference(tmp_path):
+    """`cryoalign demo` (the mixture, no reference): counted here from the STAR columns
+    alone, >= 90% of the good particles in their state's class (the better of the two
+    class-to-state matchings), >= 90% of the junk flagged and <= 5% of the good particles,
+    and its evaluation.json says the same."""
+    out = tmp_path / "demo"
+    assert cli(["-q", "demo", "--out", str(out)]) == 0
+    truth = read_particles(out / "particles.star")
+    found = read_particles(out / "classify3d" / "particles.star")
+    state = truth.extra["rlnCryoalignTrueState"].astype(int)
+    junk = found.extra["rlnCryoalignJunk"].astype(int) == 1
+    classes = np.where(junk, 0, found.extra["rlnClassNumber"].astype(int))
+    good = state > 0
+    accuracy = max(np.mean(classes[good] == state[good]), np.mean(classes[good] == 3 - state[good]))
+    assert accuracy >= 0.9 and junk[~good].mean() >= 0.9 and junk[good].mean() <= 0.05
+    evaluation = json.loads((out / "classify3d" / "evaluation.json").read_text())
+    assert evaluation["accuracy"] == pytest.approx(accuracy)
