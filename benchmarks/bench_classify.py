@@ -93,7 +93,8 @@ def main() -> None:
     ap.add_argument("--snr", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--k", type=int, default=2)
-    ap.add_argument("--extra", default="--threads 2 --max-iter 8", help="more classify3d options")
+    ap.add_argument("--extra", default="--threads 2",
+                    help="more classify3d options (default: its 25 iterations, as a user runs it)")
     ap.add_argument("--label", default="run")
     ap.add_argument("--skip-oracle", action="store_true")
     args = ap.parse_args()
