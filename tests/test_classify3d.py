@@ -167,6 +167,21 @@ def test_junk_is_under_the_floor_or_half_the_median(rng):
     assert np.array_equal(junk_flags(z, 100.0, 0.5), np.ones(len(z), bool))
 
 
+def _good_particles_and_start(two_state_mixture, tmp_path):
+    """The mixture's good particles at their true poses (``good.star``), the mixture's map
+    low-passed to 60 Å (``start.mrc``), both in ``tmp_path``; returns their truth, true
+    states and the two true maps."""
+    from cryoalign.fourier.filters import lowpass
+    from cryoalign.io.mrc import write_map
+    from cryoalign.io.relion import read_particles, write_particles
+    folder, (a, b), pixel = two_state_mixture
+    write_map(tmp_path / "start.mrc", lowpass(0.5 * (a + b), 60.0, pixel).astype(np.float32), pixel)
+    truth = read_particles(folder / "particles.star")
+    truth = truth.take(truth.extra["rlnCryoalignTrueState"].astype(int) > 0)
+    write_particles(tmp_path / "good.star", truth)
+    return truth, truth.extra["rlnCryoalignTrueState"].astype(int), (a, b), pixel
+
+
 def test_skip_align_from_one_map_separates_the_states_at_their_poses(two_state_mixture, tmp_path):
     """`--skip-align --k 2` on the good particles at their true poses (the junk removed, as
     the consensus refinement's junk test does before the classes), from the mixture's map
@@ -174,16 +189,9 @@ def test_skip_align_from_one_map_separates_the_states_at_their_poses(two_state_m
     find the two states (>= 90% of the particles in their state's class), and every pose
     stays the STAR's. (With the noise boxes left in, the split found is good against junk.)"""
     from cryoalign.cli.main import main as cli
-    from cryoalign.fourier.filters import lowpass
-    from cryoalign.io.mrc import write_map
-    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.io.relion import read_particles
     from cryoalign.validate.classes import matched_assignment
-    folder, (a, b), pixel = two_state_mixture
-    write_map(tmp_path / "start.mrc", lowpass(0.5 * (a + b), 60.0, pixel).astype(np.float32), pixel)
-    truth = read_particles(folder / "particles.star")
-    truth = truth.take(truth.extra["rlnCryoalignTrueState"].astype(int) > 0)
-    write_particles(tmp_path / "good.star", truth)
-    state = truth.extra["rlnCryoalignTrueState"].astype(int)
+    truth, state, (a, b), pixel = _good_particles_and_start(two_state_mixture, tmp_path)
     out = tmp_path / "fixed"
     assert cli(["-q", "classify3d", "--particles", str(tmp_path / "good.star"), "--k", "2", "--reference",
                 str(tmp_path / "start.mrc"), "--out", str(out), "--diameter", "150", "--skip-align",
@@ -207,16 +215,10 @@ def test_a_focus_mask_classifies_by_the_region_inside_it_alone(two_state_mixture
     protein that both states share cannot (<= 75%, chance being ~50%), so the classes are
     made from what is inside the mask alone."""
     from cryoalign.cli.main import main as cli
-    from cryoalign.fourier.filters import lowpass
     from cryoalign.io.mrc import write_map
-    from cryoalign.io.relion import read_particles, write_particles
+    from cryoalign.io.relion import read_particles
     from cryoalign.validate.classes import matched_assignment
-    folder, (a, b), pixel = two_state_mixture
-    write_map(tmp_path / "start.mrc", lowpass(0.5 * (a + b), 60.0, pixel).astype(np.float32), pixel)
-    truth = read_particles(folder / "particles.star")
-    truth = truth.take(truth.extra["rlnCryoalignTrueState"].astype(int) > 0)
-    write_particles(tmp_path / "good.star", truth)
-    state = truth.extra["rlnCryoalignTrueState"].astype(int)
+    truth, state, (a, b), pixel = _good_particles_and_start(two_state_mixture, tmp_path)
     accuracy = {}
     for name, centre in (("ligand", (16, 22, 12)), ("shared", (16, 10, 20))):
         mask = _soft_ball(a.shape, centre, 3.0)

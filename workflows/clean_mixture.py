@@ -142,7 +142,8 @@ def main() -> None:
                                *iterations, *resumable(run)])
         record = {"class": c, "particles": size, "state": state, "share_of_state": share}
         if state > 0:            # the map was made without a reference: align it (and its hand) first
-            truth_of(chosen, mix / "particles.star", out / f"class{c}_truth.star")
+            if not (out / f"class{c}_truth.star").exists():
+                truth_of(chosen, mix / "particles.star", out / f"class{c}_truth.star")
             step(run / "evaluation.json", ["evaluate", "--run", str(run),
                                            "--truth", str(out / f"class{c}_truth.star"),
                                            "--truth-map", str(mix / f"truth_00{state}.mrc"), "--allow-flip"])

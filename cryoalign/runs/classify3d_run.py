@@ -206,7 +206,7 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                                               else f"reference {i + 1}")
                 if run is not None:
                     run.log("signal test of the reference: " + line)
-        junk = None
+        junk = junk_z = None
         if consensus_first:
             folder = None if run is None else run.path / "consensus"
             first = classify3d(parts, volumes[0], folder, k=1, images=images, progress=progress,
@@ -221,8 +221,6 @@ def classify3d(particles: ParticleSet | PathLike, references: list | np.ndarray 
                         "start at its poses, which they keep")
             data = particle_data(first.particles, rc, images=images)
             junk, junk_z = first.state.junk, first.state.junk_z
-        else:
-            junk_z = None
         starts = volumes if focus is None else [(v * focus).astype(np.float32) for v in volumes]
         state = initial_class_state(data, starts, main_config, junk=junk, junk_z=junk_z)
         if run is not None:
