@@ -100,6 +100,8 @@ MODULES = (
     "cryoalign.refinement.noise_model",
     "cryoalign.refinement.abinitio",
     "cryoalign.runs.abinitio_run",
+    "cryoalign.refinement.abinitio_classes",
+    "cryoalign.runs.class_abinitio_run",
     "cryoalign.runs.postprocess_run",
     "cryoalign.runs.inputs",
     "cryoalign.refinement.calibration",

@@ -172,3 +172,19 @@ def test_command_line_writes_the_initial_model_and_continues_an_interrupted_run(
     assert main(argv + ["--out", str(straight), "--continue"]) == 0   # finished: nothing more to do
     np.testing.assert_array_equal(read_map(straight / "initial_model.mrc")[0], model)
     assert main(argv + ["--out", str(straight)]) == 2                  # a new run refuses a used folder
+
+
+def test_the_config_from_a_refinement_takes_every_field_they_share():
+    """Every field AbinitioConfig shares with RefineConfig (by name) comes from the
+    refinement, none lost (``max_shift_px`` once was); the rest keep ab initio's defaults,
+    the subtomograms' for 3D data."""
+    from dataclasses import fields
+    refine = RefineConfig(diameter_angstrom=150.0, seed=9, max_shift_px=7.5, apply_ctf=False, chunk_size=33,
+                          threads=3, pad=1, kernel="jax", symmetry="C2")
+    shared = {f.name for f in fields(AbinitioConfig)} & {f.name for f in fields(RefineConfig)}
+    assert {"max_shift_px", "diameter_angstrom", "seed", "symmetry"} <= shared
+    for subtomograms, defaults in ((False, AbinitioConfig()), (True, AbinitioConfig.for_subtomograms())):
+        made = AbinitioConfig.from_refine(refine, subtomograms=subtomograms, held_out=40)
+        assert all(getattr(made, name) == getattr(refine, name) for name in shared)
+        assert made.held_out == 40 and made.candidates == defaults.candidates
+        assert made.iterations == defaults.iterations

@@ -188,8 +188,9 @@ def fsc_05_angstrom(map1: np.ndarray, map2: np.ndarray, pixel: float) -> float:
 def test_the_cleaning_workflow_runs_every_step_and_resumes(tmp_path):
     """`workflows/clean_mixture.py` at a small size: every step's output is written, the two
     refined classes hold disjoint particles none of which is flagged as junk, each class's
-    share of its majority state is counted from the simulator's labels, and a second run
-    does nothing (every step reported done)."""
+    share of its majority state and every selection's count of each kind of image are
+    counted from the simulator's labels, and a second run does nothing (every step
+    reported done)."""
     from cryoalign.io.relion import read_particles
     out = tmp_path / "clean"
     argv = [sys.executable, str(ROOT / "workflows" / "clean_mixture.py"), "--out", str(out), "--n", "300",
@@ -207,6 +208,12 @@ def test_the_cleaning_workflow_runs_every_step_and_resumes(tmp_path):
         assert record["share_of_state"] == pytest.approx(np.mean(states == record["state"]))
         assert (out / f"refine{c}" / "map.mrc").exists() and (out / f"refine{c}" / "evaluation.json").exists()
         names.append(set(chosen.image_names))
+        kinds = dict(zip(*np.unique([f"state {s}" if s > 0 else str(k) for s, k in zip(
+            states, truth.extra["rlnCryoalignJunkKind"].astype(str))], return_counts=True)))
+        assert {n: v for n, v in record["kept"].items() if v} == {n: int(v) for n, v in kinds.items()}
+    clean = read_particles(out / "abinitio_clean.star")
+    assert sum(summary["kept"]["abinitio"].values()) == len(clean)
+    assert sum(summary["kept"]["picked"].values()) == 2 * 300 + 2 * 60
     assert len(names) == 2 and not names[0] & names[1]
     again = subprocess.run(argv, check=True, capture_output=True, text=True, cwd=tmp_path).stdout
     commands = [line for line in again.splitlines() if line.startswith("$ cryoalign")]

@@ -1,14 +1,20 @@
 """The cleaning path on a simulated mixture, command by command, as a user runs it:
 
-    simulate map (x3) -> simulate mixture -> classify2d -> select -> classify3d (no reference:
-    ab initio, consensus, classes) -> select each class -> refine each class -> evaluate
+    simulate map (x3) -> simulate mixture -> classify2d -> select -> abinitio --k 3 -> select
+    --not-junk -> classify3d (from the ab initio classes that hold structure) -> select each
+    class -> refine each class -> evaluate
 
 Each step is the ``cryoalign`` command printed above it; a step whose output exists is
 skipped, so an interrupted workflow picks up where it stopped. The 2D classes to keep are
 chosen by eye from ``OUT/class2d/gallery.png`` (``--classes2d 1,4,7``); without that, every
-2D class is kept and the junk is left to classify3d's junk test (the workflow says so).
-``OUT/summary.json`` holds, per 3D class, the state most of its particles came from, the
-share of them, and the refined map's errors against that state's truth.
+2D class is kept and the junk is left to the 3D steps (the workflow says so). The
+multi-class ab initio has one class more than the states, for the junk: its classes are
+scored on held-out particles, and those labelled junk are removed before classify3d starts
+from the others (the two largest; from the largest alone, with a consensus refinement
+first, if only one holds structure). ``OUT/summary.json`` holds how many of each kind of
+image (each state, noise boxes, junk protein) every selection kept and, per 3D class, the
+state most of its particles came from, the share of them, and the refined map's errors
+against that state's truth.
 
     python workflows/clean_mixture.py --out clean-mixture                   # the issue's size
     python workflows/clean_mixture.py --out small --n 300 --junk 60 --box 32 --k2d 10 \
@@ -81,6 +87,26 @@ def class_states(classified: Path, truth: Path, k: int) -> list[tuple[int, float
     return out
 
 
+def kinds_in(selected: Path, truth: Path) -> dict[str, int]:
+    """How many images of each kind ``selected`` holds: per state, noise boxes, junk protein."""
+    from cryoalign.io.relion import read_particles
+    true = read_particles(truth)
+    states = true.extra["rlnCryoalignTrueState"].astype(int)
+    kinds = true.extra["rlnCryoalignJunkKind"].astype(str)
+    labels = [f"state {s}" if s > 0 else str(k) for s, k in zip(states, kinds)]
+    label_of = {_image(n): label for n, label in zip(true.image_names, labels)}
+    found = [label_of[_image(n)] for n in read_particles(selected).image_names]
+    return {label: found.count(label) for label in sorted(set(labels))}
+
+
+def structure_classes(run: Path, k: int) -> list[int]:
+    """The ``k`` largest classes (by held-out share) of an ab initio run that are not labelled
+    junk (fewer if fewer hold structure)."""
+    classes = json.loads((run / "metrics.json").read_text())["classes"]
+    kept = sorted((c for c in classes if not c["junk"]), key=lambda c: -c["held_out_share"])
+    return [c["class"] for c in kept[:k]]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("clean-mixture"))
@@ -125,11 +151,25 @@ def main() -> None:
         selection = ["--classes", args.classes2d]
     kept = out / "kept2d.star"
     step(kept, ["select", "--particles", str(c2d / "particles.star"), *selection, "--out", str(kept)])
+    ab = out / "abinitio3"
+    step(ab / "particles.star", ["abinitio", "--particles", str(kept), "--k", "3", "--diameter", diameter,
+                                 "--seed", str(args.seed), "--out", str(ab), *resumable(ab)])
+    starts = structure_classes(ab, 2)
+    if not starts:
+        raise SystemExit(f"{ab}: no ab initio class holds structure (see its report.html); stopping")
+    print(f"# ab initio classes holding structure: {starts}; the others are junk")
+    clean = out / "abinitio_clean.star"
+    step(clean, ["select", "--particles", str(ab / "particles.star"), "--not-junk", "--out", str(clean)])
     c3d = out / "class3d"
-    step(c3d / "particles.star", ["classify3d", "--particles", str(kept), "--k", "2", "--diameter", diameter,
+    step(c3d / "particles.star", ["classify3d", "--particles", str(clean), "--k", "2", "--diameter", diameter,
+                                  "--reference", *[str(ab / f"class_{c:03d}.mrc") for c in starts],
                                   "--max-iter", str(args.classify3d_iter), "--seed", str(args.seed),
                                   "--out", str(c3d), *resumable(c3d)])
-    summary = {"seed": args.seed, "classes": []}
+    truth = mix / "particles.star"
+    summary = {"seed": args.seed, "abinitio_structure_classes": starts,
+               "kept": {name: kinds_in(star, truth) for name, star in
+                        (("picked", mix / "picked.star"), ("classify2d", kept), ("abinitio", clean))},
+               "classes": []}
     found = class_states(c3d / "particles.star", mix / "particles.star", 2)
     for c, (state, share, size) in enumerate(found, 1):
         chosen, run = out / f"class{c}.star", out / f"refine{c}"
@@ -140,7 +180,8 @@ def main() -> None:
                                "--reference", str(c3d / f"class_00{c}.mrc"), "--diameter", diameter,
                                "--seed", str(args.seed), "--out", str(run),
                                *iterations, *resumable(run)])
-        record = {"class": c, "particles": size, "state": state, "share_of_state": share}
+        record = {"class": c, "particles": size, "state": state, "share_of_state": share,
+                  "kept": kinds_in(chosen, truth)}
         if state > 0:            # the map was made without a reference: align it (and its hand) first
             if not (out / f"class{c}_truth.star").exists():
                 truth_of(chosen, mix / "particles.star", out / f"class{c}_truth.star")

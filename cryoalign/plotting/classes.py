@@ -34,9 +34,11 @@ def class_slices_figure(maps: Sequence[np.ndarray], counts: Sequence[int], title
     return fig
 
 
-def class_sizes_figure(sizes: np.ndarray, junk: Sequence[int] | None = None) -> Figure:
-    """Each class's soft size (summed posteriors) per iteration, ``sizes`` ``(iterations,
-    K)``, and the particles flagged as junk per iteration (``junk``, if given)."""
+def class_sizes_figure(sizes: np.ndarray, junk: Sequence[int] | None = None,
+                       ylabel: str = "particles (summed posteriors)") -> Figure:
+    """Each class's soft size (summed posteriors, or what ``ylabel`` says) per iteration,
+    ``sizes`` ``(iterations, K)``, and the particles flagged as junk per iteration (``junk``,
+    if given)."""
     sizes = np.atleast_2d(np.asarray(sizes, np.float64))
     its = np.arange(1, len(sizes) + 1)
     fig = Figure(figsize=(5.5, 3.4))
@@ -46,7 +48,7 @@ def class_sizes_figure(sizes: np.ndarray, junk: Sequence[int] | None = None) -> 
     if junk is not None:
         ax.plot(its, junk, "k--", marker="x", ms=3, label="junk")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("particles (summed posteriors)")
+    ax.set_ylabel(ylabel)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

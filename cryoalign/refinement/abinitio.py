@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -42,6 +42,7 @@ from cryoalign.geometry.symmetry import asymmetric_unit, point_group
 from cryoalign.reconstruct.backproject import Accumulator, on_grid, reconstruct_map, symmetrised
 from cryoalign.reconstruct.pipeline import ReconstructConfig
 from cryoalign.refinement.calibration import likelihood_scale
+from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.estep import posterior_weights
 from cryoalign.refinement.noise_model import mean_power_whitening
 from cryoalign.refinement.origins import input_origins_px
@@ -100,6 +101,15 @@ class AbinitioConfig:
             raise InputError(f"abinitio option {bad[0]}={getattr(self, bad[0])!r} is out of range")
         if self.kernel not in ("numpy", "jax"):
             raise InputError(f"abinitio option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
+
+    @classmethod
+    def from_refine(cls, refine: RefineConfig, subtomograms: bool = False, **changes) -> AbinitioConfig:
+        """The defaults (:meth:`for_subtomograms`' for 3D data) with every field the
+        refinement's ``refine`` also has (diameter, seed, origin range, CTF use, chunk,
+        threads, padding, kernel, symmetry) taken from it, by name, then ``changes``."""
+        base = cls.for_subtomograms() if subtomograms else cls()
+        shared = {f.name for f in fields(cls)} & {f.name for f in fields(RefineConfig)}
+        return replace(base, **{name: getattr(refine, name) for name in shared}, **changes)
 
     @classmethod
     def for_subtomograms(cls, **changes) -> AbinitioConfig:
@@ -205,13 +215,13 @@ def schedule(config: AbinitioConfig, iteration: int) -> tuple[int, float, int, f
     return -1, 1.0 / inverse, batch, config.memory
 
 
-def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolution: float,
-            config: AbinitioConfig, inv_sigma2: np.ndarray, top_k: int,
-            rng: np.random.Generator) -> tuple[WeightedPoses, np.ndarray, float, int]:
+def search_map(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolution: float,
+               config: AbinitioConfig, inv_sigma2: np.ndarray, top_k: int,
+               rng: np.random.Generator) -> tuple[WeightedPoses, np.ndarray, float, int]:
     """Every particle of ``indices`` over the whole grid against ``volume`` at
     ``resolution``, its origins within ``config.max_shift_px`` of those in the STAR: (its
-    ``top_k`` poses with posterior weights, its best scores, the likelihood scale, the
-    HEALPix order)."""
+    ``top_k`` poses with posterior weights, their scores ``(B, top_k)``, best first, the
+    likelihood scale, the HEALPix order)."""
     particles = data.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     order = healpix_order_for(resolution, config.diameter_angstrom)
@@ -233,17 +243,26 @@ def _search(data: ParticleData, volume: np.ndarray, indices: np.ndarray, resolut
     rotations, origins, scores = (np.concatenate(x) for x in zip(*found))
     sample = slice(0, min(len(indices), data.noise_sample))
     beta = likelihood_scale(data, transform, freqs, inv_sigma2, rotations[sample, 0], indices[sample], rng)
-    return (WeightedPoses(rotations, origins, posterior_weights(scores, beta)), scores[:, 0], beta, order)
+    return WeightedPoses(rotations, origins, posterior_weights(scores, beta)), scores, beta, order
 
 
-def _map(acc: Accumulator, resolution: float, mask: np.ndarray, pixel: float, symmetry: str) -> np.ndarray:
+def running_map(acc: Accumulator, resolution: float, mask: np.ndarray, pixel: float,
+                symmetry: str) -> np.ndarray:
     """The running sums' map, symmetrised under ``symmetry``, low-passed to ``resolution``
     and masked."""
     symmetric = symmetrised(acc, point_group(symmetry).operators)
     return (lowpass(reconstruct_map(symmetric), resolution, pixel) * mask).astype(np.float32)
 
 
-def _split(n: int, config: AbinitioConfig) -> tuple[np.ndarray, np.ndarray]:
+def reconstruct_config(config: AbinitioConfig, box: int, pixel: float,
+                       resolution: float) -> ReconstructConfig:
+    """The insertion's options at ``resolution`` (Å): out to it and two shells more."""
+    return ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
+                             chunk_size=config.chunk_size,
+                             max_frequency=min(0.5, pixel / resolution + 2.0 / box), kernel=config.kernel)
+
+
+def held_out_split(n: int, config: AbinitioConfig) -> tuple[np.ndarray, np.ndarray]:
     """(held-out particles, the pool minibatches are drawn from), fixed by the seed."""
     if n < config.held_out + config.batch_size:
         raise InputError(f"abinitio: {n} particles: expected at least held_out + batch_size = "
@@ -270,13 +289,11 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
     particles = data.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     mask = particle_sphere(d, pixel, config.diameter_angstrom)
-    held, pool = _split(len(particles), config)
+    held, pool = held_out_split(len(particles), config)
     it = state.iteration
     start, resolution, batch, memory = schedule(config, it)
     rng = np.random.default_rng([config.seed, start + 1, it])
-    rconf = ReconstructConfig(apply_ctf=config.apply_ctf, pad=config.pad, threads=config.threads,
-                              chunk_size=config.chunk_size,
-                              max_frequency=min(0.5, pixel / resolution + 2.0 / d), kernel=config.kernel)
+    rconf = reconstruct_config(config, d, pixel, resolution)
     acc = Accumulator(state.data, state.weight, d, config.pad, config.threads)
     volume = state.volume
     if start >= 0 and it % config.start_iterations == 0:          # a new start: a random blob
@@ -284,27 +301,27 @@ def abinitio_step(state: AbinitioState, data: ParticleData, config: AbinitioConf
         blob = WeightedPoses(Rotation.random(batch, random_state=rng).as_matrix()[:, None],
                              np.zeros((batch, 1, data.ndim)), np.ones((batch, 1)))
         acc = data.accumulate(idx, blob, rconf)
-        volume = _map(acc, resolution, mask, pixel, config.symmetry)
+        volume = running_map(acc, resolution, mask, pixel, config.symmetry)
     if start < 0 and state.best_start >= 0 and it == config.starts * config.start_iterations:
         acc = Accumulator(state.best_data, state.best_weight, d, config.pad, config.threads)  # chosen start
         volume = state.best_volume
     idx = np.sort(rng.choice(pool, min(batch, len(pool)), replace=False))
-    poses, best, beta, order = _search(data, volume, idx, resolution, config, inv_sigma2,
-                                       config.candidates, rng)
+    poses, scores, beta, order = search_map(data, volume, idx, resolution, config, inv_sigma2,
+                                            config.candidates, rng)
     new = data.accumulate(idx, poses, rconf)          # raw sums (over threads), blended
     size = max(acc.data.shape[0], new.data.shape[0])  # the grid grows with the resolution
     acc, new = on_grid(acc, size), on_grid(new, size)
     acc = Accumulator(memory * acc.data + new.data, memory * acc.weight + new.weight, d, config.pad,
                       config.threads)
-    volume = _map(acc, resolution, mask, pixel, config.symmetry)
+    volume = running_map(acc, resolution, mask, pixel, config.symmetry)
     held_score = None
     best_state = (state.best_start, state.best_score, state.best_data, state.best_weight, state.best_volume)
     if start >= 0 and (it + 1) % config.start_iterations == 0:     # the start's last iteration
-        _, scores, _, _ = _search(data, volume, held, resolution, config, inv_sigma2, 1, rng)
-        held_score = float(np.mean(scores))
+        _, held_scores, _, _ = search_map(data, volume, held, resolution, config, inv_sigma2, 1, rng)
+        held_score = float(np.mean(held_scores))
         if held_score > state.best_score:
             best_state = (start, held_score, acc.data, acc.weight, volume)
-    record = AbinitioRecord(it + 1, start, resolution, order, len(idx), float(np.mean(best)), beta,
+    record = AbinitioRecord(it + 1, start, resolution, order, len(idx), float(np.mean(scores[:, 0])), beta,
                             held_score, time.perf_counter() - t0)
     return AbinitioState(it + 1, acc.data, acc.weight, volume, *best_state,
                          history=state.history + (record,))
@@ -345,25 +362,40 @@ class SignalTest:
         return self.z >= self.THRESHOLD
 
 
+def noise_search_scores(data: ParticleData, volumes: Sequence[np.ndarray] | np.ndarray, indices: np.ndarray,
+                        resolution: float, config: AbinitioConfig, inv_sigma2: np.ndarray,
+                        rng: np.random.Generator) -> np.ndarray:
+    """Best scores ``(n, K)`` of ``n = len(indices)`` noise boxes with the particles' noise
+    spectrum (``inv_sigma2``), box ``i`` searched as :func:`search_map` searches particle
+    ``indices[i]`` (its mask, CTF and origin) against each of the ``K`` ``volumes``."""
+    import copy
+
+    from cryoalign.refinement.calibration import noise_like_particles
+    boxes = noise_like_particles(data.particles.box_size, data.ndim, data.mask, inv_sigma2, len(indices), rng)
+    row = {int(i): k for k, i in enumerate(indices)}
+    noise = copy.copy(data)
+    noise.load = lambda idx: boxes[[row[int(i)] for i in idx]]
+    return np.stack([search_map(noise, v, indices, resolution, config, inv_sigma2, 1, rng)[1][:, 0]
+                     for v in volumes], axis=1)
+
+
+def compared_to_noise(data_scores: np.ndarray, noise_scores: np.ndarray) -> SignalTest:
+    """:class:`SignalTest` of particles' best scores ``(n,)`` against noise boxes' ``(m,)``."""
+    error = np.sqrt(np.var(data_scores) / len(data_scores) + np.var(noise_scores) / len(noise_scores))
+    return SignalTest(float(np.mean(data_scores)), float(np.mean(noise_scores)),
+                      float((np.mean(data_scores) - np.mean(noise_scores)) / max(error, 1e-12)))
+
+
 def signal_test(data: ParticleData, volume: np.ndarray, config: AbinitioConfig,
                 resolution_angstrom: float) -> SignalTest:
     """:class:`SignalTest` of ``volume`` at ``resolution_angstrom`` on the held-out particles
     (seeded by ``config.seed``)."""
-    import copy
-
-    from cryoalign.refinement.calibration import noise_like_particles
-    held, _ = _split(len(data.particles), config)
+    held, _ = held_out_split(len(data.particles), config)
     inv_sigma2 = mean_power_whitening(data, config.chunk_size)
     rng = np.random.default_rng([config.seed, 11])
-    _, real, _, _ = _search(data, volume, held, resolution_angstrom, config, inv_sigma2, 1, rng)
-    boxes = noise_like_particles(data.particles.box_size, data.ndim, data.mask, inv_sigma2, len(held), rng)
-    row = {int(i): k for k, i in enumerate(held)}
-    noise = copy.copy(data)
-    noise.load = lambda idx: boxes[[row[int(i)] for i in idx]]
-    _, fake, _, _ = _search(noise, volume, held, resolution_angstrom, config, inv_sigma2, 1, rng)
-    error = np.sqrt((np.var(real) + np.var(fake)) / len(held))
-    return SignalTest(float(np.mean(real)), float(np.mean(fake)),
-                      float((np.mean(real) - np.mean(fake)) / max(error, 1e-12)))
+    real = search_map(data, volume, held, resolution_angstrom, config, inv_sigma2, 1, rng)[1][:, 0]
+    return compared_to_noise(real, noise_search_scores(data, [volume], held, resolution_angstrom, config,
+                                                       inv_sigma2, rng)[:, 0])
 
 
 def with_options(config: AbinitioConfig, **changes) -> AbinitioConfig:

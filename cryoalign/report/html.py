@@ -274,14 +274,58 @@ def render_classify_report(run_dir: str | os.PathLike) -> str:
     return _page(folder, summary, body + _figures(folder, CLASSIFY_FIGURES))
 
 
+#: A K-class ab initio folder's figures, in page order.
+ABINITIO_CLASS_FIGURES = (
+    ("class_slices.png", "Class maps: central slices",
+     "Central xy, xz and yz slices of each class_NNN.mrc (each hand arbitrary), with its particle "
+     "count (most probable class)."),
+    ("class_sizes.png", "Class shares",
+     "Each class's share of the minibatch (summed posteriors) per iteration."),
+)
+
+
+def render_abinitio_classes_report(run_dir: str | os.PathLike) -> str:
+    """The HTML text of a K-class ab initio folder's report (pure: reads, never writes): the
+    classes scored on the held-out particles (share, signal test, junk label), one row per
+    iteration, the figures and the log."""
+    folder = Path(run_dir)
+    metrics = _read_json(folder / "metrics.json")
+    history = metrics.get("iterations") or []
+    classes = metrics.get("classes") or []
+    summary = f"{len(history)} iteration(s)"
+    body = []
+    if classes:
+        summary += f"; {sum(not c['junk'] for c in classes)} of {len(classes)} classes hold structure"
+        head = ("class", "held-out share", "members", "score", "noise score", "z", "label")
+        body += ["<h2>Classes (held-out particles)</h2>", "<table>",
+                 "<tr>" + "".join(f"<th>{_e(t)}</th>" for t in head) + "</tr>"]
+        for c in classes:
+            cells = (c["class"], _fmt(c["held_out_share"], 3), c["held_out_members"],
+                     _fmt(c["data_score"], 4), _fmt(c["noise_score"], 4), _fmt(c["z"], 3),
+                     "JUNK" if c["junk"] else "structure")
+            body.append("<tr>" + "".join(f"<td>{_e(x)}</td>" for x in cells) + "</tr>")
+        body.append("</table>")
+    head = ("iteration", "resolution (Å)", "particles", "similarity", "class shares", "mean score", "s")
+    rows = ["<table>", "<tr>" + "".join(f"<th>{_e(t)}</th>" for t in head) + "</tr>"]
+    for h in history:
+        cells = (h["iteration"], _fmt(h["resolution_angstrom"], 3), h["batch"], _fmt(h["similarity"]),
+                 ", ".join(f"{x:.2f}" for x in h["class_shares"]), _fmt(h["mean_score"], 4),
+                 _fmt(h["seconds"], 3))
+        rows.append("<tr>" + "".join(f"<td>{_e(x)}</td>" for x in cells) + "</tr>")
+    body += ["<h2>Iterations</h2>"] + (rows + ["</table>"] if history else ["<p>No iteration yet.</p>"])
+    return _page(folder, summary, body + _figures(folder, ABINITIO_CLASS_FIGURES))
+
+
 _RENDERERS = {"refine": render_report, "abinitio": render_abinitio_report,
+              "abinitio_classes": render_abinitio_classes_report,
               "postprocess": render_postprocess_report, "classify3d": render_classify_report}
 
 
 def write_report(run_dir: str | os.PathLike, kind: str = "refine") -> Path:
     """Write the report of the folder ``run_dir`` (``kind``: ``"refine"``, :func:`render_report`;
     ``"abinitio"``, :func:`render_abinitio_report`; ``"postprocess"``,
-    :func:`render_postprocess_report`; ``"classify3d"``, :func:`render_classify_report`) to
+    :func:`render_postprocess_report`; ``"classify3d"``, :func:`render_classify_report`;
+    ``"abinitio_classes"``, :func:`render_abinitio_classes_report`) to
     ``run_dir/report.html`` (a temporary file renamed into place, so a reader never sees half
     a page); return its path."""
     from cryoalign.io.mrc import atomic_target

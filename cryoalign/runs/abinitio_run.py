@@ -12,12 +12,14 @@ verdict, the iterations, the figures) and ``run.log``.
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cryoalign import __version__
+from cryoalign.errors import InputError
 from cryoalign.io.mrc import atomic_target, write_map
 from cryoalign.io.relion import check_particle_files, read_particles
 from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
@@ -36,6 +38,9 @@ from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.report.html import write_report
 from cryoalign.runs.inputs import PathLike, check_diameter, input_identity, particle_data
 from cryoalign.types import ParticleSet
+
+if TYPE_CHECKING:
+    from cryoalign.runs.class_abinitio_run import ClassAbinitioResult
 
 #: The figures and report are redrawn every this many iterations (and after each start and
 #: at the end): drawing them after every iteration cost a fifth of a 1,000-particle run.
@@ -86,7 +91,8 @@ def _figures(folder: Path, state: AbinitioState, pixel: float) -> None:
 def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
              config: AbinitioConfig | None = None, images: np.ndarray | None = None,
              weights: np.ndarray | None = None, tilts: Tilts | None = None, tilts_source: str = "",
-             resume: bool = False, progress=None, **options) -> AbinitioResult:
+             resume: bool = False, progress=None, k: int = 1,
+             **options) -> AbinitioResult | ClassAbinitioResult:
     """An initial map from ``particles`` (a RELION STAR path or a ParticleSet: 2D images, or
     subtomograms) alone. ``images`` ``(N, D, D[, D])``: the images or subtomograms in
     memory (default: from the STAR's files). Subtomograms take their wedges as
@@ -95,7 +101,20 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
     or its :meth:`~cryoalign.refinement.abinitio.AbinitioConfig.for_subtomograms`) with
     ``options`` replacing its fields, e.g. ``seed=3``, ``max_resolution_angstrom=12``.
     ``out``: a run folder (``None``: in memory); ``resume`` continues it. ``progress``:
-    a factory ``progress(label, total) -> update(n)`` (progress bars)."""
+    a factory ``progress(label, total) -> update(n)`` (progress bars). Returns an
+    :class:`AbinitioResult`.
+
+    ``k`` > 1: K classes (:mod:`cryoalign.refinement.abinitio_classes`; 2D particles only),
+    scored on the held-out particles, a class its particles fit no better than noise
+    labelled junk; ``options`` may also set the fields of
+    :class:`~cryoalign.refinement.abinitio_classes.ClassAbinitioConfig` (e.g.
+    ``class_similarity=0.3``). Returns a
+    :class:`~cryoalign.runs.class_abinitio_run.ClassAbinitioResult`."""
+    from cryoalign.refinement.abinitio_classes import ClassAbinitioConfig
+    own = {f.name for f in fields(ClassAbinitioConfig)} - {"k", "abinitio"}
+    class_options = {name: options.pop(name) for name in list(options) if name in own}
+    if class_options and k == 1:
+        raise InputError(f"abinitio option {sorted(class_options)[0]}: only with k > 1 classes")
     source = particles
     particles = source if isinstance(source, ParticleSet) else read_particles(source)
     subtomograms = particles.dimensionality == 3
@@ -115,6 +134,13 @@ def abinitio(particles: ParticleSet | PathLike, out: PathLike | None = None, *,
     if subtomograms:
         inputs["wedges"] = (input_identity(weights) if weights is not None
                             else tilts_record(tilts, tilts_source))
+    if k != 1:
+        from cryoalign.runs.class_abinitio_run import class_abinitio_from_data
+        if subtomograms:
+            raise InputError(f"{source}: abinitio with k={k} classes takes 2D particles; these are "
+                             "subtomograms (one class only)")
+        return class_abinitio_from_data(data, out, ClassAbinitioConfig(k=k, abinitio=config, **class_options),
+                                        inputs, resume, progress)
     return abinitio_from_data(data, out, config, inputs, resume, progress)
 
 

@@ -355,12 +355,9 @@ def reference_signal_test(data: ParticleData, reference: np.ndarray, config: Ref
     resolution = max(config.start_lowpass_angstrom, 2.0 * pixel)
     start = lowpass(reference, resolution, pixel) * particle_mask(d, pixel, config)
     held = min(n - 10, SIGNAL_TEST_PARTICLES)
-    test_config = AbinitioConfig(diameter_angstrom=config.diameter_angstrom, seed=config.seed,
-                                 initial_resolution_angstrom=resolution,
-                                 max_resolution_angstrom=resolution, held_out=held, batch_size=10,
-                                 max_batch_size=10, max_shift_px=config.max_shift_px,
-                                 apply_ctf=config.apply_ctf, chunk_size=config.chunk_size,
-                                 threads=config.threads, kernel=config.kernel, symmetry=config.symmetry)
+    test_config = AbinitioConfig.from_refine(config, initial_resolution_angstrom=resolution,
+                                             max_resolution_angstrom=resolution, held_out=held, batch_size=10,
+                                             max_batch_size=10)
     return signal_test(data, start, test_config, resolution)
 
 
@@ -384,16 +381,14 @@ def check_reference_signal(data: ParticleData, reference: np.ndarray, config: Re
 def abinitio_start_map(data: ParticleData, out: Path | None, config: RefineConfig, inputs: dict,
                   progress: ProgressFactory | None) -> np.ndarray:
     """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`,
-    with the subtomogram defaults for 3D data) with the refinement's diameter, seed, CTF
-    use, threads, kernel, symmetry and origin range (around the STAR's origins); continued
+    with the subtomogram defaults for 3D data) with every option it shares with the
+    refinement taken from ``config`` (:meth:`~cryoalign.refinement.abinitio.AbinitioConfig.from_refine`:
+    diameter, seed, CTF use, origin range around the STAR's origins...); continued
     if ``out`` holds one. An ab initio map that explains the particles no better than noise is refused
     (:class:`~cryoalign.refinement.abinitio.SignalTest`)."""
     from cryoalign.refinement.abinitio import AbinitioConfig
     from cryoalign.runs.abinitio_run import abinitio_from_data, describe_signal
-    defaults = AbinitioConfig.for_subtomograms() if data.ndim == 3 else AbinitioConfig()
-    abinitio_config = replace(defaults, diameter_angstrom=config.diameter_angstrom, seed=config.seed,
-                              apply_ctf=config.apply_ctf, threads=config.threads, kernel=config.kernel,
-                              symmetry=config.symmetry, max_shift_px=config.max_shift_px)
+    abinitio_config = AbinitioConfig.from_refine(config, subtomograms=data.ndim == 3)
     resume = out is not None and (out / "run.json").exists()
     result = abinitio_from_data(data, out, abinitio_config, inputs, resume, progress)
     if not result.signal.structure_found:
