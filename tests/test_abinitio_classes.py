@@ -57,9 +57,32 @@ def test_the_evidence_fits_one_amplitude_per_class():
     np.testing.assert_array_equal(best, [0, 0, 0, 1, 1, 1])
 
 
+def test_a_particle_in_the_junk_class_that_passes_the_junk_test_goes_to_a_structure_class():
+    """Class 1 holds structure, class 2 is labelled junk (z 0 on its members). Noise boxes
+    score 0 +- 1 in class 1: a particle of the junk class scoring 10 there (z 10, above
+    max(3, half the median z)) is rescued into class 1; one scoring 0.5 stays junk; one in
+    class 1 scoring 0.5 is not junk (the test only judges the junk class's members)."""
+    from cryoalign.refinement.abinitio import SignalTest
+    from cryoalign.refinement.abinitio_classes import ClassAssignment, ClassScores, particle_classes
+    n = 6
+    posteriors = np.array([[0.9, 0.1], [0.9, 0.1], [0.9, 0.1], [0.2, 0.8], [0.3, 0.7], [0.9, 0.1]])
+    best = np.array([[10.0, 1.0], [9.0, 1.0], [11.0, 1.0], [10.0, 9.0], [0.5, 0.4], [0.5, 0.2]])
+    assigned = ClassAssignment(posteriors, np.tile(np.eye(3), (n, 2, 1, 1)), np.zeros((n, 2, 2)), best,
+                               np.ones((n, 2)))
+    noise = np.stack([np.linspace(-1.7, 1.7, 50), np.zeros(50)], axis=1)
+    scores = ClassScores(np.array([0.6, 0.4]), (SignalTest(10.0, 0.0, 20.0), SignalTest(0.0, 0.0, 0.0)),
+                         np.array([30, 20]), noise)
+    np.testing.assert_array_equal(scores.junk, [False, True])
+    final = particle_classes(assigned, scores)
+    np.testing.assert_array_equal(final.best_class, [0, 0, 0, 0, 1, 0])
+    np.testing.assert_array_equal(final.junk, [False, False, False, False, True, False])
+    z = (best[:, 0] - noise[:, 0].mean()) / noise[:, 0].std()
+    np.testing.assert_allclose(final.junk_z, z)
+
+
 def test_command_line_labels_the_junk_class_and_writes_the_run(junk_mixture, tmp_path):
     """`abinitio --k 2` on 300 CFTR images + 60 noise boxes + 60 NBD1 images: >= 90% of each
-    kind of junk in classes labelled junk, <= 10% of the good particles there, the other
+    kind of junk flagged, <= 5% of the good particles, the other
     class labelled structure and its map within 30 Å (FSC 0.5) of the truth after the best
     rotation and hand; the run folder holds the class maps, a particles STAR with the class
     columns, metrics with the held-out scores, the figures and the report."""
@@ -83,7 +106,7 @@ def test_command_line_labels_the_junk_class_and_writes_the_run(junk_mixture, tmp
     np.testing.assert_allclose(probabilities.sum(axis=1), 1.0, atol=1e-6)
     for name in ("noise", "protein"):
         assert junk[kind == name].mean() >= 0.9, name
-    assert junk[kind == "none"].mean() <= 0.1
+    assert junk[kind == "none"].mean() <= 0.05
     assert fsc_to_truth(read_map(out / f"class_{good_class:03d}.mrc")[0], truth, pixel) <= 30.0
     assert "JUNK" in (out / "report.html").read_text()
 

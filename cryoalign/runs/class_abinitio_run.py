@@ -6,8 +6,9 @@ and class maps of every iteration, written atomically, so ``resume=True`` contin
 last one), ``metrics.json`` (one record per iteration, then the classes scored on the
 held-out particles), ``class_NNN.mrc`` (the final maps; each hand arbitrary),
 ``particles.star`` (every particle in its most probable class: ``rlnClassNumber``, the class
-posteriors, the pose in that class, ``rlnCryoalignJunk`` 1 in a class labelled junk,
-``rlnCryoalignJunkZ`` its best score in units of the noise boxes'),
+posteriors, the pose in that class, ``rlnCryoalignJunk`` 1 in a class labelled junk
+unless it passes classify3d's junk test, ``rlnCryoalignJunkZ`` its best score in units of the
+noise boxes'),
 ``class_slices.png``, ``class_sizes.png``, ``report.html`` and ``run.log``.
 """
 
@@ -30,8 +31,9 @@ from cryoalign.refinement.abinitio_classes import (
     ClassAbinitioState,
     ClassAssignment,
     ClassScores,
+    ParticleClasses,
     assign_classes,
-    particle_junk,
+    particle_classes,
     run_class_abinitio,
     score_classes,
 )
@@ -66,13 +68,13 @@ class ClassAbinitioResult:
         return self.history[-1].resolution_angstrom
 
 
-def classified_particles(particles: ParticleSet, assigned: ClassAssignment, junk_z: np.ndarray,
-                         junk: np.ndarray) -> ParticleSet:
-    """The particles with the pose of their most probable class and the class columns
-    (:data:`CLASS_COLUMNS`, one probability column per class); ``rlnCryoalignJunk`` 1 for
-    a junk particle (``junk`` ``(n,)``, :func:`~cryoalign.refinement.abinitio_classes.particle_junk`),
-    ``rlnCryoalignJunkZ`` its best score in units of the noise boxes' (``junk_z``)."""
-    best = assigned.best_class
+def classified_particles(particles: ParticleSet, assigned: ClassAssignment,
+                         final: ParticleClasses) -> ParticleSet:
+    """The particles with the pose of their final class and the class columns
+    (:data:`CLASS_COLUMNS`, one probability column per class; ``final``:
+    :func:`~cryoalign.refinement.abinitio_classes.particle_classes`): ``rlnCryoalignJunk`` 1
+    for a junk particle, ``rlnCryoalignJunkZ`` its best score in units of the noise boxes'."""
+    best = final.best_class
     rows = np.arange(len(best))
     extra = {name: value for name, value in particles.extra.items()
              if not name.startswith(PROBABILITY_COLUMN[:-7])}
@@ -80,7 +82,7 @@ def classified_particles(particles: ParticleSet, assigned: ClassAssignment, junk
                   "rlnMaxValueProbDistribution": np.max(assigned.posteriors * assigned.top_weights, axis=1),
                   "rlnCryoalignClassPosterior": assigned.posteriors[rows, best],
                   "rlnCryoalignScore": assigned.scores[rows, best],
-                  "rlnCryoalignJunk": np.asarray(junk).astype(int), "rlnCryoalignJunkZ": junk_z})
+                  "rlnCryoalignJunk": final.junk.astype(int), "rlnCryoalignJunkZ": final.junk_z})
     extra.update({PROBABILITY_COLUMN.format(c + 1): assigned.posteriors[:, c]
                   for c in range(assigned.posteriors.shape[1])})
     return particles.replace(euler_deg=matrix_to_euler(assigned.rotations[rows, best]),
@@ -159,7 +161,8 @@ def class_abinitio_from_data(data: ParticleData, out: PathLike | None, config: C
     scores = score_classes(data, state, config)
     assigned = assign_classes(data, state, config, np.arange(len(particles)),
                               np.random.default_rng([config.abinitio.seed, 104]))
-    classified = classified_particles(particles, assigned, *particle_junk(assigned, scores))
+    final = particle_classes(assigned, scores)
+    classified = classified_particles(particles, assigned, final)
     if run is not None:
         for c, volume in enumerate(state.volumes, start=1):
             write_map(run.path / f"class_{c:03d}.mrc", volume, pixel)
@@ -169,6 +172,6 @@ def class_abinitio_from_data(data: ParticleData, out: PathLike | None, config: C
         write_json(run.path / "metrics.json", _metrics(config, state, scores))
         for line in describe_classes(scores):
             run.log(line)
-        _figures(run.path, state, np.bincount(assigned.best_class, minlength=config.k).tolist())
+        _figures(run.path, state, np.bincount(final.best_class, minlength=config.k).tolist())
     return ClassAbinitioResult(state.volumes, pixel, state.history, config, scores, classified,
                                None if run is None else run.path)
