@@ -89,10 +89,11 @@ def test_a_reference_free_refinement_of_pure_noise_is_refused_not_given_a_resolu
     state = run_abinitio(noise_data, SMALL)
     test = signal_test(noise_data, state.volume, SMALL, state.history[-1].resolution_angstrom)
     assert not test.structure_found and abs(test.z) < SignalTest.THRESHOLD
-    from cryoalign.refinement import abinitio as abinitio_module
-    from cryoalign.runs import abinitio_run  # noqa: F401 (imported unpatched: it binds the class)
-    with pytest.MonkeyPatch.context() as m:
-        m.setattr(abinitio_module, "AbinitioConfig", lambda: SMALL)
+    original = AbinitioConfig.from_refine
+    with pytest.MonkeyPatch.context() as m:             # refine's ab initio with the small batches
+        m.setattr(AbinitioConfig, "from_refine", classmethod(
+            lambda cls, refine, subtomograms=False, **changes: original(refine, subtomograms, SMALL,
+                                                                         **changes)))
         with pytest.raises(InputError, match="NO STRUCTURE FOUND"):
             cryoalign.refine(particles, None, images=noise, diameter_angstrom=170, threads=2)
 

@@ -127,3 +127,10 @@ def test_half_frames_measures_each_halfs_turn_and_their_difference():
         assert geodesic_distance_deg(frames.rotations[h - 1], g[h]) < 4 * frames.precision_deg
     between = geodesic_distance_deg(g[1], g[2])
     assert abs(frames.between_deg - between) < 4 * frames.precision_deg
+    # the same poses of the mirrored map (J A J, J = diag(1, 1, -1)) measure the same frames
+    # once the flip is known, and nonsense without it
+    j = np.diag([1.0, 1.0, -1.0])
+    mirrored = _posed(j @ est @ j, subsets)
+    unflipped = half_frames(mirrored, _posed(truth, subsets), flipped=True)
+    assert abs(unflipped.between_deg - frames.between_deg) < 1e-6
+    assert half_frames(mirrored, _posed(truth, subsets)).precision_deg > 10 * frames.precision_deg

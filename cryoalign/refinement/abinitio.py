@@ -31,19 +31,17 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cryoalign.align.scoring import frequency_set, particle_terms, reference_block, shift_phases
-from cryoalign.align.search import global_search, project_set, shift_grid
+from cryoalign.align.scoring import particle_terms, shift_phases
+from cryoalign.align.search import global_search
 from cryoalign.errors import InputError
 from cryoalign.fourier.filters import lowpass, particle_sphere
 from cryoalign.fourier.slicing import prepare_transform
-from cryoalign.geometry.rotations import euler_to_matrix
-from cryoalign.geometry.so3_grids import healpix_grid
-from cryoalign.geometry.symmetry import asymmetric_unit, point_group
+from cryoalign.geometry.symmetry import point_group
 from cryoalign.reconstruct.backproject import Accumulator, on_grid, reconstruct_map, symmetrised
 from cryoalign.reconstruct.pipeline import ReconstructConfig
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.refinement.estep import posterior_weights
+from cryoalign.refinement.estep import global_grid, posterior_weights
 from cryoalign.refinement.noise_model import mean_power_whitening
 from cryoalign.refinement.origins import input_origins_px
 from cryoalign.refinement.particle_data import ParticleData
@@ -103,11 +101,13 @@ class AbinitioConfig:
             raise InputError(f"abinitio option kernel={self.kernel!r}: expected 'numpy' or 'jax'")
 
     @classmethod
-    def from_refine(cls, refine: RefineConfig, subtomograms: bool = False, **changes) -> AbinitioConfig:
-        """The defaults (:meth:`for_subtomograms`' for 3D data) with every field the
-        refinement's ``refine`` also has (diameter, seed, origin range, CTF use, chunk,
-        threads, padding, kernel, symmetry) taken from it, by name, then ``changes``."""
-        base = cls.for_subtomograms() if subtomograms else cls()
+    def from_refine(cls, refine: RefineConfig, subtomograms: bool = False, base: AbinitioConfig | None = None,
+                    **changes) -> AbinitioConfig:
+        """``base`` (default: the defaults, :meth:`for_subtomograms`' for 3D data) with every
+        field the refinement's ``refine`` also has (diameter, seed, origin range, CTF use,
+        chunk, threads, padding, kernel, symmetry) taken from it, by name, then ``changes``."""
+        if base is None:
+            base = cls.for_subtomograms() if subtomograms else cls()
         shared = {f.name for f in fields(cls)} & {f.name for f in fields(RefineConfig)}
         return replace(base, **{name: getattr(refine, name) for name in shared}, **changes)
 
@@ -221,16 +221,17 @@ def search_map(data: ParticleData, volume: np.ndarray, indices: np.ndarray, reso
     """Every particle of ``indices`` over the whole grid against ``volume`` at
     ``resolution``, its origins within ``config.max_shift_px`` of those in the STAR: (its
     ``top_k`` poses with posterior weights, their scores ``(B, top_k)``, best first, the
-    likelihood scale, the HEALPix order)."""
+    likelihood scale, the HEALPix order). The grid is the refinement's global pass
+    (:func:`cryoalign.refinement.estep.global_grid`) at ab initio's steps: the HEALPix order
+    of :func:`healpix_order_for`, origins every ``resolution / 4`` (1-2 px)."""
     particles = data.particles
     d, pixel = particles.box_size, particles.pixel_size_angstrom
     order = healpix_order_for(resolution, config.diameter_angstrom)
-    grid = asymmetric_unit(euler_to_matrix(healpix_grid(order)[0]), point_group(config.symmetry))
-    step = float(np.clip(resolution / (4 * pixel), 1.0, 2.0))
-    shifts = shift_grid(config.max_shift_px, step, data.ndim)
-    freqs = frequency_set(d, min(d // 2, d * pixel / resolution), data.ndim)
     transform = prepare_transform(volume, config.pad)
-    block = reference_block(project_set(transform, grid, freqs))
+    radius = min(d // 2, d * pixel / resolution)
+    origin_step = float(np.clip(resolution / (4 * pixel), 1.0, 2.0))
+    freqs, grid, block, shifts = global_grid(data.ndim, d, transform, order, radius, config.max_shift_px,
+                                             origin_step, config.symmetry)
     centres = input_origins_px(particles, data.ndim)
     found = []
     for start in range(0, len(indices), config.chunk_size):

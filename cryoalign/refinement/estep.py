@@ -145,6 +145,21 @@ class ChunkResult:
     gemm_flop: float
 
 
+def global_grid(ndim: int, box_size: int, transform: PaddedTransform, order: int, radius_shells: float,
+                max_shift_px: float, shift_step_px: float, symmetry: str = "C1",
+                coverage: PaddedTransform | None = None) -> tuple:
+    """The global pass's grid: (the scoring frequencies within ``radius_shells``, the
+    rotations ``(M, 3, 3)`` of HEALPix ``order`` in the asymmetric unit of ``symmetry``,
+    their reference projections as a block (each weighted by where ``coverage`` measured
+    it, for subtomograms), the origin offsets within ``max_shift_px`` at ``shift_step_px``),
+    as :func:`~cryoalign.align.search.global_search` takes them."""
+    freqs = frequency_set(box_size, radius_shells, ndim)
+    rotations = asymmetric_unit(euler_to_matrix(healpix_grid(order)[0]), point_group(symmetry))
+    seen = None if coverage is None else sample_coverage(coverage, rotations, freqs.points)
+    return (freqs, rotations, reference_block(project_set(transform, rotations, freqs), seen),
+            shift_grid(max_shift_px, shift_step_px, ndim))
+
+
 def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: SearchPlan,
                    inv_sigma2: np.ndarray, rng: np.random.Generator, marginal_poses: int = 1,
                    coverage: PaddedTransform | None = None, local_only_ok: bool = True,
@@ -156,12 +171,8 @@ def prepare_search(ndim: int, box_size: int, transform: PaddedTransform, plan: S
     freqs = frequency_set(box_size, plan.radius_shells, ndim)
     grid = None
     if plan.global_order is not None:
-        gfreqs = frequency_set(box_size, plan.global_radius_shells, ndim)
-        grid_rot = asymmetric_unit(euler_to_matrix(healpix_grid(plan.global_order)[0]),
-                                   point_group(plan.symmetry))
-        seen = None if coverage is None else sample_coverage(coverage, grid_rot, gfreqs.points)
-        grid = (gfreqs, grid_rot, reference_block(project_set(transform, grid_rot, gfreqs), seen),
-                shift_grid(plan.global_max_shift_px, plan.global_shift_step_px, ndim))
+        grid = global_grid(ndim, box_size, transform, plan.global_order, plan.global_radius_shells,
+                           plan.global_max_shift_px, plan.global_shift_step_px, plan.symmetry, coverage)
     elif not local_only_ok:
         raise ValueError("a local-only search needs previous poses")
     turns = [perturbation(rng, 0.5 * p.step_deg) for p in plan.local_passes]

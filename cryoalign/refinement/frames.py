@@ -93,14 +93,14 @@ def frame_correction(data: ParticleData, indices: np.ndarray, rotations: np.ndar
                                 origins, np.zeros((1, data.ndim)))[:, 0, :]
 
     turn, half = np.eye(3), float(search_deg)
-    while True:
-        step = half / 4
+    while True:            # a ball of 33 turns (5 about the axis of C n), halved about the best
+        step = half / 2
         candidates = frame_turns(turn, half, step, symmetry)               # T = C^T: A_i @ T
         log_post = log_likelihood(scores_at(candidates), likelihood_scale).sum(axis=0)
         turn = candidates[int(np.argmax(log_post))]
         if step <= FRAME_PRECISION_DEG or len(candidates) == 1:
             break
-        half = max(half / 3, 1.5 * FRAME_PRECISION_DEG)
+        half = half / 2
     if len(candidates) == 1:
         return turn.T, float("inf")
     axes = np.eye(3) if point_group(symmetry).is_trivial else np.eye(3)[2:]

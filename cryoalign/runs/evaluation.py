@@ -77,7 +77,8 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
     summary["symmetry"] = symmetry
     if estimated.random_subset is not None and set(np.unique(estimated.random_subset)) == {1, 2}:
         summary.update(half_frames(estimated, truth, symmetry=symmetry,
-                                   free_rotation=point_group(refined_with).is_trivial).summary())
+                                   free_rotation=point_group(refined_with).is_trivial,
+                                   flipped=poses.flipped).summary())
     curve, cones = None, {}
     if truth_map is not None:
         true_map = read_map(truth_map)[0] if isinstance(truth_map, (str, Path)) else np.asarray(truth_map)

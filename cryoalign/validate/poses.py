@@ -16,6 +16,7 @@ import numpy as np
 
 from cryoalign.errors import InputError
 from cryoalign.geometry.rotations import (
+    HANDEDNESS_FLIP,
     align_rotation_sets,
     euler_to_matrix,
     geodesic_distance_deg,
@@ -111,17 +112,21 @@ def _frame(est: np.ndarray, true: np.ndarray, group, free_rotation: bool) -> np.
 
 
 def half_frames(estimated: ParticleSet, truth: ParticleSet, subsets: np.ndarray | None = None,
-                symmetry: str = "C1", free_rotation: bool = True, seed: int = 0) -> HalfFrames:
+                symmetry: str = "C1", free_rotation: bool = True, seed: int = 0,
+                flipped: bool = False) -> HalfFrames:
     """The frames of the two half sets (:class:`HalfFrames`); ``subsets`` ``(N,)`` 1/2
     (default: ``estimated.random_subset``). ``symmetry`` / ``free_rotation`` as in
     :func:`evaluate_poses` (a run refined with a point group can only turn about the
     rotations that commute with it); a turn by a group element is no turn (angles are to
-    the nearest one)."""
+    the nearest one). ``flipped``: the run's hand is the mirror of the truth's (as
+    :func:`evaluate_poses` found it): the poses are mirrored (``J A J``) first."""
     subsets = estimated.random_subset if subsets is None else subsets
     if subsets is None or np.shape(subsets) != (len(estimated),):
         raise InputError("half_frames: expected the half-set labels (rlnRandomSubset) of every particle")
     subsets = np.asarray(subsets)
     est, true = euler_to_matrix(estimated.euler_deg), euler_to_matrix(truth.euler_deg)
+    if flipped:
+        est = HANDEDNESS_FLIP @ est @ HANDEDNESS_FLIP
     group = point_group(symmetry)
     rng = np.random.default_rng(seed)
     frames, counts, members = [], [], []
