@@ -181,17 +181,29 @@ class AbinitioState:
     history: tuple[AbinitioRecord, ...] = ()
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        out = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "history"}
-        out["history_json"] = np.asarray(json.dumps([r.to_dict() for r in self.history]))
-        return out
+        return state_arrays(self)
 
     @classmethod
     def from_arrays(cls, arrays, source: str = "") -> AbinitioState:
-        scalars = {"iteration": int, "best_start": int, "best_score": float}
-        values = {f.name: (scalars[f.name](arrays[f.name]) if f.name in scalars else arrays[f.name])
-                  for f in fields(cls) if f.name != "history"}
-        history = tuple(AbinitioRecord.from_dict(r) for r in json.loads(str(arrays["history_json"])))
-        return cls(**values, history=history)
+        return state_from_arrays(cls, AbinitioRecord, arrays,
+                                 {"iteration": int, "best_start": int, "best_score": float})
+
+
+def state_arrays(state) -> dict[str, np.ndarray]:
+    """An ab initio state (a dataclass with a ``history`` of records) as ``.npz`` arrays:
+    every field but the history as an array, the history as JSON."""
+    out = {f.name: np.asarray(getattr(state, f.name)) for f in fields(state) if f.name != "history"}
+    out["history_json"] = np.asarray(json.dumps([r.to_dict() for r in state.history]))
+    return out
+
+
+def state_from_arrays(cls, record, arrays, scalars: dict):
+    """The state of class ``cls`` from :func:`state_arrays`' arrays; ``scalars``: the fields
+    to convert back (name -> type); ``record``: the history's record class (``from_dict``)."""
+    values = {f.name: (scalars[f.name](arrays[f.name]) if f.name in scalars else arrays[f.name])
+              for f in fields(cls) if f.name != "history"}
+    history = tuple(record.from_dict(r) for r in json.loads(str(arrays["history_json"])))
+    return cls(**values, history=history)
 
 
 def healpix_order_for(resolution_angstrom: float, diameter_angstrom: float) -> int:

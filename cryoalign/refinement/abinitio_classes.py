@@ -35,7 +35,6 @@ Every random draw is seeded by ``(seed, iteration)``, so a continued run
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, fields, replace
 
@@ -57,6 +56,8 @@ from cryoalign.refinement.abinitio import (
     running_map,
     schedule,
     search_map,
+    state_arrays,
+    state_from_arrays,
 )
 from cryoalign.refinement.class_iteration import ClassConfig
 from cryoalign.refinement.classes import class_log_evidence, class_posteriors, reseeded, similarity_at
@@ -153,15 +154,11 @@ class ClassAbinitioState:
     history: tuple[ClassAbinitioRecord, ...] = ()
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        out = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self) if f.name != "history"}
-        out["history_json"] = np.asarray(json.dumps([r.to_dict() for r in self.history]))
-        return out
+        return state_arrays(self)
 
     @classmethod
     def from_arrays(cls, arrays, source: str = "") -> ClassAbinitioState:
-        history = tuple(ClassAbinitioRecord.from_dict(r) for r in json.loads(str(arrays["history_json"])))
-        return cls(int(arrays["iteration"]), arrays["data"], arrays["weight"], arrays["volumes"],
-                   arrays["fractions"], history)
+        return state_from_arrays(cls, ClassAbinitioRecord, arrays, {"iteration": int})
 
 
 def initial_class_abinitio_state(data: ParticleData, config: ClassAbinitioConfig) -> ClassAbinitioState:
@@ -293,10 +290,11 @@ def _random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def run_class_abinitio(data: ParticleData, config: ClassAbinitioConfig,
                        state: ClassAbinitioState | None = None, on_iteration=None,
-                       progress=None) -> ClassAbinitioState:
-    """Run (or continue ``state``) to the last iteration; the maps are ``state.volumes``."""
+                       progress=None, inv_sigma2: np.ndarray | None = None) -> ClassAbinitioState:
+    """Run (or continue ``state``) to the last iteration; the maps are ``state.volumes``
+    (``inv_sigma2``: the whitening, default the particles' mean power)."""
     state = initial_class_abinitio_state(data, config) if state is None else state
-    inv_sigma2 = mean_power_whitening(data, config.abinitio.chunk_size)
+    inv_sigma2 = mean_power_whitening(data, config.abinitio.chunk_size) if inv_sigma2 is None else inv_sigma2
     while state.iteration < config.steps:
         state = class_abinitio_step(state, data, config, inv_sigma2)
         if on_iteration:
@@ -326,11 +324,11 @@ class ClassAssignment:
 
 
 def assign_classes(data: ParticleData, state: ClassAbinitioState, config: ClassAbinitioConfig,
-                   indices: np.ndarray, rng: np.random.Generator) -> ClassAssignment:
+                   indices: np.ndarray, rng: np.random.Generator, inv_sigma2: np.ndarray) -> ClassAssignment:
     """:class:`ClassAssignment` of the particles ``indices`` (each searched over the whole
-    grid against every class map at the run's last resolution)."""
+    grid against every class map at the run's last resolution, whitened by ``inv_sigma2``,
+    :func:`~cryoalign.refinement.noise_model.mean_power_whitening`)."""
     ac = config.abinitio
-    inv_sigma2 = mean_power_whitening(data, ac.chunk_size)
     poses, evidence, best, _, _ = _class_search(data, state.volumes, indices,
                                                 state.history[-1].resolution_angstrom, ac, inv_sigma2,
                                                 ac.candidates, rng, state.fractions)
@@ -364,13 +362,14 @@ class ClassScores:
                 for c in range(len(self.shares))]
 
 
-def score_classes(data: ParticleData, state: ClassAbinitioState, config: ClassAbinitioConfig) -> ClassScores:
-    """:class:`ClassScores` of the final maps (see the module docstring; seeded by the seed)."""
+def score_classes(data: ParticleData, state: ClassAbinitioState, config: ClassAbinitioConfig,
+                  inv_sigma2: np.ndarray) -> ClassScores:
+    """:class:`ClassScores` of the final maps (see the module docstring; seeded by the seed;
+    ``inv_sigma2`` as :func:`assign_classes`)."""
     ac = config.abinitio
     held, _ = held_out_split(len(data.particles), ac)
     rng = np.random.default_rng([ac.seed, 103])
-    assigned = assign_classes(data, state, config, held, rng)
-    inv_sigma2 = mean_power_whitening(data, ac.chunk_size)
+    assigned = assign_classes(data, state, config, held, rng, inv_sigma2)
     noise = noise_search_scores(data, state.volumes, held, state.history[-1].resolution_angstrom, ac,
                                 inv_sigma2, rng)
     members = np.bincount(assigned.best_class, minlength=config.k)

@@ -37,6 +37,7 @@ from cryoalign.refinement.abinitio_classes import (
     run_class_abinitio,
     score_classes,
 )
+from cryoalign.refinement.noise_model import mean_power_whitening
 from cryoalign.refinement.particle_data import ParticleData
 from cryoalign.runs.classify3d_run import PROBABILITY_COLUMN
 from cryoalign.runs.inputs import PathLike
@@ -157,10 +158,11 @@ def class_abinitio_from_data(data: ParticleData, out: PathLike | None, config: C
                     + (f", re-seeded {', '.join(str(c + 1) for c in h.reseeded)}" if h.reseeded else "")
                     + f"; {h.seconds:.1f} s")
 
-    state = run_class_abinitio(data, config, state, on_iteration, bar)
-    scores = score_classes(data, state, config)
+    inv_sigma2 = mean_power_whitening(data, config.abinitio.chunk_size)     # once for the three
+    state = run_class_abinitio(data, config, state, on_iteration, bar, inv_sigma2)
+    scores = score_classes(data, state, config, inv_sigma2)
     assigned = assign_classes(data, state, config, np.arange(len(particles)),
-                              np.random.default_rng([config.abinitio.seed, 104]))
+                              np.random.default_rng([config.abinitio.seed, 104]), inv_sigma2)
     final = particle_classes(assigned, scores)
     classified = classified_particles(particles, assigned, final)
     if run is not None:
