@@ -267,12 +267,32 @@ def test_a_converged_run_ends_with_a_final_iteration_whose_halves_stay_apart(sma
     before = load_state(out / "iterations" / f"it_{n - 1:03d}" / "state.npz")
     final = load_state(last / "state.npz")
     assert median_error(final.rotations) <= median_error(before.rotations) + 0.05
+    _check_pose_sigmas_against_the_truth(small_dataset, out, final)
     log = (out / "run.log").read_text()
     assert f"gold-standard resolution {history[-1]['resolution_angstrom']:.2f}" in log
     assert refine(small_dataset, tmp_path / "apart", "--max-iter", "10", "--no-final-iteration") == 0
     apart = json.loads((tmp_path / "apart" / "metrics.json").read_text())["iterations"]
     assert len(apart) == n - 1 and not any(h["final_iteration"] for h in apart)
     _check_final_iteration_keeps_the_halves_apart(small_dataset, out, before, final)
+
+
+def _check_pose_sigmas_against_the_truth(folder, out, final):
+    """The final iteration writes each particle's angular and origin sigma, and they predict
+    the errors against the truth: the fractions within 1 and 2 sigma near the law's (0.199 and
+    0.739 for angles; 0.393 and 0.865 for 2D origins), the predicted median within 30%
+    (400 particles: about 0.03 of sampling error on each fraction)."""
+    from cryoalign.runs.evaluation import evaluate_run
+    refined = read_particles(out / "particles.star")
+    angular = np.asarray(refined.extra["rlnCryoalignAngularSigmaDeg"])
+    assert np.all(np.isfinite(angular) & (angular > 0))
+    np.testing.assert_allclose(angular, final.pose_sigmas[:, 0], rtol=1e-6)
+    summary = evaluate_run(out, folder / "sim" / "particles.star").summary
+    for key, law in (("pose_calibration", (0.199, 0.739)), ("origin_calibration", (0.393, 0.865))):
+        c = summary[key]
+        print(key, c)
+        assert c["within_1_sigma"] == pytest.approx(law[0], abs=0.1), key
+        assert c["within_2_sigma"] == pytest.approx(law[1], abs=0.1), key
+        assert c["predicted_median_error"] == pytest.approx(c["measured_median_error"], rel=0.3), key
 
 
 def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):

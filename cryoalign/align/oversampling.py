@@ -21,6 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cryoalign.align.pose_uncertainty import (
+    PoseCovariance,
+    isotropic_sigma,
+    laplace_covariance,
+    lattice_coordinates,
+    pose_sigmas,
+)
 from cryoalign.align.scoring import FrequencySet, ParticleTerms
 from cryoalign.align.search import (
     LOCAL_BLOCK_COEFFICIENTS,
@@ -31,7 +38,7 @@ from cryoalign.align.search import (
     shift_grid,
 )
 from cryoalign.fourier.slicing import PaddedTransform
-from cryoalign.geometry.rotations import rotvec_to_matrix
+from cryoalign.geometry.rotations import matrix_to_rotvec, rotvec_to_matrix
 from cryoalign.geometry.so3_grids import cubic_ball
 
 #: Each particle's fine rotations are topped up to a multiple of this many with the unscored
@@ -85,11 +92,16 @@ def significant_cells(mass: np.ndarray, fraction: float) -> np.ndarray:
 @dataclass(frozen=True)
 class OversampledPose:
     """The posterior-mean poses (:class:`~cryoalign.align.search.PoseEstimate`, whose
-    ``scores`` are each particle's best fine candidate's) and what was scored: one
-    ``(particles, origins, rotations)`` triple per block of equal sizes."""
+    ``scores`` are each particle's best fine candidate's), what was scored (one
+    ``(particles, origins, rotations)`` triple per block of equal sizes) and each
+    particle's angular (degrees) and origin (px) sigmas ``(B, 2)`` from the Laplace fit of
+    its posterior (:func:`~cryoalign.align.pose_uncertainty.laplace_covariance`; where
+    that is not measurable, the posterior being flat or multimodal within the lattice: the
+    lattice's radii, degrees and px)."""
 
     estimate: PoseEstimate
     blocks: tuple[tuple[int, int, int], ...]
+    sigmas: np.ndarray
 
 
 def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
@@ -100,7 +112,8 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
                                likelihood_scale: float = 1.0,
                                max_coefficients: int = LOCAL_BLOCK_COEFFICIENTS,
                                kernel: str = "numpy",
-                               origin_prior: tuple[np.ndarray, float] | None = None) -> OversampledPose:
+                               origin_prior: tuple[np.ndarray, float] | None = None,
+                               polish: bool = False) -> OversampledPose:
     """Posterior-mean poses around ``centers`` ``(B, 3, 3)`` and ``center_origins_px``
     ``(B, ndim)`` on ``lattice`` (see the module): weights ``exp`` of the log-posterior
     (:func:`~cryoalign.align.search.log_posterior`) over the fine rotations scored for each
@@ -138,4 +151,36 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
         best[idx] = s.reshape(len(idx), -1).max(axis=1)
         blocks.append((len(idx), n_origins, int(size)))
     mean_rotations, origins = posterior_mean_pose(rotations, center_origins_px, lattice.origins, fine_rank)
-    return OversampledPose(PoseEstimate(mean_rotations, origins, best), tuple(blocks))
+    v, o = lattice_coordinates(rotations, mean_rotations, center_origins_px[:, None] + lattice.origins[None],
+                               origins)
+    angles = np.linalg.norm(matrix_to_rotvec(lattice.rotations[0].T @ lattice.rotations), axis=1)
+    lengths = np.linalg.norm(lattice.origins, axis=1)
+    steps = (angles[angles > 1e-9].min(), lengths[lengths > 1e-9].min())
+    fit = laplace_covariance(v, o, fine_rank, steps)
+    sigmas = np.stack(pose_sigmas(fit), axis=1)
+    # A posterior flat or multimodal within the lattice: at least as uncertain as its radius.
+    sigmas = np.where(np.isnan(sigmas), np.array([np.degrees(angles.max()), lengths.max()]), sigmas)
+    if polish:
+        mean_rotations, origins = polished_poses(mean_rotations, origins, fit, steps[0], angles.max(),
+                                                 lengths.max())
+    return OversampledPose(PoseEstimate(mean_rotations, origins, best), tuple(blocks), sigmas)
+
+
+def polished_poses(mean_rotations: np.ndarray, mean_origins_px: np.ndarray, fit: PoseCovariance,
+                   step: float, max_angle: float, max_origin_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The poses at the modes of the Laplace fits ``fit`` (a Newton step on the quadratic
+    fitted to the lattice's log-posterior, which reaches below the lattice step) for the
+    particles whose posterior is narrower than the lattice ``step`` (radians; per-axis
+    sigma): rotations ``mean @ R(v*)`` ``(B, 3, 3)`` and origins ``mean + o*`` ``(B, ndim)``
+    px. The others keep their lattice means, which sample a wider posterior well (and its
+    tails better than a quadratic), as do those whose fit failed or whose mode lies past the
+    lattice's radii (``max_angle`` radians, ``max_origin_px``): the quadratic is not trusted
+    outside the points it was fitted to."""
+    narrow = np.nan_to_num(isotropic_sigma(fit.rotation), nan=np.inf) < step
+    ok = (narrow & np.isfinite(fit.rotation_mode).all(axis=1) & np.isfinite(fit.origin_mode).all(axis=1)
+          & (np.linalg.norm(np.nan_to_num(fit.rotation_mode), axis=1) <= max_angle)
+          & (np.linalg.norm(np.nan_to_num(fit.origin_mode), axis=1) <= max_origin_px))
+    rotations, origins = mean_rotations.copy(), mean_origins_px.copy()
+    rotations[ok] = mean_rotations[ok] @ rotvec_to_matrix(fit.rotation_mode[ok])
+    origins[ok] = mean_origins_px[ok] + fit.origin_mode[ok]
+    return rotations, origins

@@ -9,9 +9,12 @@ pose's nearest symmetry mate counts. For subtomograms the FSC against the truth 
 given within 30° cones about z (the beam) and x (directional FSC). With the run's half sets
 (rlnRandomSubset), each half's frame is measured too: how far its poses are turned from the
 truth's (for a run started from a map of the truth: the reference's frame) and from the other
-half's, with the bootstrap precision (frame_* keys). Writes DIR/evaluation.json,
-DIR/angular_error.png and,
-with --truth-map, DIR/fsc_truth.png and DIR/fsc_truth.csv.
+half's, with the bootstrap precision (frame_* keys). A run that wrote pose sigmas
+(rlnCryoalignAngularSigmaDeg, rlnCryoalignOriginSigmaAngst) gets the predicted errors beside
+the measured ones (pose_calibration, origin_calibration: the fractions within 1 and 2 sigma
+against the law's, overall and per quartile of sigma) and DIR/calibration.png. Writes
+DIR/evaluation.json, DIR/angular_error.png and, with --truth-map, DIR/fsc_truth.png and
+DIR/fsc_truth.csv.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ def main(args: argparse.Namespace) -> int:
     from cryoalign.runs.evaluation import evaluate_run, write_evaluation
     evaluation = evaluate_run(args.run, args.truth, args.truth_map, args.allow_flip, args.sym)
     write_evaluation(args.run, evaluation)
+    from cryoalign.validate.calibration import describe_calibration
     for key, value in evaluation.summary.items():
-        print(f"{key:32s} {value:.3f}" if isinstance(value, float) else f"{key:32s} {value}")
+        if isinstance(value, dict):
+            print(f"{key:32s} {describe_calibration(value)}")
+        else:
+            print(f"{key:32s} {value:.3f}" if isinstance(value, float) else f"{key:32s} {value}")
     return 0

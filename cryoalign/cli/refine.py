@@ -84,6 +84,15 @@ OPTIONS = (
      "once converged, run one last iteration with posterior-mean poses, each half still aligned "
      "against its own reference as in RELION auto-refine's last iteration (its half maps and "
      "FSC, gold-standard, are the ones delivered)"),
+    ("--pose-sigmas", "pose_sigmas", None,
+     "in the final iteration, measure each particle's pose uncertainty (rlnCryoalignAngularSigmaDeg, "
+     "rlnCryoalignOriginSigmaAngst: per-axis sigmas from its posterior against the other half's "
+     "reference; the error angle is then about 1.54 sigma at the median) at the cost of one more "
+     "posterior pass"),
+    ("--polish", "polish", None,
+     "deliver the final iteration's poses at the mode of a quadratic fitted to each particle's "
+     "log-posterior over the final lattice (a Newton step below the lattice step) instead of the "
+     "lattice's posterior mean"),
     ("--noise-from-residuals", "noise_from_residuals", None,
      "re-estimate the noise per shell after every iteration from the particles' residuals "
      "against the new references; --no-noise-from-residuals keeps the particles' mean power"),

@@ -18,10 +18,14 @@ from .star import write_star
 
 PathLike = str | os.PathLike
 
+#: Each particle's pose uncertainty (``cryoalign refine``'s final iteration): the per-axis
+#: sigma of its rotation error (degrees) and of its origin error (Å).
+ANGULAR_SIGMA = "rlnCryoalignAngularSigmaDeg"
+ORIGIN_SIGMA = "rlnCryoalignOriginSigmaAngst"
 #: Per-particle results of an earlier run's posterior that no longer describe new poses:
 #: dropped beside refined poses unless the refinement sets them itself.
 STALE_DROPPED = ("rlnMaxValueProbDistribution", "rlnNrOfSignificantSamples",
-                 "rlnLogLikeliContribution", "rlnNormCorrection")
+                 "rlnLogLikeliContribution", "rlnNormCorrection", ANGULAR_SIGMA, ORIGIN_SIGMA)
 #: The origins an earlier job centred its translations on: dropped beside refined origins
 #: (RELION sets them from the current origins when it needs them, ``exp_model.cpp``).
 ORIGIN_PRIORS = ("rlnOriginXPriorAngst", "rlnOriginYPriorAngst", "rlnOriginZPriorAngst",

@@ -247,6 +247,16 @@ def estep_task(item, model, setups):
     return [search_chunk(setup, prepared, start) for setup, start in zip(setups, starts)]
 
 
+def spread_task(item, model, setups):
+    """The pose sigmas of one chunk against every class (:func:`estep_task`'s arguments, the
+    setups the other half's): one :class:`~cryoalign.refinement.estep.ChunkResult` per
+    class, from :func:`~cryoalign.refinement.estep.spread_chunk`."""
+    from cryoalign.refinement.estep import spread_chunk
+    chunk, starts = item
+    prepared = model.prepare(chunk, max(s.freqs.reach for s in setups))
+    return [spread_chunk(setup, prepared, start) for setup, start in zip(setups, starts)]
+
+
 def mstep_task(item, model, config):
     """One M-step group on a worker: ``item = (indices, WeightedPoses)`` -> Accumulator."""
     indices, poses = item

@@ -60,6 +60,13 @@ class RefineConfig:
     last one), each half is aligned against its own reference and reconstructed from its
     own particles, so its half maps, FSC and resolution are gold-standard. A run stopped by
     ``max_iter`` has no final iteration.
+    ``pose_sigmas``: the final iteration also measures each particle's angular and origin
+    sigma, from the Laplace fit of its posterior against the other half's reference
+    (:func:`cryoalign.refinement.iteration.cross_half_sigmas`; ``docs/uncertainty.md``), at
+    the cost of a second posterior pass.
+    ``polish``: the final iteration's poses are the modes of the Laplace fits of their
+    posteriors (:func:`cryoalign.align.oversampling.polished_poses`: a Newton step below the
+    lattice step) instead of the lattice's posterior means.
     ``marginal_poses``: the M-step inserts each particle at its best ``marginal_poses``
     candidates of the last local pass, weighted by their posterior ``exp(beta s^2/2)``
     (RELION's marginalisation over the significant poses; 1: the best pose only).
@@ -122,6 +129,8 @@ class RefineConfig:
     marginal_poses: int = 8
     dynamic_mask: bool = True
     final_iteration: bool = True
+    pose_sigmas: bool = True
+    polish: bool = False
     prior_width_deg: float = 0.0
     noise_from_residuals: bool = True
     kernel: str = "numpy"

@@ -54,6 +54,7 @@ class HalfResult:
     scores_evaluated: float = 0.0
     gemm_flop: float = 0.0
     candidates: WeightedPoses | None = None
+    sigmas: np.ndarray | None = None
 
 
 def posterior_weights(scores: np.ndarray, likelihood_scale: float = 1.0) -> np.ndarray:
@@ -99,6 +100,8 @@ class SearchSetup:
     posterior-mean poses, the last pass's ``posterior`` lattice
     (:mod:`cryoalign.align.oversampling`). ``origin_inv_var``: ``1 / sigma^2`` (px^-2) of the
     Gaussian prior on each particle's origin around the one it came with (0: none).
+    ``polish``: the posterior-mean pass returns the modes of its Laplace fits
+    (:func:`~cryoalign.align.oversampling.polished_poses`) in place of the lattice means.
 
     A chunk's poses are a pure function of this setup and the chunk's data: the random
     draws are made once, before any chunk, so the poses do not depend on which worker
@@ -117,6 +120,7 @@ class SearchSetup:
     likelihood_scale: float = 1.0
     posterior: OversampledLattice | None = None
     origin_inv_var: float = 0.0
+    polish: bool = False
 
 
 @dataclass(frozen=True)
@@ -143,6 +147,7 @@ class ChunkResult:
     candidates: WeightedPoses | None
     scores_evaluated: float
     gemm_flop: float
+    sigmas: np.ndarray | None = None
 
 
 def global_grid(ndim: int, box_size: int, transform: PaddedTransform, order: int, radius_shells: float,
@@ -201,12 +206,10 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
     if marginal_poses > 1:
         candidates = WeightedPoses(np.empty((n, marginal_poses, 3, 3)),
                                    np.empty((n, marginal_poses, ndim)), np.empty((n, marginal_poses)))
-    origin_prior = ((np.asarray(start.input_origins_px, np.float64), setup.origin_inv_var)
-                    if setup.origin_inv_var > 0 else None)
+    origin_prior = _origin_prior(setup, start)
 
     def terms_at(f: FrequencySet) -> ParticleTerms:
-        return particle_terms(data.spectra, data.weights, setup.inv_sigma2, f, data.norm_weights,
-                              getattr(data, "noise_group", None))      # each particle's noise model
+        return _terms(setup, data, f)
 
     terms = terms_at(freqs)
     if grid is not None:
@@ -232,9 +235,7 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
     else:
         rot, org, score = start.rotations, start.origins_px, start.scores
         remaining = offsets
-    prior = None
-    if grid is None and plan.prior_width_deg > 0:       # around the previous iteration's pose
-        prior = (np.array(rot), 1.0 / np.radians(plan.prior_width_deg) ** 2)
+    prior = None if grid is not None else _rotation_prior(plan, rot)
     posterior = setup.posterior
     for i, (rot_off, shift_off) in enumerate(remaining):
         keep = marginal_poses if i == len(remaining) - 1 and posterior is None else 1
@@ -253,7 +254,8 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
     if posterior is not None:
         mean = oversampled_posterior_mean(terms, transform, freqs, rot, org, posterior, coverage=coverage,
                                           prior=prior, likelihood_scale=setup.likelihood_scale,
-                                          kernel=setup.kernel, origin_prior=origin_prior)
+                                          kernel=setup.kernel, origin_prior=origin_prior,
+                                          polish=setup.polish)
         rot, org, score = mean.estimate.rotations, mean.estimate.origins_px, mean.estimate.scores
         costs += [score_cost(b, s, k, p) for b, s, k in mean.blocks]
     if candidates is not None and (not remaining or posterior is not None):   # one pose per particle
@@ -266,6 +268,44 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
         costs.append(score_cost(n, len(grid[3]), len(grid[1]), len(grid[0].flat_index)))
     return ChunkResult(rot, org, score, candidates, sum(c[0] for c in costs),
                        sum(c[1] for c in costs))
+
+
+def spread_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> ChunkResult:
+    """The posterior of each particle of a chunk on ``setup``'s posterior-mean lattice
+    (:mod:`cryoalign.align.oversampling`), centred on its pose in ``start``, against
+    ``setup``'s reference: the other half's, which the particle did not go into (its own
+    half's posterior is made too narrow by the particle's own contribution). The result's
+    ``sigmas`` ``(B, 2)`` are the Laplace fit's angular (degrees) and origin (px) sigmas
+    (:mod:`cryoalign.align.pose_uncertainty`); its poses are that posterior's mean."""
+    if setup.posterior is None:
+        raise ValueError("a pose spread needs the final iteration's posterior-mean lattice")
+    p = len(setup.freqs.flat_index)
+    mean = oversampled_posterior_mean(_terms(setup, data, setup.freqs), setup.transform, setup.freqs,
+                                      start.rotations, start.origins_px, setup.posterior,
+                                      coverage=setup.coverage,
+                                      prior=_rotation_prior(setup.plan, start.rotations),
+                                      likelihood_scale=setup.likelihood_scale, kernel=setup.kernel,
+                                      origin_prior=_origin_prior(setup, start))
+    costs = [score_cost(b, s, k, p) for b, s, k in mean.blocks]
+    return ChunkResult(mean.estimate.rotations, mean.estimate.origins_px, mean.estimate.scores, None,
+                       sum(c[0] for c in costs), sum(c[1] for c in costs), mean.sigmas)
+
+
+def _terms(setup: SearchSetup, data: PreparedChunk, freqs: FrequencySet) -> ParticleTerms:
+    return particle_terms(data.spectra, data.weights, setup.inv_sigma2, freqs, data.norm_weights,
+                          getattr(data, "noise_group", None))      # each particle's noise model
+
+
+def _origin_prior(setup: SearchSetup, start: ChunkStart) -> tuple[np.ndarray, float] | None:
+    return ((np.asarray(start.input_origins_px, np.float64), setup.origin_inv_var)
+            if setup.origin_inv_var > 0 else None)
+
+
+def _rotation_prior(plan: SearchPlan, rotations: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """A local-only search's prior around the previous iteration's pose (none: width 0)."""
+    if plan.prior_width_deg <= 0:
+        return None
+    return (np.array(rotations), 1.0 / np.radians(plan.prior_width_deg) ** 2)
 
 
 def chunk_slices(n: int, chunk_size: int) -> list[slice]:
@@ -290,6 +330,10 @@ def merge_chunks(results: list[ChunkResult], ndim: int, marginal_poses: int = 1)
             joined.rotations[sl] = r.candidates.rotations
             joined.origins_px[sl] = r.candidates.origins_px
             joined.weights[sl] = r.candidates.weights
+        if r.sigmas is not None:
+            if out.sigmas is None:
+                out.sigmas = np.full((n, r.sigmas.shape[1]), np.nan)
+            out.sigmas[sl] = r.sigmas
         out.scores_evaluated += r.scores_evaluated
         out.gemm_flop += r.gemm_flop
         start = sl.stop

@@ -43,7 +43,7 @@ from cryoalign.reconstruct.backproject import Accumulator, combine, reconstruct_
 from cryoalign.reconstruct.halves import join_radius_shells, joined_at_low_resolution
 from cryoalign.reconstruct.masks import dynamic_mask
 from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets
-from cryoalign.refinement.backend import Backend, SerialBackend, estep_task, groups, mstep_task
+from cryoalign.refinement.backend import Backend, SerialBackend, estep_task, groups, mstep_task, spread_task
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.estep import ChunkStart, chunk_slices, merge_chunks, prepare_search
@@ -154,6 +154,7 @@ class EStepResult:
     likelihood_scales: tuple[float, float]
     scores_evaluated: float
     gemm_flop: float
+    sigmas: np.ndarray | None = None
 
 
 def e_step(state: RefineState, data: ParticleData, shared_data, config: RefineConfig,
@@ -201,7 +202,7 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
             scales[k].append(likelihood_scale(data, setup.transform, setup.freqs, first.inv_sigma2,
                                               poses[k][0][sample], sample,
                                               np.random.default_rng(seed + [1]), setup.coverage))
-            setups.append(replace(setup, likelihood_scale=scales[k][-1],
+            setups.append(replace(setup, likelihood_scale=scales[k][-1], polish=config.polish,
                                   origin_inv_var=(1.0 / s.offset_sigma_px ** 2 if s.offset_sigma_px > 0
                                                   else 0.0)))
         slices = chunk_slices(len(idx), config.chunk_size)
@@ -216,9 +217,10 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
                                     progress=bar, sizes=sizes)))
     bar = (progress(f"iteration {it} E-step ({backend.describe()})", len(first.rotations))
            if progress and not serial else None)
+    spread = plan.posterior_mean and config.pose_sigmas
     for h, (idx, shared_setups, sizes, handles) in zip((1, 2), pending):
         chunks = backend.results(handles, bar, sizes)
-        if not serial:
+        if not serial and not spread:
             backend.forget(shared_setups)
         for k, (rotations, origins, scores) in enumerate(poses):
             found = merge_chunks([c[k] for c in chunks], data.ndim, config.marginal_poses)
@@ -226,8 +228,54 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
             evaluated[k] += found.scores_evaluated
             flop[k] += found.gemm_flop
             candidates[k][h] = found.candidates
-    return [EStepResult(r, o, sc, candidates[k], (scales[k][0], scales[k][1]), evaluated[k], flop[k])
+    sigmas: list[np.ndarray | None] = [None for _ in states]
+    if spread:
+        for k, spent in enumerate(cross_half_sigmas(poses, start_origins, pending, shared_data, config,
+                                                    backend, progress, it)):
+            sigmas[k], cost = spent
+            evaluated[k] += cost[0]
+            flop[k] += cost[1]
+        if not serial:
+            for _, shared_setups, _, _ in pending:
+                backend.forget(shared_setups)
+    return [EStepResult(r, o, sc, candidates[k], (scales[k][0], scales[k][1]), evaluated[k], flop[k],
+                        sigmas[k])
             for k, (r, o, sc) in enumerate(poses)]
+
+
+def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], start_origins: np.ndarray,
+                      pending: list, shared_data, config: RefineConfig, backend: Backend,
+                      progress: ProgressFactory | None, it: int
+                      ) -> list[tuple[np.ndarray, tuple[float, float]]]:
+    """Each particle's pose sigmas ``(N, 2)`` (degrees, px) in every class, from its posterior
+    around its new pose against the *other* half's reference
+    (:func:`~cryoalign.refinement.estep.spread_chunk`), and their cost (scores, GEMM FLOPs).
+    ``pending``: each half's ``(indices, shared setups, chunk sizes, handles)``. Against the
+    particle's own half the posterior is narrower than its errors (its own image is in that
+    reference); against the other half the Laplace sigma is calibrated
+    (``docs/uncertainty.md``)."""
+    n = len(poses[0][0])
+    out = [(np.full((n, 2), np.nan), [0.0, 0.0]) for _ in poses]
+    serial = isinstance(backend, SerialBackend)
+    handles = []
+    for h, (idx, _, sizes, _) in zip((1, 2), pending):
+        other = pending[2 - h][1]
+        slices = chunk_slices(len(idx), config.chunk_size)
+        items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
+                                 for r, o, sc in poses))
+                 for sl in slices]
+        bar = (progress(f"iteration {it} pose sigmas half {h}", len(idx)) if progress and serial else None)
+        handles.append((idx, sizes, backend.map(spread_task, items, shared_data, other, progress=bar,
+                                                sizes=sizes)))
+    for idx, sizes, hs in handles:
+        chunks = backend.results(hs, None, sizes)
+        for k, (sig, cost) in enumerate(out):
+            found = merge_chunks([c[k] for c in chunks], poses[k][1].shape[1])
+            assert found.sigmas is not None
+            sig[idx] = found.sigmas
+            cost[0] += found.scores_evaluated
+            cost[1] += found.gemm_flop
+    return [(sig, (cost[0], cost[1])) for sig, cost in out]
 
 
 @dataclass(frozen=True)
@@ -444,5 +492,6 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
                       references=nxt.references, resolution_angstrom=resolution,
                       inv_sigma2=inv_sigma2, reference_coverage=nxt.coverage,
                       history=state.history + (record,), offset_sigma_px=sigma,
-                      frame_reference=state.frame_reference)
+                      frame_reference=state.frame_reference,
+                      pose_sigmas=(np.zeros((0, 2)) if found.sigmas is None else found.sigmas))
     return new, nxt.maps

@@ -31,6 +31,10 @@ FIGURES = (
      "Viewing directions of the particles (Mollweide projection)."),
     ("coverage.png", "Fourier coverage",
      "Central sections of the summed Fourier weights of the last iteration."),
+    ("pose_sigmas.png", "Pose uncertainty",
+     "Each particle's angular sigma per axis (rlnCryoalignAngularSigmaDeg), from its posterior "
+     "against the other half's reference in the final iteration. For calibrated sigmas the "
+     "median error angle is 1.538 times the median sigma (docs/uncertainty.md)."),
 )
 
 REPORT_FILE = "report.html"

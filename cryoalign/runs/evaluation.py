@@ -18,10 +18,12 @@ from cryoalign.geometry.symmetry import point_group
 from cryoalign.io.fsc_table import write_fsc_csv
 from cryoalign.io.mrc import atomic_target, read_map
 from cryoalign.io.relion import read_particles
+from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA
 from cryoalign.io.rundir import read_metrics, write_json
 from cryoalign.refinement.schedule import gold_standard_resolution
 from cryoalign.runs.refine_run import RefineResult
 from cryoalign.types import FSCCurve, ParticleSet
+from cryoalign.validate.calibration import error_calibration
 from cryoalign.validate.fsc import fsc
 from cryoalign.validate.poses import PoseEvaluation, evaluate_poses, half_frames
 
@@ -32,12 +34,15 @@ PathLike = str | Path
 class RunEvaluation:
     """Poses and map against the truth: the per-particle errors (``poses``), the map's FSC
     against the true map (``None`` without one), the directional FSCs of subtomograms
-    (``{"z": ..., "x": ...}``) and ``summary``, the figures of ``evaluation.json``."""
+    (``{"z": ..., "x": ...}``), the run's angular sigmas ``(N,)`` (``None``: it wrote none)
+    and ``summary``, the figures of ``evaluation.json`` (with sigmas, their calibration:
+    :func:`cryoalign.validate.calibration.error_calibration`)."""
 
     poses: PoseEvaluation
     summary: dict
     fsc_truth: FSCCurve | None = None
     cone_fsc: dict[str, FSCCurve] = field(default_factory=dict)
+    sigmas_deg: np.ndarray | None = None
 
 
 def _run_outputs(run: RefineResult | PathLike
@@ -79,6 +84,13 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
         summary.update(half_frames(estimated, truth, symmetry=symmetry,
                                    free_rotation=point_group(refined_with).is_trivial,
                                    flipped=poses.flipped).summary())
+    if ANGULAR_SIGMA in estimated.extra:
+        summary["pose_calibration"] = error_calibration(poses.angular_error_deg,
+                                                        np.asarray(estimated.extra[ANGULAR_SIGMA], float), 3)
+    if ORIGIN_SIGMA in estimated.extra:
+        summary["origin_calibration"] = error_calibration(poses.shift_error_angstrom,
+                                                          np.asarray(estimated.extra[ORIGIN_SIGMA], float),
+                                                          estimated.dimensionality)
     curve, cones = None, {}
     if truth_map is not None:
         true_map = read_map(truth_map)[0] if isinstance(truth_map, (str, Path)) else np.asarray(truth_map)
@@ -98,7 +110,9 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
                 summary[f"fsc_truth_{name}_cone30_mean"] = float(np.mean(cone.values[1:]))
     if resolution is not None:
         summary["half_map_fsc_0.143_angstrom"] = resolution
-    return RunEvaluation(poses, summary, curve, cones)
+    sigmas = (np.asarray(estimated.extra[ANGULAR_SIGMA], float) if ANGULAR_SIGMA in estimated.extra
+              else None)
+    return RunEvaluation(poses, summary, curve, cones, sigmas)
 
 
 def aligned_to(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float) -> np.ndarray:
@@ -119,6 +133,11 @@ def write_evaluation(folder: PathLike, evaluation: RunEvaluation) -> None:
     folder = Path(folder)
     figures = {"angular_error.png": angular_error_figure(evaluation.poses.angular_error_deg,
                                                          evaluation.summary["median_angular_error_deg"])}
+    if evaluation.sigmas_deg is not None:
+        from cryoalign.plotting.calibration import calibration_figure
+        figures["calibration.png"] = calibration_figure(evaluation.poses.angular_error_deg,
+                                                        evaluation.sigmas_deg,
+                                                        "pose sigmas against the truth")
     if evaluation.fsc_truth is not None:
         write_fsc_csv(folder / "fsc_truth.csv", {"map vs truth": evaluation.fsc_truth})
         figures["fsc_truth.png"] = fsc_figure({"map vs truth": evaluation.fsc_truth})

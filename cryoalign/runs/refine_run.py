@@ -29,6 +29,7 @@ from cryoalign.io.relion import (
     read_particles,
     write_particles,
 )
+from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA
 from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
 from cryoalign.io.tomograms import Tilts, particle_tilts, tilts_record
 from cryoalign.reconstruct.pipeline import check_usable
@@ -107,14 +108,18 @@ class RefineResult:
 
 
 #: The particle columns a refinement sets beside the poses (write_particles' stale-column rule).
-SET_COLUMNS = ("rlnCryoalignScore",)
+SET_COLUMNS = ("rlnCryoalignScore", ANGULAR_SIGMA, ORIGIN_SIGMA)
 
 
 def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet:
     """The particles with the state's poses and scores; their image names stay relative to
     the input STAR's folder, so writing them elsewhere re-expresses the names from there."""
     posed = with_poses(particles, state)
-    return posed.replace(extra=dict(posed.extra, rlnCryoalignScore=state.scores))
+    extra = dict(posed.extra, rlnCryoalignScore=state.scores)
+    if len(state.pose_sigmas):
+        extra[ANGULAR_SIGMA] = state.pose_sigmas[:, 0]
+        extra[ORIGIN_SIGMA] = state.pose_sigmas[:, 1] * particles.pixel_size_angstrom
+    return posed.replace(extra=extra)
 
 
 def checked_particles(source: ParticleSet | PathLike, dimensionality: int, config: RefineConfig,
@@ -177,6 +182,15 @@ def _write_summary(run: RunDirectory, state: RefineState, particles: ParticleSet
                                            "resolution": resolution_record(state.history, half_fsc)})
 
 
+def describe_pose_sigmas(angular_deg: np.ndarray, origin_angstrom: np.ndarray) -> str:
+    """One line on the final iteration's pose sigmas (:mod:`cryoalign.validate.calibration`)."""
+    from cryoalign.validate.calibration import predicted_median
+    return (f"pose sigmas: median {np.median(angular_deg):.2f}° per axis (predicted median error "
+            f"{predicted_median(angular_deg, 3):.2f}°; {np.mean(angular_deg > 5):.1%} over 5°), origins "
+            f"{np.median(origin_angstrom):.2f} Å (predicted median error "
+            f"{predicted_median(origin_angstrom, 2):.2f} Å)")
+
+
 def _plots(run: RunDirectory, state: RefineState, maps: IterationMaps) -> None:
     """The run's PNG plots (each written atomically), then its report."""
     from cryoalign.io.mrc import atomic_target
@@ -189,6 +203,9 @@ def _plots(run: RunDirectory, state: RefineState, maps: IterationMaps) -> None:
                "pose_change.png": progress_figure(state.history),
                "coverage.png": coverage_figure(maps.coverage,
                                                title=f"Fourier coverage, iteration {state.iteration}")}
+    if len(state.pose_sigmas):
+        from cryoalign.plotting.calibration import sigma_histogram_figure
+        figures["pose_sigmas.png"] = sigma_histogram_figure(state.pose_sigmas[:, 0])
     for name, figure in figures.items():
         with atomic_target(run.path / name) as tmp:
             figure.savefig(tmp, dpi=150, format="png")
@@ -315,6 +332,9 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         h = new.history[-1]
         run.log(f"iteration {new.iteration}: {h.search}; resolution {h.resolution_angstrom:.2f} Å; "
                 f"median pose change {h.median_angular_change_deg}; {h.seconds:.1f} s")
+        if len(new.pose_sigmas):
+            run.log(describe_pose_sigmas(new.pose_sigmas[:, 0],
+                                         new.pose_sigmas[:, 1] * particles.pixel_size_angstrom))
         _plots(run, new, maps)                  # after the log line, which the report shows
 
     state, maps = run_iterations(state, data, config, progress, backend, mask, checkpoint, run.log)
