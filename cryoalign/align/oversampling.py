@@ -97,11 +97,14 @@ class OversampledPose:
     particle's angular (degrees) and origin (px) sigmas ``(B, 2)`` from the Laplace fit of
     its posterior (:func:`~cryoalign.align.pose_uncertainty.laplace_covariance`; where
     that is not measurable, the posterior being flat or multimodal within the lattice: the
-    lattice's radii, degrees and px)."""
+    lattice's radii, degrees and px); ``measured`` ``(B,)`` says where the fit held and the
+    lattice reaches past twice the angular sigma (elsewhere the posterior is wider than the
+    lattice can tell)."""
 
     estimate: PoseEstimate
     blocks: tuple[tuple[int, int, int], ...]
     sigmas: np.ndarray
+    measured: np.ndarray
 
 
 def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform, freqs: FrequencySet,
@@ -158,12 +161,13 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
     steps = (angles[angles > 1e-9].min(), lengths[lengths > 1e-9].min())
     fit = laplace_covariance(v, o, fine_rank, steps)
     sigmas = np.stack(pose_sigmas(fit), axis=1)
+    measured = np.isfinite(sigmas).all(axis=1) & (sigmas[:, 0] <= 0.5 * np.degrees(angles.max()))
     # A posterior flat or multimodal within the lattice: at least as uncertain as its radius.
     sigmas = np.where(np.isnan(sigmas), np.array([np.degrees(angles.max()), lengths.max()]), sigmas)
     if polish:
         mean_rotations, origins = polished_poses(mean_rotations, origins, fit, steps[0], angles.max(),
                                                  lengths.max())
-    return OversampledPose(PoseEstimate(mean_rotations, origins, best), tuple(blocks), sigmas)
+    return OversampledPose(PoseEstimate(mean_rotations, origins, best), tuple(blocks), sigmas, measured)
 
 
 def polished_poses(mean_rotations: np.ndarray, mean_origins_px: np.ndarray, fit: PoseCovariance,

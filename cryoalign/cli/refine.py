@@ -90,9 +90,9 @@ OPTIONS = (
      "reference; the error angle is then about 1.54 sigma at the median) at the cost of one more "
      "posterior pass"),
     ("--polish", "polish", None,
-     "deliver the final iteration's poses at the mode of a quadratic fitted to each particle's "
-     "log-posterior over the final lattice (a Newton step below the lattice step) instead of the "
-     "lattice's posterior mean"),
+     "deliver the final iteration's poses, where a particle's posterior is narrower than the "
+     "lattice step, at the mode of a quadratic fitted to its log-posterior over the final lattice "
+     "(a Newton step below the step) instead of the lattice's posterior mean"),
     ("--noise-from-residuals", "noise_from_residuals", None,
      "re-estimate the noise per shell after every iteration from the particles' residuals "
      "against the new references; --no-noise-from-residuals keeps the particles' mean power"),

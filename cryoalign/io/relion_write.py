@@ -22,10 +22,14 @@ PathLike = str | os.PathLike
 #: sigma of its rotation error (degrees) and of its origin error (Å).
 ANGULAR_SIGMA = "rlnCryoalignAngularSigmaDeg"
 ORIGIN_SIGMA = "rlnCryoalignOriginSigmaAngst"
+#: ... and the probability that its orientation lies in another mode of its posterior
+#: (more than 1.5 global steps away: a pseudo-symmetric mate, say).
+OTHER_MODE = "rlnCryoalignOtherModeProbability"
 #: Per-particle results of an earlier run's posterior that no longer describe new poses:
 #: dropped beside refined poses unless the refinement sets them itself.
 STALE_DROPPED = ("rlnMaxValueProbDistribution", "rlnNrOfSignificantSamples",
-                 "rlnLogLikeliContribution", "rlnNormCorrection", ANGULAR_SIGMA, ORIGIN_SIGMA)
+                 "rlnLogLikeliContribution", "rlnNormCorrection", ANGULAR_SIGMA, ORIGIN_SIGMA,
+                 OTHER_MODE)
 #: The origins an earlier job centred its translations on: dropped beside refined origins
 #: (RELION sets them from the current origins when it needs them, ``exp_model.cpp``).
 ORIGIN_PRIORS = ("rlnOriginXPriorAngst", "rlnOriginYPriorAngst", "rlnOriginZPriorAngst",

@@ -130,7 +130,7 @@ class RefineConfig:
     dynamic_mask: bool = True
     final_iteration: bool = True
     pose_sigmas: bool = True
-    polish: bool = False
+    polish: bool = True
     prior_width_deg: float = 0.0
     noise_from_residuals: bool = True
     kernel: str = "numpy"

@@ -8,11 +8,12 @@ chunks can run anywhere), :func:`merge_chunks` joins them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
+from cryoalign.align.modes import other_mode_probability
 from cryoalign.align.oversampling import (
     OversampledLattice,
     oversampled_lattice,
@@ -28,6 +29,7 @@ from cryoalign.align.scoring import (
 )
 from cryoalign.align.search import (
     PoseEstimate,
+    candidate_scores,
     global_search,
     local_search,
     log_likelihood,
@@ -102,6 +104,8 @@ class SearchSetup:
     Gaussian prior on each particle's origin around the one it came with (0: none).
     ``polish``: the posterior-mean pass returns the modes of its Laplace fits
     (:func:`~cryoalign.align.oversampling.polished_poses`) in place of the lattice means.
+    For :func:`spread_chunk`, ``grid_likelihood_scale`` is ``beta`` at the grid's
+    frequencies and ``mode_near_deg`` how far from the pose the grid still counts as its mode.
 
     A chunk's poses are a pure function of this setup and the chunk's data: the random
     draws are made once, before any chunk, so the poses do not depend on which worker
@@ -121,6 +125,8 @@ class SearchSetup:
     posterior: OversampledLattice | None = None
     origin_inv_var: float = 0.0
     polish: bool = False
+    grid_likelihood_scale: float = 1.0
+    mode_near_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -270,25 +276,69 @@ def search_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
                        sum(c[1] for c in costs))
 
 
+#: A posterior wider than the final lattice can tell is measured again on the lattice
+#: scaled by each of these in turn (steps and radii: 3.76°, then 7.5° and 15° radii by default).
+SPREAD_SCALES = (1, 2, 4)
+
+
 def spread_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> ChunkResult:
     """The posterior of each particle of a chunk on ``setup``'s posterior-mean lattice
     (:mod:`cryoalign.align.oversampling`), centred on its pose in ``start``, against
     ``setup``'s reference: the other half's, which the particle did not go into (its own
-    half's posterior is made too narrow by the particle's own contribution). The result's
+    half's posterior is made too narrow by the particle's own contribution). Where the
+    posterior is wider than the lattice can tell (its ``measured`` flag), it is measured
+    again on the lattice scaled by the next of :data:`SPREAD_SCALES`. The result's
     ``sigmas`` ``(B, 2)`` are the Laplace fit's angular (degrees) and origin (px) sigmas
     (:mod:`cryoalign.align.pose_uncertainty`); its poses are that posterior's mean."""
-    if setup.posterior is None:
+    if setup.posterior is None or not setup.plan.local_passes:
         raise ValueError("a pose spread needs the final iteration's posterior-mean lattice")
     p = len(setup.freqs.flat_index)
-    mean = oversampled_posterior_mean(_terms(setup, data, setup.freqs), setup.transform, setup.freqs,
-                                      start.rotations, start.origins_px, setup.posterior,
-                                      coverage=setup.coverage,
-                                      prior=_rotation_prior(setup.plan, start.rotations),
-                                      likelihood_scale=setup.likelihood_scale, kernel=setup.kernel,
-                                      origin_prior=_origin_prior(setup, start))
-    costs = [score_cost(b, s, k, p) for b, s, k in mean.blocks]
-    return ChunkResult(mean.estimate.rotations, mean.estimate.origins_px, mean.estimate.scores, None,
-                       sum(c[0] for c in costs), sum(c[1] for c in costs), mean.sigmas)
+    terms = _terms(setup, data, setup.freqs)
+    last = setup.plan.local_passes[-1]
+    turn = setup.posterior.rotations[0]
+    n = len(start.rotations)
+    sigmas = np.full((n, 3), np.nan)
+    out = ChunkResult(start.rotations.copy(), start.origins_px.copy(), start.scores.copy(), None, 0.0, 0.0,
+                      sigmas)
+    todo = np.arange(n)
+    for scale in SPREAD_SCALES:
+        lattice = (setup.posterior if scale == 1 else
+                   oversampled_lattice(turn, scale * last.step_deg, scale * last.half_width_deg,
+                                       scale * last.shift_step_px, scale * last.shift_radius_px, setup.ndim))
+        part = replace(start, rotations=start.rotations[todo], origins_px=start.origins_px[todo],
+                       input_origins_px=start.input_origins_px[todo])
+        mean = oversampled_posterior_mean(terms.take(todo), setup.transform, setup.freqs,
+                                          part.rotations, part.origins_px, lattice, coverage=setup.coverage,
+                                          prior=_rotation_prior(setup.plan, part.rotations),
+                                          likelihood_scale=setup.likelihood_scale, kernel=setup.kernel,
+                                          origin_prior=_origin_prior(setup, part))
+        out.rotations[todo], out.origins_px[todo] = mean.estimate.rotations, mean.estimate.origins_px
+        out.scores[todo] = mean.estimate.scores
+        sigmas[todo, :2] = mean.sigmas
+        for b, s, k in mean.blocks:
+            cost = score_cost(b, s, k, p)
+            out.scores_evaluated += cost[0]
+            out.gemm_flop += cost[1]
+        todo = todo[~mean.measured]
+        if not len(todo):
+            break
+    if setup.grid is not None:
+        sigmas[:, 2] = _other_mode(setup, data, start)
+    return out
+
+
+def _other_mode(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> np.ndarray:
+    """:func:`~cryoalign.align.modes.other_mode_probability` of a chunk's poses on
+    ``setup.grid``, with the origin search centred on each particle's origin."""
+    assert setup.grid is not None
+    gfreqs, grid_rotations, grid_projections, origins = setup.grid
+    terms = _terms(setup, data, gfreqs)
+    at_pose = candidate_scores(terms, setup.transform, gfreqs, start.rotations[:, None], start.origins_px,
+                               np.zeros((1, setup.ndim)), setup.coverage, kernel=setup.kernel)[:, 0, 0]
+    centred = terms.recentred(shift_phases(gfreqs, start.origins_px))
+    return other_mode_probability(centred, grid_rotations, grid_projections, origins, gfreqs, start.rotations,
+                                  at_pose, setup.grid_likelihood_scale, setup.mode_near_deg,
+                                  point_group(setup.plan.symmetry).operators)
 
 
 def _terms(setup: SearchSetup, data: PreparedChunk, freqs: FrequencySet) -> ParticleTerms:

@@ -46,7 +46,7 @@ from cryoalign.reconstruct.pipeline import ReconstructConfig, half_subsets
 from cryoalign.refinement.backend import Backend, SerialBackend, estep_task, groups, mstep_task, spread_task
 from cryoalign.refinement.calibration import likelihood_scale
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.refinement.estep import ChunkStart, chunk_slices, merge_chunks, prepare_search
+from cryoalign.refinement.estep import ChunkStart, chunk_slices, global_grid, merge_chunks, prepare_search
 from cryoalign.refinement.frames import (
     FRAME_SEARCH_DEG,
     FRAME_SIGNIFICANCE,
@@ -214,13 +214,13 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
         shared_setups = backend.share(tuple(setups))
         pending.append((idx, shared_setups, sizes,
                         backend.map(estep_task, items, shared_data, shared_setups,
-                                    progress=bar, sizes=sizes)))
+                                    progress=bar, sizes=sizes), tuple(setups)))
     bar = (progress(f"iteration {it} E-step ({backend.describe()})", len(first.rotations))
            if progress and not serial else None)
     spread = plan.posterior_mean and config.pose_sigmas
-    for h, (idx, shared_setups, sizes, handles) in zip((1, 2), pending):
+    for h, (idx, shared_setups, sizes, handles, _) in zip((1, 2), pending):
         chunks = backend.results(handles, bar, sizes)
-        if not serial and not spread:
+        if not serial:
             backend.forget(shared_setups)
         for k, (rotations, origins, scores) in enumerate(poses):
             found = merge_chunks([c[k] for c in chunks], data.ndim, config.marginal_poses)
@@ -230,45 +230,56 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
             candidates[k][h] = found.candidates
     sigmas: list[np.ndarray | None] = [None for _ in states]
     if spread:
-        for k, spent in enumerate(cross_half_sigmas(poses, start_origins, pending, shared_data, config,
-                                                    backend, progress, it)):
+        for k, spent in enumerate(cross_half_sigmas(poses, start_origins, pending, data, shared_data,
+                                                    first.inv_sigma2, config, backend, progress, it)):
             sigmas[k], cost = spent
             evaluated[k] += cost[0]
             flop[k] += cost[1]
-        if not serial:
-            for _, shared_setups, _, _ in pending:
-                backend.forget(shared_setups)
     return [EStepResult(r, o, sc, candidates[k], (scales[k][0], scales[k][1]), evaluated[k], flop[k],
                         sigmas[k])
             for k, (r, o, sc) in enumerate(poses)]
 
 
 def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], start_origins: np.ndarray,
-                      pending: list, shared_data, config: RefineConfig, backend: Backend,
-                      progress: ProgressFactory | None, it: int
+                      pending: list, data: ParticleData, shared_data, inv_sigma2: np.ndarray,
+                      config: RefineConfig, backend: Backend, progress: ProgressFactory | None, it: int
                       ) -> list[tuple[np.ndarray, tuple[float, float]]]:
-    """Each particle's pose sigmas ``(N, 2)`` (degrees, px) in every class, from its posterior
-    around its new pose against the *other* half's reference
-    (:func:`~cryoalign.refinement.estep.spread_chunk`), and their cost (scores, GEMM FLOPs).
-    ``pending``: each half's ``(indices, shared setups, chunk sizes, handles)``. Against the
-    particle's own half the posterior is narrower than its errors (its own image is in that
-    reference); against the other half the Laplace sigma is calibrated
-    (``docs/uncertainty.md``)."""
+    """Each particle's pose uncertainty ``(N, 3)`` in every class: its angular (degrees) and
+    origin (px) sigmas from its posterior around its new pose against the *other* half's
+    reference, and the probability that its orientation lies in another mode of that
+    posterior on the global grid (:func:`~cryoalign.refinement.estep.spread_chunk`); and their
+    cost (scores, GEMM FLOPs). ``pending``: each half's ``(indices, shared setups, chunk
+    sizes, handles, setups)``. Against the particle's own half the posterior is narrower than
+    its errors (its own image is in that reference); against the other half the Laplace
+    sigma is calibrated (``docs/uncertainty.md``)."""
     n = len(poses[0][0])
-    out = [(np.full((n, 2), np.nan), [0.0, 0.0]) for _ in poses]
+    d = data.particles.box_size
+    out = [(np.full((n, 3), np.nan), [0.0, 0.0]) for _ in poses]
     serial = isinstance(backend, SerialBackend)
+    order = healpix_order(config.global_step_deg)
     handles = []
-    for h, (idx, _, sizes, _) in zip((1, 2), pending):
-        other = pending[2 - h][1]
+    for h, (idx, _, sizes, _, _) in zip((1, 2), pending):
+        setups = []
+        for k, setup in enumerate(pending[2 - h][4]):         # the other half's, per class
+            grid = global_grid(data.ndim, d, setup.transform, order, setup.plan.global_radius_shells,
+                               config.max_shift_px, config.shift_step_px, config.symmetry, setup.coverage)
+            sample = spread_sample(idx, data.noise_sample)
+            scale = likelihood_scale(data, setup.transform, grid[0], inv_sigma2, poses[k][0][sample], sample,
+                                     np.random.default_rng([config.seed, it, h, k, 2]), setup.coverage)
+            setups.append(replace(setup, grid=grid, grid_likelihood_scale=scale,
+                                  mode_near_deg=1.5 * 60.0 / 2 ** order))
         slices = chunk_slices(len(idx), config.chunk_size)
         items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
                                  for r, o, sc in poses))
                  for sl in slices]
         bar = (progress(f"iteration {it} pose sigmas half {h}", len(idx)) if progress and serial else None)
-        handles.append((idx, sizes, backend.map(spread_task, items, shared_data, other, progress=bar,
-                                                sizes=sizes)))
-    for idx, sizes, hs in handles:
+        shared = backend.share(tuple(setups))
+        handles.append((idx, sizes, shared, backend.map(spread_task, items, shared_data, shared, progress=bar,
+                                                        sizes=sizes)))
+    for idx, sizes, shared, hs in handles:
         chunks = backend.results(hs, None, sizes)
+        if not serial:
+            backend.forget(shared)
         for k, (sig, cost) in enumerate(out):
             found = merge_chunks([c[k] for c in chunks], poses[k][1].shape[1])
             assert found.sigmas is not None
@@ -493,5 +504,5 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
                       inv_sigma2=inv_sigma2, reference_coverage=nxt.coverage,
                       history=state.history + (record,), offset_sigma_px=sigma,
                       frame_reference=state.frame_reference,
-                      pose_sigmas=(np.zeros((0, 2)) if found.sigmas is None else found.sigmas))
+                      pose_sigmas=(np.zeros((0, 3)) if found.sigmas is None else found.sigmas))
     return new, nxt.maps

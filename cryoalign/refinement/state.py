@@ -104,9 +104,10 @@ class RefineState:
     frame_reference: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     #                                 (D, D, D) the starting map whose frame the halves are held
     #                                 to; size 0: none
-    pose_sigmas: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    #                                 (N, 2) each particle's angular sigma (degrees) and origin
-    #                                 sigma (px) from the final posterior; size 0: not measured
+    pose_sigmas: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    #                                 (N, 3) each particle's angular sigma (degrees), origin sigma
+    #                                 (px) and other-mode probability from the final posterior
+    #                                 (iteration.cross_half_sigmas); size 0: not measured
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The state as named arrays (``np.savez``'s input): every field, the history as JSON."""
@@ -121,7 +122,7 @@ class RefineState:
         values: dict[str, Any] = {}
         for f in fields(cls):
             if f.name == "pose_sigmas" and f.name not in arrays:     # a checkpoint from before them
-                values[f.name] = np.zeros((0, 2))
+                values[f.name] = np.zeros((0, 3))
             elif f.name == "history":
                 values["history"] = history_from_json(json.loads(str(arrays["history_json"])), source)
             else:

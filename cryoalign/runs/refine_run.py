@@ -29,7 +29,7 @@ from cryoalign.io.relion import (
     read_particles,
     write_particles,
 )
-from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA
+from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE
 from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
 from cryoalign.io.tomograms import Tilts, particle_tilts, tilts_record
 from cryoalign.reconstruct.pipeline import check_usable
@@ -108,7 +108,7 @@ class RefineResult:
 
 
 #: The particle columns a refinement sets beside the poses (write_particles' stale-column rule).
-SET_COLUMNS = ("rlnCryoalignScore", ANGULAR_SIGMA, ORIGIN_SIGMA)
+SET_COLUMNS = ("rlnCryoalignScore", ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE)
 
 
 def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet:
@@ -119,6 +119,7 @@ def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet
     if len(state.pose_sigmas):
         extra[ANGULAR_SIGMA] = state.pose_sigmas[:, 0]
         extra[ORIGIN_SIGMA] = state.pose_sigmas[:, 1] * particles.pixel_size_angstrom
+        extra[OTHER_MODE] = state.pose_sigmas[:, 2]
     return posed.replace(extra=extra)
 
 
