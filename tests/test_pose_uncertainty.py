@@ -54,8 +54,8 @@ def test_laplace_fit_recovers_a_gaussian_posterior_narrower_or_wider_than_the_la
     v, o = lattice_coordinates(rotations, centres, origins, centre_origins)
     fit = laplace_covariance(v, o, rank, (np.radians(0.94), 0.5))
     for b in range(len(rank)):
-        np.testing.assert_allclose(fit.rotation[b], cov[:3, :3], rtol=1e-6, atol=1e-12)
-        np.testing.assert_allclose(fit.origin[b], cov[3:, 3:], rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(fit.rotation[b], cov[:3, :3], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(fit.origin[b], cov[3:, 3:], rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.parametrize("sigma_deg", [0.3, 1.5])

@@ -3,9 +3,13 @@
 A local posterior (:mod:`cryoalign.align.pose_uncertainty`) cannot see a second mode far
 from the pose, such as a pseudo-symmetric mate 180° away. Here each particle is scored at
 every orientation of the global HEALPix grid (the best origin of each, the profile over
-origins) and at its own pose, and the posterior mass ``exp(beta s^2 / 2)`` is split between
-the grid points within ``near_deg`` of the pose (with the pose itself) and the rest. The
-result is the probability that the particle's orientation lies in another mode.
+origins), and the posterior mass ``exp(beta s^2 / 2)`` is split between the grid points
+within ``near_deg`` of the pose and the rest. The result is the probability that the
+particle's orientation lies in another mode. Both sides are sampled on the same grid: adding
+the refined pose itself to its own side (its peak, where the other modes are seen only at
+grid points that miss theirs) made the probability too small, 0.099 on average where 16.5%
+of the particles lay farther than 22.5° (CFTR, SNR 0.02); on the grid alone it is 0.24, and
+0.7% of the particles below 0.01 are that far (``docs/uncertainty.md``).
 """
 
 from __future__ import annotations
@@ -25,23 +29,20 @@ from cryoalign.align.search import log_likelihood
 
 def other_mode_probability(terms: ParticleTerms, grid_rotations: np.ndarray, grid_projections: ReferenceBlock,
                            origins_px: np.ndarray, freqs: FrequencySet, poses: np.ndarray,
-                           pose_scores: np.ndarray, likelihood_scale: float, near_deg: float,
-                           symmetry_operators: np.ndarray, block: int = 1024) -> np.ndarray:
+                           likelihood_scale: float, near_deg: float, symmetry_operators: np.ndarray,
+                           block: int = 1024) -> np.ndarray:
     """The posterior mass ``(B,)`` of the grid orientations farther than ``near_deg`` from
     each particle's pose ``(B, 3, 3)`` (the nearest of its symmetry mates under
     ``symmetry_operators`` ``(|G|, 3, 3)``, which the grid's asymmetric unit needs), over the
-    mass of all grid orientations and of the pose itself (its score ``pose_scores`` ``(B,)``
-    at ``freqs``). ``terms`` are re-centred on the particles' origins; ``origins_px``
+    mass of all grid orientations. ``terms`` are re-centred on the particles' origins; ``origins_px``
     ``(S, ndim)`` are the offsets searched at every grid point (as
     :func:`~cryoalign.align.search.global_search`'s)."""
     b = len(poses)
     shifted = shifted_particles(terms, shift_phases(freqs, origins_px))
     mates = np.einsum("bij,gjk->bgik", poses, symmetry_operators).reshape(b, -1, 9)   # (B, |G|, 9)
     cos_near = np.cos(np.radians(near_deg))
-    pose_ll = log_likelihood(pose_scores, likelihood_scale)
-    top = pose_ll.copy()                                 # running maximum, for stable sums
-    near = np.ones(b)                                    # the pose's own weight, relative to top
-    far = np.zeros(b)
+    top = np.full(b, -np.inf)                            # running maximum, for stable sums
+    near, far = np.zeros(b), np.zeros(b)
     for start in range(0, len(grid_projections), block):
         rot = grid_rotations[start:start + block].reshape(-1, 9)
         value, _ = best_origin_scores(terms, shifted, grid_projections.slice(slice(start, start + block)))
@@ -49,7 +50,7 @@ def other_mode_probability(terms: ParticleTerms, grid_rotations: np.ndarray, gri
         # cos of the angle from the nearest mate: (tr(G^T A S) - 1) / 2
         cos = (np.max(np.einsum("mk,bgk->mbg", rot, mates), axis=2) - 1.0) / 2.0        # (Mb, B)
         new_top = np.maximum(top, ll.max(axis=0))
-        rescale = np.exp(top - new_top)
+        rescale = np.exp(np.where(np.isfinite(top), top - new_top, -np.inf))
         w = np.exp(ll - new_top[None])
         near = near * rescale + np.sum(w * (cos >= cos_near), axis=0)
         far = far * rescale + np.sum(w * (cos < cos_near), axis=0)

@@ -24,12 +24,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
+from cryoalign.align.batched_gemm import stacked_matmul
 from cryoalign.geometry.rotations import matrix_to_rotvec
 
 #: The Laplace fit uses the scored points whose log-posterior is within this of the best
 #: (e^-6: 0.25% of the mode's weight), where the log-posterior of a smooth score is close
 #: to quadratic.
 LAPLACE_DEPTH = 6.0
+#: ... at most this many of them, the best (a wide posterior has thousands within the depth),
+#: besides those within one step of the best.
+MAX_FIT_POINTS = 1024
 
 
 @dataclass(frozen=True)
@@ -58,7 +62,8 @@ def laplace_covariance(v: np.ndarray, o: np.ndarray, rank: np.ndarray, steps: tu
                        depth: float = LAPLACE_DEPTH, block: int = 64) -> PoseCovariance:
     """The covariance ``H^-1`` and mode ``H^-1 g`` of the quadratic ``c + g.x - x^T H x / 2``
     in ``x = (v, o)`` fitted by least squares to ``rank`` ``(B, S, K)`` at the scored points within ``depth``
-    of each particle's best, and at those within one lattice step of it along every axis
+    of each particle's best (the :data:`MAX_FIT_POINTS` best of them at most), and at those
+    within one lattice step of it along every axis
     (``steps``: the rotation step, radians, and the origin step, px), which a posterior
     narrower than the step needs (see the module), in rotation and origin blocks. NaN for
     a particle with fewer such points than twice the quadratic's coefficients, or whose
@@ -88,8 +93,10 @@ def _laplace_block(v: np.ndarray, o: np.ndarray, rank: np.ndarray, steps: tuple[
     close_o = np.linalg.norm(o - o[rows[:, 0], best_origin][:, None], axis=2) <= reach_o
     close = (close_o[:, :, None] & close_r[:, None, :]).reshape(b, s * k)
     near = np.isfinite(values) & ((values >= np.max(values, axis=1, keepdims=True) - depth) | close)
-    count = near.sum(axis=1)
-    top = np.argsort(~near, axis=1, kind="stable")[:, :count.max()]
+    close &= np.isfinite(values)
+    count = np.minimum(near.sum(axis=1), np.maximum(MAX_FIT_POINTS, close.sum(axis=1)))
+    priority = np.where(close, np.inf, np.where(near, values, -np.inf))       # the close ones, then the best
+    top = np.argsort(-priority, axis=1, kind="stable")[:, :count.max()]
     used = np.arange(top.shape[1])[None, :] < count[:, None]                 # (B, n): a near point
     origin_i, rotation_i = np.divmod(top, k)
     x = np.concatenate([v[rows, rotation_i], o[rows, origin_i]], axis=2)     # (B, n, dim)
@@ -101,8 +108,9 @@ def _laplace_block(v: np.ndarray, o: np.ndarray, rank: np.ndarray, steps: tuple[
     # Normal equations on the near points, each feature column scaled to unit size.
     scale = np.sqrt(np.maximum(np.einsum("bnc,bnc->bc", f, f), 1e-300))
     f = f / scale[:, None, :]
-    normal = np.matmul(f.transpose(0, 2, 1), f) + 1e-10 * np.eye(n_coef)
-    coef = np.linalg.solve(normal, np.matmul(f.transpose(0, 2, 1), y[:, :, None]))[..., 0] / scale
+    ft = np.ascontiguousarray(f.transpose(0, 2, 1))
+    normal = stacked_matmul(ft, f) + 1e-10 * np.eye(n_coef)     # small GEMMs: see batched_gemm
+    coef = np.linalg.solve(normal, stacked_matmul(ft, y[:, :, None]))[..., 0] / scale
     h = np.zeros((b, dim, dim))
     h[:, iu[0], iu[1]] = coef[:, 1 + dim:]
     h[:, iu[1], iu[0]] = coef[:, 1 + dim:]

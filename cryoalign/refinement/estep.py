@@ -29,7 +29,6 @@ from cryoalign.align.scoring import (
 )
 from cryoalign.align.search import (
     PoseEstimate,
-    candidate_scores,
     global_search,
     local_search,
     log_likelihood,
@@ -332,12 +331,9 @@ def _other_mode(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> n
     ``setup.grid``, with the origin search centred on each particle's origin."""
     assert setup.grid is not None
     gfreqs, grid_rotations, grid_projections, origins = setup.grid
-    terms = _terms(setup, data, gfreqs)
-    at_pose = candidate_scores(terms, setup.transform, gfreqs, start.rotations[:, None], start.origins_px,
-                               np.zeros((1, setup.ndim)), setup.coverage, kernel=setup.kernel)[:, 0, 0]
-    centred = terms.recentred(shift_phases(gfreqs, start.origins_px))
+    centred = _terms(setup, data, gfreqs).recentred(shift_phases(gfreqs, start.origins_px))
     return other_mode_probability(centred, grid_rotations, grid_projections, origins, gfreqs, start.rotations,
-                                  at_pose, setup.grid_likelihood_scale, setup.mode_near_deg,
+                                  setup.grid_likelihood_scale, setup.mode_near_deg,
                                   point_group(setup.plan.symmetry).operators)
 
 

@@ -64,7 +64,7 @@ from cryoalign.refinement.noise_model import (
 )
 from cryoalign.refinement.origins import input_origins_px, offset_sigma_px
 from cryoalign.refinement.particle_data import ParticleData
-from cryoalign.refinement.plan import SearchPlan, healpix_order, plan_iteration
+from cryoalign.refinement.plan import SearchPlan, healpix_order, other_mode_near_deg, plan_iteration
 from cryoalign.refinement.state import IterationMaps, IterationRecord, RefineState
 from cryoalign.types import FSCCurve, ParticleSet, WeightedPoses
 from cryoalign.validate.fsc import fsc, ssnr_from_half_fsc
@@ -267,7 +267,7 @@ def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], st
             scale = likelihood_scale(data, setup.transform, grid[0], inv_sigma2, poses[k][0][sample], sample,
                                      np.random.default_rng([config.seed, it, h, k, 2]), setup.coverage)
             setups.append(replace(setup, grid=grid, grid_likelihood_scale=scale,
-                                  mode_near_deg=1.5 * 60.0 / 2 ** order))
+                                  mode_near_deg=other_mode_near_deg(config.global_step_deg)))
         slices = chunk_slices(len(idx), config.chunk_size)
         items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
                                  for r, o, sc in poses))

@@ -64,6 +64,12 @@ class SearchPlan:
         return f"{g}local steps [{steps}] deg at r {self.radius_shells:.0f} shells{prior}{mean}{insert}"
 
 
+def other_mode_near_deg(global_step_deg: float) -> float:
+    """How far (degrees) from a pose the global grid still counts as the pose's own mode
+    (:func:`cryoalign.align.modes.other_mode_probability`): 1.5 steps of the grid."""
+    return 1.5 * 60.0 / 2 ** healpix_order(global_step_deg)
+
+
 def healpix_order(step_deg: float) -> int:
     """The HEALPix order of RELION's grid for an angular step: ``60°/2^order <= step_deg``
     (0 to 6)."""

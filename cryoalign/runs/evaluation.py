@@ -18,12 +18,14 @@ from cryoalign.geometry.symmetry import point_group
 from cryoalign.io.fsc_table import write_fsc_csv
 from cryoalign.io.mrc import atomic_target, read_map
 from cryoalign.io.relion import read_particles
-from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA
+from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE
 from cryoalign.io.rundir import read_metrics, write_json
+from cryoalign.refinement.config import RefineConfig
+from cryoalign.refinement.plan import other_mode_near_deg
 from cryoalign.refinement.schedule import gold_standard_resolution
 from cryoalign.runs.refine_run import RefineResult
 from cryoalign.types import FSCCurve, ParticleSet
-from cryoalign.validate.calibration import error_calibration
+from cryoalign.validate.calibration import error_calibration, mode_calibration
 from cryoalign.validate.fsc import fsc
 from cryoalign.validate.poses import PoseEvaluation, evaluate_poses, half_frames
 
@@ -46,20 +48,21 @@ class RunEvaluation:
 
 
 def _run_outputs(run: RefineResult | PathLike
-                 ) -> tuple[ParticleSet, np.ndarray, str, float | None, str]:
-    """(refined particles, map, the map's name, gold-standard resolution, the point group
-    it was refined with) of a result or a run folder."""
+                 ) -> tuple[ParticleSet, np.ndarray, str, float | None, dict]:
+    """(refined particles, map, the map's name, gold-standard resolution, the run's config
+    as a dict) of a result or a run folder."""
     if isinstance(run, RefineResult):
-        return run.particles, run.map, "the result's map", run.resolution_angstrom, run.config.symmetry
+        return (run.particles, run.map, "the result's map", run.resolution_angstrom,
+                run.config.to_dict())
     folder = Path(run)
     metrics = folder / "metrics.json"
-    resolution, symmetry = None, "C1"
+    resolution, config = None, {}
     if metrics.exists():
         head, history = read_metrics(metrics)
         resolution = gold_standard_resolution(history)
-        symmetry = head.get("config", {}).get("symmetry", "C1")
+        config = head.get("config", {})
     return (read_particles(folder / "particles.star"), read_map(folder / "map.mrc")[0],
-            str(folder / "map.mrc"), resolution, symmetry)
+            str(folder / "map.mrc"), resolution, config)
 
 
 def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
@@ -73,7 +76,8 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
     (default: the group the run was refined with): errors are those of each pose's nearest
     symmetry mate; for a run refined with that group the global rotation is restricted to
     those that commute with it, for one refined without it (C1) any rotation is allowed."""
-    estimated, refined, map_name, resolution, refined_with = _run_outputs(run)
+    estimated, refined, map_name, resolution, config = _run_outputs(run)
+    refined_with = config.get("symmetry", "C1")
     truth = truth if isinstance(truth, ParticleSet) else read_particles(truth)
     symmetry = refined_with if symmetry is None else point_group(symmetry).name
     poses = evaluate_poses(estimated, truth, allow_flip, symmetry,
@@ -87,6 +91,10 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
     if ANGULAR_SIGMA in estimated.extra:
         summary["pose_calibration"] = error_calibration(poses.angular_error_deg,
                                                         np.asarray(estimated.extra[ANGULAR_SIGMA], float), 3)
+    if OTHER_MODE in estimated.extra:
+        summary["other_mode_calibration"] = mode_calibration(
+            poses.angular_error_deg, np.asarray(estimated.extra[OTHER_MODE], float),
+            other_mode_near_deg(config.get("global_step_deg", RefineConfig.global_step_deg)))
     if ORIGIN_SIGMA in estimated.extra:
         summary["origin_calibration"] = error_calibration(poses.shift_error_angstrom,
                                                           np.asarray(estimated.extra[ORIGIN_SIGMA], float),

@@ -54,13 +54,39 @@ def error_calibration(errors: np.ndarray, sigmas: np.ndarray, dim: int) -> dict:
             "median_sigma": float(np.median(sigmas)), "quartiles": quartiles}
 
 
+#: Bins of the other-mode probability whose particles' measured far fraction is reported.
+MODE_BINS = (0.0, 0.01, 0.1, 0.3, 0.5, 0.8, 1.0)
+
+
+def mode_calibration(errors_deg: np.ndarray, other_mode: np.ndarray, near_deg: float) -> dict:
+    """The other-mode probabilities ``(N,)`` (``rlnCryoalignOtherModeProbability``) against
+    the measured errors ``(N,)``: in each bin of :data:`MODE_BINS`, the number of particles,
+    their mean probability and the fraction whose error exceeds ``near_deg`` (what a
+    calibrated probability predicts); overall, the mean probability and that fraction."""
+    errors_deg, other_mode = np.asarray(errors_deg, float), np.asarray(other_mode, float)
+    far = errors_deg > near_deg
+    bins = []
+    for lo, hi in zip(MODE_BINS[:-1], MODE_BINS[1:]):
+        m = (other_mode >= lo) & ((other_mode < hi) | (hi == MODE_BINS[-1]))
+        bins.append({"from": lo, "to": hi, "n": int(m.sum()),
+                     "mean_probability": float(other_mode[m].mean()) if m.any() else float("nan"),
+                     "far_fraction": float(far[m].mean()) if m.any() else float("nan")})
+    return {"near_deg": near_deg, "mean_probability": float(other_mode.mean()),
+            "far_fraction": float(far.mean()), "bins": bins}
+
+
 def _standard_error(p: float, n: int) -> float:
     return float(np.sqrt(p * (1 - p) / n)) if n else float("nan")
 
 
 def describe_calibration(calibration: dict) -> str:
-    """One line of :func:`error_calibration`'s figures."""
+    """One line of :func:`error_calibration`'s or :func:`mode_calibration`'s figures."""
     c = calibration
+    if "bins" in c:
+        bins = ", ".join(f"[{b['from']:g}, {b['to']:g}): {b['n']} at {b['mean_probability']:.3f} -> "
+                         f"{b['far_fraction']:.3f}" for b in c["bins"] if b["n"])
+        return (f"mean probability {c['mean_probability']:.3f}, measured fraction over {c['near_deg']:g}° "
+                f"{c['far_fraction']:.3f}; per bin (n at mean probability -> measured) {bins}")
     quartiles = ", ".join(f"{q['within_1_sigma']:.2f}/{q['within_2_sigma']:.2f}" for q in c["quartiles"])
     return (f"predicted median error {c['predicted_median_error']:.3g}, measured "
             f"{c['measured_median_error']:.3g}; within 1 sigma {c['within_1_sigma']:.3f} (law "
