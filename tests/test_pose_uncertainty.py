@@ -129,3 +129,40 @@ def test_error_calibration_against_the_maxwell_law():
         assert q["within_2_sigma"] == pytest.approx(0.739, abs=4 * q["law_standard_error_2_sigma"])
     bad = error_calibration(2 * errors, sigmas, 3)
     assert bad["within_2_sigma"] < 0.3 and bad["measured_median_error"] > 1.8 * bad["predicted_median_error"]
+
+
+def test_other_mode_probability_splits_the_posterior_mass_on_the_grid(phantom_48):
+    """Noise-free images of the phantom: with a sharp likelihood all the mass sits at the true
+    orientation, so the other-mode probability is 0 at the true pose and 1 at a pose 90° away;
+    with a flat one it is the share of grid orientations farther than 22.5° from the pose
+    (counted here with scipy), under C1 and, with the C2 mate also near, under C2."""
+    from cryoalign.align.modes import other_mode_probability
+    from cryoalign.align.scoring import frequency_set, particle_terms, reference_block
+    from cryoalign.align.search import project_set, shift_grid
+    from cryoalign.fourier.slicing import prepare_transform
+    from cryoalign.fourier.transforms import rfft_centered
+    from cryoalign.geometry.rotations import euler_to_matrix, matrix_to_euler
+    from cryoalign.geometry.so3_grids import healpix_grid
+    from cryoalign.geometry.symmetry import point_group
+    from cryoalign.simulate.particles2d import SPAConfig, clean_images, random_particle_set
+    true = Rotation.random(3, random_state=11).as_matrix()
+    p = random_particle_set(SPAConfig(n_particles=3), 48, 2.0, np.random.default_rng(0))
+    p = p.replace(euler_deg=matrix_to_euler(true), origins_angstrom=np.zeros((3, 2)))
+    f = frequency_set(48, 10)
+    terms = particle_terms(rfft_centered(clean_images(phantom_48, p, apply_ctf=False), 2), None,
+                           np.ones(25), f)
+    grid = euler_to_matrix(healpix_grid(2)[0])                 # 15°, as refine's (1.5 steps: 22.5°)
+    block = reference_block(project_set(prepare_transform(phantom_48), grid, f))
+    origins = shift_grid(1.0, 1.0)
+    c1 = point_group("C1").operators
+    turned = true @ Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix()
+    sharp = 1e3 / np.max(np.sum(np.abs(terms.data) ** 2, axis=1))
+    assert np.all(other_mode_probability(terms, grid, block, origins, f, true, sharp, 22.5, c1) < 1e-6)
+    assert np.all(other_mode_probability(terms, grid, block, origins, f, turned, sharp, 22.5, c1) > 1 - 1e-6)
+    for group in ("C1", "C2"):
+        ops = point_group(group).operators
+        relative = np.einsum("mji,bsjk->bmsik", grid, np.einsum("bij,sjk->bsik", true, ops))
+        angles = Rotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude().reshape(3, len(grid), -1)
+        expected = np.mean(np.degrees(angles.min(axis=2)) > 22.5, axis=1)
+        flat = other_mode_probability(terms, grid, block, origins, f, true, 1e-12, 22.5, ops)
+        np.testing.assert_allclose(flat, expected, atol=1e-6)
