@@ -89,6 +89,10 @@ OPTIONS = (
      "rlnCryoalignOriginSigmaAngst: per-axis sigmas from its posterior against the other half's "
      "reference; the error angle is then about 1.54 sigma at the median) at the cost of one more "
      "posterior pass"),
+    ("--abinitio-agreement", "abinitio_agreement_angstrom", "ANGSTROM",
+     "without --reference: one ab initio run on each half of the particles, whose maps (aligned, hand "
+     "included) must agree to this FSC 0.5 resolution or the run is refused ({default}; 0: one run on "
+     "all the particles, unchecked)"),
     ("--polish", "polish", None,
      "deliver the final iteration's poses, where a particle's posterior is narrower than the "
      "lattice step, at the mode of a quadratic fitted to its log-posterior over the final lattice "

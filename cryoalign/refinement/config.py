@@ -16,7 +16,7 @@ _EXPECTED = {"max_iter": ">= 1", "min_local_iterations": ">= 1", "global_step_de
              "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0",
              "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1", "insert_margin_shells": ">= 0",
-             "chunk_size": ">= 1", "threads": ">= 1",
+             "chunk_size": ">= 1", "threads": ">= 1", "abinitio_agreement_angstrom": ">= 0 Å (0: unchecked)",
              "image_mask_diameter_angstrom": "> 0 Å, or None (the box's inscribed disc)",
              "low_resolution_join_angstrom": ">= 0 Å (0: the halves are never joined)"}
 
@@ -64,6 +64,9 @@ class RefineConfig:
     sigma, from the Laplace fit of its posterior against the other half's reference
     (:func:`cryoalign.refinement.iteration.cross_half_sigmas`; ``docs/uncertainty.md``), at
     the cost of a second posterior pass.
+    ``abinitio_agreement_angstrom``: without a reference, one ab initio run on each half of
+    the particles; their maps (aligned, hand included) must agree to this FSC 0.5 resolution,
+    or the run is refused (0: one ab initio run on all the particles, unchecked).
     ``polish``: the final iteration's poses are the modes of the Laplace fits of their
     posteriors (:func:`cryoalign.align.oversampling.polished_poses`: a Newton step below the
     lattice step) instead of the lattice's posterior means.
@@ -131,6 +134,7 @@ class RefineConfig:
     final_iteration: bool = True
     pose_sigmas: bool = True
     polish: bool = True
+    abinitio_agreement_angstrom: float = 30.0
     prior_width_deg: float = 0.0
     noise_from_residuals: bool = True
     kernel: str = "numpy"
@@ -165,6 +169,7 @@ class RefineConfig:
             "chunk_size": self.chunk_size >= 1,
             "threads": self.threads >= 1,
             "low_resolution_join_angstrom": self.low_resolution_join_angstrom >= 0,
+            "abinitio_agreement_angstrom": self.abinitio_agreement_angstrom >= 0,
         }
         object.__setattr__(self, "symmetry", point_group(self.symmetry).name)   # refuses unknown ones
         if self.kernel not in ("numpy", "jax"):

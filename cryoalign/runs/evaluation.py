@@ -125,12 +125,9 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
 
 def aligned_to(volume: np.ndarray, reference: np.ndarray, pixel_size_angstrom: float) -> np.ndarray:
     """``volume`` rotated, shifted and, if that fits better, mirrored onto ``reference``
-    (:func:`cryoalign.align.map_alignment.hand_test`)."""
-    from cryoalign.align.map_alignment import hand_test, mirror_z, rotate_map
-    test = hand_test(volume, reference, pixel_size_angstrom)
-    flipped = test.flipped.correlation > test.original.correlation
-    best = test.flipped if flipped else test.original
-    return rotate_map(mirror_z(volume) if flipped else volume, best.rotation, best.shift_px)
+    (:func:`cryoalign.validate.agreement.aligned_onto`)."""
+    from cryoalign.validate.agreement import aligned_onto
+    return aligned_onto(volume, reference, pixel_size_angstrom)[0]
 
 
 def write_evaluation(folder: PathLike, evaluation: RunEvaluation) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -262,6 +263,13 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
     per_particle = None if tilts is None else particle_tilts(particles, tilts, tilts_source)
     data = particle_data(particles, config, wedge_aware, per_particle, images, weights)
 
+    def subset(indices: np.ndarray) -> ParticleData:
+        """The data of the particles ``indices`` alone (each half's ab initio)."""
+        return particle_data(particles.take(indices), config, wedge_aware,
+                             None if per_particle is None else [per_particle[i] for i in indices],
+                             None if images is None else images[indices],
+                             None if weights is None else weights[indices])
+
     def signal_line() -> str:
         """The given reference's signal test (refused when it fails), as a run.log line."""
         if skip_signal_test:
@@ -272,7 +280,7 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
 
     if out is None:
         if volume is None:
-            volume = abinitio_start_map(data, None, config, inputs={}, progress=progress)
+            volume = abinitio_start_map(data, None, config, inputs={}, progress=progress, subset=subset)
         else:
             signal_line()
         state = initial_state(data, volume, config, weight)
@@ -309,7 +317,8 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
         if volume is None:
             run.log("no reference: an ab initio map from the particles (abinitio/), low-passed to "
                     f"{config.start_lowpass_angstrom:g} Å for both halves")
-            volume = abinitio_start_map(data, run.path / "abinitio", config, inputs, progress)
+            volume = abinitio_start_map(data, run.path / "abinitio", config, inputs, progress, subset,
+                                        run.log)
         state = initial_state(data, volume, config, weight)
         run.log(f"cryoalign {__version__}: {len(particles)} particles, box {d}, {pixel} Å/px, "
                 f"seed {config.seed}")
@@ -400,26 +409,63 @@ def check_reference_signal(data: ParticleData, reference: np.ndarray, config: Re
 
 
 def abinitio_start_map(data: ParticleData, out: Path | None, config: RefineConfig, inputs: dict,
-                  progress: ProgressFactory | None) -> np.ndarray:
-    """The map of an ab initio run (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`,
-    with the subtomogram defaults for 3D data) with every option it shares with the
-    refinement taken from ``config`` (:meth:`~cryoalign.refinement.abinitio.AbinitioConfig.from_refine`:
-    diameter, seed, CTF use, origin range around the STAR's origins...); continued
-    if ``out`` holds one. An ab initio map that explains the particles no better than noise is refused
-    (:class:`~cryoalign.refinement.abinitio.SignalTest`)."""
+                       progress: ProgressFactory | None,
+                       subset: Callable[[np.ndarray], ParticleData] | None = None,
+                       log: Callable[[str], None] | None = None) -> np.ndarray:
+    """The starting map of a run without a reference, from ab initio runs
+    (:func:`cryoalign.runs.abinitio_run.abinitio_from_data`, with the subtomogram defaults
+    for 3D data) with every option they share with the refinement taken from ``config``
+    (:meth:`~cryoalign.refinement.abinitio.AbinitioConfig.from_refine`: diameter, seed, CTF
+    use, origin range around the STAR's origins...); continued if ``out`` holds them.
+
+    With ``config.abinitio_agreement_angstrom`` (and ``subset``: the data of some of the
+    particles), one run on each half of the particles (the refinement's own split, into
+    ``out/half1`` and ``out/half2``): the two maps, aligned (rotation, shift, hand), must
+    agree to that FSC 0.5 resolution, and their mean is the start
+    (:func:`cryoalign.validate.agreement.map_agreement`). Otherwise one run on all the
+    particles. A map that explains its particles no better than noise is refused
+    (:class:`~cryoalign.refinement.abinitio.SignalTest`), and so are two that disagree: a
+    blob of the right size beats noise boxes too."""
+    from cryoalign.reconstruct.pipeline import half_subsets
     from cryoalign.refinement.abinitio import AbinitioConfig
     from cryoalign.runs.abinitio_run import abinitio_from_data, describe_signal
+    from cryoalign.validate.agreement import map_agreement
     abinitio_config = AbinitioConfig.from_refine(config, subtomograms=data.ndim == 3)
-    resume = out is not None and (out / "run.json").exists()
-    result = abinitio_from_data(data, out, abinitio_config, inputs, resume, progress)
-    if not result.signal.structure_found:
-        # refining noise against a shared start only returns the start ("Einstein from noise"),
-        # with a gold-standard FSC the data do not support: refuse instead
-        where = "" if out is None else f" ({out})"
-        raise InputError(f"ab initio{where}: {describe_signal(result.signal)}; a refinement from it "
-                         "would fit noise to its own start. Check the particles (centred? the right "
-                         "--diameter?) or give --reference")
-    return result.map
+
+    def one_run(run_data: ParticleData, folder: Path | None, what: str) -> np.ndarray:
+        resume = folder is not None and (folder / "run.json").exists()
+        result = abinitio_from_data(run_data, folder, abinitio_config, inputs, resume, progress)
+        if not result.signal.structure_found:
+            # refining noise against a shared start only returns the start ("Einstein from
+            # noise"), with a gold-standard FSC the data do not support: refuse instead
+            where = "" if folder is None else f" ({folder})"
+            raise InputError(f"ab initio{where}{what}: {describe_signal(result.signal)}; a refinement "
+                             "from it would fit noise to its own start. Check the particles (centred? "
+                             "the right --diameter?) or give --reference")
+        return result.map
+
+    threshold = config.abinitio_agreement_angstrom
+    halves = half_subsets(data.particles, config.seed)
+    least = abinitio_config.held_out + abinitio_config.batch_size
+    if subset is None or threshold <= 0:
+        return one_run(data, out, "")
+    if min(np.sum(halves == 1), np.sum(halves == 2)) < least:
+        if log is not None:
+            log(f"ab initio agreement not checked: a half of {min(np.sum(halves == 1), np.sum(halves == 2))} "
+                f"particles is too few for its own ab initio run (at least {least}); one run on all")
+        return one_run(data, out, "")
+    maps = [one_run(subset(np.flatnonzero(halves == h)), None if out is None else out / f"half{h}",
+                    f" of half {h}") for h in (1, 2)]
+    agreement = map_agreement(maps[0], maps[1], data.particles.pixel_size_angstrom)
+    line = (f"ab initio maps of the two halves agree to {agreement.resolution_angstrom:.1f} Å (FSC 0.5, "
+            f"after alignment{', mirrored' if agreement.mirrored else ''}; required: {threshold:g} Å)")
+    if agreement.resolution_angstrom > threshold:
+        raise InputError(f"{line}: the particles do not determine one structure at this noise level, and "
+                         "a map refined from either would be confident and wrong. More particles, or "
+                         "--reference (a map from elsewhere), or --abinitio-agreement 0 to refine anyway")
+    if log is not None:
+        log(line)
+    return 0.5 * (maps[0] + agreement.aligned)
 
 
 def _result(state: RefineState, maps: IterationMaps, particles: ParticleSet, config: RefineConfig,
