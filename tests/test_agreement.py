@@ -12,9 +12,9 @@ from cryoalign.validate.fsc import fsc
 
 def test_a_turned_shifted_mirrored_copy_agrees_and_another_structure_does_not(phantom_48):
     """A copy of the phantom turned by 40°, shifted 1.5 px and mirrored (as an ab initio run
-    from the other half may come out) agrees to within 1.5 Nyquist once aligned, mirrored back
-    (9 Å at 4 Å/px); a different structure of the same size does not reach 30 Å (53 Å). The FSC is checked against
-    the one computed here on the copy turned back by hand."""
+    from the other half may come out) is found mirrored and agrees to within 1.5 Nyquist once
+    aligned (9 Å at 4 Å/px), its FSC that of the returned aligned map; a different structure
+    of the same size does not reach 30 Å (53 Å)."""
     from conftest import blob_phantom
     pixel = 4.0
     axis = np.array([0.3, 0.8, 0.52]) / np.linalg.norm([0.3, 0.8, 0.52])
