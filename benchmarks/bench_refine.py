@@ -19,7 +19,9 @@ MPI ranks are summed):
 Then it prints one table: wall time, peak memory, median / 90th-percentile angular error
 (geodesic, after the best global rotation), FSC-vs-truth resolution at 0.5 and the
 half-map FSC at 0.143. The E-step throughput of cryoalign (scores per second) and the
-machine's sgemm rate measured in the same run are printed below it.
+machine's sgemm rate measured in the same run are printed below it, and then (unless
+``--skip-bounds``) the gap to the perfect-reference and half-oracle bounds
+(``bench_bound.py``).
 """
 
 from __future__ import annotations
@@ -105,6 +107,8 @@ def main() -> None:
                     help="also refine particles made by relion_project (same poses, CTFs and "
                          "noise sigma) with cryoalign")
     ap.add_argument("--box", type=int, default=64, help="box size in pixels (64: the shipped map)")
+    ap.add_argument("--skip-bounds", action="store_true",
+                    help="do not search the perfect-reference and half-oracle bounds (bench_bound.py)")
     args = ap.parse_args()
     work, cli, env = spa_workspace(args.work, "bench_refine_", ROOT)
     volume, pixel = load_phantom()
@@ -166,6 +170,12 @@ def main() -> None:
     print(f"cryoalign E-step: {scores:.3g} particle x orientation x shift scores in {estep:.1f} s = "
           f"{scores / estep:.3g} scores/s; {gflops:.2f} GFLOP/s in GEMMs = {100 * gflops / peak:.0f}% "
           f"of this machine's sgemm, {before:.1f} GFLOP/s before the run and {after:.1f} after")
+    if not args.skip_bounds:
+        from bench_bound import bounds, print_rows
+        found = bounds(work / "sim" / "particles.star", work / "truth.mrc", args.diameter)
+        print("bounds, with refine's own search against fixed references (bench_bound.py):")
+        print_rows(found, {"bound": "cryoalign refine", **ours})
+        rows += [{"run": r["bound"], **r} for r in found]
     (work / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
     print(f"runs kept in {work}")
 

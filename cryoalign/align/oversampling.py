@@ -45,6 +45,11 @@ from cryoalign.geometry.so3_grids import cubic_ball
 #: lattice points nearest the centre, so that a chunk is scored in a few blocks of equal size.
 BLOCK_ROTATIONS = 16
 
+#: A posterior's Laplace sigma counts as measured where the lattice's radius is at least
+#: ``1 / SPREAD_REACH`` sigmas. With 1 (the fit reaching one sigma) the sigmas of CFTR at SNR
+#: 0.02 came out 7% smaller (median 3.43° against 3.67°) and predicted 5.27° for 6.75°.
+SPREAD_REACH = 0.5
+
 
 @dataclass(frozen=True)
 class OversampledLattice:
@@ -98,8 +103,8 @@ class OversampledPose:
     its posterior (:func:`~cryoalign.align.pose_uncertainty.laplace_covariance`; where
     that is not measurable, the posterior being flat or multimodal within the lattice: the
     lattice's radii, degrees and px); ``measured`` ``(B,)`` says where the fit held and the
-    lattice reaches past twice the angular sigma (elsewhere the posterior is wider than the
-    lattice can tell)."""
+    lattice reaches past twice the angular sigma (:data:`SPREAD_REACH`; elsewhere the
+    posterior is wider than the lattice can tell)."""
 
     estimate: PoseEstimate
     blocks: tuple[tuple[int, int, int], ...]
@@ -161,7 +166,7 @@ def oversampled_posterior_mean(terms: ParticleTerms, transform: PaddedTransform,
     steps = (angles[angles > 1e-9].min(), lengths[lengths > 1e-9].min())
     fit = laplace_covariance(v, o, fine_rank, steps)
     sigmas = np.stack(pose_sigmas(fit), axis=1)
-    measured = np.isfinite(sigmas).all(axis=1) & (sigmas[:, 0] <= 0.5 * np.degrees(angles.max()))
+    measured = np.isfinite(sigmas).all(axis=1) & (sigmas[:, 0] <= SPREAD_REACH * np.degrees(angles.max()))
     # A posterior flat or multimodal within the lattice: at least as uncertain as its radius.
     sigmas = np.where(np.isnan(sigmas), np.array([np.degrees(angles.max()), lengths.max()]), sigmas)
     if polish:
