@@ -10,7 +10,7 @@ viewing directions, the third rows of ``A``) and the origin error (Å) are repor
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,13 +27,15 @@ from cryoalign.types import ParticleSet
 
 @dataclass(frozen=True)
 class PoseEvaluation:
-    """Per-particle errors ``(N,)`` and the global alignment used."""
+    """Per-particle errors ``(N,)`` and the global alignment used: the rotation, the hand
+    and the map's offset (Å, :func:`map_offset`) taken out of the origin errors."""
 
     angular_error_deg: np.ndarray
     out_of_plane_error_deg: np.ndarray
     shift_error_angstrom: np.ndarray
     global_rotation: np.ndarray
     flipped: bool
+    map_offset_angstrom: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def summary(self) -> dict:
         """Median, mean, 90th percentile and fractions within 2° / 5°, plus shift errors."""
@@ -47,6 +49,7 @@ class PoseEvaluation:
                 "median_shift_error_angstrom": float(np.median(self.shift_error_angstrom)),
                 "p90_shift_error_angstrom": float(np.percentile(self.shift_error_angstrom, 90)),
                 "global_rotation_deg": float(geodesic_distance_deg(self.global_rotation, np.eye(3))),
+                "map_offset_angstrom": float(np.linalg.norm(self.map_offset_angstrom)),
                 "handedness_flipped": bool(self.flipped)}
 
 
@@ -68,10 +71,29 @@ def evaluate_poses(estimated: ParticleSet, truth: ParticleSet, allow_flip: bool 
     else:
         g, flipped, aligned = align_symmetric_rotation_sets(est, true, group, free_rotation, allow_flip)
     views = np.clip(np.einsum("ni,ni->n", aligned[:, 2, :], true[:, 2, :]), -1.0, 1.0)
+    errors = geodesic_distance_deg(aligned, true)
     ndim = min(estimated.origins_angstrom.shape[1], truth.origins_angstrom.shape[1])
-    shift = np.linalg.norm(estimated.origins_angstrom[:, :ndim] - truth.origins_angstrom[:, :ndim], axis=1)
-    return PoseEvaluation(geodesic_distance_deg(aligned, true), np.degrees(np.arccos(views)),
-                          shift, g, flipped)
+    difference = estimated.origins_angstrom[:, :ndim] - truth.origins_angstrom[:, :ndim]
+    offset = map_offset(difference, est, errors <= SHIFT_INLIER_DEG)
+    shift = np.linalg.norm(difference - np.einsum("nij,j->ni", est[:, :ndim], offset), axis=1)
+    return PoseEvaluation(errors, np.degrees(np.arccos(views)), shift, g, flipped, offset)
+
+
+#: The map's offset is fitted on the particles whose orientation is within this of the truth.
+SHIFT_INLIER_DEG = 10.0
+
+
+def map_offset(origin_differences: np.ndarray, rotations: np.ndarray, inliers: np.ndarray) -> np.ndarray:
+    """The 3D offset ``t`` (Å, in the map's frame) of a refined map from the true one that
+    best explains the origin differences ``(N, ndim)`` (estimated minus true) as ``A_i t``
+    seen in each particle (the first ``ndim`` rows of its rotation ``A_i`` ``(N, 3, 3)``),
+    by least squares on the ``inliers`` ``(N,)``: a map made without a reference sits at an
+    arbitrary place in its box, which moves every origin (zeros: fewer than 3 inliers)."""
+    ndim = origin_differences.shape[1]
+    if inliers.sum() < 3:
+        return np.zeros(3)
+    a = rotations[inliers][:, :ndim].reshape(-1, 3)
+    return np.linalg.lstsq(a, origin_differences[inliers].reshape(-1), rcond=None)[0]
 
 
 @dataclass(frozen=True)
