@@ -54,7 +54,8 @@ def test_an_offset_map_moves_every_origin_and_is_taken_out(rng):
     j = np.diag([1.0, 1.0, -1.0])
     mirrored = j @ rotations @ j
     seen_mirrored = np.einsum("nij,j->ni", mirrored[:, :2], t)
-    flipped = truth.replace(euler_deg=matrix_to_euler(mirrored), origins_angstrom=truth.origins_angstrom + seen_mirrored)
+    flipped = truth.replace(euler_deg=matrix_to_euler(mirrored),
+                            origins_angstrom=truth.origins_angstrom + seen_mirrored)
     ev = evaluate_poses(flipped, truth, allow_flip=True)
     assert ev.flipped and ev.shift_error_angstrom.max() < 1e-9
     wrong = moved.replace(origins_angstrom=moved.origins_angstrom + rng.normal(0, 1.0, (300, 2)))
