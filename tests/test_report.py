@@ -15,7 +15,7 @@ import pytest
 from matplotlib.image import imread
 
 from cryoalign.refinement.config import RefineConfig
-from cryoalign.report.html import FIGURES, render_report
+from cryoalign.report.html import FIGURES, OPTIONAL_FIGURES, render_report
 from cryoalign.runs.refine_run import refine
 
 
@@ -33,6 +33,12 @@ def image_sources(text: str) -> list[str]:
     parser = _Images()
     parser.feed(text)
     return parser.sources
+
+
+def shown_figures(folder: Path) -> list[str]:
+    """The report's figures for a run folder: the optional ones (the pose sigmas of a final
+    iteration, which this 2-iteration run has not reached) only where written."""
+    return [name for name, _, _ in FIGURES if name not in OPTIONAL_FIGURES or (folder / name).is_file()]
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +66,7 @@ def test_report_is_written_with_settings_table_and_figures(run_folder):
     assert '<td class="k">seed</td><td class="k">11</td>' in text
     assert '<td class="k">diameter_angstrom</td><td class="k">170</td>' in text
     # every figure of the run, referenced relatively, exists and decodes as an image
-    assert image_sources(text) == [name for name, _, _ in FIGURES]
+    assert image_sources(text) == shown_figures(run_folder)
     for src in image_sources(text):
         assert not Path(src).is_absolute() and "/" not in src
         img = imread(run_folder / src)
@@ -128,7 +134,7 @@ def rendered_image_sizes(folder: Path, page: str = "report.html") -> dict[str, t
 
 def test_chromium_decodes_every_image_of_the_report(run_folder, tmp_path):
     sizes = rendered_image_sizes(run_folder)
-    assert sorted(sizes) == sorted(name for name, _, _ in FIGURES)
+    assert sorted(sizes) == sorted(shown_figures(run_folder))
     for src, (w, h) in sizes.items():
         height, width = imread(run_folder / src).shape[:2]
         assert (w, h) == (width, height), src

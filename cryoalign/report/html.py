@@ -37,6 +37,9 @@ FIGURES = (
      "median error angle is 1.538 times the median sigma (docs/uncertainty.md)."),
 )
 
+#: Figures a run has only once its final iteration measured them: left out while absent.
+OPTIONAL_FIGURES = ("pose_sigmas.png",)
+
 REPORT_FILE = "report.html"
 
 _STYLE = """
@@ -144,9 +147,12 @@ def render_report(run_dir: str | os.PathLike) -> str:
 
 
 def _figures(folder: Path, figures: tuple[tuple[str, str, str], ...]) -> list[str]:
-    """The figures section: each PNG the folder holds, or a note that it is missing."""
+    """The figures section: each PNG the folder holds, or a note that it is missing (none for
+    the :data:`OPTIONAL_FIGURES`)."""
     out = ["<h2>Figures</h2>", '<div class="figures">']
     for i, (name, heading, caption) in enumerate(figures):
+        if name in OPTIONAL_FIGURES and not (folder / name).is_file():
+            continue
         wide = ' class="wide"' if i == 0 else ""
         out.append(f"<div{wide}><h3>{_e(heading)}</h3>")
         if (folder / name).is_file():
