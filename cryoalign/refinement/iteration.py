@@ -205,11 +205,7 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
             setups.append(replace(setup, likelihood_scale=scales[k][-1], polish=config.polish,
                                   origin_inv_var=(1.0 / s.offset_sigma_px ** 2 if s.offset_sigma_px > 0
                                                   else 0.0)))
-        slices = chunk_slices(len(idx), config.chunk_size)
-        items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
-                                 for r, o, sc in poses))
-                 for sl in slices]
-        sizes = [len(idx[sl]) for sl in slices]
+        items, sizes = chunk_items(idx, poses, start_origins, config.chunk_size)
         bar = progress(f"iteration {it} E-step half {h}", len(idx)) if progress and serial else None
         shared_setups = backend.share(tuple(setups))
         pending.append((idx, shared_setups, sizes,
@@ -240,6 +236,18 @@ def class_e_step(states: tuple[RefineState, ...], data: ParticleData, shared_dat
             for k, (r, o, sc) in enumerate(poses)]
 
 
+def chunk_items(idx: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                start_origins: np.ndarray, chunk_size: int) -> tuple[list, list[int]]:
+    """The E-step's work items for the particles ``idx`` of one half, one per chunk: (its
+    indices, one :class:`~cryoalign.refinement.estep.ChunkStart` per class from ``poses``),
+    and the chunks' sizes."""
+    slices = chunk_slices(len(idx), chunk_size)
+    items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
+                             for r, o, sc in poses))
+             for sl in slices]
+    return items, [len(idx[sl]) for sl in slices]
+
+
 def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], start_origins: np.ndarray,
                       pending: list, data: ParticleData, shared_data, inv_sigma2: np.ndarray,
                       config: RefineConfig, backend: Backend, progress: ProgressFactory | None, it: int
@@ -268,10 +276,7 @@ def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], st
                                      np.random.default_rng([config.seed, it, h, k, 2]), setup.coverage)
             setups.append(replace(setup, grid=grid, grid_likelihood_scale=scale,
                                   mode_near_deg=other_mode_near_deg(config.global_step_deg)))
-        slices = chunk_slices(len(idx), config.chunk_size)
-        items = [(idx[sl], tuple(ChunkStart(r[idx[sl]], o[idx[sl]], sc[idx[sl]], start_origins[idx[sl]])
-                                 for r, o, sc in poses))
-                 for sl in slices]
+        items, _ = chunk_items(idx, poses, start_origins, config.chunk_size)
         bar = (progress(f"iteration {it} pose sigmas half {h}", len(idx)) if progress and serial else None)
         shared = backend.share(tuple(setups))
         handles.append((idx, sizes, shared, backend.map(spread_task, items, shared_data, shared, progress=bar,
