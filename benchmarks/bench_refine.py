@@ -3,16 +3,19 @@
 Run from the repository root (RELION 3.1 and mpirun on PATH):
 
     python benchmarks/bench_refine.py [--n 5000] [--snr 0.05] [--box 64] [--work DIR] [--skip-relion]
+        [--structure cftr|blobs] [--no-reference]
 
 It simulates the issue's dataset from the shipped CFTR map (64 px, 3 Å/px, defocus
 1-3 µm, origins up to ±3 px, SNR 0.05), writes the truth low-passed to 40 Å as the start,
 (``--box D``: the map made from the atomic model ``synthetic/6msm.pdb`` in the same 192-Å
-box at ``192/D`` Å/px, origins, both programs' origin searches scaled by ``D/64``)
-and runs, each in its own process (wall time and peak RSS from ``os.wait4``; RELION's
+box at ``192/D`` Å/px, origins, both programs' origin searches scaled by ``D/64``;
+``--structure blobs``: a second structure, ``measure.blob_structure``, at 64 px) and runs,
+each in its own process (wall time and peak RSS from ``os.wait4``; RELION's
 MPI ranks are summed):
 
 - the oracle: ``cryoalign reconstruct`` from the true poses;
-- ``cryoalign refine``;
+- ``cryoalign refine``, and with ``--no-reference`` also ``cryoalign refine`` given no
+  reference (its ab initio start; scored allowing the hand flip);
 - ``relion_refine_mpi --auto_refine --split_random_halves`` (3 ranks: leader + 2 halves,
   1 thread each, ``--ini_high 40``, HEALPix order 2 start, local searches from order 4).
 
@@ -49,7 +52,7 @@ from measure import (  # noqa: E402
     spa_workspace,
 )
 
-from cryoalign.density.phantom import load_phantom  # noqa: E402
+from cryoalign.io.mrc import read_map  # noqa: E402
 from cryoalign.io.relion import read_particles  # noqa: E402
 from cryoalign.io.rundir import read_metrics  # noqa: E402
 from cryoalign.refinement.schedule import gold_standard_resolution  # noqa: E402
@@ -84,10 +87,10 @@ def model_map(work: Path, box: int) -> tuple[np.ndarray, float]:
     return volume, pixel
 
 
-def summarise(label, wall, rss, star, mapfile, truth, volume, pixel, half_res=None):
+def summarise(label, wall, rss, star, mapfile, truth, volume, pixel, half_res=None, allow_flip=False):
     row = {"run": label, "wall_s": wall, "cpu_s": LAST_CPU_SECONDS[0], "peak_rss_mib": rss}
     if star is not None:
-        row.update(evaluate_poses(read_particles(star), truth).summary())
+        row.update(evaluate_poses(read_particles(star), truth, allow_flip=allow_flip).summary())
     row["fsc_truth_0.5_angstrom"] = fsc(mrcfile.read(mapfile), volume, pixel).resolution_angstrom(0.5)
     row["half_map_fsc_0.143_angstrom"] = half_res
     return row
@@ -107,11 +110,17 @@ def main() -> None:
                     help="also refine particles made by relion_project (same poses, CTFs and "
                          "noise sigma) with cryoalign")
     ap.add_argument("--box", type=int, default=64, help="box size in pixels (64: the shipped map)")
+    ap.add_argument("--structure", choices=("cftr", "blobs"), default="cftr",
+                    help="the shipped CFTR map, or a second structure of Gaussian blobs (64 px only)")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="also refine without a reference (refine's ab initio start)")
     ap.add_argument("--skip-bounds", action="store_true",
                     help="do not search the perfect-reference and half-oracle bounds (bench_bound.py)")
     args = ap.parse_args()
-    work, cli, env = spa_workspace(args.work, "bench_refine_", ROOT)
-    volume, pixel = load_phantom()
+    if args.structure != "cftr" and args.box != 64:
+        ap.error("--structure blobs is made at 64 px only")
+    work, cli, env = spa_workspace(args.work, "bench_refine_", ROOT, args.structure)
+    volume, pixel = read_map(work / "truth.mrc")
     scale = args.box / 64
     if args.box != 64:
         volume, pixel = model_map(work, args.box)
@@ -136,6 +145,8 @@ def main() -> None:
     rows.append(summarise("cryoalign refine", wall, rss, work / "ours" / "particles.star",
                           work / "ours" / "map.mrc", truth, volume, pixel,
                           gold_standard_resolution(metrics)))
+    if args.no_reference:
+        rows += refine_without_reference(work, cli, env, args, truth, volume, pixel)
     if args.relion_simulated:
         rows.append(refine_relion_project_particles(work, cli, env, args, truth, volume, pixel))
     if not args.skip_relion:
@@ -174,10 +185,29 @@ def main() -> None:
         from bench_bound import bounds, print_rows
         found = bounds(work / "sim" / "particles.star", work / "truth.mrc", args.diameter)
         print("bounds, with refine's own search against fixed references (bench_bound.py):")
-        print_rows(found, {"bound": "cryoalign refine", **ours})
+        for row in rows[1:]:
+            if row["run"].startswith("cryoalign"):
+                print_rows(found, {"bound": row["run"], **row})
         rows += [{"run": r["bound"], **r} for r in found]
     (work / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=float) + "\n")
     print(f"runs kept in {work}")
+
+
+def refine_without_reference(work: Path, cli, env, args, truth, volume, pixel) -> list[dict]:
+    """``cryoalign refine`` given no reference, as a row (scored allowing the hand flip), or
+    none if it refused (the two halves' ab initio maps disagree), printing its reason."""
+    shutil.rmtree(work / "ours_noref", ignore_errors=True)
+    try:
+        wall, rss = run_measured(cli + ["refine", "--particles", "sim/picked.star", "--out", "ours_noref",
+                                        "--diameter", str(args.diameter)] + args.refine_args.split(),
+                                 work, env)
+    except RuntimeError as refused:
+        print(f"cryoalign refine without a reference refused: {str(refused).split('error: ')[-1].strip()}")
+        return []
+    return [summarise("cryoalign, no reference", wall, rss, work / "ours_noref" / "particles.star",
+                      work / "ours_noref" / "map.mrc", truth, volume, pixel,
+                      gold_standard_resolution(read_metrics(work / "ours_noref" / "metrics.json")[1]),
+                      allow_flip=True)]
 
 
 def refine_relion_project_particles(work: Path, cli, env, args, truth, volume, pixel) -> dict:

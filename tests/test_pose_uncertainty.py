@@ -8,6 +8,7 @@ import pytest
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
+from cryoalign.align.modes import FAR_BIN_DEG
 from cryoalign.align.oversampling import oversampled_lattice
 from cryoalign.align.pose_uncertainty import (
     isotropic_sigma,
@@ -133,11 +134,21 @@ def test_error_calibration_against_the_maxwell_law():
 
 def test_other_mode_probability_splits_the_posterior_mass_on_the_grid(phantom_48):
     """Noise-free images of the phantom: with a sharp likelihood all the mass sits at the true
-    orientation, so the other-mode probability is 0 at the true pose and 1 at a pose 90° away;
-    with a flat one it is the share of grid orientations farther than 22.5° from the pose
-    (counted here with scipy), under C1 and, with the C2 mate also near, under C2."""
-    from cryoalign.align.modes import other_mode_probability
-    from cryoalign.align.scoring import frequency_set, particle_terms, reference_block
+    orientation, so the other-mode probability is 0 at the true pose and 1 at a pose 90° away
+    (where the far mass's median distance is 90°); with a flat one it is the share of grid
+    orientations farther than 22.5° from the pose (counted here with scipy), under C1 and,
+    with the C2 mate also near, under C2, and their median distance that of those points.
+    With the pose's own mode sampled by the finer ball, the near side holds the ball's K / 8
+    grid points' worth; the ball scores a rotation as the grid does."""
+    from cryoalign.align.modes import near_ball, near_log_mass, other_mode_probability
+    from cryoalign.align.scoring import (
+        best_origin_scores,
+        frequency_set,
+        particle_terms,
+        reference_block,
+        shift_phases,
+        shifted_particles,
+    )
     from cryoalign.align.search import project_set, shift_grid
     from cryoalign.fourier.slicing import prepare_transform
     from cryoalign.fourier.transforms import rfft_centered
@@ -157,12 +168,57 @@ def test_other_mode_probability_splits_the_posterior_mass_on_the_grid(phantom_48
     c1 = point_group("C1").operators
     turned = true @ Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix()
     sharp = 1e3 / np.max(np.sum(np.abs(terms.data) ** 2, axis=1))
-    assert np.all(other_mode_probability(terms, grid, block, origins, f, true, sharp, 22.5, c1) < 1e-6)
-    assert np.all(other_mode_probability(terms, grid, block, origins, f, turned, sharp, 22.5, c1) > 1 - 1e-6)
+    assert np.all(other_mode_probability(terms, grid, block, origins, f, true, sharp, 22.5, c1)[0] < 1e-6)
+    away, distance = other_mode_probability(terms, grid, block, origins, f, turned, sharp, 22.5, c1)
+    assert np.all(away > 1 - 1e-6)
+    # all the mass at the grid point nearest the truth (within the grid's 7.5° reach): 90° off
+    np.testing.assert_allclose(distance, 90.0, atol=7.5 + FAR_BIN_DEG)
     for group in ("C1", "C2"):
         ops = point_group(group).operators
         relative = np.einsum("mji,bsjk->bmsik", grid, np.einsum("bij,sjk->bsik", true, ops))
         angles = Rotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude().reshape(3, len(grid), -1)
-        expected = np.mean(np.degrees(angles.min(axis=2)) > 22.5, axis=1)
-        flat = other_mode_probability(terms, grid, block, origins, f, true, 1e-12, 22.5, ops)
+        nearest = np.degrees(angles.min(axis=2))
+        expected = np.mean(nearest > 22.5, axis=1)
+        flat, distance = other_mode_probability(terms, grid, block, origins, f, true, 1e-12, 22.5, ops)
         np.testing.assert_allclose(flat, expected, atol=1e-6)
+        far_median = [np.median(a[a > 22.5]) for a in nearest]
+        np.testing.assert_allclose(distance, far_median, atol=FAR_BIN_DEG)
+    # the pose's own mode sampled by the finer ball: with a flat likelihood each of its K
+    # points holds 1/8 of a grid point's mass
+    transform = prepare_transform(phantom_48)
+    ball = near_ball(2, 22.5)
+    assert 60 < len(ball[0]) < 200
+    near = near_log_mass(terms, transform, f, true, np.zeros((3, 2)), origins, ball, 1e-18)
+    np.testing.assert_allclose(near, np.log(len(ball[0]) / 8), atol=1e-6)
+    relative = np.einsum("mji,bjk->bmik", grid, true)
+    angle_c1 = np.degrees(Rotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude()).reshape(3, -1)
+    far_count = np.sum(angle_c1 > 22.5, axis=1)
+    flat, _ = other_mode_probability(terms, grid, block, origins, f, true, 1e-18, 22.5, c1,
+                                     near_log_mass=near)
+    np.testing.assert_allclose(flat, far_count / (far_count + len(ball[0]) / 8), atol=1e-6)
+    # at one grid rotation the ball's score (per-particle projections) is the grid's
+    on_grid = grid[[0, 100, 2000]]
+    value, _ = best_origin_scores(terms, shifted_particles(terms, shift_phases(f, origins)),
+                                  reference_block(project_set(transform, on_grid, f)))
+    one = near_log_mass(terms, transform, f, on_grid, np.zeros((3, 2)), origins, (np.eye(3)[None], 1.0),
+                        sharp)
+    np.testing.assert_allclose(one, 0.5 * sharp * np.maximum(np.diag(np.asarray(value)), 0) ** 2, rtol=1e-4)
+
+
+@pytest.mark.parametrize("q", [0.0, 0.2, 0.45, 0.7])
+def test_whole_posterior_sigma_matches_the_median_of_the_mixture(q):
+    """The sigma of the whole posterior against 400,000 draws of its mixture: the mode's
+    Maxwell errors (sigma 3°) with probability 1 - q, else an error of 120°; its median
+    error 1.538 sigma equals the draws' median."""
+    from cryoalign.align.pose_uncertainty import whole_posterior_sigma
+    rng = np.random.default_rng(3)
+    n = 400_000
+    errors = np.where(rng.random(n) < q, 120.0, 3.0 * np.linalg.norm(rng.normal(size=(n, 3)), axis=1))
+    sigma = whole_posterior_sigma(np.array([3.0]), np.array([q]), np.array([120.0]))[0]
+    if q < 0.5:
+        assert stats.chi(3).median() * sigma == pytest.approx(np.median(errors), rel=0.01)
+    else:                                    # the median is the far mode's distance itself
+        assert stats.chi(3).median() * sigma == pytest.approx(120.0)
+    assert sigma >= 3.0 and (q > 0 or sigma == pytest.approx(3.0))
+    nan = whole_posterior_sigma(np.array([np.nan, 2.0]), np.array([0.3, 0.0]), np.array([100.0, np.nan]))
+    assert np.isnan(nan[0]) and nan[1] == pytest.approx(2.0)

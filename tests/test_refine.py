@@ -297,6 +297,11 @@ def _check_pose_sigmas_against_the_truth(folder, out, final):
         assert c["predicted_median_error"] == pytest.approx(c["measured_median_error"], rel=0.3), key
     q = np.asarray(refined.extra["rlnCryoalignOtherModeProbability"])
     assert np.all((q >= 0) & (q <= 1)) and np.mean(q) < 0.2    # SNR 0.5: few far modes
+    # the whole posterior's sigma is its mode's, widened by the other modes' mass
+    mode = np.asarray(refined.extra["rlnCryoalignModeAngularSigmaDeg"])
+    assert np.all(angular >= mode * (1 - 1e-9))
+    np.testing.assert_allclose(angular[q < 0.005], mode[q < 0.005], rtol=0.01)
+    assert np.all(angular[q > 0.1] > 1.05 * mode[q > 0.1])
 
 
 def _check_final_iteration_keeps_the_halves_apart(folder, out, before, final):

@@ -143,3 +143,26 @@ def isotropic_sigma(covariance: np.ndarray) -> np.ndarray:
     d = covariance.shape[1]
     sigma = np.sqrt(c * stats.chi2(np.maximum(nu, 1e-6)).median() / stats.chi2(d).median())
     return np.where(bad, np.nan, np.where(total > 0, sigma, 0.0))
+
+
+#: The per-axis sigma's median error angle: the median of ``chi_3`` (Maxwell).
+MAXWELL_MEDIAN = float(stats.chi(3).median())
+
+
+def whole_posterior_sigma(mode_sigma_deg: np.ndarray, other_mode: np.ndarray,
+                          other_distance_deg: np.ndarray) -> np.ndarray:
+    """The per-axis sigma ``(B,)`` (degrees) of the isotropic Gaussian whose error angle has
+    the same median as the whole posterior: the local mode (error ``mode_sigma_deg chi_3``)
+    with probability ``1 - other_mode``, and with probability ``other_mode`` the other modes,
+    taken at their mass's median distance ``other_distance_deg``. It equals
+    ``mode_sigma_deg`` where ``other_mode`` is 0, grows as the 0.5/(1 - q) quantile of the
+    mode's law while the mode still holds the median, and is ``other_distance_deg / 1.538``
+    once it does not (a particle more likely in another mode). NaN where ``mode_sigma_deg``
+    is; a NaN distance (no mass away: ``other_mode`` 0) leaves the mode's sigma."""
+    s = np.asarray(mode_sigma_deg, np.float64)
+    q = np.clip(np.nan_to_num(np.asarray(other_mode, np.float64)), 0.0, 1.0)
+    far = np.asarray(other_distance_deg, np.float64)
+    law = stats.chi(3)
+    in_mode = (1.0 - q) * law.cdf(np.where(np.isfinite(far), far, np.inf) / np.maximum(s, 1e-12)) >= 0.5
+    quantile = law.ppf(np.clip(0.5 / np.maximum(1.0 - q, 1e-12), 0.0, 1.0)) / MAXWELL_MEDIAN
+    return np.where(np.isnan(s), np.nan, np.where(in_mode, s * quantile, far / MAXWELL_MEDIAN))

@@ -10,9 +10,11 @@ given within 30° cones about z (the beam) and x (directional FSC). With the run
 (rlnRandomSubset), each half's frame is measured too: how far its poses are turned from the
 truth's (for a run started from a map of the truth: the reference's frame) and from the other
 half's, with the bootstrap precision (frame_* keys). A run that wrote pose sigmas
-(rlnCryoalignAngularSigmaDeg, rlnCryoalignOriginSigmaAngst) gets the predicted errors beside
-the measured ones (pose_calibration, origin_calibration: the fractions within 1 and 2 sigma
-against the law's, overall and per quartile of sigma) and DIR/calibration.png. Writes
+(rlnCryoalignAngularSigmaDeg, rlnCryoalignOriginSigmaAngst, rlnCryoalignModeAngularSigmaDeg)
+gets the predicted errors beside the measured ones (pose_calibration, origin_calibration,
+mode_pose_calibration: the fractions within 1 and 2 sigma against the law's, overall and per
+quartile of sigma), the other-mode probability beside the fraction of poses that far off
+(other_mode_calibration) and DIR/calibration.png. Writes
 DIR/evaluation.json, DIR/angular_error.png and, with --truth-map, DIR/fsc_truth.png and
 DIR/fsc_truth.csv.
 """

@@ -19,17 +19,20 @@ from .star import write_star
 PathLike = str | os.PathLike
 
 #: Each particle's pose uncertainty (``cryoalign refine``'s final iteration): the per-axis
-#: sigma of its rotation error (degrees) and of its origin error (Å).
+#: sigma of its rotation error (degrees; of its whole posterior, other modes included) and
+#: of its origin error (Å).
 ANGULAR_SIGMA = "rlnCryoalignAngularSigmaDeg"
 ORIGIN_SIGMA = "rlnCryoalignOriginSigmaAngst"
-#: ... and the probability that its orientation lies in another mode of its posterior
-#: (more than 1.5 global steps away: a pseudo-symmetric mate, say).
+#: ... the probability that its orientation lies in another mode of its posterior
+#: (more than 1.5 global steps away: a pseudo-symmetric mate, say) ...
 OTHER_MODE = "rlnCryoalignOtherModeProbability"
+#: ... and the per-axis sigma (degrees) of the mode its pose is in, alone.
+MODE_SIGMA = "rlnCryoalignModeAngularSigmaDeg"
 #: Per-particle results of an earlier run's posterior that no longer describe new poses:
 #: dropped beside refined poses unless the refinement sets them itself.
 STALE_DROPPED = ("rlnMaxValueProbDistribution", "rlnNrOfSignificantSamples",
                  "rlnLogLikeliContribution", "rlnNormCorrection", ANGULAR_SIGMA, ORIGIN_SIGMA,
-                 OTHER_MODE)
+                 OTHER_MODE, MODE_SIGMA)
 #: The origins an earlier job centred its translations on: dropped beside refined origins
 #: (RELION sets them from the current origins when it needs them, ``exp_model.cpp``).
 ORIGIN_PRIORS = ("rlnOriginXPriorAngst", "rlnOriginYPriorAngst", "rlnOriginZPriorAngst",

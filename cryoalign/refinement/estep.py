@@ -13,12 +13,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from cryoalign.align.coverage import sample_coverage
-from cryoalign.align.modes import other_mode_probability
+from cryoalign.align.modes import near_log_mass, other_mode_probability
 from cryoalign.align.oversampling import (
     OversampledLattice,
     oversampled_lattice,
     oversampled_posterior_mean,
 )
+from cryoalign.align.pose_uncertainty import whole_posterior_sigma
 from cryoalign.align.scoring import (
     FrequencySet,
     ParticleTerms,
@@ -104,7 +105,9 @@ class SearchSetup:
     ``polish``: the posterior-mean pass returns the modes of its Laplace fits
     (:func:`~cryoalign.align.oversampling.polished_poses`) in place of the lattice means.
     For :func:`spread_chunk`, ``grid_likelihood_scale`` is ``beta`` at the grid's
-    frequencies and ``mode_near_deg`` how far from the pose the grid still counts as its mode.
+    frequencies, ``mode_near_deg`` how far from the pose the grid still counts as its mode
+    and ``mode_ball`` the finer rotations that sample the pose's own mode there
+    (:func:`~cryoalign.align.modes.near_ball`; None: the grid's points).
 
     A chunk's poses are a pure function of this setup and the chunk's data: the random
     draws are made once, before any chunk, so the poses do not depend on which worker
@@ -126,6 +129,7 @@ class SearchSetup:
     polish: bool = False
     grid_likelihood_scale: float = 1.0
     mode_near_deg: float = 0.0
+    mode_ball: tuple[np.ndarray, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -287,8 +291,12 @@ def spread_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
     half's posterior is made too narrow by the particle's own contribution). Where the
     posterior is wider than the lattice can tell (its ``measured`` flag), it is measured
     again on the lattice scaled by the next of :data:`SPREAD_SCALES`. The result's
-    ``sigmas`` ``(B, 2)`` are the Laplace fit's angular (degrees) and origin (px) sigmas
-    (:mod:`cryoalign.align.pose_uncertainty`); its poses are that posterior's mean."""
+    ``sigmas`` ``(B, 4)`` are: the whole posterior's angular sigma (degrees,
+    :func:`~cryoalign.align.pose_uncertainty.whole_posterior_sigma`), the Laplace fit's
+    origin sigma (px), the probability of another mode on ``setup.grid``
+    (:func:`~cryoalign.align.modes.other_mode_probability`; NaN without a grid) and the
+    Laplace fit's angular sigma of the local mode (degrees,
+    :mod:`cryoalign.align.pose_uncertainty`); its poses are that posterior's mean."""
     if setup.posterior is None or not setup.plan.local_passes:
         raise ValueError("a pose spread needs the final iteration's posterior-mean lattice")
     p = len(setup.freqs.flat_index)
@@ -296,7 +304,7 @@ def spread_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
     last = setup.plan.local_passes[-1]
     turn = setup.posterior.rotations[0]
     n = len(start.rotations)
-    sigmas = np.full((n, 3), np.nan)
+    sigmas = np.full((n, 4), np.nan)
     out = ChunkResult(start.rotations.copy(), start.origins_px.copy(), start.scores.copy(), None, 0.0, 0.0,
                       sigmas)
     todo = np.arange(n)
@@ -313,7 +321,7 @@ def spread_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
                                           origin_prior=_origin_prior(setup, part))
         out.rotations[todo], out.origins_px[todo] = mean.estimate.rotations, mean.estimate.origins_px
         out.scores[todo] = mean.estimate.scores
-        sigmas[todo, :2] = mean.sigmas
+        sigmas[todo, 3], sigmas[todo, 1] = mean.sigmas[:, 0], mean.sigmas[:, 1]
         for b, s, k in mean.blocks:
             cost = score_cost(b, s, k, p)
             out.scores_evaluated += cost[0]
@@ -321,20 +329,27 @@ def spread_chunk(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> 
         todo = todo[~mean.measured]
         if not len(todo):
             break
+    sigmas[:, 0] = sigmas[:, 3]
     if setup.grid is not None:
-        sigmas[:, 2] = _other_mode(setup, data, start)
+        sigmas[:, 2], far_deg = _other_mode(setup, data, start)
+        sigmas[:, 0] = whole_posterior_sigma(sigmas[:, 3], sigmas[:, 2], far_deg)
     return out
 
 
-def _other_mode(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> np.ndarray:
+def _other_mode(setup: SearchSetup, data: PreparedChunk, start: ChunkStart) -> tuple[np.ndarray, np.ndarray]:
     """:func:`~cryoalign.align.modes.other_mode_probability` of a chunk's poses on
-    ``setup.grid``, with the origin search centred on each particle's origin."""
+    ``setup.grid``, with the origin search centred on each particle's origin, and the mass
+    near each pose from ``setup.mode_ball`` (:func:`~cryoalign.align.modes.near_log_mass`)."""
     assert setup.grid is not None
     gfreqs, grid_rotations, grid_projections, origins = setup.grid
-    centred = _terms(setup, data, gfreqs).recentred(shift_phases(gfreqs, start.origins_px))
+    terms = _terms(setup, data, gfreqs)
+    near = (None if setup.mode_ball is None else
+            near_log_mass(terms, setup.transform, gfreqs, start.rotations, start.origins_px, origins,
+                          setup.mode_ball, setup.grid_likelihood_scale, setup.coverage, setup.kernel))
+    centred = terms.recentred(shift_phases(gfreqs, start.origins_px))
     return other_mode_probability(centred, grid_rotations, grid_projections, origins, gfreqs, start.rotations,
                                   setup.grid_likelihood_scale, setup.mode_near_deg,
-                                  point_group(setup.plan.symmetry).operators)
+                                  point_group(setup.plan.symmetry).operators, near_log_mass=near)
 
 
 def _terms(setup: SearchSetup, data: PreparedChunk, freqs: FrequencySet) -> ParticleTerms:

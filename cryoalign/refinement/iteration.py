@@ -34,6 +34,7 @@ from cryoalign.align.coverage import (
     coverage_from_weights,
     coverage_transform,
 )
+from cryoalign.align.modes import near_ball
 from cryoalign.errors import InputError
 from cryoalign.fourier.filters import lowpass, particle_sphere
 from cryoalign.fourier.slicing import PaddedTransform, prepare_transform
@@ -252,17 +253,18 @@ def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], st
                       pending: list, data: ParticleData, shared_data, inv_sigma2: np.ndarray,
                       config: RefineConfig, backend: Backend, progress: ProgressFactory | None, it: int
                       ) -> list[tuple[np.ndarray, tuple[float, float]]]:
-    """Each particle's pose uncertainty ``(N, 3)`` in every class: its angular (degrees) and
-    origin (px) sigmas from its posterior around its new pose against the *other* half's
-    reference, and the probability that its orientation lies in another mode of that
-    posterior on the global grid (:func:`~cryoalign.refinement.estep.spread_chunk`); and their
+    """Each particle's pose uncertainty ``(N, 4)`` in every class, from its posterior around
+    its new pose against the *other* half's reference: its whole posterior's angular sigma
+    (degrees), its origin sigma (px), the probability that its orientation lies in another
+    mode of that posterior on the global grid, and its mode's own angular sigma (degrees)
+    (:func:`~cryoalign.refinement.estep.spread_chunk`); and their
     cost (scores, GEMM FLOPs). ``pending``: each half's ``(indices, shared setups, chunk
     sizes, handles, setups)``. Against the particle's own half the posterior is narrower than
     its errors (its own image is in that reference); against the other half the Laplace
     sigma is calibrated (``docs/uncertainty.md``)."""
     n = len(poses[0][0])
     d = data.particles.box_size
-    out = [(np.full((n, 3), np.nan), [0.0, 0.0]) for _ in poses]
+    out = [(np.full((n, 4), np.nan), [0.0, 0.0]) for _ in poses]
     serial = isinstance(backend, SerialBackend)
     order = healpix_order(config.global_step_deg)
     handles = []
@@ -274,8 +276,9 @@ def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], st
             sample = spread_sample(idx, data.noise_sample)
             scale = likelihood_scale(data, setup.transform, grid[0], inv_sigma2, poses[k][0][sample], sample,
                                      np.random.default_rng([config.seed, it, h, k, 2]), setup.coverage)
-            setups.append(replace(setup, grid=grid, grid_likelihood_scale=scale,
-                                  mode_near_deg=other_mode_near_deg(config.global_step_deg)))
+            near_deg = other_mode_near_deg(config.global_step_deg)
+            setups.append(replace(setup, grid=grid, grid_likelihood_scale=scale, mode_near_deg=near_deg,
+                                  mode_ball=near_ball(order, near_deg)))
         items, _ = chunk_items(idx, poses, start_origins, config.chunk_size)
         bar = (progress(f"iteration {it} pose sigmas half {h}", len(idx)) if progress and serial else None)
         shared = backend.share(tuple(setups))
@@ -509,5 +512,5 @@ def iterate(state: RefineState, data: ParticleData, config: RefineConfig, global
                       inv_sigma2=inv_sigma2, reference_coverage=nxt.coverage,
                       history=state.history + (record,), offset_sigma_px=sigma,
                       frame_reference=state.frame_reference,
-                      pose_sigmas=(np.zeros((0, 3)) if found.sigmas is None else found.sigmas))
+                      pose_sigmas=(np.zeros((0, 4)) if found.sigmas is None else found.sigmas))
     return new, nxt.maps

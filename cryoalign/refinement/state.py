@@ -104,10 +104,11 @@ class RefineState:
     frame_reference: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     #                                 (D, D, D) the starting map whose frame the halves are held
     #                                 to; size 0: none
-    pose_sigmas: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    #                                 (N, 3) each particle's angular sigma (degrees), origin sigma
-    #                                 (px) and other-mode probability from the final posterior
-    #                                 (iteration.cross_half_sigmas); size 0: not measured
+    pose_sigmas: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    #                                 (N, 4) each particle's angular sigma (degrees, of the whole
+    #                                 posterior), origin sigma (px), other-mode probability and
+    #                                 its mode's own angular sigma (degrees) from the final
+    #                                 posterior (estep.spread_chunk); size 0: not measured
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The state as named arrays (``np.savez``'s input): every field, the history as JSON."""
@@ -122,7 +123,7 @@ class RefineState:
         values: dict[str, Any] = {}
         for f in fields(cls):
             if f.name == "pose_sigmas" and f.name not in arrays:     # a checkpoint from before them
-                values[f.name] = np.zeros((0, 3))
+                values[f.name] = np.zeros((0, 4))
             elif f.name == "history":
                 values["history"] = history_from_json(json.loads(str(arrays["history_json"])), source)
             else:

@@ -18,7 +18,7 @@ from cryoalign.geometry.symmetry import point_group
 from cryoalign.io.fsc_table import write_fsc_csv
 from cryoalign.io.mrc import atomic_target, read_map
 from cryoalign.io.relion import read_particles
-from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE
+from cryoalign.io.relion_write import ANGULAR_SIGMA, MODE_SIGMA, ORIGIN_SIGMA, OTHER_MODE
 from cryoalign.io.rundir import read_metrics, write_json
 from cryoalign.refinement.config import RefineConfig
 from cryoalign.refinement.plan import other_mode_near_deg
@@ -91,6 +91,9 @@ def evaluate_run(run: RefineResult | PathLike, truth: ParticleSet | PathLike,
     if ANGULAR_SIGMA in estimated.extra:
         summary["pose_calibration"] = error_calibration(poses.angular_error_deg,
                                                         np.asarray(estimated.extra[ANGULAR_SIGMA], float), 3)
+    if MODE_SIGMA in estimated.extra:
+        summary["mode_pose_calibration"] = error_calibration(
+            poses.angular_error_deg, np.asarray(estimated.extra[MODE_SIGMA], float), 3)
     if OTHER_MODE in estimated.extra:
         summary["other_mode_calibration"] = mode_calibration(
             poses.angular_error_deg, np.asarray(estimated.extra[OTHER_MODE], float),

@@ -30,7 +30,7 @@ from cryoalign.io.relion import (
     read_particles,
     write_particles,
 )
-from cryoalign.io.relion_write import ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE
+from cryoalign.io.relion_write import ANGULAR_SIGMA, MODE_SIGMA, ORIGIN_SIGMA, OTHER_MODE
 from cryoalign.io.rundir import RunDirectory, load_state, save_state, write_json
 from cryoalign.io.tomograms import Tilts, particle_tilts, tilts_record
 from cryoalign.reconstruct.pipeline import check_usable
@@ -109,7 +109,7 @@ class RefineResult:
 
 
 #: The particle columns a refinement sets beside the poses (write_particles' stale-column rule).
-SET_COLUMNS = ("rlnCryoalignScore", ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE)
+SET_COLUMNS = ("rlnCryoalignScore", ANGULAR_SIGMA, ORIGIN_SIGMA, OTHER_MODE, MODE_SIGMA)
 
 
 def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet:
@@ -121,6 +121,8 @@ def refined_particles(particles: ParticleSet, state: RefineState) -> ParticleSet
         extra[ANGULAR_SIGMA] = state.pose_sigmas[:, 0]
         extra[ORIGIN_SIGMA] = state.pose_sigmas[:, 1] * particles.pixel_size_angstrom
         extra[OTHER_MODE] = state.pose_sigmas[:, 2]
+        if state.pose_sigmas.shape[1] > 3:            # a checkpoint from before the mode's own
+            extra[MODE_SIGMA] = state.pose_sigmas[:, 3]
     return posed.replace(extra=extra)
 
 
@@ -184,13 +186,20 @@ def _write_summary(run: RunDirectory, state: RefineState, particles: ParticleSet
                                            "resolution": resolution_record(state.history, half_fsc)})
 
 
-def describe_pose_sigmas(angular_deg: np.ndarray, origin_angstrom: np.ndarray) -> str:
-    """One line on the final iteration's pose sigmas (:mod:`cryoalign.validate.calibration`)."""
+def describe_pose_sigmas(angular_deg: np.ndarray, origin_angstrom: np.ndarray,
+                         other_mode: np.ndarray | None = None) -> str:
+    """One line on the final iteration's pose sigmas (:mod:`cryoalign.validate.calibration`)
+    and, given, the other-mode probabilities."""
     from cryoalign.validate.calibration import predicted_median
-    return (f"pose sigmas: median {np.median(angular_deg):.2f}° per axis (predicted median error "
+    line = (f"pose sigmas: median {np.median(angular_deg):.2f}° per axis (predicted median error "
             f"{predicted_median(angular_deg, 3):.2f}°; {np.mean(angular_deg > 5):.1%} over 5°), origins "
             f"{np.median(origin_angstrom):.2f} Å (predicted median error "
             f"{predicted_median(origin_angstrom, 2):.2f} Å)")
+    if other_mode is not None and np.isfinite(other_mode).any():
+        q = other_mode[np.isfinite(other_mode)]
+        line += (f"; other modes: {np.mean(q):.1%} of the mass, {np.mean(q > 0.5):.1%} of the particles "
+                 "more likely in one")
+    return line
 
 
 def _plots(run: RunDirectory, state: RefineState, maps: IterationMaps) -> None:
@@ -344,7 +353,8 @@ def _run(particles_source: ParticleSet | PathLike, reference, out: PathLike | No
                 f"median pose change {h.median_angular_change_deg}; {h.seconds:.1f} s")
         if len(new.pose_sigmas):
             run.log(describe_pose_sigmas(new.pose_sigmas[:, 0],
-                                         new.pose_sigmas[:, 1] * particles.pixel_size_angstrom))
+                                         new.pose_sigmas[:, 1] * particles.pixel_size_angstrom,
+                                         new.pose_sigmas[:, 2]))
         _plots(run, new, maps)                  # after the log line, which the report shows
 
     state, maps = run_iterations(state, data, config, progress, backend, mask, checkpoint, run.log)
