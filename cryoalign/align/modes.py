@@ -3,13 +3,17 @@
 A local posterior (:mod:`cryoalign.align.pose_uncertainty`) cannot see a second mode far
 from the pose, such as a pseudo-symmetric mate 180° away. Here each particle is scored at
 every orientation of the global HEALPix grid (the best origin of each, the profile over
-origins), and the posterior mass ``exp(beta s^2 / 2)`` is split between the grid points
-within ``near_deg`` of the pose and the rest. The result is the probability that the
-particle's orientation lies in another mode. Both sides are sampled on the same grid: adding
-the refined pose itself to its own side (its peak, where the other modes are seen only at
-grid points that miss theirs) made the probability too small, 0.099 on average where 16.5%
-of the particles lay farther than 22.5° (CFTR, SNR 0.02); on the grid alone it is 0.24, and
-0.7% of the particles below 0.01 are that far (``docs/uncertainty.md``).
+origins), and the posterior mass ``exp(beta s^2 / 2)`` is split between the pose's own mode,
+within ``near_deg`` of the pose, and the rest of the grid. The result is the probability
+that the particle's orientation lies in another mode, and the far mass's median distance.
+
+The own mode is sampled on a ball 8x finer than the grid (:func:`near_ball`,
+:func:`near_log_mass`): on the grid itself a sharp mode falls on one to three points, and
+the probability, convex in their mass, came out too large (0.026 on average where 0.7% of
+the particles lay farther than 22.5°, CFTR at SNR 0.05; 0.23 for 16% at SNR 0.02); with
+the ball it is 0.008 and 0.21. Adding only the refined pose's peak to its side made it far
+too small (0.099 at SNR 0.02: the other modes are seen only at grid points that miss their
+peaks) (``docs/uncertainty.md``).
 """
 
 from __future__ import annotations
