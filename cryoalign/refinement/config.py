@@ -13,7 +13,8 @@ from cryoalign.geometry.symmetry import point_group
 
 _EXPECTED = {"max_iter": ">= 1", "min_local_iterations": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
-             "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0", "global_falling_after": ">= 0",
+             "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0",
+             "global_falling_after": ">= 0",
              "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1", "insert_margin_shells": ">= 0",
              "chunk_size": ">= 1", "threads": ">= 1", "abinitio_agreement_angstrom": ">= 0 Å (0: unchecked)",
