@@ -171,8 +171,7 @@ def _history(*records, global_count=2, far=()):
 def test_global_search_goes_on_while_particles_still_move_far():
     """Past ``global_iterations``, the exhaustive search continues while the last global
     iteration moved more than ``global_settled_fraction`` of the particles by over two
-    global steps, up to ``max_global_iterations`` in all, and past ``global_falling_after``
-    only while that fraction falls; never after a local iteration."""
+    global steps, up to ``max_global_iterations`` in all; never after a local iteration."""
     from types import SimpleNamespace
 
     from cryoalign.refinement.config import RefineConfig
@@ -195,15 +194,6 @@ def test_global_search_goes_on_while_particles_still_move_far():
     assert not global_search_next(state(None, 0.30), capped)
     assert not converged(state(None, 0.30, 0.0), config)                 # still global: no stop
     assert global_search_next(state(None, 0.30, 0.0), config) is False
-    # past global_falling_after, only while the far fraction still falls
-    falling = RefineConfig(global_iterations=2, max_global_iterations=6, global_falling_after=3,
-                           global_settled_fraction=0.02)
-    assert global_search_next(state(None, 0.30), falling)                # iteration 3 <= 3
-    assert global_search_next(state(None, 0.30, 0.35), falling) is False  # rose: hopping
-    assert global_search_next(state(None, 0.30, 0.20), falling)          # fell: still settling
-    assert global_search_next(state(None, 0.30, 0.20, 0.25), falling) is False
-    assert global_search_next(state(None, 0.30, 0.20, 0.10, 0.05), falling)
-    assert global_search_next(state(None, 0.30, 0.20, 0.10, 0.05, 0.03), falling) is False  # cap
 
 
 def test_stop_rule_then_one_final_iteration_then_finished():

@@ -52,9 +52,6 @@ OPTIONS = (
     ("--max-global-iterations", "max_global_iterations", None,
      "the global search goes on past --global-iterations, up to this many iterations in all, "
      "while more than --global-settled-fraction of the particles moved by over two angular steps"),
-    ("--global-falling-after", "global_falling_after", None,
-     "past this many global iterations, the global search goes on only while the fraction of "
-     "particles moving by over two angular steps still falls"),
     ("--global-settled-fraction", "global_settled_fraction", "FRACTION",
      "fraction of particles moving by over two angular steps below which the global search "
      "has settled"),

@@ -14,7 +14,6 @@ from cryoalign.geometry.symmetry import point_group
 _EXPECTED = {"max_iter": ">= 1", "min_local_iterations": ">= 1", "global_step_deg": "0 < step <= 60",
              "finest_step_deg": "0 < finest step <= global_step_deg",
              "max_shift_px": ">= 0", "global_iterations": ">= 0", "max_global_iterations": ">= 0",
-             "global_falling_after": ">= 0",
              "global_settled_fraction": "between 0 and 1", "prior_width_deg": ">= 0 (0: none)",
              "top_k": ">= 1", "marginal_poses": ">= 1", "insert_margin_shells": ">= 0",
              "chunk_size": ">= 1", "threads": ">= 1", "abinitio_agreement_angstrom": ">= 0 Å (0: unchecked)",
@@ -51,11 +50,7 @@ class RefineConfig:
     ``max_global_iterations`` in all, while more than ``global_settled_fraction`` of the
     particles moved by more than two global steps in the last iteration (at low SNR the
     global assignment needs several rounds of better references to settle;
-    :func:`cryoalign.refinement.schedule.global_search_next`; from an ab initio map of the
-    blob structure at SNR 0.02 it took 9, where a cap of 6 left 20% of the particles more
-    than 22.5° off), and past ``global_falling_after`` only while that fraction still falls
-    (particles of a symmetric specimen refined in C1 hop between its mates for ever: 20-30%
-    of them every iteration). ``top_k``: candidates kept from
+    :func:`cryoalign.refinement.schedule.global_search_next`). ``top_k``: candidates kept from
     the global search for local refinement. Convergence: stop when the half-map resolution improved
     by less than ``converge_resolution_fraction`` and the median pose change is below
     ``converge_change_deg`` (or ``finest_step_deg``, if larger), after
@@ -126,8 +121,7 @@ class RefineConfig:
     max_shift_px: float = 4.0
     shift_step_px: float = 1.0
     global_iterations: int = 2
-    max_global_iterations: int = 15
-    global_falling_after: int = 6
+    max_global_iterations: int = 6
     global_settled_fraction: float = 0.05
     top_k: int = 3
     resolution_margin_shells: int = 4
@@ -165,7 +159,6 @@ class RefineConfig:
             "max_shift_px": self.max_shift_px >= 0,
             "global_iterations": self.global_iterations >= 0,
             "max_global_iterations": self.max_global_iterations >= 0,
-            "global_falling_after": self.global_falling_after >= 0,
             "min_local_iterations": self.min_local_iterations >= 1,
             "global_settled_fraction": 0 <= self.global_settled_fraction <= 1,
             "prior_width_deg": self.prior_width_deg >= 0,

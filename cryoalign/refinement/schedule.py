@@ -27,9 +27,7 @@ def global_search_next(state: RefineState, config: RefineConfig) -> bool:
     ``config.global_iterations``, and after them, up to ``config.max_global_iterations`` in
     all, while the last iteration was global and moved more than
     ``config.global_settled_fraction`` of the particles by more than two global steps
-    (``far_move_fraction`` in its record: the global assignment has not settled), and past
-    ``config.global_falling_after`` iterations only while that fraction fell in the last one
-    (still settling, not hopping between a symmetric specimen's mates)."""
+    (``far_move_fraction`` in its record: the global assignment has not settled)."""
     it = state.iteration + 1
     if it <= config.global_iterations:
         return True
@@ -37,11 +35,7 @@ def global_search_next(state: RefineState, config: RefineConfig) -> bool:
         return False
     last = state.history[-1]
     far = last.far_move_fraction or 0.0
-    unsettled = last.global_search and far > config.global_settled_fraction
-    if it <= config.global_falling_after or not unsettled:
-        return unsettled
-    before = state.history[-2].far_move_fraction if len(state.history) > 1 else None
-    return before is not None and far < before
+    return last.global_search and far > config.global_settled_fraction
 
 
 def converged(state: RefineState, config: RefineConfig) -> bool:
