@@ -68,7 +68,7 @@ class AbinitioConfig:
     max_resolution_angstrom: float = 15.0
     starts: int = 3
     start_iterations: int = 8
-    iterations: int = 40
+    iterations: int = 18
     batch_size: int = 300
     max_batch_size: int = 700
     held_out: int = 100
