@@ -31,9 +31,8 @@ def test_a_turned_shifted_mirrored_copy_agrees_and_another_structure_does_not(ph
 def test_a_run_without_reference_needs_its_two_halves_ab_initio_maps_to_agree(phantom_48, monkeypatch):
     """``abinitio_start_map`` runs ab initio on each half (the refinement's split) and starts
     from the mean of the two maps once aligned; two maps of different structures (each
-    beating noise) are made again with longer runs, and refused with both agreements in the
-    message if those differ too; threshold 0 runs once on all the particles. The ab initio
-    runs are replaced here by given maps."""
+    beating noise) are refused with their agreement in the message; threshold 0 runs once on
+    all the particles. The ab initio runs are replaced here by given maps."""
     from types import SimpleNamespace
 
     import pytest
@@ -43,7 +42,7 @@ def test_a_run_without_reference_needs_its_two_halves_ab_initio_maps_to_agree(ph
     from cryoalign.errors import InputError
     from cryoalign.refinement.abinitio import SignalTest
     from cryoalign.refinement.config import RefineConfig
-    from cryoalign.runs.refine_run import LONGER_ABINITIO_ITERATIONS, abinitio_start_map
+    from cryoalign.runs.refine_run import abinitio_start_map
     from cryoalign.simulate.particles2d import SPAConfig, random_particle_set
 
     particles = random_particle_set(SPAConfig(n_particles=1000), 48, 4.0, np.random.default_rng(0))
@@ -51,7 +50,7 @@ def test_a_run_without_reference_needs_its_two_halves_ab_initio_maps_to_agree(ph
     runs = []
 
     def fake_run(run_data, out, config, inputs, resume, progress):
-        runs.append((len(run_data.particles), config.iterations))
+        runs.append(len(run_data.particles))
         volume = maps[len(runs) - 1]
         return SimpleNamespace(map=volume, signal=SignalTest(1.0, 0.0, 20.0))
 
@@ -61,21 +60,13 @@ def test_a_run_without_reference_needs_its_two_halves_ab_initio_maps_to_agree(ph
     shifted = np.roll(phantom_48, 2, axis=0)
     maps = [phantom_48, shifted]
     start = abinitio_start_map(data, None, RefineConfig(), {}, None, subset, lines.append)
-    assert runs == [(500, 18), (500, 18)] and "agree to" in lines[0]
-    np.testing.assert_allclose(start, phantom_48, atol=0.05 * np.abs(phantom_48).max())
-    other = blob_phantom(48, seed=123)
-    runs.clear()
-    maps = [phantom_48, other, phantom_48, shifted]        # the longer runs agree: they go on
-    start = abinitio_start_map(data, None, RefineConfig(), {}, None, subset, lines.append)
-    longer = (500, LONGER_ABINITIO_ITERATIONS)
-    assert runs == [(500, 18), (500, 18), longer, longer]
+    assert runs == [500, 500] and "agree to" in lines[0]
     np.testing.assert_allclose(start, phantom_48, atol=0.05 * np.abs(phantom_48).max())
     runs.clear()
-    maps = [phantom_48, other, phantom_48, other]
-    with pytest.raises(InputError, match=r"\(18 iterations after the starts\) agree to [0-9.]+ Å.*"
-                                         r"\(40 iterations after the starts\) agree to [0-9.]+ Å"):
+    maps = [phantom_48, blob_phantom(48, seed=123)]
+    with pytest.raises(InputError, match=r"ab initio maps of the two halves agree to [0-9.]+ Å"):
         abinitio_start_map(data, None, RefineConfig(), {}, None, subset, lines.append)
     runs.clear()
     maps = [phantom_48]
     one = abinitio_start_map(data, None, RefineConfig(abinitio_agreement_angstrom=0), {}, None, subset)
-    assert runs == [(1000, 18)] and one is phantom_48
+    assert runs == [1000] and one is phantom_48

@@ -432,22 +432,19 @@ def abinitio_start_map(data: ParticleData, out: Path | None, config: RefineConfi
     particles), one run on each half of the particles (the refinement's own split, into
     ``out/half1`` and ``out/half2``): the two maps, aligned (rotation, shift, hand), must
     agree to that FSC 0.5 resolution, and their mean is the start
-    (:func:`cryoalign.validate.agreement.map_agreement`); two that do not are made again,
-    once, with :data:`LONGER_ABINITIO_ITERATIONS` after the starts (into ``out/half1_longer``
-    and ``out/half2_longer``) before the run refuses. Otherwise one run on all the
+    (:func:`cryoalign.validate.agreement.map_agreement`). Otherwise one run on all the
     particles. A map that explains its particles no better than noise is refused
     (:class:`~cryoalign.refinement.abinitio.SignalTest`), and so are two that disagree: a
     blob of the right size beats noise boxes too."""
     from cryoalign.reconstruct.pipeline import half_subsets
     from cryoalign.refinement.abinitio import AbinitioConfig
     from cryoalign.runs.abinitio_run import abinitio_from_data, describe_signal
-    from cryoalign.validate.agreement import MapAgreement, map_agreement
+    from cryoalign.validate.agreement import map_agreement
     abinitio_config = AbinitioConfig.from_refine(config, subtomograms=data.ndim == 3)
 
-    def one_run(run_data: ParticleData, folder: Path | None, what: str,
-                run_config: AbinitioConfig = abinitio_config) -> np.ndarray:
+    def one_run(run_data: ParticleData, folder: Path | None, what: str) -> np.ndarray:
         resume = folder is not None and (folder / "run.json").exists()
-        result = abinitio_from_data(run_data, folder, run_config, inputs, resume, progress)
+        result = abinitio_from_data(run_data, folder, abinitio_config, inputs, resume, progress)
         if not result.signal.structure_found:
             # refining noise against a shared start only returns the start ("Einstein from
             # noise"), with a gold-standard FSC the data do not support: refuse instead
@@ -467,38 +464,18 @@ def abinitio_start_map(data: ParticleData, out: Path | None, config: RefineConfi
             log(f"ab initio agreement not checked: a half of {min(np.sum(halves == 1), np.sum(halves == 2))} "
                 f"particles is too few for its own ab initio run (at least {least}); one run on all")
         return one_run(data, out, "")
-
-    def both_halves(run_config: AbinitioConfig, suffix: str) -> tuple[list[np.ndarray], MapAgreement, str]:
-        maps = [one_run(subset(np.flatnonzero(halves == h)),
-                        None if out is None else out / f"half{h}{suffix}", f" of half {h}", run_config)
-                for h in (1, 2)]
-        agreement = map_agreement(maps[0], maps[1], data.particles.pixel_size_angstrom)
-        line = (f"ab initio maps of the two halves ({run_config.iterations} iterations after the starts) "
-                f"agree to {agreement.resolution_angstrom:.1f} Å (FSC 0.5, after alignment"
-                f"{', mirrored' if agreement.mirrored else ''}; required: {threshold:g} Å)")
-        if log is not None:
-            log(line)
-        return maps, agreement, line
-
-    maps, agreement, line = both_halves(abinitio_config, "")
-    if agreement.resolution_angstrom > threshold and abinitio_config.iterations < LONGER_ABINITIO_ITERATIONS:
-        first = line
-        maps, agreement, line = both_halves(replace(abinitio_config, iterations=LONGER_ABINITIO_ITERATIONS),
-                                            "_longer")
-        line = f"{first}; {line}"
+    maps = [one_run(subset(np.flatnonzero(halves == h)), None if out is None else out / f"half{h}",
+                    f" of half {h}") for h in (1, 2)]
+    agreement = map_agreement(maps[0], maps[1], data.particles.pixel_size_angstrom)
+    line = (f"ab initio maps of the two halves agree to {agreement.resolution_angstrom:.1f} Å (FSC 0.5, "
+            f"after alignment{', mirrored' if agreement.mirrored else ''}; required: {threshold:g} Å)")
     if agreement.resolution_angstrom > threshold:
         raise InputError(f"{line}: the particles do not determine one structure at this noise level, and "
                          "a map refined from either would be confident and wrong. More particles, or "
                          "--reference (a map from elsewhere), or --abinitio-agreement 0 to refine anyway")
+    if log is not None:
+        log(line)
     return 0.5 * (maps[0] + agreement.aligned)
-
-
-#: Two halves' ab initio maps that disagree are made again with this many iterations after
-#: the starts (18 by default) before the run refuses: on the blob structure at SNR 0.02 (2,500
-#: particles a half) the halves agreed to 35.6 Å with 18 and 23.7 Å with 40, and the run then
-#: reached the half-oracle bound; on CFTR at SNR 0.02 (500 a half), which agree with 18, a
-#: start made with 40 refined worse (19.4° median against 6.8°), so 40 is not the default.
-LONGER_ABINITIO_ITERATIONS = 40
 
 
 def _result(state: RefineState, maps: IterationMaps, particles: ParticleSet, config: RefineConfig,
