@@ -85,10 +85,11 @@ OPTIONS = (
      "against its own reference as in RELION auto-refine's last iteration (its half maps and "
      "FSC, gold-standard, are the ones delivered)"),
     ("--pose-sigmas", "pose_sigmas", None,
-     "in the final iteration, measure each particle's pose uncertainty (rlnCryoalignAngularSigmaDeg, "
-     "rlnCryoalignOriginSigmaAngst: per-axis sigmas from its posterior against the other half's "
-     "reference; the error angle is then about 1.54 sigma at the median) at the cost of one more "
-     "posterior pass"),
+     "in the final iteration, measure each particle's pose uncertainty from its posterior against "
+     "the other half's reference (per-axis sigmas: rlnCryoalignAngularSigmaDeg of the whole posterior, "
+     "other modes included, rlnCryoalignModeAngularSigmaDeg of its mode alone, "
+     "rlnCryoalignOriginSigmaAngst; the error angle is then about 1.54 sigma at the median; and "
+     "rlnCryoalignOtherModeProbability) at the cost of one more posterior pass"),
     ("--abinitio-agreement", "abinitio_agreement_angstrom", "ANGSTROM",
      "without --reference: one ab initio run on each half of the particles, whose maps (aligned, hand "
      "included) must agree to this FSC 0.5 resolution or the run is refused ({default}; 0: one run on "

@@ -32,8 +32,9 @@ FIGURES = (
     ("coverage.png", "Fourier coverage",
      "Central sections of the summed Fourier weights of the last iteration."),
     ("pose_sigmas.png", "Pose uncertainty",
-     "Each particle's angular sigma per axis (rlnCryoalignAngularSigmaDeg), from its posterior "
-     "against the other half's reference in the final iteration. For calibrated sigmas the "
+     "Each particle's angular sigma per axis (rlnCryoalignAngularSigmaDeg), from its whole "
+     "posterior (its mode and the other modes' mass) against the other half's reference in the "
+     "final iteration. For calibrated sigmas the "
      "median error angle is 1.538 times the median sigma (docs/uncertainty.md)."),
 )
 
