@@ -267,6 +267,8 @@ def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], st
     out = [(np.full((n, 4), np.nan), [0.0, 0.0]) for _ in poses]
     serial = isinstance(backend, SerialBackend)
     order = healpix_order(config.global_step_deg)
+    near_deg = other_mode_near_deg(config.global_step_deg)
+    ball = near_ball(order, near_deg)                    # the same for every half and class
     handles = []
     for h, (idx, _, sizes, _, _) in zip((1, 2), pending):
         setups = []
@@ -276,9 +278,8 @@ def cross_half_sigmas(poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]], st
             sample = spread_sample(idx, data.noise_sample)
             scale = likelihood_scale(data, setup.transform, grid[0], inv_sigma2, poses[k][0][sample], sample,
                                      np.random.default_rng([config.seed, it, h, k, 2]), setup.coverage)
-            near_deg = other_mode_near_deg(config.global_step_deg)
             setups.append(replace(setup, grid=grid, grid_likelihood_scale=scale, mode_near_deg=near_deg,
-                                  mode_ball=near_ball(order, near_deg)))
+                                  mode_ball=ball))
         items, _ = chunk_items(idx, poses, start_origins, config.chunk_size)
         bar = (progress(f"iteration {it} pose sigmas half {h}", len(idx)) if progress and serial else None)
         shared = backend.share(tuple(setups))
